@@ -1,0 +1,1 @@
+"""kalm_cell: the cell around the method: CLI, launcher, bridges (MuJoCo / Franka), safety, executive."""

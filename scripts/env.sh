@@ -1,0 +1,29 @@
+# Source me (bash): `source scripts/env.sh`. Activates the venv and puts the built interfaces on the paths.
+# Created by `make setup`; safe to source more than once.
+KALM_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+export KALM_ROOT
+if [ ! -x "$KALM_ROOT/.venv/bin/python" ]; then
+  echo "kalm: no virtual environment at $KALM_ROOT/.venv: run 'make setup' first" >&2
+  return 1 2>/dev/null || exit 1
+fi
+# shellcheck disable=SC1091
+source "$KALM_ROOT/.venv/bin/activate"
+_kalm_prepend() {  # _kalm_prepend VAR DIR: put DIR first in VAR once
+  case ":${!1}:" in *":$2:"*) ;; *) export "$1"="$2${!1:+:${!1}}" ;; esac
+}
+_kalm_prepend AMENT_PREFIX_PATH "$VIRTUAL_ENV"
+for _pkg_prefix in "$KALM_ROOT"/ros2_ws/install/*/; do
+  [ -d "$_pkg_prefix" ] || continue
+  _pkg_prefix="${_pkg_prefix%/}"
+  [ -f "$_pkg_prefix/share/colcon-core/packages/$(basename "$_pkg_prefix")" ] || continue
+  _kalm_prepend AMENT_PREFIX_PATH "$_pkg_prefix"
+  [ -d "$_pkg_prefix/lib/python3.11/site-packages" ] && _kalm_prepend PYTHONPATH "$_pkg_prefix/lib/python3.11/site-packages"
+  [ -d "$_pkg_prefix/lib" ] && _kalm_prepend LD_LIBRARY_PATH "$_pkg_prefix/lib"
+done
+unset _pkg_prefix
+unset -f _kalm_prepend
+export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+# The 2 CI cores are shared: torch code reads this (kalm_cell.runtime.set_torch_threads).
+export KALM_TORCH_THREADS="${KALM_TORCH_THREADS:-2}"
+export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
+export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-osmesa}"

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Run the suite; pytest's exit code 5 ("no tests collected") is a failure here, never a pass.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+# shellcheck disable=SC1091
+source scripts/env.sh
+python -m pytest "${@:-tests}" -q
+rc=$?
+if [ "$rc" -eq 5 ]; then
+  echo "run_tests: pytest collected no tests: treating as failure" >&2
+  exit 1
+fi
+exit "$rc"

@@ -1,0 +1,14 @@
+"""Suite-wide settings: an isolated ROS 2 domain per run, and deliberate torch threads."""
+
+from __future__ import annotations
+
+import os
+import random
+
+# Every pytest run gets its own DDS domain on localhost only, so parallel runs (CI, developers) never see
+# each other's nodes. Set before anything imports rclpy; child processes inherit it.
+os.environ.setdefault("ROS_DOMAIN_ID", str(random.SystemRandom().randint(1, 100)))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+os.environ.setdefault("KALM_TORCH_THREADS", "1")
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
