@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from kalm_cell.errors import CliError
+
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("kalm_cell.launcher.cli", "run a ROS 2 YAML launch file (the subset our files use) without ros2 launch"),
@@ -45,10 +47,6 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as exc:
         print(f"kalm {args.command}: error: {exc}", file=sys.stderr)
         return 2
-
-
-class CliError(Exception):
-    """An error the user can fix; printed as one line, no traceback."""
 
 
 if __name__ == "__main__":

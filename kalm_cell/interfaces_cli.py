@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from kalm_cell.cli import CliError
+from kalm_cell.errors import CliError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,0 +1,83 @@
+"""`kalm launch` as a user runs it: real child processes, real rclpy nodes, real signals."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from std_msgs.msg import String
+
+from tests.ros_harness import wait_for
+
+pytestmark = pytest.mark.graph
+
+HEARTBEAT_SET = """
+launch:
+- arg: {name: label, default: "default-label"}
+- node:
+    pkg: kalm_bringup
+    exec: kalm_heartbeat
+    name: beat
+    namespace: launchtest
+    param:
+    - {name: label, value: "$(var label)"}
+    - {name: period, value: 0.2}
+"""
+
+
+def _kalm_launch(path: Path, *arguments: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", str(path), *arguments],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def test_argument_reaches_node_parameter_and_sigint_stops_cleanly(tmp_path, ros):
+    path = tmp_path / "beat.launch.yaml"
+    path.write_text(HEARTBEAT_SET)
+    beats: list[dict] = []
+    ros.node.create_subscription(String, "/launchtest/beat/heartbeat", lambda m: beats.append(json.loads(m.data)), 10)
+    launch = _kalm_launch(path, "label:=from-the-command-line")
+    try:
+        assert wait_for(lambda: beats, timeout=30), "no heartbeat from the launched node"
+        assert beats[-1]["label"] == "from-the-command-line"
+        assert beats[-1]["node"] == "/launchtest/beat"
+        launch.send_signal(signal.SIGINT)
+        started = time.monotonic()
+        output, _ = launch.communicate(timeout=10)
+        assert time.monotonic() - started < 5.0, output
+    finally:
+        if launch.poll() is None:
+            launch.kill()
+    assert launch.returncode == 0, output
+    assert "SIGTERM" not in output and "SIGKILL" not in output, output  # stopped at the SIGINT stage
+    assert "[beat]" in output  # prefixed child output
+
+
+def test_required_node_crash_stops_the_set_and_fails_naming_it(tmp_path, test_prefix):
+    path = tmp_path / "crash.launch.yaml"
+    path.write_text(HEARTBEAT_SET + """
+- node: {pkg: kalm_test_nodes, exec: crasher, name: flaky_driver, args: "0.5", on_exit: shutdown}
+""")
+    launch = _kalm_launch(path)
+    try:
+        output, _ = launch.communicate(timeout=30)
+    finally:
+        if launch.poll() is None:
+            launch.kill()
+    assert launch.returncode != 0
+    assert "required process 'flaky_driver' exited with code 3" in output
+    assert "beat stopped" in output  # the rest of the set was brought down
+
+
+def test_bad_launch_file_is_one_line_error(tmp_path):
+    path = tmp_path / "bad.launch.yaml"
+    path.write_text("launch: [{node: {pkg: kalm_bringup, exec: no_such_node}}]")
+    result = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "launch", str(path)], capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "has no executable 'no_such_node'" in result.stderr
+    assert "Traceback" not in result.stderr
