@@ -16,6 +16,7 @@ from kalm_cell.errors import CliError
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("kalm_cell.launcher.cli", "run a ROS 2 YAML launch file (the subset our files use) without ros2 launch"),
+    "demo": ("kalm_cell.demo_cli", "the main job: record -> distill -> train -> run in the simulated cell"),
     "interfaces": ("kalm_cell.interfaces_cli", "check that the kalm_msgs interfaces are built and importable"),
 }
 

@@ -8,6 +8,7 @@ environment where installed (what the code was tested with), else from the resol
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import subprocess
 import sys
@@ -36,10 +37,8 @@ def main() -> int:
     pins = resolve(ROOT / "requirements" / "base.in")
     if args.from_venv:
         for name in pins:
-            try:
+            with contextlib.suppress(metadata.PackageNotFoundError):
                 pins[name] = metadata.version(name)
-            except metadata.PackageNotFoundError:
-                pass
     lines = sorted(f"{name}=={version}" for name, version in pins.items()) + NO_DEPS_EXTRAS
     (ROOT / "requirements" / "lock.txt").write_text(HEADER + "\n".join(lines) + "\n")
     print(f"wrote requirements/lock.txt ({len(lines)} distributions)")

@@ -81,3 +81,11 @@ def test_bad_launch_file_is_one_line_error(tmp_path):
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and "has no executable 'no_such_node'" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_shipped_launch_file_resolves_from_the_installed_package():
+    result = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup", "heartbeat.launch.yaml",
+                             "label:=x", "--print"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "share/kalm_bringup/config/heartbeat.yaml" in result.stdout
+    assert "lib/kalm_bringup/kalm_heartbeat" in result.stdout and "-p label:=x" in result.stdout

@@ -1,0 +1,4 @@
+/kalm/heartbeat:
+  ros__parameters:
+    period: 1.0
+    label: "kalm-cell"

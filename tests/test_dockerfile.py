@@ -1,0 +1,35 @@
+"""The robot-PC image can only be built where Docker runs; here we check what it depends on."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from scripts.docker_requirements import docker_requirements
+
+ROOT = Path(__file__).resolve().parents[1]
+DOCKERFILE = (ROOT / "Dockerfile").read_text()
+
+
+def test_every_copied_path_exists():
+    sources = [line.split()[1:-1] for line in DOCKERFILE.splitlines() if line.startswith("COPY ")]
+    assert sources
+    for paths in sources:
+        for path in paths:
+            assert (ROOT / path).exists(), f"Dockerfile copies {path}, which is not in the repo"
+
+
+def test_installs_from_the_same_lock_as_make_setup():
+    assert "requirements/lock.txt" in DOCKERFILE
+    assert "requirements/lock.txt" in (ROOT / "scripts" / "setup_venv.sh").read_text()
+    assert re.search(r"pip install .*--no-deps", DOCKERFILE, re.S)
+
+
+def test_docker_requirements_drop_only_what_apt_ros_provides():
+    lock = ROOT / "requirements" / "lock.txt"
+    pins = [p for p in lock.read_text().splitlines() if p and not p.startswith("#")]
+    kept = docker_requirements(lock)
+    dropped = set(pins) - set(kept)
+    assert dropped and all(p.startswith(("ros-", "colcon-", "catkin-pkg", "empy", "lark")) for p in dropped)
+    assert any(p.startswith("torch==2.13.0") for p in kept)
+    assert not any(p.startswith("torchvision") for p in pins)
