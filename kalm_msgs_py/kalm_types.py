@@ -47,6 +47,7 @@ class TrajectoryCandidate:
 
 def keypoint_to_msg(keypoint: Keypoint) -> Any:
     from geometry_msgs.msg import Point
+
     from kalm_msgs.msg import Keypoint as KeypointMsg
 
     position = np.asarray(keypoint.position, dtype=float)

@@ -9,10 +9,13 @@ fi
 # shellcheck disable=SC1091
 source "$KALM_ROOT/.venv/bin/activate"
 _kalm_prepend() {  # _kalm_prepend VAR DIR: put DIR first in VAR once
-  case ":${!1}:" in *":$2:"*) ;; *) export "$1"="$2${!1:+:${!1}}" ;; esac
+  local current="${!1:-}"
+  case ":$current:" in *":$2:"*) ;; *) export "$1"="$2${current:+:$current}" ;; esac
 }
 _kalm_prepend AMENT_PREFIX_PATH "$VIRTUAL_ENV"
-for _pkg_prefix in "$KALM_ROOT"/ros2_ws/install/*/; do
+# ros2_ws, plus any install folders named in KALM_EXTRA_WORKSPACES (colon-separated; the tests add theirs).
+_kalm_installs="$KALM_ROOT/ros2_ws/install${KALM_EXTRA_WORKSPACES:+:$KALM_EXTRA_WORKSPACES}"
+for _pkg_prefix in $(for _ws in ${_kalm_installs//:/ }; do echo "$_ws"/*/; done); do
   [ -d "$_pkg_prefix" ] || continue
   _pkg_prefix="${_pkg_prefix%/}"
   [ -f "$_pkg_prefix/share/colcon-core/packages/$(basename "$_pkg_prefix")" ] || continue
@@ -20,7 +23,7 @@ for _pkg_prefix in "$KALM_ROOT"/ros2_ws/install/*/; do
   [ -d "$_pkg_prefix/lib/python3.11/site-packages" ] && _kalm_prepend PYTHONPATH "$_pkg_prefix/lib/python3.11/site-packages"
   [ -d "$_pkg_prefix/lib" ] && _kalm_prepend LD_LIBRARY_PATH "$_pkg_prefix/lib"
 done
-unset _pkg_prefix
+unset _pkg_prefix _ws _kalm_installs
 unset -f _kalm_prepend
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 # The 2 CI cores are shared: torch code reads this (kalm_cell.runtime.set_torch_threads).

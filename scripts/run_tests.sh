@@ -2,6 +2,8 @@
 # Run the suite; pytest's exit code 5 ("no tests collected") is a failure here, never a pass.
 set -uo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/build_test_ws.sh || exit 1
+export KALM_EXTRA_WORKSPACES="$PWD/tests/fake_franka_ws/install"
 # shellcheck disable=SC1091
 source scripts/env.sh
 python -m pytest "${@:-tests}" -q

@@ -89,3 +89,21 @@ def test_shipped_launch_file_resolves_from_the_installed_package():
     assert result.returncode == 0, result.stderr
     assert "share/kalm_bringup/config/heartbeat.yaml" in result.stdout
     assert "lib/kalm_bringup/kalm_heartbeat" in result.stdout and "-p label:=x" in result.stdout
+
+
+def test_process_ignoring_sigint_is_escalated_to_sigterm(tmp_path):
+    stubborn = "import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); print('up', flush=True); time.sleep(60)"
+    path = tmp_path / "stubborn.launch.yaml"
+    path.write_text(f'launch:\n- executable: {{cmd: "{sys.executable} -c \\"{stubborn}\\"", name: stubborn}}\n')
+    launch = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", str(path), "--sigint-timeout", "0.5"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        time.sleep(2.0)
+        launch.send_signal(signal.SIGINT)
+        output, _ = launch.communicate(timeout=20)
+    finally:
+        if launch.poll() is None:
+            launch.kill()
+    assert "[stubborn] up" in output
+    assert "sending SIGTERM to stubborn" in output and "SIGKILL" not in output
+    assert launch.returncode == 0

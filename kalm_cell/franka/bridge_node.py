@@ -1,0 +1,272 @@
+"""kalm_franka_bridge: serves kalm_msgs/ExecuteTrajectory on a real Franka through franka_ros2.
+
+Every goal goes through the safety layer (kalm_cell.safety) against the latest joint state. Dry run by default:
+with `armed:=false` a checked trajectory is published on `~/planned` (JointTrajectory) and `~/planned_markers`
+(tool path) and nothing is sent to the arm. With `armed:=true` the arm segments go to the FollowJointTrajectory
+controller and the gripper steps to franka_msgs Move / Grasp; a cancel of our goal cancels the controller goal
+(the arm stops), a controller that aborts or is preempted fails our goal with its reason.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+from control_msgs.action import FollowJointTrajectory
+from franka_msgs.action import Grasp, Move
+from geometry_msgs.msg import Point, PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import Marker, MarkerArray
+
+from kalm_cell import graph_names
+from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
+from kalm_cell.ros_runtime import run_node
+from kalm_cell.safety import SafetyGuard, SafetySettings
+from kalm_msgs.action import ExecuteTrajectory
+from kalm_msgs_py import MessageFormatError
+from kalm_msgs_py.joints import data_to_joint_state
+from kalm_msgs_py.poses import matrix_to_pose
+from kalm_msgs_py.trajectory import data_to_joint_trajectory, joint_trajectory_to_data
+from kalm_planner.description import FrankaDescription, load_franka
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# franka_ros2's joint_state_broadcaster publishes reliable; a best-effort subscriber also matches best-effort ones.
+JOINT_STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+POLL = 0.01
+
+
+class StepFailed(Exception):
+    """One step of the execution failed; the message is the goal's failure reason."""
+
+
+class FrankaBridge(Node):
+    def __init__(self) -> None:
+        super().__init__("franka_bridge")
+        p = self._declare
+        self.armed = bool(p("armed", False, "false = dry run: check and publish, never send motion"))
+        variant = str(p("robot_variant", "fr3", "fr3 or panda (selects joint limits)"))
+        names = list(p("joint_names", [""], "arm joint names as on /joint_states; [''] = variant default"))
+        self.controller_name = str(p("arm_controller_action", graph_names.FRANKA_ARM_CONTROLLER,
+                                     "FollowJointTrajectory action of the arm controller"))
+        prefix = str(p("gripper_prefix", graph_names.FRANKA_GRIPPER_PREFIX, "franka gripper action prefix"))
+        self.finger_joint = str(p("finger_joint", "fr3_finger_joint1", "finger joint on /joint_states (gripper state)"))
+        joint_topic = str(p("joint_states_topic", graph_names.JOINT_STATES, "where franka_ros2 publishes joints"))
+        self.server_timeout = float(p("server_timeout", 2.0, "s to wait for a controller action server"))
+        self.execution_margin = float(p("execution_margin", 5.0, "s allowed beyond a segment's duration"))
+        safety = SafetySettings(
+            max_joint_state_age=float(p("max_joint_state_age", 0.5, "s; older joint states are stale")),
+            max_tool_speed=float(p("max_tool_speed", 1.0, "m/s cap on the tool frame")),
+            velocity_fraction=float(p("velocity_fraction", 0.9, "fraction of the joint velocity limits")))
+        self.gripper_settings = GripperSettings(force=float(p("grasp_force", 30.0, "N")))
+        action_name = str(p("action_name", graph_names.EXECUTE_TRAJECTORY, "the ExecuteTrajectory action served"))
+        description = FrankaDescription(variant=variant, joint_names=tuple(n for n in names if n))
+        self.guard = SafetyGuard(load_franka(description), safety)
+        self._group = ReentrantCallbackGroup()
+        self._state_lock = threading.Lock()
+        self._joint_state: tuple[np.ndarray, float] | None = None  # URDF-order positions, receive time
+        self._gripper_open: bool | None = None
+        self._busy = threading.Lock()
+        self.create_subscription(JointState, joint_topic, self._on_joint_state, JOINT_STATE_QOS,
+                                 callback_group=self._group)
+        self._relay = (self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
+                       if joint_topic != graph_names.JOINT_STATES else None)
+        self._planned = self.create_publisher(JointTrajectory, "~/planned", LATCHED)
+        self._markers = self.create_publisher(MarkerArray, "~/planned_markers", LATCHED)
+        self._controller = ActionClient(self, FollowJointTrajectory, self.controller_name, callback_group=self._group)
+        self._move = ActionClient(self, Move, f"{prefix}/move", callback_group=self._group)
+        self._grasp = ActionClient(self, Grasp, f"{prefix}/grasp", callback_group=self._group)
+        self._publish_camera_pose(str(p("camera_calibration_file", "", "YAML hand-eye calibration (see docs)")))
+        ActionServer(self, ExecuteTrajectory, action_name, execute_callback=self._execute,
+                     goal_callback=self._accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
+                     callback_group=self._group)
+        self.get_logger().info(f"{'ARMED: trajectories will move the arm' if self.armed else 'dry run'} "
+                               f"(controller {self.controller_name}, joints {list(self.guard.joint_names)})")
+
+    def _declare(self, name: str, default, description: str):
+        return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+
+    # --- inputs -------------------------------------------------------------------------------------------
+    def _on_joint_state(self, msg: JointState) -> None:
+        try:
+            q = self.guard.franka.description.arm_positions(msg.name, msg.position)
+        except ValueError as exc:
+            self.get_logger().warning(f"{exc}", throttle_duration_sec=5.0)
+            return
+        with self._state_lock:
+            self._joint_state = (q, time.monotonic())
+        if self.finger_joint in msg.name:  # the gripper state decides whether a first open/close is needed
+            width = 2.0 * msg.position[list(msg.name).index(self.finger_joint)]
+            self._gripper_open = width >= self.gripper_settings.threshold * self.gripper_settings.open_width
+        if self._relay is not None:
+            self._relay.publish(msg)
+
+    def _current_state(self) -> tuple[np.ndarray | None, float | None]:
+        with self._state_lock:
+            if self._joint_state is None:
+                return None, None
+            q, received = self._joint_state
+            return q.copy(), time.monotonic() - received
+
+    def _await_first_state(self, grace: float = 2.0) -> tuple[np.ndarray | None, float | None]:
+        """Right after start-up the first joint state may still be on its way: wait `grace` s for it, once."""
+        deadline = time.monotonic() + grace
+        q, age = self._current_state()
+        while q is None and time.monotonic() < deadline:
+            time.sleep(POLL)
+            q, age = self._current_state()
+        return q, age
+
+    def _publish_camera_pose(self, calibration_file: str) -> None:
+        """Hand-eye calibration: YAML with `frame_id` and a 4x4 `camera_in_base` (colour optical frame)."""
+        if not calibration_file:
+            return
+        try:
+            data = yaml.safe_load(Path(calibration_file).read_text())
+            pose = matrix_to_pose(np.asarray(data["camera_in_base"], dtype=float), "camera_in_base")
+        except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
+            raise ValueError(f"camera_calibration_file '{calibration_file}': {exc}") from None
+        publisher = self.create_publisher(PoseStamped, graph_names.CAMERA_POSE, LATCHED)
+        message = PoseStamped(pose=pose)
+        message.header.frame_id = str(data.get("frame_id", "base"))
+        publisher.publish(message)
+
+    # --- the action ---------------------------------------------------------------------------------------
+    def _accept(self, _goal) -> GoalResponse:
+        if self._busy.locked():
+            self.get_logger().warning("rejected a trajectory: another one is executing")
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def _execute(self, goal_handle) -> ExecuteTrajectory.Result:
+        with self._busy:
+            result = ExecuteTrajectory.Result()
+            try:
+                trajectory = joint_trajectory_to_data(goal_handle.request.trajectory)
+            except MessageFormatError as exc:
+                return self._fail(goal_handle, result, f"invalid trajectory: {exc}")
+            gripper = np.asarray(goal_handle.request.gripper, dtype=float)
+            q, age = self._await_first_state()
+            violations = self.guard.check(trajectory, q, age, gripper)
+            if violations:
+                reasons = "; ".join(str(v) for v in violations[:4])
+                return self._fail(goal_handle, result, f"rejected by the safety layer: {reasons}")
+            self._publish_plan(goal_handle.request.trajectory, trajectory)
+            if not self.armed:
+                goal_handle.succeed()
+                result.success = True
+                result.message = "dry run (armed:=false): trajectory checked and published on ~/planned; not sent"
+                return self._finish(result)
+            try:
+                for step in execution_steps(trajectory, gripper, self.gripper_settings, self._gripper_open):
+                    if isinstance(step, ArmStep):
+                        self._run_arm(goal_handle, step, len(trajectory.times))
+                    else:
+                        self._run_gripper(step)
+                    result.points_executed = step.first_point + len(step.trajectory.times) \
+                        if isinstance(step, ArmStep) else step.at_point + 1
+            except StepFailed as exc:
+                if goal_handle.is_cancel_requested:
+                    goal_handle.canceled()
+                    result.message = f"cancelled: {exc}"
+                    return self._finish(result)
+                return self._fail(goal_handle, result, str(exc))
+            goal_handle.succeed()
+            result.success = True
+            result.points_executed = len(trajectory.times)
+            result.message = "executed"
+            return self._finish(result)
+
+    def _fail(self, goal_handle, result, message: str) -> ExecuteTrajectory.Result:
+        self.get_logger().error(message)
+        goal_handle.abort()
+        result.success = False
+        result.message = message
+        return self._finish(result)
+
+    def _finish(self, result: ExecuteTrajectory.Result) -> ExecuteTrajectory.Result:
+        q, _ = self._current_state()
+        if q is not None:
+            result.final_state = data_to_joint_state(self.guard.joint_names, q)
+        return result
+
+    def _publish_plan(self, message: JointTrajectory, trajectory) -> None:
+        self._planned.publish(message)
+        order = [list(trajectory.names).index(n) for n in self.guard.joint_names]
+        tool = self.guard.franka.tool_positions(trajectory.positions[:, order])
+        marker = Marker(type=Marker.LINE_STRIP, action=Marker.ADD, ns="planned_tool_path", id=0,
+                        points=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in tool])
+        marker.header.frame_id = "base"
+        marker.scale.x = 0.005
+        marker.color.r, marker.color.g, marker.color.a = 1.0, 0.6, 1.0
+        self._markers.publish(MarkerArray(markers=[marker]))
+
+    def _wait(self, future, timeout: float, what: str, goal_handle=None, on_cancel=None):
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if goal_handle is not None and goal_handle.is_cancel_requested and on_cancel is not None:
+                on_cancel()
+                on_cancel = None
+            if time.monotonic() > deadline:
+                raise StepFailed(f"{what}: no answer within {timeout:.1f} s")
+            time.sleep(POLL)
+        return future.result()
+
+    def _run_arm(self, goal_handle, step: ArmStep, total_points: int) -> None:
+        if not self._controller.wait_for_server(timeout_sec=self.server_timeout):
+            raise StepFailed(f"arm controller {self.controller_name} is not available")
+        goal = FollowJointTrajectory.Goal(trajectory=data_to_joint_trajectory(step.trajectory))
+
+        def relay_feedback(feedback_msg) -> None:
+            elapsed = feedback_msg.feedback.desired.time_from_start
+            t = elapsed.sec + elapsed.nanosec * 1e-9
+            index = step.first_point + int(np.searchsorted(step.trajectory.times, t))
+            goal_handle.publish_feedback(ExecuteTrajectory.Feedback(
+                point_index=min(index, total_points - 1), progress=min(1.0, (index + 1) / total_points),
+                time_from_start=t))
+
+        handle = self._wait(self._controller.send_goal_async(goal, feedback_callback=relay_feedback),
+                            self.server_timeout, "arm controller goal")
+        if not handle.accepted:
+            raise StepFailed(f"arm controller {self.controller_name} rejected the trajectory")
+        duration = float(step.trajectory.times[-1]) + self.execution_margin
+        try:
+            outcome = self._wait(handle.get_result_async(), duration, "arm controller", goal_handle,
+                                 on_cancel=handle.cancel_goal_async)
+        except StepFailed:
+            handle.cancel_goal_async()
+            raise StepFailed(f"arm controller did not finish within {duration:.1f} s: cancelled it") from None
+        code, text = outcome.result.error_code, outcome.result.error_string
+        if goal_handle.is_cancel_requested:
+            raise StepFailed("arm stopped on request")
+        if outcome.status != 4 or code != FollowJointTrajectory.Result.SUCCESSFUL:  # 4 = GoalStatus.SUCCEEDED
+            state = {5: "cancelled or preempted", 6: "aborted"}.get(outcome.status, f"status {outcome.status}")
+            raise StepFailed(f"arm controller {state} the trajectory (error_code {code}: {text or 'no reason'})")
+
+    def _run_gripper(self, step: GripperStep) -> None:
+        s = self.gripper_settings
+        client, goal, name = ((self._move, Move.Goal(width=s.open_width, speed=s.speed), "move") if step.open else
+                              (self._grasp, Grasp.Goal(width=s.grasp_width, speed=s.speed, force=s.force), "grasp"))
+        if not step.open:
+            goal.epsilon.inner, goal.epsilon.outer = s.epsilon_inner, s.epsilon_outer
+        if not client.wait_for_server(timeout_sec=self.server_timeout):
+            raise StepFailed(f"gripper action {name} is not available")
+        handle = self._wait(client.send_goal_async(goal), self.server_timeout, f"gripper {name} goal")
+        if not handle.accepted:
+            raise StepFailed(f"gripper {name} rejected the goal at waypoint {step.at_point}")
+        outcome = self._wait(handle.get_result_async(), 10.0, f"gripper {name}")
+        if not outcome.result.success:
+            raise StepFailed(f"gripper {name} failed at waypoint {step.at_point}: {outcome.result.error}")
+        self._gripper_open = step.open
+
+
+def main() -> int:
+    return run_node(FrankaBridge)

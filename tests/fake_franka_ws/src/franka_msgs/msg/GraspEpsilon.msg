@@ -1,0 +1,2 @@
+float64 inner  # m
+float64 outer  # m

@@ -1,0 +1,144 @@
+"""A stand-in for franka_ros2 in another process: arm controller, gripper actions, joint states.
+
+Run: `python -m tests.kalm_cell.franka.fake_franka RECORD.jsonl`. Every goal it receives (and every cancel) is
+appended to RECORD.jsonl so tests can check exactly what the bridge sent. The controller interpolates the
+trajectory in real time, publishes /joint_states at 100 Hz, aborts the running goal when a new one arrives
+(preemption, as joint_trajectory_controller does), and stops where it is on cancel. Services under ~/ switch
+behaviours: reject_goals, stall (accept but never move), publish_joint_states.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+
+import numpy as np
+from control_msgs.action import FollowJointTrajectory
+from franka_msgs.action import Grasp, Homing, Move
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import SetBool
+
+from kalm_cell.ros_runtime import run_node
+from kalm_msgs_py.trajectory import joint_trajectory_to_data
+from kalm_planner.description import FR3_JOINT_NAMES, READY_POSE
+
+RATE = 100.0
+
+
+class FakeFranka(Node):
+    def __init__(self, record_path: str) -> None:
+        super().__init__("fake_franka")
+        self.record_path = record_path
+        self.q = READY_POSE.copy()
+        self.width = 0.08
+        self.flags = {"reject_goals": False, "stall": False, "publish_joint_states": True}
+        self.lock = threading.Lock()
+        self.generation = 0
+        group = ReentrantCallbackGroup()
+        self.joints = self.create_publisher(JointState, "/joint_states", 10)
+        self.create_timer(1.0 / RATE, self._publish_state, callback_group=group)
+        for flag in self.flags:
+            self.create_service(SetBool, f"~/{flag}", self._setter(flag), callback_group=group)
+        ActionServer(self, FollowJointTrajectory, "/fr3_arm_controller/follow_joint_trajectory",
+                     execute_callback=self._follow, goal_callback=self._accept_arm,
+                     cancel_callback=self._cancel, callback_group=group)
+        ActionServer(self, Move, "/fr3_gripper/move", execute_callback=self._gripper("move"), callback_group=group)
+        ActionServer(self, Grasp, "/fr3_gripper/grasp", execute_callback=self._gripper("grasp"), callback_group=group)
+        ActionServer(self, Homing, "/fr3_gripper/homing", execute_callback=self._gripper("homing"),
+                     callback_group=group)
+
+    def _record(self, entry: dict) -> None:
+        with open(self.record_path, "a") as record:
+            record.write(json.dumps(entry) + "\n")
+
+    def _setter(self, flag: str):
+        def set_flag(request: SetBool.Request, response: SetBool.Response):
+            self.flags[flag] = request.data
+            response.success = True
+            return response
+        return set_flag
+
+    def _publish_state(self) -> None:
+        if not self.flags["publish_joint_states"]:
+            return
+        with self.lock:
+            positions = list(self.q) + [self.width / 2]
+        msg = JointState(name=list(FR3_JOINT_NAMES) + ["fr3_finger_joint1"], position=positions)
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self.joints.publish(msg)
+
+    def _accept_arm(self, goal) -> GoalResponse:
+        names = list(goal.trajectory.joint_names)
+        if self.flags["reject_goals"] or sorted(names) != sorted(FR3_JOINT_NAMES):
+            self._record({"kind": "rejected", "joint_names": names})
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def _cancel(self, _handle) -> CancelResponse:
+        self._record({"kind": "cancel"})
+        return CancelResponse.ACCEPT
+
+    def _follow(self, goal_handle):
+        data = joint_trajectory_to_data(goal_handle.request.trajectory)
+        order = [list(data.names).index(n) for n in FR3_JOINT_NAMES]
+        positions = data.positions[:, order]
+        self._record({"kind": "trajectory", "joint_names": list(data.names), "positions": data.positions.tolist(),
+                      "times": data.times.tolist()})
+        with self.lock:
+            self.generation += 1
+            mine = self.generation
+        result = FollowJointTrajectory.Result()
+        start = time.monotonic()
+        while True:
+            t = time.monotonic() - start
+            if goal_handle.is_cancel_requested:
+                goal_handle.canceled()
+                return result
+            if self.generation != mine:  # a newer goal took over
+                result.error_code = FollowJointTrajectory.Result.INVALID_GOAL
+                result.error_string = "preempted by a newer trajectory"
+                goal_handle.abort()
+                return result
+            if not self.flags["stall"]:
+                target = np.array([np.interp(t, data.times, positions[:, j]) for j in range(7)])
+                with self.lock:
+                    self.q = target
+                feedback = FollowJointTrajectory.Feedback(joint_names=list(FR3_JOINT_NAMES))
+                feedback.desired.positions = target.tolist()
+                feedback.desired.time_from_start.sec = int(t)
+                feedback.desired.time_from_start.nanosec = int((t % 1) * 1e9)
+                goal_handle.publish_feedback(feedback)
+                if t >= data.times[-1]:
+                    goal_handle.succeed()
+                    return result
+            time.sleep(1.0 / RATE)
+
+    def _gripper(self, kind: str):
+        def execute(goal_handle):
+            request = goal_handle.request
+            entry = {"kind": kind}
+            if kind != "homing":
+                entry.update(width=request.width, speed=request.speed)
+            if kind == "grasp":
+                entry.update(force=request.force, inner=request.epsilon.inner, outer=request.epsilon.outer)
+            self._record(entry)
+            time.sleep(0.1)
+            with self.lock:
+                self.width = 0.08 if kind in ("move", "homing") else 0.02
+            goal_handle.succeed()
+            return {"move": Move, "grasp": Grasp, "homing": Homing}[kind].Result(success=True)
+        return execute
+
+
+def main() -> int:
+    record_path = sys.argv[1]
+    return run_node(lambda: FakeFranka(record_path), args=[sys.argv[0], *sys.argv[2:]])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
