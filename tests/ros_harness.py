@@ -30,6 +30,25 @@ class RosHarness:
         with contextlib.suppress(ExternalShutdownException):
             self.executor.spin()
 
+    def action_client(self, action_type, name: str):
+        """One client per action name: several clients of one action in one node steal each other's answers."""
+        from rclpy.action import ActionClient
+
+        clients = self.__dict__.setdefault("_action_clients", {})
+        if name not in clients:
+            clients[name] = ActionClient(self.node, action_type, name)
+        return clients[name]
+
+    def call(self, service_type, name: str, request, timeout: float = 30.0):
+        """Call a service and wait for its answer (fails the test if none comes)."""
+        clients = self.__dict__.setdefault("_service_clients", {})
+        if name not in clients:
+            clients[name] = self.node.create_client(service_type, name)
+        assert clients[name].wait_for_service(timeout_sec=timeout), f"service {name} did not appear"
+        future = clients[name].call_async(request)
+        assert wait_for(future.done, timeout), f"service {name} did not answer"
+        return future.result()
+
     def close(self) -> None:
         import rclpy
 

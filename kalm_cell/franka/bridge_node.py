@@ -167,6 +167,8 @@ class FrankaBridge(Node):
                 return self._finish(result)
             try:
                 for step in execution_steps(trajectory, gripper, self.gripper_settings, self._gripper_open):
+                    if goal_handle.is_cancel_requested:
+                        raise StepFailed("stopped on request before the next step")
                     if isinstance(step, ArmStep):
                         self._run_arm(goal_handle, step, len(trajectory.times))
                     else:

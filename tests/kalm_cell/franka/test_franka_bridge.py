@@ -2,13 +2,8 @@
 
 from __future__ import annotations
 
-import json
-import os
-import signal
-import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,33 +11,16 @@ import pytest
 control_msgs = pytest.importorskip("control_msgs.action", reason="run via scripts/run_tests.sh (builds the "
                                    "test-only control_msgs / franka_msgs workspace)")
 
-from rclpy.action import ActionClient  # noqa: E402
 from std_srvs.srv import SetBool  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from kalm_msgs.action import ExecuteTrajectory  # noqa: E402
 from kalm_msgs_py.trajectory import data_to_joint_trajectory, joint_trajectory_to_data, make_trajectory  # noqa: E402
 from kalm_planner.description import FR3_JOINT_NAMES, READY_POSE  # noqa: E402
+from tests.processes import node_command, read_records, start_process, stop_process  # noqa: E402
 from tests.ros_harness import wait_for  # noqa: E402
 
 pytestmark = pytest.mark.graph
-ROOT = Path(__file__).resolve().parents[3]
-BRIDGE = ROOT / "ros2_ws" / "install" / "kalm_bringup" / "lib" / "kalm_bringup" / "kalm_franka_bridge"
-
-
-def _start(cmd: list[str]) -> subprocess.Popen:
-    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
-
-
-def _stop(process: subprocess.Popen) -> str:
-    process.send_signal(signal.SIGINT)
-    try:
-        output, _ = process.communicate(timeout=10)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        output, _ = process.communicate()
-    return output
 
 
 @pytest.fixture(scope="module")
@@ -50,19 +28,15 @@ def cell(tmp_path_factory):
     """fake franka + an armed bridge + a dry-run bridge (separate node names and action names)."""
     record = tmp_path_factory.mktemp("fake") / "record.jsonl"
     record.touch()
-    fake = _start([sys.executable, "-m", "tests.kalm_cell.franka.fake_franka", str(record)])
-    armed = _start([str(BRIDGE), "--ros-args", "-r", "__node:=armed_bridge", "-p", "armed:=true",
-                    "-p", "execution_margin:=1.5", "-p", "server_timeout:=5.0"])
-    dry = _start([str(BRIDGE), "--ros-args", "-r", "__node:=dry_bridge", "-p",
-                  "action_name:=/dry/execute_trajectory"])
+    fake = start_process([sys.executable, "-m", "tests.kalm_cell.franka.fake_franka", record])
+    armed = start_process(node_command("kalm_franka_bridge", "-r", "__node:=armed_bridge", "-p", "armed:=true",
+                                       "-p", "execution_margin:=1.5", "-p", "server_timeout:=5.0"))
+    dry = start_process(node_command("kalm_franka_bridge", "-r", "__node:=dry_bridge",
+                                     "-p", "action_name:=/dry/execute_trajectory"))
     yield record
-    outputs = {name: _stop(p) for name, p in (("armed", armed), ("dry", dry), ("fake", fake))}
+    outputs = {name: stop_process(p) for name, p in (("armed", armed), ("dry", dry), ("fake", fake))}
     for name, process in (("armed", armed), ("dry", dry), ("fake", fake)):
         assert process.returncode == 0, f"{name} exited {process.returncode}:\n{outputs[name]}"
-
-
-def _records(record: Path) -> list[dict]:
-    return [json.loads(line) for line in record.read_text().splitlines() if line]
 
 
 def _trajectory(delta: float = 0.2, duration: float = 1.0, points: int = 21, names=FR3_JOINT_NAMES):
@@ -71,16 +45,8 @@ def _trajectory(delta: float = 0.2, duration: float = 1.0, points: int = 21, nam
     return make_trajectory(names, q, np.linspace(0.0, duration, points))
 
 
-def _client(ros, action_type, name: str) -> ActionClient:
-    """One client per node and action: several clients of one action in one node steal each other's answers."""
-    clients = ros.__dict__.setdefault("action_clients", {})
-    if name not in clients:
-        clients[name] = ActionClient(ros.node, action_type, name)
-    return clients[name]
-
-
 def _send(ros, trajectory, gripper=(), action="/kalm/execute_trajectory", cancel_after=None, during=None):
-    client = _client(ros, ExecuteTrajectory, action)
+    client = ros.action_client(ExecuteTrajectory, action)
     assert client.wait_for_server(timeout_sec=30), f"{action} not served"
     goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory), gripper=list(gripper))
     feedback = []
@@ -90,7 +56,7 @@ def _send(ros, trajectory, gripper=(), action="/kalm/execute_trajectory", cancel
     if not handle.accepted:
         return None, feedback
     if during is not None:
-        during()
+        during(feedback)
     if cancel_after is not None:
         time.sleep(cancel_after)
         handle.cancel_goal_async()
@@ -124,21 +90,18 @@ def _latest_joint_state(ros) -> np.ndarray:
 
 
 def _set(ros, flag: str, value: bool) -> None:
-    client = ros.node.create_client(SetBool, f"/fake_franka/{flag}")
-    assert client.wait_for_service(timeout_sec=30)
-    future = client.call_async(SetBool.Request(data=value))
-    assert wait_for(future.done, 30)
+    ros.call(SetBool, f"/fake_franka/{flag}", SetBool.Request(data=value))
 
 
 def test_armed_execution_sends_exactly_the_checked_segments_and_gripper(cell, ros):
     _at_rest_at_start(ros, cell)
     trajectory = _trajectory()
     gripper = np.where(np.arange(21) < 10, 1.0, 0.0)  # close at waypoint 10
-    before = len(_records(cell))
+    before = len(read_records(cell))
     outcome, feedback = _send(ros, trajectory, gripper)
     assert outcome.result.success, outcome.result.message
     assert outcome.result.points_executed == 21
-    sent = _records(cell)[before:]
+    sent = read_records(cell)[before:]
     kinds = [r["kind"] for r in sent]
     assert kinds == ["trajectory", "grasp", "trajectory"]
     np.testing.assert_array_equal(np.array(sent[0]["positions"]), trajectory.positions[:11])
@@ -151,11 +114,11 @@ def test_armed_execution_sends_exactly_the_checked_segments_and_gripper(cell, ro
 
 def test_unsafe_trajectory_is_rejected_and_nothing_is_sent(cell, ros):
     _at_rest_at_start(ros, cell)
-    before = len(_records(cell))
+    before = len(read_records(cell))
     outcome, _ = _send(ros, _trajectory(delta=0.8, duration=0.2))
     assert not outcome.result.success
     assert "rejected by the safety layer" in outcome.result.message and "joint velocity" in outcome.result.message
-    assert _records(cell)[before:] == []
+    assert read_records(cell)[before:] == []
 
 
 def test_controller_rejection_is_reported(cell, ros):
@@ -170,10 +133,10 @@ def test_controller_rejection_is_reported(cell, ros):
 
 def test_cancel_stops_the_arm(cell, ros):
     _at_rest_at_start(ros, cell)
-    before = len(_records(cell))
+    before = len(read_records(cell))
     outcome, _ = _send(ros, _trajectory(delta=0.3, duration=3.0, points=31), cancel_after=0.7)
     assert outcome.status == 5 and "cancelled" in outcome.result.message  # GoalStatus.CANCELED
-    assert [r["kind"] for r in _records(cell)[before:]] == ["trajectory", "cancel"]
+    assert [r["kind"] for r in read_records(cell)[before:]] == ["trajectory", "cancel"]
     stopped = _latest_joint_state(ros)
     time.sleep(0.3)
     np.testing.assert_allclose(_latest_joint_state(ros), stopped, atol=1e-9)  # not moving any more
@@ -182,15 +145,20 @@ def test_cancel_stops_the_arm(cell, ros):
 
 def test_preemption_by_another_controller_client_fails_the_goal(cell, ros):
     _at_rest_at_start(ros, cell)
+    other = ros.action_client(control_msgs.FollowJointTrajectory, "/fr3_arm_controller/follow_joint_trajectory")
+    assert other.wait_for_server(timeout_sec=30)  # discovered before the race starts
+    accepted = []
 
-    def preempt() -> None:
-        time.sleep(0.5)
-        client = _client(ros, control_msgs.FollowJointTrajectory, "/fr3_arm_controller/follow_joint_trajectory")
-        assert client.wait_for_server(timeout_sec=10)
+    def preempt(feedback) -> None:
+        assert wait_for(lambda: feedback, 20), "the controller never started the bridge's trajectory"
         hold = make_trajectory(FR3_JOINT_NAMES, [_latest_joint_state(ros)] * 2, [0.0, 0.1])
-        client.send_goal_async(control_msgs.FollowJointTrajectory.Goal(trajectory=data_to_joint_trajectory(hold)))
+        goal = control_msgs.FollowJointTrajectory.Goal(trajectory=data_to_joint_trajectory(hold))
+        future = other.send_goal_async(goal)
+        assert wait_for(future.done, 10) and future.result().accepted
+        accepted.append(True)
 
-    outcome, _ = _send(ros, _trajectory(delta=0.3, duration=3.0, points=31), during=preempt)
+    outcome, _ = _send(ros, _trajectory(delta=0.3, duration=6.0, points=31), during=preempt)
+    assert accepted
     assert not outcome.result.success
     assert "aborted the trajectory" in outcome.result.message and "preempted" in outcome.result.message
 
@@ -199,12 +167,12 @@ def test_stalled_controller_times_out_and_is_cancelled(cell, ros):
     _at_rest_at_start(ros, cell)
     _set(ros, "stall", True)
     try:
-        before = len(_records(cell))
+        before = len(read_records(cell))
         outcome, _ = _send(ros, _trajectory(duration=0.5))
     finally:
         _set(ros, "stall", False)
     assert not outcome.result.success and "did not finish within 2.0 s" in outcome.result.message
-    assert [r["kind"] for r in _records(cell)[before:]] == ["trajectory", "cancel"]
+    assert [r["kind"] for r in read_records(cell)[before:]] == ["trajectory", "cancel"]
 
 
 def test_stale_joint_states_block_motion(cell, ros):
@@ -212,12 +180,12 @@ def test_stale_joint_states_block_motion(cell, ros):
     _set(ros, "publish_joint_states", False)
     try:
         time.sleep(1.0)
-        before = len(_records(cell))
+        before = len(read_records(cell))
         outcome, _ = _send(ros, _trajectory())
     finally:
         _set(ros, "publish_joint_states", True)
     assert not outcome.result.success and "stale joint state" in outcome.result.message
-    assert _records(cell)[before:] == []
+    assert read_records(cell)[before:] == []
 
 
 def test_dry_run_checks_publishes_and_sends_nothing(cell, ros):
@@ -226,10 +194,10 @@ def test_dry_run_checks_publishes_and_sends_nothing(cell, ros):
 
     planned = []
     ros.node.create_subscription(JointTrajectory, "/dry_bridge/planned", planned.append, LATCHED)
-    before = len(_records(cell))
+    before = len(read_records(cell))
     trajectory = _trajectory()
     outcome, _ = _send(ros, trajectory, action="/dry/execute_trajectory")
     assert outcome.result.success and outcome.result.message.startswith("dry run")
-    assert _records(cell)[before:] == []
+    assert read_records(cell)[before:] == []
     assert wait_for(lambda: planned, 10)
     np.testing.assert_array_equal(joint_trajectory_to_data(planned[-1]).positions, trajectory.positions)

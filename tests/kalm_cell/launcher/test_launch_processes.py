@@ -92,7 +92,8 @@ def test_shipped_launch_file_resolves_from_the_installed_package():
 
 
 def test_process_ignoring_sigint_is_escalated_to_sigterm(tmp_path):
-    stubborn = "import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); print('up', flush=True); time.sleep(60)"
+    stubborn = ("import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); print('up', flush=True); "
+                "time.sleep(60)")
     path = tmp_path / "stubborn.launch.yaml"
     path.write_text(f'launch:\n- executable: {{cmd: "{sys.executable} -c \\"{stubborn}\\"", name: stubborn}}\n')
     launch = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", str(path), "--sigint-timeout", "0.5"],

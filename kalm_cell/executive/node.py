@@ -1,0 +1,264 @@
+"""kalm_executive: serves /kalm/run_skill; the only node that commands motion.
+
+Per trial: ask the perception node for keypoints in its latest frame, the policy node for candidates, the planner
+for the first feasible one (with the latest joint state and depth as the collision scene), then the bridge's
+ExecuteTrajectory for the approach and the skill. Feedback per stage; cancel stops motion at once; every stage has
+a time limit; the result says which stage failed and why. Publishes `~/markers` (keypoints, candidates, chosen).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+from geometry_msgs.msg import Point, PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.action import ActionClient, ActionServer, CancelResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from visualization_msgs.msg import Marker, MarkerArray
+
+from kalm_cell import graph_names
+from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
+from kalm_cell.ros_runtime import run_node
+from kalm_msgs.action import ExecuteTrajectory, RunSkill
+from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
+from kalm_msgs_py.kalm_types import (
+    KeypointSet,
+    TrajectoryCandidate,
+    candidates_to_msg,
+    keypoint_set_to_msg,
+    msg_to_candidates,
+    msg_to_keypoint_set,
+)
+from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory, joint_trajectory_to_data
+
+POLL = 0.01
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class RosBackends:
+    """The executive core's backends, as ROS clients of the other nodes."""
+
+    def __init__(self, node: ExecutiveNode, goal_handle):
+        self.node = node
+        self.goal_handle = goal_handle
+
+    def cancelled(self) -> bool:
+        return bool(self.goal_handle.is_cancel_requested)
+
+    def _call(self, stage: Stage, owner: str, client, request, timeout: float):
+        name = client.srv_name
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise StageFailed(stage, f"{owner} service {name} is not available (is the {owner} node running?)")
+        future = client.call_async(request)
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if self.cancelled():
+                raise StageFailed(stage, "cancelled")
+            if time.monotonic() > deadline:
+                raise StageFailed(stage, f"{owner} service {name} did not answer within {timeout:.1f} s")
+            time.sleep(POLL)
+        response = future.result()
+        if not response.success:
+            raise StageFailed(stage, f"{owner}: {response.message}")
+        return response
+
+    def detect(self, skill: str, timeout: float) -> KeypointSet:
+        response = self._call(Stage.DETECT, "perception", self.node.detect_client,
+                              DetectKeypoints.Request(skill=skill, use_latest=True), timeout)
+        keypoints = msg_to_keypoint_set(response.keypoints)
+        self.node.show(keypoints=keypoints)
+        return keypoints
+
+    def sample(self, keypoints: KeypointSet, count: int, seed: int, timeout: float) -> list[TrajectoryCandidate]:
+        request = SampleTrajectories.Request(keypoints=keypoint_set_to_msg(keypoints), num_samples=count, seed=seed)
+        candidates = msg_to_candidates(self._call(Stage.SAMPLE, "policy", self.node.sample_client, request,
+                                                  timeout).candidates)
+        self.node.show(keypoints=keypoints, candidates=candidates)
+        return candidates
+
+    def plan(self, candidates: list[TrajectoryCandidate], keypoints: KeypointSet, timeout: float) -> Plan:
+        request = self.node.feasibility_request(candidates, keypoints)
+        if request is None:
+            raise StageFailed(Stage.FEASIBILITY, f"no joint state on {self.node.joint_topic} yet")
+        client = self.node.feasibility_client
+        if not client.wait_for_service(timeout_sec=timeout):
+            raise StageFailed(Stage.FEASIBILITY, f"planner service {client.srv_name} is not available")
+        response = self._wait(Stage.FEASIBILITY, "planner", client.call_async(request), timeout)
+        if response.chosen_index < 0:
+            reasons = "; ".join(f"#{i}: {r}" for i, r in enumerate(response.rejection_reasons) if r)
+            raise StageFailed(Stage.FEASIBILITY, f"no feasible candidate ({response.message}) {reasons}"[:600])
+        approach = joint_trajectory_to_data(response.approach) if len(response.approach.points) > 1 else None
+        plan = Plan(response.chosen_index, approach, joint_trajectory_to_data(response.execution),
+                    np.asarray(response.execution_gripper, dtype=float))
+        self.node.show(keypoints=keypoints, candidates=candidates, chosen=plan.chosen_index)
+        return plan
+
+    def _wait(self, stage: Stage, owner: str, future, timeout: float):
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if self.cancelled():
+                raise StageFailed(stage, "cancelled")
+            if time.monotonic() > deadline:
+                raise StageFailed(stage, f"{owner} did not answer within {timeout:.1f} s")
+            time.sleep(POLL)
+        return future.result()
+
+    def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float) -> None:
+        client = self.node.execute_client
+        if not client.wait_for_server(timeout_sec=2.0):
+            raise StageFailed(stage, f"bridge action {self.node.execute_action} is not available")
+        goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory),
+                                      gripper=[float(g) for g in gripper])
+        handle = self._wait(stage, "bridge", client.send_goal_async(goal), 5.0)
+        if not handle.accepted:
+            raise StageFailed(stage, "the bridge rejected the trajectory goal")
+        result_future = handle.get_result_async()
+        deadline = time.monotonic() + timeout
+        while not result_future.done():
+            if self.cancelled() or time.monotonic() > deadline:
+                handle.cancel_goal_async()  # stop the arm at once
+                why = "cancelled: arm stopped" if self.cancelled() else f"no result within {timeout:.1f} s: stopped"
+                raise StageFailed(stage, why)
+            time.sleep(POLL)
+        result = result_future.result().result
+        if not result.success:
+            raise StageFailed(stage, f"bridge: {result.message}")
+
+
+class ExecutiveNode(Node):
+    def __init__(self) -> None:
+        super().__init__("executive")
+        p = self._declare
+        self.settings = ExecutiveSettings(
+            candidates=int(p("candidates", 16, "trajectory candidates sampled per trial")),
+            min_keypoints=int(p("min_keypoints", 3, "found keypoints needed to run")),
+            detect_timeout=float(p("detect_timeout", 5.0, "s for keypoint detection")),
+            sample_timeout=float(p("sample_timeout", 5.0, "s for trajectory sampling")),
+            feasibility_timeout=float(p("feasibility_timeout", 10.0, "s for the feasibility check")),
+            motion_margin=float(p("motion_margin", 10.0, "s allowed beyond a trajectory's duration")))
+        self.planning_time_limit = float(p("planning_time_limit", 0.0, "s per candidate; 0 = planner default"))
+        self.joint_topic = str(p("joint_states_topic", graph_names.JOINT_STATES, "joint states"))
+        self.execute_action = str(p("execute_action", graph_names.EXECUTE_TRAJECTORY, "the bridge's action"))
+        group = ReentrantCallbackGroup()
+        self.detect_client = self.create_client(DetectKeypoints, str(p(
+            "detect_service", graph_names.DETECT_KEYPOINTS, "perception service")), callback_group=group)
+        self.sample_client = self.create_client(SampleTrajectories, str(p(
+            "sample_service", graph_names.SAMPLE_TRAJECTORIES, "policy service")), callback_group=group)
+        self.feasibility_client = self.create_client(CheckFeasibility, str(p(
+            "feasibility_service", graph_names.CHECK_FEASIBILITY, "planner service")), callback_group=group)
+        self.execute_client = ActionClient(self, ExecuteTrajectory, self.execute_action, callback_group=group)
+        self._latest: dict[str, object] = {}
+        self._lock = threading.Lock()
+        for key, kind, topic, qos in (
+                ("joint_state", JointState, self.joint_topic, 10),
+                ("depth", Image, str(p("depth_topic", graph_names.ALIGNED_DEPTH, "aligned depth")),
+                 qos_profile_sensor_data),
+                ("camera_info", CameraInfo, str(p("camera_info_topic", graph_names.COLOR_CAMERA_INFO, "intrinsics")),
+                 qos_profile_sensor_data),
+                ("camera_pose", PoseStamped, str(p("camera_pose_topic", graph_names.CAMERA_POSE, "extrinsics")),
+                 LATCHED)):
+            self.create_subscription(kind, topic, self._keeper(key), qos, callback_group=group)
+        self.markers = self.create_publisher(MarkerArray, "~/markers", LATCHED)
+        self._busy = threading.Lock()
+        ActionServer(self, RunSkill, graph_names.RUN_SKILL, execute_callback=self._run,
+                     cancel_callback=lambda _: CancelResponse.ACCEPT, callback_group=group)
+
+    def _declare(self, name: str, default, description: str):
+        return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+
+    def _keeper(self, key: str):
+        def keep(msg) -> None:
+            with self._lock:
+                self._latest[key] = msg
+        return keep
+
+    def feasibility_request(self, candidates: list[TrajectoryCandidate], keypoints: KeypointSet
+                            ) -> CheckFeasibility.Request | None:
+        with self._lock:
+            latest = dict(self._latest)
+        if "joint_state" not in latest:
+            return None
+        request = CheckFeasibility.Request(candidates=candidates_to_msg(candidates, keypoints.frame_id),
+                                           start_state=latest["joint_state"],
+                                           planning_time_limit=self.planning_time_limit)
+        if all(k in latest for k in ("depth", "camera_info", "camera_pose")):
+            request.depth = latest["depth"]
+            request.camera_info = latest["camera_info"]
+            request.camera_pose = latest["camera_pose"].pose
+        request.keypoint_positions = [Point(x=float(x), y=float(y), z=float(z))
+                                      for x, y, z in keypoints.positions()[[k.found for k in keypoints.keypoints]]]
+        return request
+
+    def show(self, keypoints: KeypointSet, candidates: list[TrajectoryCandidate] = (), chosen: int = -1) -> None:
+        markers = [Marker(action=Marker.DELETEALL)]
+        for k in keypoints.keypoints:
+            if k.found:
+                marker = self._marker(Marker.SPHERE, "keypoints", k.id, keypoints.frame_id, (0.1, 0.8, 0.2, 1.0))
+                marker.pose.position = Point(x=float(k.position[0]), y=float(k.position[1]), z=float(k.position[2]))
+                marker.scale.x = marker.scale.y = marker.scale.z = 0.015
+                markers.append(marker)
+        for index, candidate in enumerate(candidates):
+            colour = (1.0, 0.5, 0.0, 1.0) if index == chosen else (0.3, 0.5, 1.0, 0.35)
+            marker = self._marker(Marker.LINE_STRIP, "candidates", index, candidate.frame_id, colour)
+            marker.scale.x = 0.006 if index == chosen else 0.002
+            marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in candidate.poses[:, :3, 3]]
+            markers.append(marker)
+        self.markers.publish(MarkerArray(markers=markers))
+
+    @staticmethod
+    def _marker(kind: int, ns: str, marker_id: int, frame: str, rgba: tuple) -> Marker:
+        marker = Marker(type=kind, action=Marker.ADD, ns=ns, id=int(marker_id))
+        marker.header.frame_id = frame or "base"
+        marker.pose.orientation.w = 1.0
+        marker.color.r, marker.color.g, marker.color.b, marker.color.a = rgba
+        return marker
+
+    def _run(self, goal_handle) -> RunSkill.Result:
+        result = RunSkill.Result()
+        if not self._busy.acquire(blocking=False):
+            goal_handle.abort()
+            result.reason = "another run_skill goal is executing"
+            return result
+        try:
+            return self._trials(goal_handle, result)
+        finally:
+            self._busy.release()
+
+    def _trials(self, goal_handle, result: RunSkill.Result) -> RunSkill.Result:
+        request = goal_handle.request
+        backends = RosBackends(self, goal_handle)
+        for trial in range(max(1, request.trials)):
+            started = time.monotonic()
+
+            def feedback(stage: Stage, detail: str, trial=trial, started=started) -> None:
+                goal_handle.publish_feedback(RunSkill.Feedback(stage=stage.value, trial=trial, detail=detail,
+                                                               elapsed=time.monotonic() - started))
+
+            outcome = run_trial(backends, request.skill, self.settings, seed=trial, dry_run=request.dry_run,
+                                on_stage=feedback)
+            result.trials_run += 1
+            result.trials_succeeded += int(outcome.success)
+            result.stage_times = [float(outcome.stage_times.get(s, 0.0)) for s in TIMED_STAGES[:3]] + \
+                [float(outcome.stage_times.get(Stage.APPROACH, 0.0) + outcome.stage_times.get(Stage.EXECUTE, 0.0))]
+            if not outcome.success:
+                result.reason = outcome.reason
+                self.get_logger().warning(f"trial {trial}: {outcome.reason}")
+            if goal_handle.is_cancel_requested:
+                goal_handle.canceled()
+                result.reason = result.reason or "cancelled"
+                return result
+        result.success = result.trials_succeeded == result.trials_run
+        if result.success:
+            goal_handle.succeed()
+        else:
+            goal_handle.abort()
+        return result
+
+
+def main() -> int:
+    return run_node(ExecutiveNode)

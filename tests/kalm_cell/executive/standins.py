@@ -1,0 +1,79 @@
+"""Stand-in perception and policy nodes for executive tests (`python -m tests.kalm_cell.executive.standins ROLE`).
+
+perception: serves /kalm/detect_keypoints with four fixed keypoints of skill `test-skill` around (0.5, 0, 0.2).
+policy: serves /kalm/sample_trajectories with straight descents onto the keypoint centroid, tool pointing down;
+`~/reachable` (SetBool) switches to candidates 3 m away that no Franka can reach.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from rclpy.node import Node
+from std_srvs.srv import SetBool
+
+from kalm_cell import graph_names
+from kalm_cell.ros_runtime import run_node
+from kalm_msgs.srv import DetectKeypoints, SampleTrajectories
+from kalm_msgs_py.kalm_types import (
+    Keypoint,
+    KeypointSet,
+    TrajectoryCandidate,
+    candidates_to_msg,
+    keypoint_set_to_msg,
+    msg_to_keypoint_set,
+)
+
+SKILL = "test-skill"
+CENTRE = np.array([0.5, 0.0, 0.2])
+TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
+
+
+class StandInPerception(Node):
+    def __init__(self) -> None:
+        super().__init__("standin_perception")
+        self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect)
+
+    def _detect(self, request, response):
+        offsets = np.array([[0.03, 0, 0], [-0.03, 0, 0], [0, 0.03, 0], [0, -0.03, 0]])
+        keypoints = KeypointSet(SKILL, [Keypoint(i, CENTRE + o, score=0.9) for i, o in enumerate(offsets)])
+        response.keypoints = keypoint_set_to_msg(keypoints)
+        response.success = True
+        return response
+
+
+class StandInPolicy(Node):
+    def __init__(self) -> None:
+        super().__init__("standin_policy")
+        self.reachable = True
+        self.create_service(SampleTrajectories, graph_names.SAMPLE_TRAJECTORIES, self._sample)
+        self.create_service(SetBool, "~/reachable", self._set_reachable)
+
+    def _set_reachable(self, request, response):
+        self.reachable = request.data
+        response.success = True
+        return response
+
+    def _sample(self, request, response):
+        keypoints = msg_to_keypoint_set(request.keypoints)
+        centre = keypoints.positions().mean(axis=0) + (0 if self.reachable else np.array([3.0, 0, 0]))
+        candidates = []
+        for i in range(request.num_samples or 4):
+            poses = np.tile(np.eye(4), (48, 1, 1))
+            poses[:, :3, :3] = TOOL_DOWN
+            poses[:, :3, 3] = centre + np.linspace([0, 0.01 * i, 0.15], [0, 0.01 * i, 0.02], 48)
+            candidates.append(TrajectoryCandidate(poses, np.linspace(1, 0, 48), 1.0 - 0.01 * i, "world"))
+        response.candidates = candidates_to_msg(candidates, "world")
+        response.success = True
+        return response
+
+
+def main() -> int:
+    role = sys.argv[1]
+    node_class = {"perception": StandInPerception, "policy": StandInPolicy}[role]
+    return run_node(node_class, args=[sys.argv[0], *sys.argv[2:]])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

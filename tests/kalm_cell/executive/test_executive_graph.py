@@ -1,0 +1,140 @@
+"""The executive through the real graph: stand-in perception/policy processes, the real planner node, the
+Franka bridge (armed) and a fake franka_ros2 — every node its own process."""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("control_msgs.action", reason="run via scripts/run_tests.sh (test-only control_msgs)")
+
+from std_srvs.srv import SetBool  # noqa: E402
+
+from kalm_msgs.action import RunSkill  # noqa: E402
+from tests.processes import node_command, read_records, start_process, stop_process  # noqa: E402
+from tests.ros_harness import RosHarness, wait_for  # noqa: E402
+
+pytestmark = pytest.mark.graph
+POLICY = [sys.executable, "-m", "tests.kalm_cell.executive.standins", "policy"]
+
+
+@pytest.fixture(scope="module")
+def graph(tmp_path_factory):
+    record = tmp_path_factory.mktemp("fake") / "record.jsonl"
+    record.touch()
+    processes = {
+        "fake_franka": start_process([sys.executable, "-m", "tests.kalm_cell.franka.fake_franka", record]),
+        "perception": start_process([sys.executable, "-m", "tests.kalm_cell.executive.standins", "perception"]),
+        "policy": start_process(POLICY),
+        "planner": start_process(node_command("kalm_planner", "-p", "velocity_scale:=0.3",
+                                              "-p", "request_time_limit:=5.0")),
+        "bridge": start_process(node_command("kalm_franka_bridge", "-p", "armed:=true")),
+        "executive": start_process(node_command("kalm_executive", "-p", "sample_timeout:=2.0",
+                                                "-p", "candidates:=4")),
+    }
+    _wait_until_up(["/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/check_feasibility",
+                    "/kalm/execute_trajectory/_action/send_goal", "/kalm/run_skill/_action/send_goal"], processes)
+    yield record, processes
+    for name, process in processes.items():
+        output = stop_process(process)
+        assert process.returncode in (0, -9) or name == "policy", f"{name} exited {process.returncode}:\n{output}"
+
+
+def _wait_until_up(services: list[str], processes: dict, timeout: float = 60.0) -> None:
+    probe = RosHarness("graph_probe")
+    try:
+        def up() -> bool:
+            names = {name for name, _ in probe.node.get_service_names_and_types()}
+            return all(service in names for service in services)
+
+        if not wait_for(up, timeout, period=0.2):
+            dead = {n: stop_process(p) for n, p in processes.items() if p.poll() is not None}
+            pytest.fail(f"graph not up after {timeout} s; exited: {dead}")
+    finally:
+        probe.close()
+
+
+def _run(ros, skill="test-skill", dry_run=False, cancel_when=None, timeout=90.0):
+    client = ros.action_client(RunSkill, "/kalm/run_skill")
+    assert client.wait_for_server(timeout_sec=30), "executive not up"
+    feedback = []
+    future = client.send_goal_async(RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run),
+                                    feedback_callback=lambda f: feedback.append(f.feedback))
+    assert wait_for(future.done, 30)
+    handle = future.result()
+    assert handle.accepted
+    if cancel_when is not None:
+        assert wait_for(lambda: any(f.stage == cancel_when for f in feedback), timeout)
+        time.sleep(0.5)
+        handle.cancel_goal_async()
+    result = handle.get_result_async()
+    assert wait_for(result.done, timeout), f"no result; feedback: {[f.stage for f in feedback]}"
+    return result.result(), feedback
+
+
+def _motion(record) -> list[str]:
+    return [r["kind"] for r in read_records(record)]
+
+
+def test_skill_runs_end_to_end(graph, ros):
+    record, _ = graph
+    outcome, feedback = _run(ros)
+    assert outcome.result.success, outcome.result.reason
+    assert outcome.result.trials_succeeded == 1 and len(outcome.result.stage_times) == 4
+    stages = [f.stage for f in feedback if f.detail == "started"]
+    assert stages == ["detect", "sample", "feasibility", "approach", "execute"]
+    assert "trajectory" in _motion(record) and "grasp" in _motion(record)
+
+
+def test_dry_run_moves_nothing(graph, ros):
+    record, _ = graph
+    before = len(_motion(record))
+    outcome, _ = _run(ros, dry_run=True)
+    assert outcome.result.success, outcome.result.reason
+    assert len(_motion(record)) == before
+
+
+def test_skill_of_another_task_is_rejected_before_motion(graph, ros):
+    record, _ = graph
+    before = len(_motion(record))
+    outcome, _ = _run(ros, skill="drawer-open")
+    assert not outcome.result.success and "refusing to run another task's skill" in outcome.result.reason
+    assert len(_motion(record)) == before
+
+
+def test_no_feasible_candidate_fails_without_motion(graph, ros):
+    record, _ = graph
+    before = len(_motion(record))
+    ros.call(SetBool, "/standin_policy/reachable", SetBool.Request(data=False))
+    try:
+        outcome, _ = _run(ros)
+    finally:
+        ros.call(SetBool, "/standin_policy/reachable", SetBool.Request(data=True))
+    assert not outcome.result.success and outcome.result.reason.startswith("feasibility: no feasible candidate")
+    assert len(_motion(record)) == before
+
+
+def test_cancel_during_execution_stops_the_arm(graph, ros):
+    record, _ = graph
+    before = len(_motion(record))
+    outcome, _ = _run(ros, cancel_when="execute")
+    assert not outcome.result.success and "cancel" in outcome.result.reason
+    sent = _motion(record)[before:]
+    # stopped either mid-segment (the controller goal was cancelled) or between steps (nothing more was sent):
+    # a full run sends approach + two execution segments around the grasp
+    assert "cancel" in sent or sent.count("trajectory") < 3, sent
+
+
+def test_killed_policy_fails_naming_it_then_recovers(graph, ros):
+    record, processes = graph
+    stop_process(processes["policy"])
+    before = len(_motion(record))
+    started = time.monotonic()
+    outcome, _ = _run(ros)
+    assert time.monotonic() - started < 15.0
+    assert not outcome.result.success and outcome.result.reason.startswith("sample: policy service")
+    assert len(_motion(record)) == before
+    processes["policy"] = start_process(POLICY)
+    assert wait_for(lambda: _run(ros, dry_run=True)[0].result.success, 60, period=1.0)
