@@ -14,4 +14,4 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 
-from tests.ros_harness import ros  # noqa: E402,F401  (fixture)
+from tests.ros_harness import graph_domain, ros, ros_module  # noqa: E402,F401  (fixtures)

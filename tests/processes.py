@@ -12,9 +12,12 @@ ROOT = Path(__file__).resolve().parents[1]
 NODE_BIN = ROOT / "ros2_ws" / "install" / "kalm_bringup" / "lib" / "kalm_bringup"
 
 
-def start_process(cmd: list[str]) -> subprocess.Popen:
+def start_process(cmd: list[str], domain_id: int | None = None) -> subprocess.Popen:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if domain_id is not None:
+        env["ROS_DOMAIN_ID"] = str(domain_id)
     return subprocess.Popen([str(c) for c in cmd], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                            text=True, env=env)
 
 
 def node_command(executable: str, *ros_args: str) -> list[str]:
@@ -37,3 +40,24 @@ def stop_process(process: subprocess.Popen, timeout: float = 10.0) -> str:
 def read_records(path: Path) -> list[dict]:
     """JSON lines written by a fake server (what it received)."""
     return [json.loads(line) for line in path.read_text().splitlines() if line]
+
+
+def wait_for_graph(domain: int, processes: dict[str, subprocess.Popen], services: list[str],
+                   timeout: float = 60.0) -> None:
+    """Block until every service (actions: their `/_action/send_goal`) is visible in `domain`; fail the test,
+    with the output of any process that died, if that takes longer than `timeout`."""
+    import pytest
+
+    from tests.ros_harness import RosHarness, wait_for
+
+    probe = RosHarness("graph_probe", domain_id=domain)
+    try:
+        def up() -> bool:
+            names = {name for name, _ in probe.node.get_service_names_and_types()}
+            return all(service in names for service in services)
+
+        if not wait_for(up, timeout, period=0.2):
+            dead = {n: stop_process(p) for n, p in processes.items() if p.poll() is not None}
+            pytest.fail(f"graph not up after {timeout} s; exited: {dead}")
+    finally:
+        probe.close()

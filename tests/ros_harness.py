@@ -12,12 +12,12 @@ import pytest
 class RosHarness:
     """An rclpy context + node spun on a background executor, torn down in the order that does not abort."""
 
-    def __init__(self, name: str):
+    def __init__(self, name: str, domain_id: int | None = None):
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
 
         self.context = rclpy.Context()
-        rclpy.init(context=self.context)
+        rclpy.init(context=self.context, domain_id=domain_id)
         self.node = rclpy.create_node(name, context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
         self.executor.add_node(self.node)
@@ -32,7 +32,7 @@ class RosHarness:
 
     def action_client(self, action_type, name: str):
         """One client per action name: several clients of one action in one node steal each other's answers."""
-        from rclpy.action import ActionClient
+        from kalm_cell.action_client import ActionClient
 
         clients = self.__dict__.setdefault("_action_clients", {})
         if name not in clients:
@@ -61,6 +61,28 @@ class RosHarness:
 @pytest.fixture
 def ros() -> Iterator[RosHarness]:
     harness = RosHarness("kalm_test_client")
+    yield harness
+    harness.close()
+
+
+_next_domain = [0]
+
+
+@pytest.fixture(scope="module")
+def graph_domain() -> int:
+    """A DDS domain of the module's own: its server processes never meet another module's (or their lingering
+    discovery entries after shutdown). Pass it to `start_process(..., domain_id=graph_domain)`."""
+    import os
+
+    _next_domain[0] += 1
+    return (int(os.environ["ROS_DOMAIN_ID"]) + _next_domain[0]) % 100 + 1
+
+
+@pytest.fixture(scope="module")
+def ros_module(graph_domain: int) -> Iterator[RosHarness]:
+    """One client node for a whole module of graph tests, in the module's domain: its action clients and
+    subscriptions live as long as the module's server processes."""
+    harness = RosHarness("kalm_test_module_client", domain_id=graph_domain)
     yield harness
     harness.close()
 

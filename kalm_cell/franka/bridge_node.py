@@ -19,7 +19,7 @@ from control_msgs.action import FollowJointTrajectory
 from franka_msgs.action import Grasp, Move
 from geometry_msgs.msg import Point, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.action import ActionClient, ActionServer, CancelResponse, GoalResponse
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -28,6 +28,7 @@ from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_cell import graph_names
+from kalm_cell.action_client import ActionClient
 from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
 from kalm_cell.ros_runtime import run_node
 from kalm_cell.safety import SafetyGuard, SafetySettings
@@ -62,6 +63,7 @@ class FrankaBridge(Node):
         joint_topic = str(p("joint_states_topic", graph_names.JOINT_STATES, "where franka_ros2 publishes joints"))
         self.server_timeout = float(p("server_timeout", 2.0, "s to wait for a controller action server"))
         self.execution_margin = float(p("execution_margin", 5.0, "s allowed beyond a segment's duration"))
+        self.joint_state_grace = float(p("joint_state_grace", 5.0, "s a goal waits for the very first joint state"))
         safety = SafetySettings(
             max_joint_state_age=float(p("max_joint_state_age", 0.5, "s; older joint states are stale")),
             max_tool_speed=float(p("max_tool_speed", 1.0, "m/s cap on the tool frame")),
@@ -116,9 +118,9 @@ class FrankaBridge(Node):
             q, received = self._joint_state
             return q.copy(), time.monotonic() - received
 
-    def _await_first_state(self, grace: float = 2.0) -> tuple[np.ndarray | None, float | None]:
-        """Right after start-up the first joint state may still be on its way: wait `grace` s for it, once."""
-        deadline = time.monotonic() + grace
+    def _await_first_state(self) -> tuple[np.ndarray | None, float | None]:
+        """Right after start-up the first joint state may still be on its way: wait for it (a bounded grace)."""
+        deadline = time.monotonic() + self.joint_state_grace
         q, age = self._current_state()
         while q is None and time.monotonic() < deadline:
             time.sleep(POLL)

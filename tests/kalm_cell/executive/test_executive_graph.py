@@ -3,8 +3,11 @@ Franka bridge (armed) and a fake franka_ros2 — every node its own process."""
 
 from __future__ import annotations
 
+import subprocess
 import sys
 import time
+from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -13,47 +16,40 @@ pytest.importorskip("control_msgs.action", reason="run via scripts/run_tests.sh 
 from std_srvs.srv import SetBool  # noqa: E402
 
 from kalm_msgs.action import RunSkill  # noqa: E402
-from tests.processes import node_command, read_records, start_process, stop_process  # noqa: E402
-from tests.ros_harness import RosHarness, wait_for  # noqa: E402
+from tests.processes import node_command, read_records, start_process, stop_process, wait_for_graph  # noqa: E402
+from tests.ros_harness import wait_for  # noqa: E402
 
 pytestmark = pytest.mark.graph
 POLICY = [sys.executable, "-m", "tests.kalm_cell.executive.standins", "policy"]
 
 
+@dataclass
+class Graph:
+    record: Path  # what the fake franka received
+    processes: dict[str, subprocess.Popen]
+    domain: int
+
+
 @pytest.fixture(scope="module")
-def graph(tmp_path_factory):
+def graph(tmp_path_factory, graph_domain):
     record = tmp_path_factory.mktemp("fake") / "record.jsonl"
     record.touch()
-    processes = {
-        "fake_franka": start_process([sys.executable, "-m", "tests.kalm_cell.franka.fake_franka", record]),
-        "perception": start_process([sys.executable, "-m", "tests.kalm_cell.executive.standins", "perception"]),
-        "policy": start_process(POLICY),
-        "planner": start_process(node_command("kalm_planner", "-p", "velocity_scale:=0.3",
-                                              "-p", "request_time_limit:=5.0")),
-        "bridge": start_process(node_command("kalm_franka_bridge", "-p", "armed:=true")),
-        "executive": start_process(node_command("kalm_executive", "-p", "sample_timeout:=2.0",
-                                                "-p", "candidates:=4")),
+    commands = {
+        "fake_franka": [sys.executable, "-m", "tests.kalm_cell.franka.fake_franka", record],
+        "perception": [sys.executable, "-m", "tests.kalm_cell.executive.standins", "perception"],
+        "policy": POLICY,
+        "planner": node_command("kalm_planner", "-p", "velocity_scale:=0.3", "-p", "request_time_limit:=5.0"),
+        "bridge": node_command("kalm_franka_bridge", "-p", "armed:=true"),
+        "executive": node_command("kalm_executive", "-p", "sample_timeout:=2.0", "-p", "candidates:=4"),
     }
-    _wait_until_up(["/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/check_feasibility",
-                    "/kalm/execute_trajectory/_action/send_goal", "/kalm/run_skill/_action/send_goal"], processes)
-    yield record, processes
-    for name, process in processes.items():
+    graph = Graph(record, {name: start_process(cmd, graph_domain) for name, cmd in commands.items()}, graph_domain)
+    wait_for_graph(graph_domain, graph.processes, services=[
+        "/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/check_feasibility",
+        "/kalm/execute_trajectory/_action/send_goal", "/kalm/run_skill/_action/send_goal"])
+    yield graph
+    for name, process in graph.processes.items():
         output = stop_process(process)
         assert process.returncode in (0, -9) or name == "policy", f"{name} exited {process.returncode}:\n{output}"
-
-
-def _wait_until_up(services: list[str], processes: dict, timeout: float = 60.0) -> None:
-    probe = RosHarness("graph_probe")
-    try:
-        def up() -> bool:
-            names = {name for name, _ in probe.node.get_service_names_and_types()}
-            return all(service in names for service in services)
-
-        if not wait_for(up, timeout, period=0.2):
-            dead = {n: stop_process(p) for n, p in processes.items() if p.poll() is not None}
-            pytest.fail(f"graph not up after {timeout} s; exited: {dead}")
-    finally:
-        probe.close()
 
 
 def _run(ros, skill="test-skill", dry_run=False, cancel_when=None, timeout=90.0):
@@ -78,8 +74,9 @@ def _motion(record) -> list[str]:
     return [r["kind"] for r in read_records(record)]
 
 
-def test_skill_runs_end_to_end(graph, ros):
-    record, _ = graph
+def test_skill_runs_end_to_end(graph, ros_module):
+    ros = ros_module
+    record = graph.record
     outcome, feedback = _run(ros)
     assert outcome.result.success, outcome.result.reason
     assert outcome.result.trials_succeeded == 1 and len(outcome.result.stage_times) == 4
@@ -88,24 +85,27 @@ def test_skill_runs_end_to_end(graph, ros):
     assert "trajectory" in _motion(record) and "grasp" in _motion(record)
 
 
-def test_dry_run_moves_nothing(graph, ros):
-    record, _ = graph
+def test_dry_run_moves_nothing(graph, ros_module):
+    ros = ros_module
+    record = graph.record
     before = len(_motion(record))
     outcome, _ = _run(ros, dry_run=True)
     assert outcome.result.success, outcome.result.reason
     assert len(_motion(record)) == before
 
 
-def test_skill_of_another_task_is_rejected_before_motion(graph, ros):
-    record, _ = graph
+def test_skill_of_another_task_is_rejected_before_motion(graph, ros_module):
+    ros = ros_module
+    record = graph.record
     before = len(_motion(record))
     outcome, _ = _run(ros, skill="drawer-open")
     assert not outcome.result.success and "refusing to run another task's skill" in outcome.result.reason
     assert len(_motion(record)) == before
 
 
-def test_no_feasible_candidate_fails_without_motion(graph, ros):
-    record, _ = graph
+def test_no_feasible_candidate_fails_without_motion(graph, ros_module):
+    ros = ros_module
+    record = graph.record
     before = len(_motion(record))
     ros.call(SetBool, "/standin_policy/reachable", SetBool.Request(data=False))
     try:
@@ -116,8 +116,9 @@ def test_no_feasible_candidate_fails_without_motion(graph, ros):
     assert len(_motion(record)) == before
 
 
-def test_cancel_during_execution_stops_the_arm(graph, ros):
-    record, _ = graph
+def test_cancel_during_execution_stops_the_arm(graph, ros_module):
+    ros = ros_module
+    record = graph.record
     before = len(_motion(record))
     outcome, _ = _run(ros, cancel_when="execute")
     assert not outcome.result.success and "cancel" in outcome.result.reason
@@ -127,8 +128,9 @@ def test_cancel_during_execution_stops_the_arm(graph, ros):
     assert "cancel" in sent or sent.count("trajectory") < 3, sent
 
 
-def test_killed_policy_fails_naming_it_then_recovers(graph, ros):
-    record, processes = graph
+def test_killed_policy_fails_naming_it_then_recovers(graph, ros_module):
+    ros = ros_module
+    record, processes = graph.record, graph.processes
     stop_process(processes["policy"])
     before = len(_motion(record))
     started = time.monotonic()
@@ -136,5 +138,5 @@ def test_killed_policy_fails_naming_it_then_recovers(graph, ros):
     assert time.monotonic() - started < 15.0
     assert not outcome.result.success and outcome.result.reason.startswith("sample: policy service")
     assert len(_motion(record)) == before
-    processes["policy"] = start_process(POLICY)
+    processes["policy"] = start_process(POLICY, graph.domain)
     assert wait_for(lambda: _run(ros, dry_run=True)[0].result.success, 60, period=1.0)

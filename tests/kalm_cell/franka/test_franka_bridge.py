@@ -17,22 +17,26 @@ from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 from kalm_msgs.action import ExecuteTrajectory  # noqa: E402
 from kalm_msgs_py.trajectory import data_to_joint_trajectory, joint_trajectory_to_data, make_trajectory  # noqa: E402
 from kalm_planner.description import FR3_JOINT_NAMES, READY_POSE  # noqa: E402
-from tests.processes import node_command, read_records, start_process, stop_process  # noqa: E402
+from tests.processes import node_command, read_records, start_process, stop_process, wait_for_graph  # noqa: E402
 from tests.ros_harness import wait_for  # noqa: E402
 
 pytestmark = pytest.mark.graph
 
 
 @pytest.fixture(scope="module")
-def cell(tmp_path_factory):
+def cell(tmp_path_factory, graph_domain):
     """fake franka + an armed bridge + a dry-run bridge (separate node names and action names)."""
     record = tmp_path_factory.mktemp("fake") / "record.jsonl"
     record.touch()
-    fake = start_process([sys.executable, "-m", "tests.kalm_cell.franka.fake_franka", record])
+    fake = start_process([sys.executable, "-m", "tests.kalm_cell.franka.fake_franka", record], graph_domain)
     armed = start_process(node_command("kalm_franka_bridge", "-r", "__node:=armed_bridge", "-p", "armed:=true",
-                                       "-p", "execution_margin:=1.5", "-p", "server_timeout:=5.0"))
+                                       "-p", "execution_margin:=1.5", "-p", "server_timeout:=5.0"), graph_domain)
     dry = start_process(node_command("kalm_franka_bridge", "-r", "__node:=dry_bridge",
-                                     "-p", "action_name:=/dry/execute_trajectory"))
+                                     "-p", "action_name:=/dry/execute_trajectory"), graph_domain)
+    processes = {"fake": fake, "armed": armed, "dry": dry}
+    wait_for_graph(graph_domain, processes, ["/fr3_arm_controller/follow_joint_trajectory/_action/send_goal",
+                                             "/kalm/execute_trajectory/_action/send_goal",
+                                             "/dry/execute_trajectory/_action/send_goal"])
     yield record
     outputs = {name: stop_process(p) for name, p in (("armed", armed), ("dry", dry), ("fake", fake))}
     for name, process in (("armed", armed), ("dry", dry), ("fake", fake)):
@@ -93,7 +97,8 @@ def _set(ros, flag: str, value: bool) -> None:
     ros.call(SetBool, f"/fake_franka/{flag}", SetBool.Request(data=value))
 
 
-def test_armed_execution_sends_exactly_the_checked_segments_and_gripper(cell, ros):
+def test_armed_execution_sends_exactly_the_checked_segments_and_gripper(cell, ros_module):
+    ros = ros_module
     _at_rest_at_start(ros, cell)
     trajectory = _trajectory()
     gripper = np.where(np.arange(21) < 10, 1.0, 0.0)  # close at waypoint 10
@@ -112,7 +117,8 @@ def test_armed_execution_sends_exactly_the_checked_segments_and_gripper(cell, ro
     np.testing.assert_allclose(_latest_joint_state(ros), trajectory.positions[-1], atol=1e-6)
 
 
-def test_unsafe_trajectory_is_rejected_and_nothing_is_sent(cell, ros):
+def test_unsafe_trajectory_is_rejected_and_nothing_is_sent(cell, ros_module):
+    ros = ros_module
     _at_rest_at_start(ros, cell)
     before = len(read_records(cell))
     outcome, _ = _send(ros, _trajectory(delta=0.8, duration=0.2))
@@ -121,7 +127,8 @@ def test_unsafe_trajectory_is_rejected_and_nothing_is_sent(cell, ros):
     assert read_records(cell)[before:] == []
 
 
-def test_controller_rejection_is_reported(cell, ros):
+def test_controller_rejection_is_reported(cell, ros_module):
+    ros = ros_module
     _at_rest_at_start(ros, cell)
     _set(ros, "reject_goals", True)
     try:
@@ -131,7 +138,8 @@ def test_controller_rejection_is_reported(cell, ros):
     assert not outcome.result.success and "rejected the trajectory" in outcome.result.message
 
 
-def test_cancel_stops_the_arm(cell, ros):
+def test_cancel_stops_the_arm(cell, ros_module):
+    ros = ros_module
     _at_rest_at_start(ros, cell)
     before = len(read_records(cell))
     outcome, _ = _send(ros, _trajectory(delta=0.3, duration=3.0, points=31), cancel_after=0.7)
@@ -143,7 +151,8 @@ def test_cancel_stops_the_arm(cell, ros):
     assert np.abs(stopped - READY_POSE).max() < 0.25  # stopped part-way
 
 
-def test_preemption_by_another_controller_client_fails_the_goal(cell, ros):
+def test_preemption_by_another_controller_client_fails_the_goal(cell, ros_module):
+    ros = ros_module
     _at_rest_at_start(ros, cell)
     other = ros.action_client(control_msgs.FollowJointTrajectory, "/fr3_arm_controller/follow_joint_trajectory")
     assert other.wait_for_server(timeout_sec=30)  # discovered before the race starts
@@ -163,7 +172,8 @@ def test_preemption_by_another_controller_client_fails_the_goal(cell, ros):
     assert "aborted the trajectory" in outcome.result.message and "preempted" in outcome.result.message
 
 
-def test_stalled_controller_times_out_and_is_cancelled(cell, ros):
+def test_stalled_controller_times_out_and_is_cancelled(cell, ros_module):
+    ros = ros_module
     _at_rest_at_start(ros, cell)
     _set(ros, "stall", True)
     try:
@@ -175,7 +185,8 @@ def test_stalled_controller_times_out_and_is_cancelled(cell, ros):
     assert [r["kind"] for r in read_records(cell)[before:]] == ["trajectory", "cancel"]
 
 
-def test_stale_joint_states_block_motion(cell, ros):
+def test_stale_joint_states_block_motion(cell, ros_module):
+    ros = ros_module
     _at_rest_at_start(ros, cell)
     _set(ros, "publish_joint_states", False)
     try:
@@ -188,7 +199,8 @@ def test_stale_joint_states_block_motion(cell, ros):
     assert read_records(cell)[before:] == []
 
 
-def test_dry_run_checks_publishes_and_sends_nothing(cell, ros):
+def test_dry_run_checks_publishes_and_sends_nothing(cell, ros_module):
+    ros = ros_module
     _at_rest_at_start(ros, cell)
     from kalm_cell.franka.bridge_node import LATCHED
 

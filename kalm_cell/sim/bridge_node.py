@@ -1,0 +1,286 @@
+"""kalm_sim_bridge: the MuJoCo Franka cell on the real cell's topics, with the ExecuteTrajectory action.
+
+Publishes (stamps in simulation time, also on /clock):
+- /joint_states (sensor_msgs/JointState): arm joints named as configured + the two finger joints;
+- /camera/camera/color/image_raw (rgb8), /camera/camera/color/camera_info,
+  /camera/camera/aligned_depth_to_color/image_raw (16UC1 mm) and .../aligned_depth_to_color/camera_info,
+  as realsense2_camera does with align_depth.enable:=true (sensor-data QoS);
+- /camera/camera/pose (geometry_msgs/PoseStamped, latched): the colour optical frame in the robot base frame,
+  re-published after every reset (the scene camera only moves on reset);
+- optionally the wrist camera on /wrist_camera/camera/... (its pose changes every frame, sensor-data QoS);
+- /franka_robot_state_broadcaster/current_pose (PoseStamped, best effort as franka_ros2): the tool frame;
+- evaluation only: /kalm/sim/task_state (kalm_msgs/TaskState; `success` = the task's check has held at some
+  time since the reset, Meta-World's episode success), /kalm/sim/object_pose (PoseStamped),
+  /kalm/sim/keypoints (kalm_msgs/KeypointSet: the object's oracle keypoints in the base frame).
+Serves /kalm/execute_trajectory (kalm_msgs/ExecuteTrajectory; every goal re-checked by the shared safety layer,
+a rejection names the limit and waypoint and nothing moves) and /kalm/sim/reset (kalm_msgs/ResetCell).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+
+from kalm_cell import graph_names
+from kalm_cell.ros_runtime import run_node
+from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
+from kalm_cell.sim.camera import RgbdFrame
+from kalm_cell.sim.cell import CellConfig
+from kalm_cell.sim.limits import TrajectoryRejected
+from kalm_cell.sim.randomization import RandomizationConfig
+from kalm_msgs.action import ExecuteTrajectory
+from kalm_msgs.msg import KeypointSet as KeypointSetMsg
+from kalm_msgs.msg import TaskState
+from kalm_msgs.srv import ResetCell
+from kalm_msgs_py import MessageFormatError
+from kalm_msgs_py.camera import Intrinsics, intrinsics_to_camera_info
+from kalm_msgs_py.image import array_to_image, metres_to_depth_image
+from kalm_msgs_py.joints import data_to_joint_state
+from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg
+from kalm_msgs_py.poses import matrix_to_pose
+from kalm_msgs_py.stamps import make_header, seconds_to_time
+from kalm_msgs_py.trajectory import joint_trajectory_to_data
+from kalm_planner.description import FrankaDescription
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+BEST_EFFORT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+WRIST_PREFIX = "/wrist_camera/camera"
+POLL = 0.005  # s between checks of a running trajectory
+FEEDBACK_PERIOD = 0.1  # s (wall) between action feedback messages
+SETTLE = 1.0  # s (simulation) allowed after a trajectory's end to reach its last waypoint
+FINAL_TOLERANCE = 0.02  # rad between the last waypoint and the arm for success
+
+
+class CameraPublishers:
+    """Colour, aligned depth and both camera_infos of one camera, on realsense2_camera's names."""
+
+    def __init__(self, node: Node, prefix: str, frame_id: str):
+        self.frame_id = frame_id
+        self.color = node.create_publisher(Image, f"{prefix}/color/image_raw", qos_profile_sensor_data)
+        self.color_info = node.create_publisher(CameraInfo, f"{prefix}/color/camera_info", qos_profile_sensor_data)
+        self.depth = node.create_publisher(Image, f"{prefix}/aligned_depth_to_color/image_raw",
+                                           qos_profile_sensor_data)
+        self.depth_info = node.create_publisher(CameraInfo, f"{prefix}/aligned_depth_to_color/camera_info",
+                                                qos_profile_sensor_data)
+
+    def publish(self, frame: RgbdFrame) -> None:
+        k = frame.intrinsics
+        info = intrinsics_to_camera_info(Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy), self.frame_id,
+                                         frame.stamp)
+        self.color.publish(array_to_image(frame.rgb, "rgb8", self.frame_id, frame.stamp))
+        self.color_info.publish(info)
+        self.depth.publish(metres_to_depth_image(frame.depth, "16UC1", self.frame_id, frame.stamp))
+        self.depth_info.publish(info)
+
+
+class SimBridgeNode(Node):
+    def __init__(self) -> None:
+        super().__init__("sim_bridge")
+        p = self._declare
+        variant = str(p("robot_variant", "fr3", "fr3 or panda: joint limits and default joint names"))
+        names = [n for n in p("joint_names", [""], "arm joint names on /joint_states; [''] = variant default") if n]
+        description = FrankaDescription(variant=variant, joint_names=tuple(names))
+        randomization = RandomizationConfig(
+            object_pose=bool(p("randomize_object", True, "random object translation and yaw per seed")),
+            camera_pose=bool(p("randomize_camera", True, "random scene-camera elevation/azimuth/distance per seed")),
+            lighting=bool(p("randomize_lighting", False, "random light direction and intensity per seed")),
+            depth_noise=bool(p("depth_noise", False, "depth noise growing with depth squared, and dropout")))
+        config = BridgeConfig(
+            task=str(p("task", "drawer-open", "drawer-open, drawer-close, button-side, button-top, lever-pull")),
+            seed=int(p("seed", 0, "scene seed at start-up")),
+            control_period=float(p("control_period", 0.01, "s of simulation per tick (joint state period)")),
+            camera_rate=float(p("camera_rate", 30.0, "Hz (simulation time) of RGBD frames")),
+            state_rate=float(p("state_rate", 10.0, "Hz of task state and ground truth")),
+            real_time=bool(p("real_time", True, "true: pace to the wall clock; false: as fast as possible")),
+            wrist_camera=bool(p("wrist_camera", False, "also render and publish the wrist camera")),
+            cell=CellConfig(description=description, randomization=randomization))
+        self.base_frame = str(p("base_frame", "base", "frame of every pose: the robot base (the sim world)"))
+        camera_frame = str(p("camera_frame", "camera_color_optical_frame", "scene camera optical frame"))
+        action_name = str(p("action_name", graph_names.EXECUTE_TRAJECTORY, "the ExecuteTrajectory action served"))
+        self.joint_names = list(description.joint_names) + [f"{variant}_finger_joint1", f"{variant}_finger_joint2"]
+        self.arm_joint_names = list(description.joint_names)
+
+        self.bridge = SimBridge(config)
+        self._latest: BridgeOutputs | None = None
+        self._busy = threading.Lock()
+        self._pose_due = True
+        self._clock_publisher = self.create_publisher(Clock, "/clock", 10)
+        self._joints = self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
+        self._tool = self.create_publisher(PoseStamped, "/franka_robot_state_broadcaster/current_pose", BEST_EFFORT)
+        self._scene = CameraPublishers(self, "/camera/camera", camera_frame)
+        self._camera_pose = self.create_publisher(PoseStamped, graph_names.CAMERA_POSE, LATCHED)
+        self._wrist = CameraPublishers(self, WRIST_PREFIX, "wrist_camera_color_optical_frame")
+        self._wrist_pose = self.create_publisher(PoseStamped, f"{WRIST_PREFIX}/pose", qos_profile_sensor_data)
+        self._task_state = self.create_publisher(TaskState, graph_names.SIM_TASK_STATE, 10)
+        self._object_pose = self.create_publisher(PoseStamped, "/kalm/sim/object_pose", 10)
+        self._keypoints = self.create_publisher(KeypointSetMsg, "/kalm/sim/keypoints", 10)
+        group = ReentrantCallbackGroup()
+        ActionServer(self, ExecuteTrajectory, action_name, execute_callback=self._execute,
+                     goal_callback=self._accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
+                     callback_group=group)
+        self.create_service(ResetCell, graph_names.SIM_RESET, self._reset, callback_group=group)
+        self._stop = threading.Event()
+        # Bounded: when publishing falls behind, stepping waits (nothing is dropped; real time slips).
+        self._outbox: queue.Queue[BridgeOutputs | None] = queue.Queue(maxsize=3)
+        self._publisher_thread = threading.Thread(target=self._publish_loop, name="kalm-sim-publish", daemon=True)
+        self._publisher_thread.start()
+        self._thread = threading.Thread(target=self._run, name="kalm-sim-stepping", daemon=True)
+        self._thread.start()
+        self.get_logger().info(f"sim cell up: task {config.task} seed {config.seed}, "
+                               f"{'real time' if config.real_time else 'as fast as possible'}, "
+                               f"camera {config.camera_rate} Hz, joints {self.arm_joint_names}")
+
+    def _declare(self, name: str, default, description: str):
+        return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+
+    def _run(self) -> None:
+        try:
+            self.bridge.run(self._outbox.put, self._stop)
+        except Exception as exc:  # the stepping thread must not die silently
+            self.get_logger().fatal(f"simulation stopped: {type(exc).__name__}: {exc}")
+            raise
+        finally:
+            self._outbox.put(None)
+
+    def _publish_loop(self) -> None:
+        """Message conversion and publishing, on its own thread so it overlaps the next physics + render."""
+        while (out := self._outbox.get()) is not None:
+            self._publish(out)
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        while not self._outbox.empty():  # unblock a stepping thread waiting on a full outbox
+            self._outbox.get_nowait()
+        self._thread.join(timeout=5.0)
+        self._publisher_thread.join(timeout=5.0)
+        super().destroy_node()
+
+    # --- outputs (stepping thread) ------------------------------------------------------------------------
+    def _publish(self, out: BridgeOutputs) -> None:
+        stamp = out.time
+        self._clock_publisher.publish(Clock(clock=seconds_to_time(stamp)))
+        joints = out.joints
+        self._joints.publish(data_to_joint_state(self.joint_names, joints.position, joints.velocity, joints.effort,
+                                                 stamp=stamp))
+        self._tool.publish(self._pose(out.tool_pose, stamp, self.base_frame))
+        if out.scene_frame is not None:
+            self._scene.publish(out.scene_frame)
+            if self._pose_due:
+                self._camera_pose.publish(self._pose(out.scene_frame.extrinsics, stamp, self.base_frame))
+                self._pose_due = False
+        if out.wrist_frame is not None:
+            self._wrist.publish(out.wrist_frame)
+            self._wrist_pose.publish(self._pose(out.wrist_frame.extrinsics, stamp, self.base_frame))
+        if out.truth is not None:
+            truth = out.truth
+            self._task_state.publish(TaskState(header=make_header(self.base_frame, stamp), task=truth.task,
+                                               seed=truth.seed, success=truth.status.success,
+                                               progress=truth.status.progress))
+            self._object_pose.publish(self._pose(truth.object_pose, stamp, self.base_frame))
+            keypoints = [Keypoint(id=i, position=position) for i, position in enumerate(truth.keypoints.values())]
+            self._keypoints.publish(keypoint_set_to_msg(KeypointSet(
+                skill=truth.task, keypoints=keypoints, frame_id=self.base_frame,
+                camera_frame=self._scene.frame_id, stamp=stamp)))
+        self._latest = out
+
+    @staticmethod
+    def _pose(matrix: np.ndarray, stamp: float, frame: str) -> PoseStamped:
+        return PoseStamped(header=make_header(frame, stamp), pose=matrix_to_pose(matrix))
+
+    # --- reset --------------------------------------------------------------------------------------------
+    def _reset(self, request: ResetCell.Request, response: ResetCell.Response) -> ResetCell.Response:
+        if self._busy.locked():
+            response.success, response.message = False, "a trajectory is executing: cancel it before a reset"
+            return response
+        task = request.task or None
+        try:
+            sample = self.bridge.request(lambda _cell: self.bridge.reset(int(request.seed), task)).result(30.0)
+        except ValueError as exc:
+            response.success, response.message = False, str(exc)
+            return response
+        self._pose_due = True
+        response.success = True
+        response.message = (f"task {sample.task} seed {sample.seed}: object at "
+                            f"({sample.object_xy[0]:.3f}, {sample.object_xy[1]:.3f}) yaw "
+                            f"{np.degrees(sample.object_yaw):.1f} deg")
+        return response
+
+    # --- the action ---------------------------------------------------------------------------------------
+    def _accept(self, _goal) -> GoalResponse:
+        if self._busy.locked():
+            self.get_logger().warning("rejected a trajectory: another one is executing")
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def _execute(self, goal_handle) -> ExecuteTrajectory.Result:
+        with self._busy:
+            result = ExecuteTrajectory.Result()
+            try:
+                trajectory = joint_trajectory_to_data(goal_handle.request.trajectory)
+                started = self.bridge.execute(list(trajectory.names), trajectory.positions, trajectory.times,
+                                              list(goal_handle.request.gripper)).result(timeout=10.0)
+            except (MessageFormatError, TrajectoryRejected) as exc:
+                return self._finish(goal_handle, result, False, f"rejected: {exc}")
+            checked, start_time = started
+            return self._follow(goal_handle, result, checked, start_time)
+
+    def _follow(self, goal_handle, result, checked, start_time: float) -> ExecuteTrajectory.Result:
+        duration = float(checked.times[-1])
+        next_feedback, started = 0.0, False
+        while True:
+            out = self._latest
+            if goal_handle.is_cancel_requested:
+                self.bridge.request(lambda cell: cell.stop_trajectory()).result(timeout=5.0)
+                goal_handle.canceled()
+                result.message = "cancelled: the arm holds its position"
+                return self._final_state(result)
+            if out is not None and out.time < start_time and started:  # the cell was reset under the trajectory
+                return self._finish(goal_handle, result, False, "interrupted by a reset")
+            if out is not None and out.time >= start_time:
+                started = True
+                elapsed = out.time - start_time
+                if time.monotonic() >= next_feedback:
+                    goal_handle.publish_feedback(ExecuteTrajectory.Feedback(
+                        point_index=out.execution.point_index, progress=min(1.0, elapsed / duration),
+                        time_from_start=elapsed))
+                    next_feedback = time.monotonic() + FEEDBACK_PERIOD
+                error = float(np.abs(out.joints.position[:7] - checked.positions[-1]).max())
+                if elapsed >= duration and error <= FINAL_TOLERANCE:
+                    result.points_executed = len(checked.times)
+                    return self._finish(goal_handle, result, True, "executed")
+                if elapsed >= duration + SETTLE:
+                    result.points_executed = len(checked.times)
+                    return self._finish(goal_handle, result, False,
+                                        f"did not reach the last waypoint: {error:.3f} rad off {SETTLE} s after the "
+                                        "trajectory's end (blocked by contact?)")
+            time.sleep(POLL)
+
+    def _finish(self, goal_handle, result, success: bool, message: str) -> ExecuteTrajectory.Result:
+        result.success, result.message = success, message
+        if success:
+            goal_handle.succeed()
+        else:
+            self.get_logger().error(message)
+            goal_handle.abort()
+        return self._final_state(result)
+
+    def _final_state(self, result) -> ExecuteTrajectory.Result:
+        out = self._latest
+        if out is not None:
+            result.final_state = data_to_joint_state(self.joint_names, out.joints.position, stamp=out.time)
+        return result
+
+
+def main() -> int:
+    return run_node(SimBridgeNode)

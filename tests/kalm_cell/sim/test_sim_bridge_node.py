@@ -1,0 +1,140 @@
+"""The sim bridge node in its own process: the real cell's topics, the ExecuteTrajectory action, reset."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import PoseStamped
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+
+from kalm_cell.action_client import ActionClient
+from kalm_msgs.action import ExecuteTrajectory
+from kalm_msgs.msg import TaskState
+from kalm_msgs.srv import ResetCell
+from kalm_msgs_py.camera import camera_info_to_intrinsics
+from kalm_msgs_py.image import color_to_rgb, depth_to_metres
+from kalm_msgs_py.joints import joint_state_to_data
+from kalm_msgs_py.trajectory import data_to_joint_trajectory, make_trajectory
+from kalm_planner.description import FR3_JOINT_NAMES
+from tests.ros_harness import wait_for
+
+pytestmark = pytest.mark.graph
+ROOT = Path(__file__).resolve().parents[3]
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+@pytest.fixture(scope="module")
+def bridge_process():
+    process = subprocess.Popen(
+        [sys.executable, "-c", "from kalm_cell.sim.bridge_node import main; main()", "--ros-args",
+         "-p", "task:=drawer-open", "-p", "seed:=2", "-p", "real_time:=false", "-p", "camera_rate:=5.0"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    yield process
+    process.send_signal(signal.SIGINT)
+    try:
+        output, _ = process.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        output, _ = process.communicate()
+    assert process.returncode == 0, f"sim bridge exited {process.returncode}:\n{output}"
+
+
+class Latest:
+    def __init__(self) -> None:
+        self.messages: dict[str, object] = {}
+
+    def keep(self, topic: str):
+        return lambda msg: self.messages.__setitem__(topic, msg)
+
+
+@pytest.fixture
+def latest(ros, bridge_process) -> Latest:
+    latest = Latest()
+    node = ros.node
+    node.create_subscription(JointState, "/joint_states", latest.keep("joints"), 10)
+    node.create_subscription(Clock, "/clock", latest.keep("clock"), 10)
+    node.create_subscription(Image, "/camera/camera/color/image_raw", latest.keep("color"), qos_profile_sensor_data)
+    node.create_subscription(Image, "/camera/camera/aligned_depth_to_color/image_raw", latest.keep("depth"),
+                             qos_profile_sensor_data)
+    node.create_subscription(CameraInfo, "/camera/camera/color/camera_info", latest.keep("info"),
+                             qos_profile_sensor_data)
+    node.create_subscription(PoseStamped, "/camera/camera/pose", latest.keep("pose"), LATCHED)
+    node.create_subscription(TaskState, "/kalm/sim/task_state", latest.keep("task"), 10)
+    assert wait_for(lambda: len(latest.messages) == 7, timeout=60), f"got only {sorted(latest.messages)}"
+    return latest
+
+
+def _goal(ros, trajectory, gripper=()) -> ExecuteTrajectory.Result:
+    client = ActionClient(ros.node, ExecuteTrajectory, "/kalm/execute_trajectory")
+    assert client.wait_for_server(timeout_sec=30)
+    goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory), gripper=list(gripper))
+    sent = client.send_goal_async(goal)
+    assert wait_for(sent.done, timeout=30)
+    handle = sent.result()
+    assert handle.accepted
+    result = handle.get_result_async()
+    assert wait_for(result.done, timeout=60)
+    return result.result().result  # the client goes with the test node (destroying it while spinning races)
+
+
+def _arm(latest: Latest) -> np.ndarray:
+    return joint_state_to_data(latest.messages["joints"]).positions_for(FR3_JOINT_NAMES)
+
+
+def test_publishes_the_realsense_and_franka_topics(latest: Latest) -> None:
+    joints = joint_state_to_data(latest.messages["joints"])
+    assert joints.names == (*FR3_JOINT_NAMES, "fr3_finger_joint1", "fr3_finger_joint2")
+    rgb = color_to_rgb(latest.messages["color"])
+    depth = depth_to_metres(latest.messages["depth"])
+    assert rgb.shape == (480, 640, 3) and depth.shape == (480, 640)
+    assert latest.messages["depth"].encoding == "16UC1"
+    assert 1.0 < np.nanmedian(depth) < 3.0
+    intrinsics = camera_info_to_intrinsics(latest.messages["info"])
+    assert (intrinsics.width, intrinsics.height, intrinsics.cx) == (640, 480, 319.5)
+    camera = latest.messages["pose"].pose.position
+    assert 1.4 < np.linalg.norm([camera.x - 0.76, camera.y, camera.z]) < 2.2  # 1.5-2 m from the object
+    assert latest.messages["task"].task == "drawer-open" and latest.messages["task"].seed == 2
+
+
+def test_executes_a_short_trajectory_and_reports_success(ros, latest: Latest) -> None:
+    start = _arm(latest)
+    shape = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, 21))
+    q = start + np.outer(shape, [0.25, 0, 0, 0, 0, 0, 0])
+    result = _goal(ros, make_trajectory(FR3_JOINT_NAMES, q, np.linspace(0.0, 1.0, 21)), gripper=[0.5] * 21)
+    assert result.success, result.message
+    assert result.points_executed == 21
+    final = joint_state_to_data(result.final_state).positions_for(FR3_JOINT_NAMES)
+    assert np.abs(final - q[-1]).max() < 0.02
+
+
+def test_trajectory_beyond_a_joint_limit_is_rejected_and_nothing_moves(ros, latest: Latest) -> None:
+    start = _arm(latest)
+    q = np.repeat(start[None], 11, axis=0)
+    q[:, 3] += np.linspace(0.0, 3.0, 11)  # joint 4 far past its upper limit
+    result = _goal(ros, make_trajectory(FR3_JOINT_NAMES, q, np.linspace(0.0, 20.0, 11)))
+    assert not result.success
+    assert "joint position at waypoint" in result.message and "fr3_joint4" in result.message
+    assert wait_for(lambda: latest.messages["clock"].clock.sec >= 0, timeout=1)
+    assert np.abs(_arm(latest) - start).max() < 1e-3
+
+
+def test_reset_service_changes_task_and_seed(ros, latest: Latest) -> None:
+    client = ros.node.create_client(ResetCell, "/kalm/sim/reset")
+    assert client.wait_for_service(timeout_sec=30)
+    answer = client.call_async(ResetCell.Request(task="button-top", seed=3))
+    assert wait_for(answer.done, timeout=60)
+    assert answer.result().success, answer.result().message
+    assert wait_for(lambda: latest.messages["task"].task == "button-top" and latest.messages["task"].seed == 3,
+                    timeout=30)
+    bad = client.call_async(ResetCell.Request(task="juggle", seed=0))
+    assert wait_for(bad.done, timeout=30)
+    assert not bad.result().success and "unknown task 'juggle'" in bad.result().message

@@ -1,0 +1,127 @@
+"""Same seed, same scene; ranges as configured; cameras whose intrinsics and extrinsics agree with the render."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kalm_cell.sim.cell import CellConfig, SimCell
+from kalm_cell.sim.randomization import RandomizationConfig, draw_scene
+from kalm_cell.sim.tasks import task_spec
+
+
+@pytest.fixture(scope="module")
+def cell() -> SimCell:
+    cell = SimCell("button-top", CellConfig(randomization=RandomizationConfig(lighting=True, depth_noise=False)))
+    yield cell
+    cell.close()
+
+
+def test_same_seed_gives_the_same_scene_and_the_same_images(cell: SimCell) -> None:
+    first = cell.reset(7)
+    frame_a = cell.render()
+    pose_a = cell.object_pose()
+    cell.reset(8)
+    second = cell.reset(7)
+    frame_b = cell.render()
+    assert first == second
+    np.testing.assert_array_equal(pose_a, cell.object_pose())
+    np.testing.assert_array_equal(frame_a.rgb, frame_b.rgb)
+    np.testing.assert_array_equal(frame_a.depth, frame_b.depth)
+    np.testing.assert_array_equal(frame_a.extrinsics, frame_b.extrinsics)
+
+
+def test_different_seeds_differ_and_stay_inside_the_ranges() -> None:
+    task = task_spec("drawer-open")
+    config = RandomizationConfig()
+    samples = [draw_scene(task, seed, config) for seed in range(30)]
+    assert len({s.object_xy for s in samples}) == 30
+    for s in samples:
+        assert abs(s.object_xy[0] - task.nominal_xy[0]) <= task.xy_range[0]
+        assert abs(s.object_xy[1] - task.nominal_xy[1]) <= task.xy_range[1]
+        assert abs(s.object_yaw - task.nominal_yaw) <= task.yaw_range
+        assert 0.0 <= s.camera_elevation <= np.pi / 2
+        assert -np.pi / 2 <= s.camera_azimuth <= np.pi / 2
+        assert 1.5 <= s.camera_distance <= 2.0
+
+
+def test_fixed_scene_when_randomisation_is_off() -> None:
+    config = RandomizationConfig(object_pose=False, camera_pose=False)
+    task = task_spec("lever-pull")
+    a, b = draw_scene(task, 1, config), draw_scene(task, 2, config)
+    assert (a.object_xy, a.object_yaw, a.camera_elevation) == (b.object_xy, b.object_yaw, b.camera_elevation)
+
+
+def test_lighting_changes_with_the_seed_only_when_asked() -> None:
+    task = task_spec("button-side")
+    lit = [draw_scene(task, seed, RandomizationConfig(lighting=True)).lighting for seed in range(3)]
+    plain = [draw_scene(task, seed, RandomizationConfig()).lighting for seed in range(3)]
+    assert len(set(lit)) == 3 and len(set(plain)) == 1
+
+
+def test_bad_seed_is_refused() -> None:
+    with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+        draw_scene(task_spec("drawer-open"), -1, RandomizationConfig())
+
+
+def test_depth_and_intrinsics_back_project_onto_the_keypoint(cell: SimCell) -> None:
+    """The button's face centre projects (K, extrinsics) to a pixel whose depth lies on that face."""
+    for seed in range(3):
+        cell.reset(seed)
+        frame = cell.render()
+        keypoint = cell.site_position("button")
+        in_camera = np.linalg.inv(frame.extrinsics) @ np.append(keypoint, 1.0)
+        assert in_camera[2] > 0
+        u, v, _ = frame.intrinsics.matrix @ (in_camera[:3] / in_camera[2])
+        column, row = int(round(u)), int(round(v))
+        assert 0 <= column < frame.intrinsics.width and 0 <= row < frame.intrinsics.height
+        assert frame.depth[row, column] == pytest.approx(in_camera[2], abs=0.01)
+
+
+def test_table_top_back_projects_to_zero_height(cell: SimCell) -> None:
+    cell.reset(3)
+    frame = cell.render()
+    k = frame.intrinsics
+    rows, columns = np.mgrid[0:k.height:8, 0:k.width:8]
+    depth = frame.depth[rows, columns]
+    rays = np.stack([(columns - k.cx) / k.fx, (rows - k.cy) / k.fy, np.ones_like(depth)], axis=-1)
+    points = (rays * depth[..., None]).reshape(-1, 3)
+    points = points[np.isfinite(points).all(axis=1)]
+    world = points @ frame.extrinsics[:3, :3].T + frame.extrinsics[:3, 3]
+    near_table = world[np.abs(world[:, 2]) < 0.01]
+    assert len(near_table) > 0.2 * len(world)  # much of the view is table top, and it is flat at z = 0
+    assert np.median(np.abs(near_table[:, 2])) < 0.003
+
+
+def test_the_scene_camera_sees_the_keypoint_unoccluded(cell: SimCell) -> None:
+    for seed in range(5):
+        cell.reset(seed)
+        assert cell._keypoint_visible()
+
+
+def test_depth_noise_is_deterministic_and_zero_mean() -> None:
+    noisy = SimCell("button-top", CellConfig(randomization=RandomizationConfig(depth_noise=True)))
+    clean = SimCell("button-top")
+    noisy.reset(4)
+    clean.reset(4)
+    a, b = noisy.render(), clean.render()
+    both = np.isfinite(a.depth) & np.isfinite(b.depth)
+    difference = a.depth[both] - b.depth[both]
+    assert 0 < np.std(difference) < 0.05 and abs(np.mean(difference)) < 1e-3
+    assert np.isnan(a.depth).mean() > np.isnan(b.depth).mean()  # dropout
+    noisy.reset(4)
+    np.testing.assert_array_equal(noisy.render().depth, a.depth)
+    noisy.close()
+    clean.close()
+
+
+def test_wrist_camera_moves_with_the_hand(cell: SimCell) -> None:
+    cell.reset(0)
+    before = cell.extrinsics("wrist")
+    cell.data.ctrl[cell._arm_actuators[0]] += 0.3
+    cell.step_for(1.0)
+    after = cell.extrinsics("wrist")
+    assert np.linalg.norm(after[:3, 3] - before[:3, 3]) > 0.05
+    np.testing.assert_allclose(cell.extrinsics("scene"), cell.extrinsics("scene"))
+    with pytest.raises(ValueError, match="unknown camera 'top'"):
+        cell.render("top")
