@@ -1,0 +1,213 @@
+"""kalm_planner node: serves kalm_msgs/srv/CheckFeasibility on /kalm/check_feasibility.
+
+It decodes the request with kalm_msgs_py, asks `kalm_planner.feasibility.FeasibilityChecker` for the first
+feasible candidate, encodes the approach and execution trajectories, and publishes the chosen approach and
+execution tool paths as a visualization_msgs/MarkerArray on `~/markers` (transient local, for a late RViz).
+Requests are served one at a time (the node's default mutually exclusive callback group).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import Point
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker, MarkerArray
+
+from kalm_cell.ros_runtime import run_node
+from kalm_msgs.srv import CheckFeasibility
+from kalm_msgs_py.camera import camera_info_to_intrinsics
+from kalm_msgs_py.errors import MessageFormatError
+from kalm_msgs_py.image import depth_to_metres
+from kalm_msgs_py.joints import joint_state_to_data
+from kalm_msgs_py.kalm_types import msg_to_candidate
+from kalm_msgs_py.poses import pose_to_matrix
+from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory
+from kalm_planner.collision import Box
+from kalm_planner.description import FrankaDescription, load_franka
+from kalm_planner.feasibility import (
+    TABLE_CENTER,
+    TABLE_SIZE,
+    FeasibilityChecker,
+    FeasibilityResult,
+    FeasibilitySettings,
+    InvalidRequestError,
+    Reason,
+    Workspace,
+)
+from kalm_planner.planning import PlannerSettings
+from kalm_planner.scene import SceneSettings
+from kalm_planner.timing import TimedPath, TimingSettings
+
+SERVICE = "/kalm/check_feasibility"
+MARKER_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+PARAMETERS: dict[str, tuple[Any, str]] = {
+    "robot_variant": ("fr3", "Franka variant whose joint limits apply: 'fr3' or 'panda'"),
+    "joint_names": ([""], "the 7 arm joint names on /joint_states, joint1..joint7 ([''] = the variant's "
+                          "defaults: fr3_joint1..7 / panda_joint1..7)"),
+    "base_frame": ("world", "frame of the candidates' poses and of camera_pose (the robot base frame); "
+                            "candidates in another frame are rejected"),
+    "planning_time_limit": (0.2, "seconds of RRT-Connect per candidate when the request gives 0"),
+    "request_time_limit": (1.0, "seconds for all candidates of one request; later candidates are not planned"),
+    "approach_padding": (0.01, "metres of clearance the approach keeps from the table, boxes and the depth scene"),
+    "keypoint_margin": (0.08, "radius (m) around each keypoint removed from the scene for the approach check"),
+    "robot_margin": (0.03, "points this close (m) to the robot at its start state are the robot, not obstacles"),
+    "scene_resolution": (0.02, "octree leaf size (m) of the depth scene"),
+    "pixel_stride": (2, "use every n-th depth row and column"),
+    "velocity_scale": (0.5, "fraction of the joint velocity limits the trajectories use"),
+    "acceleration_scale": (0.5, "fraction of the joint acceleration limits the trajectories use"),
+    "workspace_lower": ([-0.3, -0.8, 0.005], "lower corner (m, base frame) of the box every execution tool pose "
+                                             "must stay in"),
+    "workspace_upper": ([1.0, 0.8, 1.2], "upper corner (m, base frame) of the execution workspace box"),
+    "table_center": (list(TABLE_CENTER), "centre (m, base frame) of the table box the robot stands on"),
+    "table_size": (list(TABLE_SIZE), "edge lengths (m) of the table box"),
+    "obstacle_boxes": ([0.0], "extra fixed boxes, 6 numbers each: centre x y z, size x y z ([0.0] = none)"),
+}
+
+
+def _color(r: float, g: float, b: float, a: float = 1.0) -> ColorRGBA:
+    return ColorRGBA(r=r, g=g, b=b, a=a)
+
+
+class PlannerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("kalm_planner")
+        for name, (default, description) in PARAMETERS.items():
+            self.declare_parameter(name, default, ParameterDescriptor(description=description))
+        joint_names = tuple(n for n in self._param("joint_names") if n)
+        self.description = FrankaDescription(variant=str(self._param("robot_variant")), joint_names=joint_names)
+        self.base_frame = str(self._param("base_frame"))
+        self.franka = load_franka(self.description)
+        self.checker = FeasibilityChecker(self.franka, self._settings())
+        self.markers = self.create_publisher(MarkerArray, "~/markers", MARKER_QOS)
+        self.create_service(CheckFeasibility, SERVICE, self._serve)
+        self.get_logger().info(f"serving {SERVICE}: {self.description.variant}, joints "
+                               f"{list(self.description.joint_names)}, frame '{self.base_frame}'")
+
+    def _param(self, name: str) -> Any:
+        return self.get_parameter(name).value
+
+    def _settings(self) -> FeasibilitySettings:
+        boxes = [Box("table", np.array(self._param("table_center"), dtype=float),
+                     np.array(self._param("table_size"), dtype=float), support=True)]
+        extra = np.asarray(self._param("obstacle_boxes"), dtype=float)
+        if extra.size > 1:
+            if extra.size % 6:
+                raise ValueError(f"parameter obstacle_boxes: {extra.size} numbers is not a multiple of 6")
+            boxes += [Box(f"obstacle{i}", row[:3], row[3:]) for i, row in enumerate(extra.reshape(-1, 6))]
+        return FeasibilitySettings(
+            planner=PlannerSettings(time_limit=float(self._param("planning_time_limit"))),
+            timing=TimingSettings(velocity_scale=float(self._param("velocity_scale")),
+                                  acceleration_scale=float(self._param("acceleration_scale"))),
+            scene=SceneSettings(pixel_stride=int(self._param("pixel_stride")),
+                                keypoint_margin=float(self._param("keypoint_margin")),
+                                robot_margin=float(self._param("robot_margin")),
+                                resolution=float(self._param("scene_resolution"))),
+            boxes=tuple(boxes),
+            workspace=Workspace(tuple(self._param("workspace_lower")), tuple(self._param("workspace_upper"))),
+            approach_padding=float(self._param("approach_padding")),
+            request_time_limit=float(self._param("request_time_limit")))
+
+    def _serve(self, request: Any, response: Any) -> Any:
+        count = len(request.candidates.candidates)
+        try:
+            q_start = self._start_state(request)
+            scene = self._scene(request, q_start)
+            result = self.checker.check(self._candidates(request), q_start, scene, request.planning_time_limit)
+        except (MessageFormatError, InvalidRequestError, ValueError) as exc:
+            self.get_logger().warning(f"invalid request: {exc}")
+            return self._invalid(response, count, str(exc))
+        self._fill(response, result)
+        self.get_logger().info(f"{result.message} ({result.seconds.get('total', 0.0) * 1e3:.0f} ms)")
+        if result.success:
+            self._publish_markers(result)
+        return response
+
+    def _start_state(self, request: Any) -> np.ndarray:
+        state = joint_state_to_data(request.start_state, "start_state")
+        return self.description.arm_positions(state.names, state.position, "start_state")
+
+    def _check_frame(self, frame_id: str, field: str) -> None:
+        if frame_id and frame_id != self.base_frame:
+            raise InvalidRequestError(f"{field}: frame '{frame_id}' is not the base frame '{self.base_frame}' "
+                                      "(the planner does not transform; express poses in the base frame)")
+
+    def _candidates(self, request: Any) -> list:
+        self._check_frame(request.candidates.header.frame_id, "candidates.header.frame_id")
+        decoded: list = []
+        for index, message in enumerate(request.candidates.candidates):
+            field = f"candidates[{index}]"
+            try:
+                self._check_frame(message.header.frame_id, f"{field}.header.frame_id")
+                decoded.append(msg_to_candidate(message, field))
+            except (MessageFormatError, InvalidRequestError) as exc:
+                decoded.append(exc)
+        return decoded
+
+    def _scene(self, request: Any, q_start: np.ndarray) -> np.ndarray | None:
+        depth = request.depth
+        if depth.width == 0 and depth.height == 0 and len(depth.data) == 0:
+            return None  # no depth given: boxes only
+        depth_m = depth_to_metres(depth, "depth")
+        intrinsics = camera_info_to_intrinsics(request.camera_info, "camera_info")
+        if (intrinsics.width, intrinsics.height) != (depth_m.shape[1], depth_m.shape[0]):
+            raise InvalidRequestError(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but camera_info says "
+                                      f"{intrinsics.width}x{intrinsics.height}")
+        camera_pose = pose_to_matrix(request.camera_pose, "camera_pose")
+        keypoints = np.array([[p.x, p.y, p.z] for p in request.keypoint_positions], dtype=float).reshape(-1, 3)
+        if not np.all(np.isfinite(keypoints)):
+            raise InvalidRequestError("keypoint_positions: contains NaN or inf")
+        return self.checker.scene_points(depth_m, intrinsics, camera_pose, q_start, keypoints)
+
+    def _trajectory(self, timed: TimedPath) -> Any:
+        data = JointTrajectoryData(self.description.joint_names, timed.positions, timed.times, timed.velocities,
+                                   timed.accelerations)
+        return data_to_joint_trajectory(data, frame_id=self.base_frame)
+
+    def _fill(self, response: Any, result: FeasibilityResult) -> None:
+        response.success = result.success
+        response.message = result.message
+        response.chosen_index = result.chosen_index
+        response.rejection_codes = [int(v.reason) for v in result.verdicts]
+        response.rejection_reasons = [v.message for v in result.verdicts]
+        if result.success:
+            response.approach = self._trajectory(result.approach)
+            response.execution = self._trajectory(result.execution)
+            response.execution_gripper = np.asarray(result.execution_gripper, dtype=np.float32).tolist()
+
+    @staticmethod
+    def _invalid(response: Any, count: int, message: str) -> Any:
+        response.success = False
+        response.message = message
+        response.chosen_index = -1
+        response.rejection_codes = [int(Reason.INVALID_INPUT)] * count
+        response.rejection_reasons = [message] * count
+        return response
+
+    def _publish_markers(self, result: FeasibilityResult) -> None:
+        stamp = self.get_clock().now().to_msg()
+        markers = MarkerArray(markers=[Marker(action=Marker.DELETEALL)])
+        paths = (("approach", result.approach, _color(0.1, 0.6, 1.0)),
+                 ("execution", result.execution, _color(1.0, 0.5, 0.0)))
+        for marker_id, (name, timed, color) in enumerate(paths):
+            positions = self.franka.tool_positions(timed.positions)
+            marker = Marker(type=Marker.LINE_STRIP, action=Marker.ADD, ns=f"kalm_planner/{name}", id=marker_id,
+                            color=color, points=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in positions])
+            marker.header.frame_id, marker.header.stamp = self.base_frame, stamp
+            marker.scale.x = 0.005
+            marker.pose.orientation.w = 1.0
+            markers.markers.append(marker)
+        self.markers.publish(markers)
+
+
+def main() -> int:
+    return run_node(PlannerNode)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
