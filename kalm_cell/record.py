@@ -120,9 +120,9 @@ class DemoBagWriter:
             for topic, (msgtype, reliable, depth, latched) in TOPIC_TYPES.items()}
 
     def write(self, topic: str, message: Any, stamp_ns: int) -> None:
-        from rclpy.serialization import serialize_message
+        from kalm_msgs_py.bags import serialize_for_bag
 
-        self._writer.write(self._connections[topic], stamp_ns, serialize_message(message))
+        self._writer.write(self._connections[topic], stamp_ns, serialize_for_bag(message))
 
     def write_raw(self, topic: str, data: bytes, stamp_ns: int) -> None:
         self._writer.write(self._connections[topic], stamp_ns, data)

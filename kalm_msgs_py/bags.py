@@ -6,9 +6,12 @@ Bags with our types then read (and write) without a ROS build. Reading errors na
 from __future__ import annotations
 
 import os
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from kalm_msgs_py.errors import MessageFormatError
 
@@ -51,3 +54,48 @@ def open_bag(path: str | Path) -> Any:
     except Exception as exc:  # rosbags raises several unrelated types for damaged bags
         raise MessageFormatError(str(path), f"cannot be read as a rosbag2 ({type(exc).__name__}: {exc})") from None
     return reader
+
+
+# rclpy field type -> numpy dtype of the matching rosbags array field
+_NUMERIC = {"double": np.float64, "float": np.float32, "int8": np.int8, "uint8": np.uint8, "octet": np.uint8,
+            "int16": np.int16, "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32, "int64": np.int64,
+            "uint64": np.uint64, "boolean": np.bool_, "char": np.uint8}
+_ARRAY = re.compile(r"^(?P<element>[^\[]+)\[\d*\]$")
+_SEQUENCE = re.compile(r"^sequence<(?P<element>[^,>]+)(, *\d+)?>$")
+
+
+def to_bag_message(msg: Any, store: Any = None) -> Any:
+    """The rosbags message equal to an rclpy message, field by field (recursively)."""
+    store = store or typestore()
+    module, name = type(msg).__module__.split(".")[0], type(msg).__name__
+    kind = "srv" if type(msg).__module__.split(".")[1] == "srv" else "msg"
+    typename = f"{module}/{kind}/{name}"
+    if typename not in store.types:
+        raise MessageFormatError(typename, "is not a type the bag typestore knows")
+    fields = {field: _to_bag_value(getattr(msg, field), kind_text, store)
+              for field, kind_text in msg.get_fields_and_field_types().items()}
+    return store.types[typename](**fields)
+
+
+def _to_bag_value(value: Any, kind: str, store: Any) -> Any:
+    match = _SEQUENCE.match(kind) or _ARRAY.match(kind)
+    element = match.group("element").strip() if match else kind
+    if "/" in element:  # nested message(s)
+        return [to_bag_message(v, store) for v in value] if match else to_bag_message(value, store)
+    if match and element in _NUMERIC:
+        if isinstance(value, (bytes, bytearray, memoryview)) or getattr(value, "typecode", None) == "B":
+            return np.frombuffer(memoryview(value), dtype=np.uint8).astype(_NUMERIC[element], copy=False)
+        return np.asarray(value, dtype=_NUMERIC[element])
+    return list(value) if match else value
+
+
+def serialize_for_bag(msg: Any) -> bytes:
+    """CDR bytes of an rclpy message, exactly as long as the message (see the note below).
+
+    rclpy's serialize_message can return trailing padding (seen on JointState with empty velocity/effort), which
+    rosbags and other strict readers reject as "CDR message size mismatch"; rosbags' serializer writes the exact
+    size, so bags we record read everywhere.
+    """
+    store = typestore()
+    bag_message = to_bag_message(msg, store)
+    return bytes(store.serialize_cdr(bag_message, bag_message.__msgtype__))

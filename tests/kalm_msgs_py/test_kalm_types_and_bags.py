@@ -1,9 +1,8 @@
 import numpy as np
 import pytest
-from rclpy.serialization import serialize_message
 
 from kalm_msgs_py import MessageFormatError
-from kalm_msgs_py.bags import open_bag, typestore
+from kalm_msgs_py.bags import open_bag, serialize_for_bag, typestore
 from kalm_msgs_py.image import array_to_image, image_to_array
 from kalm_msgs_py.kalm_types import (
     Keypoint,
@@ -66,8 +65,8 @@ def test_bag_with_our_types_reads_without_the_ros_build(tmp_path):
         kp_conn = writer.add_connection("/kalm/keypoints", "kalm_msgs/msg/KeypointSet", typestore=store)
         image_conn = writer.add_connection("/camera/camera/color/image_raw", "sensor_msgs/msg/Image",
                                            typestore=store)
-        writer.write(kp_conn, 1_000, serialize_message(keypoint_set_to_msg(keypoints)))
-        writer.write(image_conn, 2_000, serialize_message(array_to_image(image, "rgb8")))
+        writer.write(kp_conn, 1_000, serialize_for_bag(keypoint_set_to_msg(keypoints)))
+        writer.write(image_conn, 2_000, serialize_for_bag(array_to_image(image, "rgb8")))
     reader = open_bag(bag)
     try:
         decoded = {c.topic: reader.deserialize(raw, c.msgtype) for c, _, raw in reader.messages()}
@@ -85,3 +84,17 @@ def test_unreadable_bag_names_the_path(tmp_path):
     (broken / "metadata.yaml").write_text("not: [a, bag")
     with pytest.raises(MessageFormatError, match=str(broken)):
         open_bag(broken)
+
+
+def test_bag_bytes_have_the_exact_cdr_size():
+    """rclpy's serialize_message pads some messages (JointState without velocity/effort); bags must not."""
+    from rclpy.serialization import serialize_message
+
+    from kalm_msgs_py.joints import data_to_joint_state, joint_state_to_data
+
+    state = data_to_joint_state(["fr3_joint1", "fr3_joint2"], [0.5, -1.25])
+    raw = serialize_for_bag(state)
+    assert len(raw) < len(serialize_message(state))
+    decoded = joint_state_to_data(typestore().deserialize_cdr(raw, "sensor_msgs/msg/JointState"))
+    assert decoded.names == ("fr3_joint1", "fr3_joint2")
+    np.testing.assert_array_equal(decoded.position, [0.5, -1.25])
