@@ -11,6 +11,7 @@ COLOR_CAMERA_INFO = "/camera/camera/color/camera_info"
 ALIGNED_DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
 CAMERA_POSE = "/camera/camera/pose"  # geometry_msgs/PoseStamped: colour optical frame in the robot base frame
 EXECUTE_TRAJECTORY = "/kalm/execute_trajectory"  # kalm_msgs/action/ExecuteTrajectory
+TOOL_POSE = "/franka_robot_state_broadcaster/current_pose"  # geometry_msgs/PoseStamped of the tool (franka_ros2)
 
 # method nodes
 DETECT_KEYPOINTS = "/kalm/detect_keypoints"  # kalm_msgs/srv/DetectKeypoints

@@ -62,6 +62,7 @@ class RecordSettings:
     overwrite: bool = False
     randomize_camera: bool = True
     randomize_object: bool = True
+    camera_distance: tuple[float, float] = (1.5, 2.0)  # m; the paper's Meta-World range by default
 
 
 @dataclass(frozen=True)
@@ -293,7 +294,8 @@ def record(settings: RecordSettings, progress: bool = True) -> list[DemoResult]:
     staging = out / ".partial"
     shutil.rmtree(staging, ignore_errors=True)  # leftovers of an interrupted run: never bags
     staging.mkdir()
-    randomization = RandomizationConfig(object_pose=settings.randomize_object, camera_pose=settings.randomize_camera)
+    randomization = RandomizationConfig(object_pose=settings.randomize_object, camera_pose=settings.randomize_camera,
+                                        distance_range=settings.camera_distance)
     cell = SimCell(settings.task, CellConfig(randomization=randomization))
     attempts = settings.max_attempts or 3 * settings.demos
     results: list[DemoResult] = []
@@ -336,6 +338,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-attempts", type=int, default=0, help="seeds to try at most (default 3 x demos)")
     parser.add_argument("--overwrite", action="store_true", help="replace bags of the same seeds in --out")
     parser.add_argument("--fixed-camera", action="store_true", help="do not randomise the scene camera")
+    parser.add_argument("--camera-distance", type=float, nargs=2, default=(1.5, 2.0), metavar=("MIN", "MAX"),
+                        help="scene camera distance range in m (default 1.5 2.0, the paper's)")
     parser.add_argument("--fixed-object", action="store_true", help="do not randomise the object pose")
 
 
@@ -349,7 +353,7 @@ def run(args: argparse.Namespace) -> int:
     settings = RecordSettings(task=args.task, demos=args.demos, out=args.out, first_seed=args.first_seed,
                               rate=args.rate, joint_rate=args.joint_rate, max_attempts=args.max_attempts,
                               overwrite=args.overwrite, randomize_camera=not args.fixed_camera,
-                              randomize_object=not args.fixed_object)
+                              randomize_object=not args.fixed_object, camera_distance=tuple(args.camera_distance))
     started = time.perf_counter()
     results = record(settings)
     kept = [r for r in results if r.path is not None]

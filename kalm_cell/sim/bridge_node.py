@@ -95,7 +95,9 @@ class SimBridgeNode(Node):
             object_pose=bool(p("randomize_object", True, "random object translation and yaw per seed")),
             camera_pose=bool(p("randomize_camera", True, "random scene-camera elevation/azimuth/distance per seed")),
             lighting=bool(p("randomize_lighting", False, "random light direction and intensity per seed")),
-            depth_noise=bool(p("depth_noise", False, "depth noise growing with depth squared, and dropout")))
+            depth_noise=bool(p("depth_noise", False, "depth noise growing with depth squared, and dropout")),
+            distance_range=tuple(float(d) for d in p("camera_distance", [1.5, 2.0],
+                                                      "scene camera distance range [min, max] in m")))
         config = BridgeConfig(
             task=str(p("task", "drawer-open", "drawer-open, drawer-close, button-side, button-top, lever-pull")),
             seed=int(p("seed", 0, "scene seed at start-up")),

@@ -1,0 +1,170 @@
+"""A client of the running cell graph for CLIs (`kalm run`, `kalm demo`, `kalm bench cell`).
+
+Holds one rclpy node spun in a background thread, with the simulator's reset service and task state (when a sim
+bridge runs), /kalm/run_skill, and /kalm/distill. Every wait is bounded; errors name the service or action.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from kalm_cell import graph_names
+from kalm_cell.action_client import ActionClient
+from kalm_cell.errors import CliError
+
+POLL = 0.02
+
+
+@dataclass
+class TrialRecord:
+    seed: int
+    success: bool  # the simulator's task check (or the executive's result without a simulator)
+    executive_success: bool
+    reason: str
+    stage_times: list[float] = field(default_factory=list)  # detect, sample, feasibility, motion
+    seconds: float = 0.0
+
+
+class CellClient:
+    def __init__(self, name: str = "kalm_cli") -> None:
+        import rclpy
+        from rclpy.executors import MultiThreadedExecutor
+
+        from kalm_msgs.action import Distill, RunSkill
+        from kalm_msgs.msg import TaskState
+        from kalm_msgs.srv import ResetCell
+
+        self._context = rclpy.Context()
+        rclpy.init(context=self._context)
+        self.node = rclpy.create_node(name, context=self._context)
+        self._executor = MultiThreadedExecutor(num_threads=2, context=self._context)
+        self._executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+        self.run_skill_client = ActionClient(self.node, RunSkill, graph_names.RUN_SKILL)
+        self.distill_client = ActionClient(self.node, Distill, graph_names.DISTILL)
+        self.reset_client = self.node.create_client(ResetCell, graph_names.SIM_RESET)
+        self._task_state = None
+        self.node.create_subscription(TaskState, graph_names.SIM_TASK_STATE, self._on_task_state, 10)
+        self.markers = None  # latest /kalm/executive/markers (keypoints, candidates, chosen)
+        self.tool_path: list[tuple[float, float, float]] = []  # tool positions during the last trial
+        self._subscribe_views()
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        with contextlib.suppress(ExternalShutdownException):
+            self._executor.spin()
+
+    def close(self) -> None:
+        import rclpy
+
+        self._executor.shutdown(timeout_sec=2.0)
+        self._thread.join(timeout=5.0)
+        self.node.destroy_node()
+        rclpy.shutdown(context=self._context)
+
+    def __enter__(self) -> CellClient:
+        return self
+
+    def __exit__(self, *_) -> None:
+        self.close()
+
+    def _subscribe_views(self) -> None:
+        from geometry_msgs.msg import PoseStamped
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from visualization_msgs.msg import MarkerArray
+
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(MarkerArray, "/kalm/executive/markers", self._on_markers, latched)
+        self.node.create_subscription(PoseStamped, graph_names.TOOL_POSE, self._on_tool_pose, 10)
+
+    def _on_markers(self, msg) -> None:
+        self.markers = msg
+
+    def _on_tool_pose(self, msg) -> None:
+        p = msg.pose.position
+        self.tool_path.append((p.x, p.y, p.z))
+
+    def _on_task_state(self, msg) -> None:
+        self._task_state = msg
+
+    @staticmethod
+    def _wait(future, timeout: float, what: str):
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise CliError(f"{what}: no answer within {timeout:.0f} s")
+            time.sleep(POLL)
+        return future.result()
+
+    def wait_for_graph(self, timeout: float = 120.0, simulator: bool = True) -> None:
+        """Until /kalm/run_skill (and the simulator's reset) answer; names what is missing."""
+        if not self.run_skill_client.wait_for_server(timeout_sec=timeout):
+            raise CliError(f"action {graph_names.RUN_SKILL} is not available: is the cell graph launched?")
+        if simulator and not self.reset_client.wait_for_service(timeout_sec=timeout):
+            raise CliError(f"service {graph_names.SIM_RESET} is not available: is the sim bridge running?")
+
+    def reset(self, task: str, seed: int, settle: float = 1.0) -> None:
+        from kalm_msgs.srv import ResetCell
+
+        response = self._wait(self.reset_client.call_async(ResetCell.Request(task=task, seed=seed)), 60.0,
+                              graph_names.SIM_RESET)
+        if not response.success:
+            raise CliError(f"{graph_names.SIM_RESET}: {response.message}")
+        self._task_state = None
+        deadline = time.monotonic() + 30.0
+        while (self._task_state is None or self._task_state.seed != seed) and time.monotonic() < deadline:
+            time.sleep(POLL)
+        time.sleep(settle)  # let the perception node receive frames of the new scene
+
+    def run_trial(self, skill: str, seed: int, dry_run: bool = False, timeout: float = 300.0,
+                  on_feedback: Callable[[object], None] | None = None) -> TrialRecord:
+        from kalm_msgs.action import RunSkill
+
+        started = time.monotonic()
+        self.tool_path = []
+        goal = RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run)
+        handle = self._wait(self.run_skill_client.send_goal_async(
+            goal, feedback_callback=(lambda f: on_feedback(f.feedback)) if on_feedback else None), 30.0,
+            graph_names.RUN_SKILL)
+        if not handle.accepted:
+            raise CliError(f"{graph_names.RUN_SKILL} rejected the goal")
+        result = self._wait(handle.get_result_async(), timeout, graph_names.RUN_SKILL).result
+        state = self._task_state
+        simulated = state is not None and state.seed == seed
+        success = bool(state.success) if simulated and not dry_run else bool(result.success)
+        return TrialRecord(seed=seed, success=success, executive_success=bool(result.success), reason=result.reason,
+                           stage_times=list(result.stage_times), seconds=time.monotonic() - started)
+
+    def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None):
+        if not self.distill_client.wait_for_server(timeout_sec=60.0):
+            raise CliError(f"action {graph_names.DISTILL} is not available: is the distill node running?")
+        handle = self._wait(self.distill_client.send_goal_async(
+            goal, feedback_callback=(lambda f: on_feedback(f.feedback)) if on_feedback else None), 30.0,
+            graph_names.DISTILL)
+        if not handle.accepted:
+            raise CliError(f"{graph_names.DISTILL} rejected the goal")
+        return self._wait(handle.get_result_async(), timeout, graph_names.DISTILL).result
+
+
+def marker_views(markers) -> dict:
+    """Keypoints (K, 3), candidate tool paths [(H, 3)] and the chosen index from the executive's markers."""
+    import numpy as np
+
+    views = {"keypoints": np.zeros((0, 3)), "candidates": [], "chosen": -1}
+    if markers is None:
+        return views
+    keypoints = [(m.pose.position.x, m.pose.position.y, m.pose.position.z) for m in markers.markers
+                 if m.ns == "keypoints"]
+    views["keypoints"] = np.array(keypoints).reshape(-1, 3)
+    for marker in (m for m in markers.markers if m.ns == "candidates"):
+        views["candidates"].append(np.array([(p.x, p.y, p.z) for p in marker.points]).reshape(-1, 3))
+        if marker.scale.x > 0.004:  # the executive draws the chosen candidate thicker
+            views["chosen"] = len(views["candidates"]) - 1
+    return views

@@ -1,0 +1,129 @@
+"""`kalm run SKILL_DIR`: run a trained skill through /kalm/run_skill, in the sim cell by default.
+
+With --launch (default when no graph is up) it starts `sim_cell.launch.yaml` itself, resets the simulator to a new
+seed before every trial, judges success by the simulator's task check, and writes results.json, table.md and
+report.md (trajectory plot, per-stage timings, keypoint overlays) to --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from tqdm import tqdm
+
+from kalm_cell.errors import CliError
+
+SIM_TASKS = ("drawer-open", "drawer-close", "button-side", "button-top", "lever-pull")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("skill_dir", type=Path, help="skill directory (kalm distill + kalm train)")
+    parser.add_argument("--trials", type=int, default=1, help="trials, each on a new random scene (default 1)")
+    parser.add_argument("--task", choices=SIM_TASKS, help="sim task (default: from the skill directory's name)")
+    parser.add_argument("--first-seed", type=int, default=1000, help="scene seed of the first trial (default 1000; "
+                        "demos are recorded from seed 0)")
+    parser.add_argument("--dry-run", action="store_true", help="plan every trial, move nothing")
+    parser.add_argument("--no-launch", action="store_true", help="use an already running cell graph")
+    parser.add_argument("--out", type=Path, help="report folder (default runs/<timestamp>-<task>)")
+    parser.add_argument("--camera-distance", type=float, nargs=2, default=(1.5, 2.0), metavar=("MIN", "MAX"),
+                        help="scene camera distance range in m (default 1.5 2.0, the paper's)")
+
+
+def skill_identity(skill_dir: Path, task: str | None) -> tuple[str, str]:
+    """(skill name as the nodes know it, sim task) of a trained skill directory."""
+    metadata_file = skill_dir / "skill.json"
+    if not metadata_file.is_file():
+        raise CliError(f"{skill_dir}: not a skill directory (no skill.json): run `kalm distill` first")
+    if not (skill_dir / "policy" / "checkpoint.pt").is_file():
+        raise CliError(f"{skill_dir}: no policy/checkpoint.pt: run `kalm train {skill_dir}` first")
+    name = json.loads(metadata_file.read_text()).get("name") or skill_dir.resolve().name
+    task = task or next((t for t in SIM_TASKS if t in skill_dir.resolve().name), None)
+    if task is None:
+        raise CliError(f"cannot tell the sim task from '{skill_dir.name}': give --task ({', '.join(SIM_TASKS)})")
+    return name, task
+
+
+@contextmanager
+def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
+              camera_distance: tuple[float, float] = (1.5, 2.0)):
+    """The sim cell graph as a `kalm launch` child process, stopped with SIGINT on exit."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(log_path, "w") as log:
+        process = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup",
+                                    "sim_cell.launch.yaml", f"skill_dir:={skill_dir.resolve()}", f"task:={task}",
+                                    f"seed:={first_seed}", "real_time:=false",
+                                    f"camera_distance:=[{camera_distance[0]}, {camera_distance[1]}]"],
+                                   stdout=log, stderr=subprocess.STDOUT)
+        try:
+            yield process
+        finally:
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+                try:
+                    process.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    process.kill()
+
+
+def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: int, dry_run: bool,
+               out: Path, launch: bool = True, camera_distance: tuple[float, float] = (1.5, 2.0)) -> Path:
+    from kalm_cell.cell_client import CellClient, marker_views
+    from kalm_cell.report import write_run_report
+
+    graph_log = out / "graph.log"
+    context = sim_graph(skill_dir, task, graph_log, first_seed, camera_distance) if launch else _nothing()
+    records = []
+    views, executed = None, None
+    with context as process, CellClient() as cell:
+        print(f"waiting for the cell graph{' (log: ' + str(graph_log) + ')' if launch else ''} ...", flush=True)
+        _wait_graph(cell, process, graph_log)
+        bar = tqdm(range(trials), desc=f"{task} trials", unit="trial")
+        for index in bar:
+            seed = first_seed + index
+            cell.reset(task, seed)
+            record = cell.run_trial(skill, seed, dry_run=dry_run)
+            records.append(record)
+            if index == 0:
+                import numpy as np
+
+                views, executed = marker_views(cell.markers), np.array(cell.tool_path).reshape(-1, 3)
+            bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+            if not record.executive_success:
+                tqdm.write(f"seed {seed}: {record.reason}")
+    report = write_run_report(out, task, skill_dir, records, views, executed)
+    print(f"{sum(r.success for r in records)}/{len(records)} successful; report: {report}")
+    return report
+
+
+@contextmanager
+def _nothing():
+    yield None
+
+
+def _wait_graph(cell, process, graph_log: Path, timeout: float = 180.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            tail = graph_log.read_text().splitlines()[-15:]
+            raise CliError("the cell graph stopped during start-up:\n  " + "\n  ".join(tail))
+        try:
+            cell.wait_for_graph(timeout=2.0)
+            return
+        except CliError:
+            continue
+    raise CliError(f"the cell graph did not come up within {timeout:.0f} s (see {graph_log})")
+
+
+def run(args: argparse.Namespace) -> int:
+    skill, task = skill_identity(args.skill_dir, args.task)
+    out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{task}"
+    run_trials(args.skill_dir, task, skill, args.trials, args.first_seed, args.dry_run, out,
+               launch=not args.no_launch, camera_distance=tuple(args.camera_distance))
+    return 0

@@ -1,0 +1,10 @@
+# kalm_executive (kalm_cell/executive/node.py): /kalm/run_skill, the only node that commands motion.
+/kalm/executive:
+  ros__parameters:
+    candidates: 16                 # trajectories sampled per trial
+    min_keypoints: 3               # found keypoints needed to run
+    detect_timeout: 5.0            # s per stage
+    sample_timeout: 5.0
+    feasibility_timeout: 10.0
+    motion_margin: 10.0            # s beyond a trajectory's own duration before motion is stopped
+    planning_time_limit: 0.0       # s per candidate; 0 = the planner's default

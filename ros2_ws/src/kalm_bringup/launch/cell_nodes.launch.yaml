@@ -1,0 +1,42 @@
+# The method's nodes, shared by the simulated and the real cell: perception, policy, planner, executive.
+# Included by sim_cell.launch.yaml and robot_cell.launch.yaml (not meant to be launched alone).
+launch:
+- arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
+- arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
+- node:
+    pkg: kalm_bringup
+    exec: kalm_perception
+    name: perception
+    namespace: kalm
+    param:
+    - {from: "$(find-pkg-share kalm_bringup)/config/perception.yaml"}
+    - {name: skill_dir, value: "$(var skill_dir)"}
+    - {name: world_frame, value: "$(var base_frame)"}
+    on_exit: shutdown
+- node:
+    pkg: kalm_bringup
+    exec: kalm_policy
+    name: policy
+    namespace: kalm
+    param:
+    - {from: "$(find-pkg-share kalm_bringup)/config/policy.yaml"}
+    - {name: skill_dir, value: "$(var skill_dir)"}
+    - {name: world_frame, value: "$(var base_frame)"}
+    on_exit: shutdown
+- node:
+    pkg: kalm_bringup
+    exec: kalm_planner
+    name: planner
+    namespace: kalm
+    param:
+    - {from: "$(find-pkg-share kalm_bringup)/config/planner.yaml"}
+    - {name: base_frame, value: "$(var base_frame)"}
+    on_exit: shutdown
+- node:
+    pkg: kalm_bringup
+    exec: kalm_executive
+    name: executive
+    namespace: kalm
+    param:
+    - {from: "$(find-pkg-share kalm_bringup)/config/executive.yaml"}
+    on_exit: shutdown

@@ -1,0 +1,21 @@
+# The real Franka cell: franka_ros2 and realsense2_camera run beside this (docs/robot.md).
+#   ros2 launch kalm_bringup robot_cell.launch.yaml skill_dir:=skills/drawer-open            (dry run)
+#   ros2 launch kalm_bringup robot_cell.launch.yaml skill_dir:=skills/drawer-open armed:=true (moves the arm)
+launch:
+- arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
+- arg: {name: armed, default: "false", description: "true = send trajectories to the arm"}
+- arg: {name: camera_calibration_file, default: "", description: "hand-eye calibration YAML"}
+- node:
+    pkg: kalm_bringup
+    exec: kalm_franka_bridge
+    name: franka_bridge
+    param:
+    - {from: "$(find-pkg-share kalm_bringup)/config/franka_bridge.yaml"}
+    - {name: armed, value: "$(var armed)"}
+    - {name: camera_calibration_file, value: "$(var camera_calibration_file)"}
+    on_exit: shutdown
+- include:
+    file: "$(find-pkg-share kalm_bringup)/launch/cell_nodes.launch.yaml"
+    arg:
+    - {name: skill_dir, value: "$(var skill_dir)"}
+    - {name: base_frame, value: "base"}

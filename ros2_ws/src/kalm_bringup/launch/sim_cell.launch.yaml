@@ -1,0 +1,25 @@
+# The simulated Franka cell and the whole KALM graph:
+#   kalm launch kalm_bringup sim_cell.launch.yaml skill_dir:=skills/drawer-open task:=drawer-open
+#   ros2 launch kalm_bringup sim_cell.launch.yaml skill_dir:=... (robot PC with apt ROS)
+launch:
+- arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
+- arg: {name: task, default: "drawer-open", description: "drawer-open, drawer-close, button-side, button-top, lever-pull"}
+- arg: {name: seed, default: "0", description: "scene seed at start-up"}
+- arg: {name: real_time, default: "true", description: "false = simulate as fast as possible"}
+- arg: {name: camera_distance, default: "[1.5, 2.0]", description: "scene camera distance range [min, max] in m"}
+- node:
+    pkg: kalm_bringup
+    exec: kalm_sim_bridge
+    name: sim_bridge
+    param:
+    - {from: "$(find-pkg-share kalm_bringup)/config/sim_bridge.yaml"}
+    - {name: task, value: "$(var task)"}
+    - {name: seed, value: "$(var seed)"}
+    - {name: real_time, value: "$(var real_time)"}
+    - {name: camera_distance, value: "$(var camera_distance)"}
+    on_exit: shutdown
+- include:
+    file: "$(find-pkg-share kalm_bringup)/launch/cell_nodes.launch.yaml"
+    arg:
+    - {name: skill_dir, value: "$(var skill_dir)"}
+    - {name: base_frame, value: "base"}
