@@ -19,7 +19,7 @@ from control_msgs.action import FollowJointTrajectory
 from franka_msgs.action import Grasp, Move
 from geometry_msgs.msg import Point, PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -29,6 +29,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
+from kalm_cell.bridge_common import OneTrajectoryAtATime
 from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
 from kalm_cell.ros_runtime import run_node
 from kalm_cell.safety import SafetyGuard, SafetySettings
@@ -76,7 +77,7 @@ class FrankaBridge(Node):
         self._state_lock = threading.Lock()
         self._joint_state: tuple[np.ndarray, float] | None = None  # URDF-order positions, receive time
         self._gripper_open: bool | None = None
-        self._busy = threading.Lock()
+        self._gate = OneTrajectoryAtATime(self.get_logger())
         self.create_subscription(JointState, joint_topic, self._on_joint_state, JOINT_STATE_QOS,
                                  callback_group=self._group)
         self._relay = (self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
@@ -88,7 +89,7 @@ class FrankaBridge(Node):
         self._grasp = ActionClient(self, Grasp, f"{prefix}/grasp", callback_group=self._group)
         self._publish_camera_pose(str(p("camera_calibration_file", "", "YAML hand-eye calibration (see docs)")))
         ActionServer(self, ExecuteTrajectory, action_name, execute_callback=self._execute,
-                     goal_callback=self._accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
+                     goal_callback=self._gate.accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
                      callback_group=self._group)
         self.get_logger().info(f"{'ARMED: trajectories will move the arm' if self.armed else 'dry run'} "
                                f"(controller {self.controller_name}, joints {list(self.guard.joint_names)})")
@@ -142,14 +143,8 @@ class FrankaBridge(Node):
         publisher.publish(message)
 
     # --- the action ---------------------------------------------------------------------------------------
-    def _accept(self, _goal) -> GoalResponse:
-        if self._busy.locked():
-            self.get_logger().warning("rejected a trajectory: another one is executing")
-            return GoalResponse.REJECT
-        return GoalResponse.ACCEPT
-
     def _execute(self, goal_handle) -> ExecuteTrajectory.Result:
-        with self._busy:
+        with self._gate.running:
             result = ExecuteTrajectory.Result()
             try:
                 trajectory = joint_trajectory_to_data(goal_handle.request.trajectory)

@@ -25,7 +25,7 @@ import time
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -33,6 +33,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
 from kalm_cell import graph_names
+from kalm_cell.bridge_common import OneTrajectoryAtATime
 from kalm_cell.ros_runtime import run_node
 from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
 from kalm_cell.sim.camera import RgbdFrame
@@ -115,7 +116,7 @@ class SimBridgeNode(Node):
 
         self.bridge = SimBridge(config)
         self._latest: BridgeOutputs | None = None
-        self._busy = threading.Lock()
+        self._gate = OneTrajectoryAtATime(self.get_logger())
         self._pose_due = True
         self._clock_publisher = self.create_publisher(Clock, "/clock", 10)
         self._joints = self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
@@ -129,7 +130,7 @@ class SimBridgeNode(Node):
         self._keypoints = self.create_publisher(KeypointSetMsg, "/kalm/sim/keypoints", 10)
         group = ReentrantCallbackGroup()
         ActionServer(self, ExecuteTrajectory, action_name, execute_callback=self._execute,
-                     goal_callback=self._accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
+                     goal_callback=self._gate.accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
                      callback_group=group)
         self.create_service(ResetCell, graph_names.SIM_RESET, self._reset, callback_group=group)
         self._stop = threading.Event()
@@ -202,7 +203,7 @@ class SimBridgeNode(Node):
 
     # --- reset --------------------------------------------------------------------------------------------
     def _reset(self, request: ResetCell.Request, response: ResetCell.Response) -> ResetCell.Response:
-        if self._busy.locked():
+        if self._gate.running.locked():
             response.success, response.message = False, "a trajectory is executing: cancel it before a reset"
             return response
         task = request.task or None
@@ -219,14 +220,8 @@ class SimBridgeNode(Node):
         return response
 
     # --- the action ---------------------------------------------------------------------------------------
-    def _accept(self, _goal) -> GoalResponse:
-        if self._busy.locked():
-            self.get_logger().warning("rejected a trajectory: another one is executing")
-            return GoalResponse.REJECT
-        return GoalResponse.ACCEPT
-
     def _execute(self, goal_handle) -> ExecuteTrajectory.Result:
-        with self._busy:
+        with self._gate.running:
             result = ExecuteTrajectory.Result()
             try:
                 trajectory = joint_trajectory_to_data(goal_handle.request.trajectory)

@@ -13,22 +13,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from kalm_msgs_py.camera import Intrinsics as PinholeIntrinsics  # one pinhole type for sim, graph and cores
+
 MUJOCO_TO_OPTICAL = np.diag([1.0, -1.0, -1.0])
 MAX_DEPTH = 10.0  # m, RealSense D435 range; farther surfaces read as no depth
-
-
-@dataclass(frozen=True)
-class PinholeIntrinsics:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @property
-    def matrix(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)
