@@ -76,13 +76,13 @@ class CellClient:
 
     def _subscribe_views(self) -> None:
         from geometry_msgs.msg import PoseStamped
-        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
         from visualization_msgs.msg import MarkerArray
 
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self.node.create_subscription(MarkerArray, "/kalm/executive/markers", self._on_markers, latched)
-        self.node.create_subscription(PoseStamped, graph_names.TOOL_POSE, self._on_tool_pose, 10)
+        self.node.create_subscription(PoseStamped, graph_names.TOOL_POSE, self._on_tool_pose, qos_profile_sensor_data)
 
     def _on_markers(self, msg) -> None:
         self.markers = msg

@@ -33,7 +33,8 @@ def _plot_trajectories(path: Path, views: dict, executed: np.ndarray) -> None:
     axes.set_ylabel("y [m]")
     axes.set_zlabel("z [m]")
     axes.set_title("sampled (blue), chosen (orange) and executed (black)")
-    axes.legend(loc="upper left", fontsize=7)
+    if axes.get_legend_handles_labels()[0]:
+        axes.legend(loc="upper left", fontsize=7)
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)

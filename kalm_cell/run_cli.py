@@ -84,13 +84,14 @@ def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: 
     with context as process, CellClient() as cell:
         print(f"waiting for the cell graph{' (log: ' + str(graph_log) + ')' if launch else ''} ...", flush=True)
         _wait_graph(cell, process, graph_log)
+        _wait_for_first_frame(cell, task, skill, first_seed)
         bar = tqdm(range(trials), desc=f"{task} trials", unit="trial")
         for index in bar:
             seed = first_seed + index
             cell.reset(task, seed)
             record = cell.run_trial(skill, seed, dry_run=dry_run)
             records.append(record)
-            if index == 0:
+            if views is None and marker_views(cell.markers)["candidates"]:  # the first trial that sampled
                 import numpy as np
 
                 views, executed = marker_views(cell.markers), np.array(cell.tool_path).reshape(-1, 3)
@@ -119,6 +120,18 @@ def _wait_graph(cell, process, graph_log: Path, timeout: float = 180.0) -> None:
         except CliError:
             continue
     raise CliError(f"the cell graph did not come up within {timeout:.0f} s (see {graph_log})")
+
+
+def _wait_for_first_frame(cell, task: str, skill: str, seed: int, timeout: float = 60.0) -> None:
+    """Right after launch the perception node may not have its first RGBD frame: dry-run until it has."""
+    deadline = time.monotonic() + timeout
+    cell.reset(task, seed)
+    while time.monotonic() < deadline:
+        record = cell.run_trial(skill, seed, dry_run=True)
+        if "received yet" not in record.reason:
+            return
+        time.sleep(1.0)
+    raise CliError(f"the perception node received no RGBD frame within {timeout:.0f} s")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -36,7 +36,9 @@ class IkSettings:
     max_step: float = 0.4  # rad, largest joint change per iteration
     null_space_gain: float = 0.05  # pull towards the rest posture, in the Jacobian's null space
     random_seeds: int = 8  # extra random seeds after the caller's seed and the rest posture
-    limit_margin: float = 1e-3  # rad kept from every position limit
+    # rad kept from every position limit: more than the bridges' safety margin (kalm_cell.safety, 0.01 rad),
+    # so what the planner returns is never rejected by the bridge for touching a limit
+    limit_margin: float = 0.015
     max_joint_jump: float = 0.5  # rad, largest joint change between consecutive trajectory poses
     rng_seed: int = 0
 

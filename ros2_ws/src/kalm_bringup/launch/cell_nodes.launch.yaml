@@ -3,6 +3,7 @@
 launch:
 - arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
 - arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
+- arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
 - node:
     pkg: kalm_bringup
     exec: kalm_perception
@@ -39,4 +40,5 @@ launch:
     namespace: kalm
     param:
     - {from: "$(find-pkg-share kalm_bringup)/config/executive.yaml"}
+    - {name: detect_timeout, value: "$(var detect_timeout)"}
     on_exit: shutdown

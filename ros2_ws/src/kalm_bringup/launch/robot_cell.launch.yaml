@@ -19,3 +19,4 @@ launch:
     arg:
     - {name: skill_dir, value: "$(var skill_dir)"}
     - {name: base_frame, value: "base"}
+    - {name: detect_timeout, value: "30.0"}

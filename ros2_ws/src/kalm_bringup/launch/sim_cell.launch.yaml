@@ -7,6 +7,7 @@ launch:
 - arg: {name: seed, default: "0", description: "scene seed at start-up"}
 - arg: {name: real_time, default: "true", description: "false = simulate as fast as possible"}
 - arg: {name: camera_distance, default: "[1.5, 2.0]", description: "scene camera distance range [min, max] in m"}
+- arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
 - node:
     pkg: kalm_bringup
     exec: kalm_sim_bridge
@@ -23,3 +24,4 @@ launch:
     arg:
     - {name: skill_dir, value: "$(var skill_dir)"}
     - {name: base_frame, value: "base"}
+    - {name: detect_timeout, value: "$(var detect_timeout)"}
