@@ -1,0 +1,197 @@
+"""Meta-World scenes for the perception benchmarks: random object poses and cameras, RGBD + ground truth.
+
+A scene renders the task's initial state with the object moved (x, y from Meta-World's own randomisation, yaw
+about world z added here) and a free camera in the paper's range around the object: elevation 0-90 deg,
+azimuth +-90 deg around the object's front, distance 1.5-2 m. Ground truth comes from the segmentation render:
+a pixel's geom gives its body, and a point's body-local coordinates give its true position in any other scene.
+Views where the arm hides more than `max_occlusion` of the object are rejected (as in the paper's protocol).
+Needs MUJOCO_GL=osmesa (or egl) without a display.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+import mujoco  # noqa: E402
+
+from kalm_perception.geometry import RGBDFrame, rigid  # noqa: E402
+
+# task -> root body of the object (its subtree is "the object")
+OBJECT_ROOTS = {
+    "drawer-open-v3": "drawer",
+    "drawer-close-v3": "drawer",
+    "lever-pull-v3": "lever",
+    "button-press-topdown-v3": "box",
+    "button-press-v3": "box",
+}
+NOT_ROBOT = {"world", "tablelink", "RetainingWall", "mocap"}
+
+
+@dataclass
+class SceneParams:
+    object_xy: np.ndarray   # Meta-World rand-vec (x, y, z)
+    yaw: float              # extra object rotation about world z (rad)
+    elevation: float        # deg, 0 = horizontal, 90 = top-down
+    azimuth: float          # deg around the object's front (0 = facing the robot side)
+    distance: float         # m
+
+
+@dataclass
+class Scene:
+    frame: RGBDFrame
+    body: np.ndarray        # (H, W) body id per pixel, -1 for background
+    object_mask: np.ndarray  # (H, W) bool
+    params: SceneParams
+    body_poses: dict[int, np.ndarray]  # body id -> 4x4 world pose (object bodies)
+    object_origin: np.ndarray
+
+
+class MetaWorldScenes:
+    def __init__(self, task: str, width: int = 320, height: int = 240, max_occlusion: float = 0.3) -> None:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+        self.task = task
+        env = ALL_V3_ENVIRONMENTS[task]()
+        env._partially_observable = False
+        env._set_task_called = True
+        env._freeze_rand_vec = False
+        env.reset()
+        self.env = env
+        self.model, self.data = env.unwrapped.model, env.unwrapped.data
+        self.root = self.model.body(OBJECT_ROOTS[task]).id
+        self.object_bodies = {b for b in range(self.model.nbody) if self._in_subtree(b, self.root)}
+        robot = [b for b in range(self.model.nbody) if b not in self.object_bodies and
+                 self.model.body(b).name not in NOT_ROBOT]
+        self.robot_geoms = np.array([g for g in range(self.model.ngeom) if self.model.geom_bodyid[g] in robot])
+        self.width, self.height = width, height
+        self.max_occlusion = max_occlusion
+        self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, width)
+        self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, height)
+        self.model.vis.quality.shadowsize = 0
+        self.renderer = mujoco.Renderer(self.model, height, width)
+        self.option = mujoco.MjvOption()
+        self.option.sitegroup[:] = 0
+        self.base_quat = self.model.body_quat[self.root].copy()
+
+    def _in_subtree(self, body: int, root: int) -> bool:
+        while body > 0:
+            if body == root:
+                return True
+            body = int(self.model.body_parentid[body])
+        return False
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    def sample(self, rng: np.random.Generator, yaw_range: float = np.radians(45)) -> SceneParams:
+        space = self.env._random_reset_space
+        return SceneParams(object_xy=rng.uniform(space.low, space.high), yaw=float(rng.uniform(-yaw_range, yaw_range)),
+                           elevation=float(rng.uniform(0, 90)), azimuth=float(rng.uniform(-90, 90)),
+                           distance=float(rng.uniform(1.5, 2.0)))
+
+    def set_object(self, params: SceneParams) -> None:
+        self.env._last_rand_vec = np.asarray(params.object_xy, dtype=float)
+        self.env._freeze_rand_vec = True
+        self.model.body_quat[self.root] = self.base_quat
+        self.env.reset()
+        quat = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(quat, np.array([0.0, 0.0, 1.0]), params.yaw)
+        combined = np.zeros(4)
+        mujoco.mju_mulQuat(combined, quat, self.base_quat)
+        self.model.body_quat[self.root] = combined
+        mujoco.mj_forward(self.model, self.data)
+
+    def object_centre(self) -> np.ndarray:
+        return self.data.xpos[self.root].copy()
+
+    def render(self, params: SceneParams) -> Scene | None:
+        """Render one scene, or None when the arm hides too much of the object or it is out of view."""
+        self.set_object(params)
+        centre = self.object_centre() + np.array([0.0, 0.0, 0.08])
+        camera = mujoco.MjvCamera()
+        camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+        camera.lookat[:] = centre
+        camera.distance = params.distance
+        camera.elevation = -params.elevation
+        camera.azimuth = 90.0 + params.azimuth + np.degrees(params.yaw)  # front of the object faces -y
+        rgb = self._render(camera, "rgb")
+        depth = self._render(camera, "depth").astype(np.float32)
+        seg = self._render(camera, "seg")
+        body = self._bodies(seg)
+        object_mask = np.isin(body, list(self.object_bodies))
+        alpha = self.model.geom_rgba[self.robot_geoms, 3].copy()
+        self.model.geom_rgba[self.robot_geoms, 3] = 0.0
+        unoccluded = np.isin(self._bodies(self._render(camera, "seg")), list(self.object_bodies)).sum()
+        self.model.geom_rgba[self.robot_geoms, 3] = alpha
+        if object_mask.sum() < 200 or object_mask.sum() < (1 - self.max_occlusion) * unoccluded:
+            return None
+        depth[(depth <= 0) | (depth > 10)] = np.nan
+        frame = RGBDFrame(rgb, depth, self.intrinsics(), self.camera_pose(camera), name=f"{self.task} view")
+        poses = {b: rigid(self.data.xmat[b].reshape(3, 3).copy(), self.data.xpos[b].copy())
+                 for b in self.object_bodies}
+        return Scene(frame, body, object_mask, params, poses, self.object_centre())
+
+    def _render(self, camera: mujoco.MjvCamera, kind: str) -> np.ndarray:
+        renderer = self.renderer
+        renderer.disable_depth_rendering()
+        renderer.disable_segmentation_rendering()
+        if kind == "depth":
+            renderer.enable_depth_rendering()
+        elif kind == "seg":
+            renderer.enable_segmentation_rendering()
+        renderer.update_scene(self.data, camera, self.option)
+        out = renderer.render().copy()
+        renderer.disable_depth_rendering()
+        renderer.disable_segmentation_rendering()
+        return out
+
+    def _bodies(self, seg: np.ndarray) -> np.ndarray:
+        ids, types = seg[..., 0], seg[..., 1]
+        body = np.full(ids.shape, -1, dtype=int)
+        geom = (types == int(mujoco.mjtObj.mjOBJ_GEOM)) & (ids >= 0)
+        body[geom] = self.model.geom_bodyid[ids[geom]]
+        return body
+
+    def intrinsics(self) -> np.ndarray:
+        fovy = np.radians(self.model.vis.global_.fovy)
+        f = 0.5 * self.height / np.tan(fovy / 2)
+        return np.array([[f, 0, (self.width - 1) / 2], [0, f, (self.height - 1) / 2], [0, 0, 1.0]])
+
+    def camera_pose(self, camera: mujoco.MjvCamera) -> np.ndarray:
+        """Optical-frame pose (x right, y down, z forward) of the free camera as rendered."""
+        gl = self.renderer.scene.camera
+        position = np.mean([np.array(c.pos) for c in gl], axis=0)
+        forward = np.array(gl[0].forward)
+        up = np.array(gl[0].up)
+        z = forward / np.linalg.norm(forward)
+        y = -up / np.linalg.norm(up)
+        x = np.cross(y, z)
+        return rigid(np.stack([x, y, z], axis=1), position)
+
+
+def ground_truth_local(scene: Scene, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Body ids and body-local coordinates of the 3-D points at reference pixels ((N, 2) int (u, v))."""
+    pixels = np.asarray(pixels, dtype=int)
+    points = scene.frame.points_world()[pixels[:, 1], pixels[:, 0]]
+    bodies = scene.body[pixels[:, 1], pixels[:, 0]]
+    local = np.full_like(points, np.nan)
+    for index, body in enumerate(bodies):
+        if body in scene.body_poses:
+            T = scene.body_poses[body]
+            local[index] = T[:3, :3].T @ (points[index] - T[:3, 3])
+    return bodies, local
+
+
+def ground_truth_world(scene: Scene, bodies: np.ndarray, local: np.ndarray) -> np.ndarray:
+    out = np.full_like(local, np.nan)
+    for index, body in enumerate(bodies):
+        if body in scene.body_poses:
+            T = scene.body_poses[body]
+            out[index] = T[:3, :3] @ local[index] + T[:3, 3]
+    return out

@@ -1,0 +1,263 @@
+"""Keypoint distillation, Algorithm 1 of the paper: propose, segment, sample, verify, re-propose.
+
+Per round: the proposer picks grid cells of the seeding frame; query points sampled in them prompt the
+segmenter; after NMS and confidence filtering the proposer picks one mask; farthest point sampling (Open3D) in
+the mask gives N_c candidates; phi is run in every other demo; a candidate is kept if it is found in at least
+(1 - delta) of them; the round succeeds if kept / N_c >= gamma and at least `min_keypoints` are kept.
+Otherwise the proposer is asked again with the failure as feedback, up to `max_rounds`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kalm_perception.correspondence import Match
+from kalm_perception.geometry import farthest_points
+from kalm_perception.matching import KeypointGroups, MatchConfig, RegistrationMatcher, make_groups
+from kalm_perception.proposal import CellProposal, Demo, MaskChoice, ProposalError
+from kalm_perception.reference import (
+    FusedReference,
+    contact_consistent,
+    contact_hypotheses,
+    fuse_reference,
+    object_points,
+)
+from kalm_perception.registration import RegistrationConfig
+from kalm_perception.segmentation import ScoredMask, filter_masks
+
+Progress = Callable[[str, float, str], None]  # (stage, overall progress in [0, 1], detail)
+
+
+class DistillationError(RuntimeError):
+    """Raised with the full failure report when no round passes verification."""
+
+    def __init__(self, message: str, result: DistillResult) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+class Cancelled(RuntimeError):
+    """Distillation stopped because the caller asked it to."""
+
+
+@dataclass(frozen=True)
+class DistillConfig:
+    num_candidates: int = 50      # N_c (reference code: 50)
+    num_keypoints: int = 8        # keypoints written to the skill (chosen by FPS among the kept)
+    min_keypoints: int = 8
+    delta: float = 0.3
+    gamma: float = 0.5
+    max_rounds: int = 4
+    prompts_per_cell: int = 4
+    seed: int = 0
+
+
+@dataclass
+class RoundRecord:
+    index: int
+    proposal: CellProposal | None = None
+    masks: list[ScoredMask] = field(default_factory=list)
+    choice: MaskChoice | None = None
+    candidates: np.ndarray | None = None         # (N_c, 3) reference world
+    candidate_pixels: np.ndarray | None = None   # (N_c, 2)
+    found: np.ndarray | None = None              # (D - 1, N_c) bool
+    reasons: list[list[str]] = field(default_factory=list)  # per demo, per candidate
+    kept: np.ndarray | None = None               # (N_c,) bool
+    registration_scores: list[float] = field(default_factory=list)  # per demo (seed = 1)
+    failure: str = ""
+
+
+@dataclass
+class DistillResult:
+    task: str
+    success: bool
+    rounds: list[RoundRecord]
+    keypoints: np.ndarray | None = None         # (K, 3) reference world
+    keypoint_pixels: np.ndarray | None = None   # (K, 2)
+    groups: KeypointGroups | None = None
+    reference: FusedReference | None = None
+    matches: list[list[Match]] = field(default_factory=list)  # per demo (seed first), per keypoint
+    timings: dict[str, float] = field(default_factory=dict)
+    message: str = ""
+
+
+def sample_prompts(demo: Demo, proposal: CellProposal, grid, per_cell: int, rng: np.random.Generator) -> np.ndarray:
+    """Query points uniformly in each chosen cell (valid depth only), plus the contact pixel when known."""
+    frame = demo.frame
+    prompts = [] if proposal.contact_pixel is None else [proposal.contact_pixel]
+    for label in proposal.cells:
+        u0, v0, u1, v1 = grid.bounds(frame.shape, label)
+        v, u = np.nonzero(frame.valid[v0:v1, u0:u1])
+        if len(u):
+            pick = rng.choice(len(u), size=min(per_cell, len(u)), replace=False)
+            prompts += [(int(u[k] + u0), int(v[k] + v0)) for k in pick]
+    return np.array(prompts, dtype=int).reshape(-1, 2)
+
+
+class Distiller:
+    def __init__(self, proposer, segmenter, config: DistillConfig | None = None,
+                 match_config: MatchConfig | None = None, registration_config: RegistrationConfig | None = None,
+                 progress: Progress | None = None, cancelled: Callable[[], bool] | None = None) -> None:
+        self.proposer = proposer
+        self.segmenter = segmenter
+        self.config = config or DistillConfig()
+        self.match_config = match_config or MatchConfig()
+        self.registration_config = registration_config or RegistrationConfig()
+        self._progress = progress or (lambda stage, value, detail: None)
+        self._cancelled = cancelled or (lambda: False)
+        self.timings: dict[str, float] = {}
+
+    def _stage(self, stage: str, value: float, detail: str) -> None:
+        if self._cancelled():
+            raise Cancelled(f"cancelled during {stage}")
+        self._progress(stage, value, detail)
+
+    def _timed(self, stage: str, function, *args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return function(*args, **kwargs)
+        finally:
+            self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
+
+    def run(self, demos: list[Demo], task: str) -> DistillResult:
+        if len(demos) < 2:
+            raise ValueError(f"distillation needs at least 2 demos (one to seed, one to verify), got {len(demos)}")
+        rng = np.random.default_rng(self.config.seed)
+        rounds: list[RoundRecord] = []
+        feedback = ""
+        for index in range(self.config.max_rounds):
+            base = index / self.config.max_rounds
+            record = RoundRecord(index)
+            rounds.append(record)
+            result = self._round(demos, task, record, feedback, rng, base)
+            if result is not None:
+                result.rounds = rounds
+                result.timings = dict(self.timings)
+                return result
+            feedback = record.failure
+        summary = "; ".join(f"round {r.index + 1}: {r.failure}" for r in rounds)
+        result = DistillResult(task, False, rounds, timings=dict(self.timings),
+                               message=f"no keypoint set passed verification in {len(rounds)} rounds: {summary}")
+        raise DistillationError(result.message, result)
+
+    def _round(self, demos: list[Demo], task: str, record: RoundRecord, feedback: str, rng: np.random.Generator,
+               base: float) -> DistillResult | None:
+        span = 1.0 / self.config.max_rounds
+        seed = demos[0]
+        self._stage("propose", base, f"round {record.index + 1}: asking {self.proposer.name} for cells")
+        try:
+            record.proposal = self._timed("propose", self.proposer.propose_cells, seed, task, record.index, feedback)
+        except ProposalError as exc:
+            record.failure = f"proposal failed: {exc}"
+            return None
+        self._stage("segment", base + 0.1 * span, f"cells {', '.join(record.proposal.cells)}")
+        prompts = sample_prompts(seed, record.proposal, self.proposer.grid, self.config.prompts_per_cell, rng)
+        if len(prompts) == 0:
+            record.failure = f"no valid-depth pixel in cells {record.proposal.cells}"
+            return None
+        raw = self._timed("segment", self.segmenter.segment, seed.frame, prompts)
+        record.masks = filter_masks(raw)
+        if not record.masks:
+            record.failure = f"no mask passed filtering ({len(raw)} raw masks from {len(prompts)} prompts)"
+            return None
+        try:
+            record.choice = self._timed("propose", self.proposer.choose_mask, seed.frame,
+                                        [m.mask for m in record.masks], task)
+        except ProposalError as exc:
+            record.failure = f"mask choice failed: {exc}"
+            return None
+        mask = record.masks[record.choice.index].mask & seed.frame.valid
+        self._stage("sample", base + 0.2 * span, f"mask {record.choice.index + 1}: {int(mask.sum())} pixels")
+        v, u = np.nonzero(mask)
+        world = seed.frame.points_world()[v, u]
+        chosen = self._timed("sample", farthest_points, world, self.config.num_candidates)
+        record.candidates, record.candidate_pixels = world[chosen], np.stack([u[chosen], v[chosen]], axis=1)
+
+        obj_points, obj_colors, support = self._timed("reference", object_points, seed.frame, mask,
+                                                      self.registration_config)
+        contacts = [self._contact(d) for d in demos]
+
+        def fused(i: int) -> None:
+            self._stage("verify", base + (0.25 + 0.35 * i / len(demos)) * span, f"fusing demo {i + 1}/{len(demos)}")
+
+        reference = self._timed("reference", fuse_reference, [d.frame for d in demos], obj_points, obj_colors,
+                                self.registration_config, contacts, progress=fused, support_height=support)
+        matcher = RegistrationMatcher(reference.cloud, self.match_config, self.registration_config, support)
+        groups = make_groups(record.candidates, reference.cloud, self.match_config, rng)
+        found, reasons, all_matches = [], [], []
+        record.registration_scores = [1.0]
+        for i, demo in enumerate(demos[1:], start=1):
+            self._stage("verify", base + (0.6 + 0.35 * i / len(demos)) * span,
+                        f"matching {len(groups.positions)} candidates in {demo.name}")
+            registration = self._timed("verify", self._register_demo, matcher, reference, demo, i, contacts)
+            # A registration that carries the seed's contact onto this demo's needs no score threshold: the
+            # keypoint-level group check decides.
+            contact_checked = contacts[0] is not None and contacts[i] is not None
+            matches, _ = self._timed("verify", matcher.match, groups, demo.frame, "verify", registration,
+                                     min_score=0.0 if contact_checked else None)
+            record.registration_scores.append(0.0 if registration is None else float(registration.score))
+            found.append([m.found for m in matches])
+            reasons.append([m.reason for m in matches])
+            all_matches.append(matches)
+        record.found, record.reasons = np.array(found, dtype=bool), reasons
+        rate = record.found.mean(axis=0)
+        record.kept = rate >= 1.0 - self.config.delta
+        kept = int(record.kept.sum())
+        if kept / len(rate) < self.config.gamma or kept < self.config.min_keypoints:
+            common = _most_common([r for per_demo in reasons for r in per_demo if r])
+            record.failure = (f"{kept}/{len(rate)} candidates verified (need >= {self.config.gamma:.0%} and >= "
+                              f"{self.config.min_keypoints}); most common rejection: {common}")
+            return None
+        self._stage("write", base + span, f"{kept} candidates verified")
+        kept_index = np.nonzero(record.kept)[0]
+        pick = kept_index[farthest_points(record.candidates[kept_index], self.config.num_keypoints)]
+        keypoint_groups = KeypointGroups(groups.positions[pick], groups.colors[pick], groups.neighbours[pick],
+                                         groups.neighbour_colors[pick])
+        seed_matches = [Match(p.copy(), (int(px[0]), int(px[1])), 1.0)
+                        for p, px in zip(record.candidates[pick], record.candidate_pixels[pick], strict=True)]
+        matches = [seed_matches] + [[per_demo[k] for k in pick] for per_demo in all_matches]
+        return DistillResult(task, True, [], record.candidates[pick], record.candidate_pixels[pick], keypoint_groups,
+                             reference, matches,
+                             message=f"{len(pick)} keypoints from {kept}/{len(rate)} verified candidates in round "
+                                     f"{record.index + 1}")
+
+    @staticmethod
+    def _register_demo(matcher: RegistrationMatcher, reference: FusedReference, demo: Demo, i: int,
+                       contacts: list[np.ndarray | None]):
+        """Demo i against the final reference: refine the fusion's transform, or search again where fusion
+        failed; with contact cues, only registrations that carry the seed's contact onto demo i's count."""
+        known = reference.transforms[i]
+        extra = [] if known is None else [known]
+        has_contacts = contacts[0] is not None and contacts[i] is not None
+        if has_contacts:
+            extra += contact_hypotheses(contacts[0], contacts[i])
+        registration = matcher.register(demo.frame, extra or None, search=known is None)
+        if registration is not None and has_contacts:
+            registration = contact_consistent(registration, contacts[0], contacts[i],
+                                              matcher.registration_config.contact_tolerance)
+        return registration
+
+    @staticmethod
+    def _contact(demo: Demo) -> np.ndarray | None:
+        from kalm_perception.proposal import find_contacts
+
+        try:
+            return find_contacts(demo, count=1)[0].position
+        except ProposalError:
+            return None
+
+
+def _most_common(reasons: list[str]) -> str:
+    if not reasons:
+        return "none"
+    import re
+    from collections import Counter
+
+    # Percentages differ per keypoint; group by the wording only.
+    counter = Counter(re.sub(r"\d+(\.\d+)?%?", "#", r) for r in reasons)
+    wording, count = counter.most_common(1)[0]
+    return f"'{wording}' ({count} of {len(reasons)})"

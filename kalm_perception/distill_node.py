@@ -1,0 +1,89 @@
+"""kalm_distill: the /kalm/distill action server (kalm_msgs/action/Distill) with stage + progress feedback."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+
+from kalm_cell.ros_runtime import run_node
+from kalm_msgs.action import Distill
+from kalm_perception.demos import DemoError, DemoTopics
+from kalm_perception.distill import Cancelled
+from kalm_perception.pipeline import DistillRequest, distill_skill
+
+
+class DistillNode(Node):
+    def __init__(self) -> None:
+        super().__init__("kalm_distill")
+        self.declare_parameter("skills_root", "skills",
+                               ParameterDescriptor(description="where skills go when a goal gives no output_dir"))
+        self.declare_parameter("base_url", "", ParameterDescriptor(description="OpenAI-compatible endpoint"))
+        defaults = DemoTopics()
+        for name, value, description in (
+                ("color_topic", defaults.color, "colour image topic in the demo bags"),
+                ("depth_topic", defaults.depth, "aligned depth topic in the demo bags"),
+                ("camera_info_topic", defaults.camera_info, "camera_info topic in the demo bags"),
+                ("joint_states_topic", defaults.joint_states, "joint states (EE path by forward kinematics)"),
+                ("ee_pose_topic", defaults.ee_pose, "PoseStamped EE topic; empty = forward kinematics"),
+                ("base_frame", defaults.base_frame, "robot base frame of the /tf_static chain")):
+            self.declare_parameter(name, value, ParameterDescriptor(description=description))
+        self._server = ActionServer(self, Distill, "/kalm/distill", self._execute, goal_callback=self._accept,
+                                    cancel_callback=lambda _: CancelResponse.ACCEPT,
+                                    callback_group=ReentrantCallbackGroup())
+
+    def _accept(self, goal) -> GoalResponse:
+        if not goal.task.strip() or not goal.demo_paths or not (goal.output_dir or goal.skill_name):
+            self.get_logger().warning("rejected a distill goal without task, demo_paths or skill_name/output_dir")
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def _topics(self) -> DemoTopics:
+        value = lambda name: str(self.get_parameter(name).value)  # noqa: E731
+        return DemoTopics(color=value("color_topic"), depth=value("depth_topic"),
+                          camera_info=value("camera_info_topic"), joint_states=value("joint_states_topic"),
+                          ee_pose=value("ee_pose_topic"), base_frame=value("base_frame"))
+
+    def _execute(self, goal_handle):
+        goal = goal_handle.request
+        out = Path(goal.output_dir or Path(str(self.get_parameter("skills_root").value)) / goal.skill_name)
+        request = DistillRequest(task=goal.task, demos=list(goal.demo_paths), out_dir=out,
+                                 vlm=goal.vlm or "offline", segmenter=goal.segmenter or "offline",
+                                 features=goal.features or "xfeat",
+                                 base_url=str(self.get_parameter("base_url").value) or None, topics=self._topics())
+
+        def progress(stage: str, value: float, detail: str) -> None:
+            feedback = Distill.Feedback(stage=stage, progress=float(value), detail=detail)
+            goal_handle.publish_feedback(feedback)
+
+        result = Distill.Result()
+        try:
+            outcome = distill_skill(request, progress, cancelled=lambda: goal_handle.is_cancel_requested)
+        except Cancelled as exc:
+            goal_handle.canceled()
+            result.success, result.message = False, str(exc)
+            return result
+        except (DemoError, ValueError) as exc:
+            goal_handle.abort()
+            result.success, result.message = False, str(exc)
+            return result
+        result.success, result.message = outcome.success, outcome.message
+        result.skill_dir, result.report_path = str(outcome.skill_dir), str(outcome.report_path)
+        result.num_keypoints = outcome.num_keypoints
+        if outcome.success:
+            goal_handle.succeed()
+        else:
+            goal_handle.abort()
+        return result
+
+
+def main() -> int:
+    return run_node(DistillNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

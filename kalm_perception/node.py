@@ -1,0 +1,193 @@
+"""kalm_perception: serves /kalm/detect_keypoints for a loaded skill; publishes markers and an annotated image.
+
+Subscribes colour, aligned depth and camera_info (sensor-data QoS) and pairs them by approximate time (nearest
+stamps within `sync_slop`; message_filters is not available from pip). The camera pose comes from the request,
+or from the `camera_pose` parameter when `use_latest` is set (a static, calibrated camera).
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from collections import deque
+
+import cv2
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from sensor_msgs.msg import CameraInfo, Image
+from visualization_msgs.msg import Marker, MarkerArray
+
+from kalm_cell import graph_names
+from kalm_cell.ros_runtime import run_node
+from kalm_msgs.srv import DetectKeypoints
+from kalm_msgs_py.camera import camera_info_to_intrinsics
+from kalm_msgs_py.errors import MessageFormatError
+from kalm_msgs_py.image import array_to_image, color_to_rgb, depth_to_metres
+from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg
+from kalm_msgs_py.poses import pose_to_matrix
+from kalm_msgs_py.stamps import time_to_seconds
+from kalm_perception.detect import Detection, KeypointDetector
+from kalm_perception.geometry import FrameError, RGBDFrame
+
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def nearest(buffer: deque, stamp: float, slop: float):
+    """The buffered (stamp, msg) nearest `stamp` within `slop` seconds, or None."""
+    best = min(buffer, key=lambda item: abs(item[0] - stamp), default=None)
+    return best if best is not None and abs(best[0] - stamp) <= slop else None
+
+
+class PerceptionNode(Node):
+    def __init__(self) -> None:
+        super().__init__("kalm_perception")
+        p = self.declare_parameter
+        p("skill_dir", "", ParameterDescriptor(description="skill directory written by `kalm distill`"))
+        p("color_topic", "/camera/camera/color/image_raw", ParameterDescriptor(description="colour image"))
+        p("depth_topic", "/camera/camera/aligned_depth_to_color/image_raw",
+          ParameterDescriptor(description="depth aligned to colour (16UC1 mm or 32FC1 m)"))
+        p("camera_info_topic", "/camera/camera/color/camera_info", ParameterDescriptor(description="intrinsics"))
+        p("camera_pose", [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+          ParameterDescriptor(description="camera optical frame in world_frame, x y z qx qy qz qw (use_latest)"))
+        p("camera_pose_topic", graph_names.CAMERA_POSE,
+          ParameterDescriptor(description="PoseStamped of the optical frame in world_frame (latched; bridges "
+                                          "publish it); overrides camera_pose once received"))
+        p("world_frame", "world", ParameterDescriptor(description="frame of the keypoint positions"))
+        p("sync_slop", 0.05, ParameterDescriptor(description="max colour/depth stamp difference (s)"))
+        self._detector: KeypointDetector | None = None
+        skill_dir = str(self.get_parameter("skill_dir").value)
+        if skill_dir:
+            self._detector = KeypointDetector(skill_dir)
+            self.get_logger().info(f"loaded skill '{self._detector.skill.name}' "
+                                   f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}")
+        self._lock = threading.Lock()
+        self._colors: deque = deque(maxlen=5)
+        self._depths: deque = deque(maxlen=5)
+        self._info = None
+        self._camera_pose: np.ndarray | None = None
+        self.create_subscription(PoseStamped, self._str("camera_pose_topic"), self._on_camera_pose, LATCHED)
+        for topic, kind, callback in ((self._str("color_topic"), Image, self._on_color),
+                                      (self._str("depth_topic"), Image, self._on_depth),
+                                      (self._str("camera_info_topic"), CameraInfo, self._on_info)):
+            self.create_subscription(kind, topic, callback, qos_profile_sensor_data)
+        self._markers = self.create_publisher(MarkerArray, "~/markers", LATCHED)
+        self._annotated = self.create_publisher(Image, "~/annotated", LATCHED)
+        self.create_service(DetectKeypoints, "/kalm/detect_keypoints", self._detect)
+
+    def _str(self, name: str) -> str:
+        return str(self.get_parameter(name).value)
+
+    def _on_color(self, msg: Image) -> None:
+        with self._lock:
+            self._colors.append((time_to_seconds(msg.header.stamp), msg))
+
+    def _on_depth(self, msg: Image) -> None:
+        with self._lock:
+            self._depths.append((time_to_seconds(msg.header.stamp), msg))
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        self._info = msg
+
+    def _on_camera_pose(self, msg: PoseStamped) -> None:
+        self._camera_pose = pose_to_matrix(msg.pose, self._str("camera_pose_topic"))
+
+    def _latest_pair(self):
+        slop = float(self.get_parameter("sync_slop").value)
+        with self._lock:
+            for stamp, color in reversed(self._colors):
+                depth = nearest(self._depths, stamp, slop)
+                if depth is not None:
+                    return color, depth[1]
+        return None
+
+    def _detect(self, request, response):
+        if self._detector is None:
+            response.success, response.message = False, "no skill loaded (set the skill_dir parameter)"
+            return response
+        if request.skill and request.skill != self._detector.skill.name:
+            response.success = False
+            response.message = f"skill '{request.skill}' requested but '{self._detector.skill.name}' is loaded"
+            return response
+        try:
+            frame, color_msg = self._frame(request)
+        except (MessageFormatError, FrameError, LookupError) as exc:
+            response.success, response.message = False, str(exc)
+            return response
+        detection = self._detector.detect(frame)
+        keypoints = self._keypoints(detection, color_msg)
+        response.keypoints = keypoint_set_to_msg(keypoints)
+        response.unmatched_reasons = [m.reason for m in detection.matches]
+        response.success = detection.num_found > 0
+        response.message = (f"{detection.num_found}/{len(detection.matches)} keypoints found in "
+                            f"{detection.seconds * 1000:.0f} ms "
+                            f"(registration score {detection.registration_score:.2f})")
+        self._publish(frame, detection, keypoints, color_msg)
+        return response
+
+    def _frame(self, request) -> tuple[RGBDFrame, Image]:
+        if request.use_latest:
+            pair = self._latest_pair()
+            if pair is None or self._info is None:
+                raise LookupError("no synchronised colour + depth + camera_info received yet on "
+                                  f"{self._str('color_topic')}, {self._str('depth_topic')}, "
+                                  f"{self._str('camera_info_topic')}")
+            color, depth = pair
+            info = self._info
+            pose = self._camera_pose if self._camera_pose is not None else self._static_camera_pose()
+        else:
+            color, depth, info = request.color, request.depth, request.camera_info
+            pose = pose_to_matrix(request.camera_pose, "camera_pose")
+        intrinsics = camera_info_to_intrinsics(info)
+        frame = RGBDFrame(color_to_rgb(color), depth_to_metres(depth), intrinsics.matrix, pose, name="request")
+        return frame, color
+
+    def _static_camera_pose(self) -> np.ndarray:
+        from scipy.spatial.transform import Rotation
+
+        x, y, z, qx, qy, qz, qw = [float(v) for v in self.get_parameter("camera_pose").value]
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
+        pose[:3, 3] = [x, y, z]
+        return pose
+
+    def _keypoints(self, detection: Detection, color_msg: Image) -> KeypointSet:
+        skill = self._detector.skill
+        keypoints = []
+        for k, match in enumerate(detection.matches):
+            keypoints.append(Keypoint(
+                id=k, position=match.position if match.found else np.zeros(3), feature=skill.descriptors[k],
+                score=match.score, pixel=match.pixel if match.pixel is not None else (-1, -1), found=match.found))
+        return KeypointSet(skill.name, keypoints, frame_id=self._str("world_frame"),
+                           camera_frame=str(color_msg.header.frame_id), stamp=color_msg.header.stamp)
+
+    def _publish(self, frame: RGBDFrame, detection: Detection, keypoints: KeypointSet, color_msg: Image) -> None:
+        markers = MarkerArray()
+        for keypoint in keypoints.keypoints:
+            marker = Marker()
+            marker.header.frame_id, marker.header.stamp = keypoints.frame_id, color_msg.header.stamp
+            marker.ns, marker.id, marker.type = "kalm_keypoints", keypoint.id, Marker.SPHERE
+            marker.action = Marker.ADD if keypoint.found else Marker.DELETE
+            marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = map(float, keypoint.position)
+            marker.pose.orientation.w = 1.0
+            marker.scale.x = marker.scale.y = marker.scale.z = 0.015
+            marker.color.r, marker.color.g, marker.color.a = 0.1, 0.9, 1.0
+            markers.markers.append(marker)
+        self._markers.publish(markers)
+        image = frame.rgb.copy()
+        for keypoint in keypoints.keypoints:
+            if keypoint.found and keypoint.pixel[0] >= 0:
+                cv2.circle(image, keypoint.pixel, 5, (0, 255, 0), 2)
+                cv2.putText(image, str(keypoint.id), (keypoint.pixel[0] + 6, keypoint.pixel[1] - 4),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 255, 0), 1)
+        self._annotated.publish(array_to_image(image, "rgb8", color_msg.header.frame_id, color_msg.header.stamp))
+
+
+def main() -> int:
+    return run_node(PerceptionNode)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,185 @@
+"""The skill's reference object cloud: the seeding demo's object, fused with the other demos' views.
+
+The object in the seeding frame is the scene cluster (above the support plane) that holds most of the chosen
+mask. Each further demo is registered to the growing reference (object-level registration, plus hypotheses
+from the demos' contact points when known: the gripper touches the same part in every demo), and when the fit
+is good its object cluster is mapped back and added. The per-demo transforms are kept for verification.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from kalm_perception.geometry import RGBDFrame, in_image, invert, project, rigid, rotation_about_z, transform_points
+from kalm_perception.registration import (
+    ObjectCloud,
+    Registration,
+    RegistrationConfig,
+    clusters,
+    make_object_cloud,
+    register,
+    remove_support_planes,
+    scene_cloud,
+)
+
+# DBSCAN radius that keeps an object in one piece (detection clusters finer, see registration).
+OBJECT_EPS = 0.025
+
+
+@dataclass
+class FusedReference:
+    cloud: ObjectCloud
+    transforms: list[np.ndarray | None]     # reference -> demo i (None where registration failed)
+    scores: list[float]
+    fused_demos: list[int] = field(default_factory=list)
+    support_height: float | None = None
+
+
+def object_points(frame: RGBDFrame, mask: np.ndarray, config: RegistrationConfig, merge_distance: float = 0.05,
+                  max_diagonal: float = 0.8, object_eps: float = OBJECT_EPS
+                  ) -> tuple[np.ndarray, np.ndarray, float | None]:
+    """World points and colours of the object holding `mask`, and the support height.
+
+    The object is the cluster (above the support plane) that holds most of the mask, grown by the clusters
+    within `merge_distance` of it while its diagonal stays under `max_diagonal`: a part seen detached from its
+    body (a handle in front of a drawer) still brings the body along, which registration needs.
+    """
+    points, colors = scene_cloud(frame, config)
+    keep, support = remove_support_planes(points, config)
+    mask_points = frame.points_world()[mask & frame.valid]
+    if len(mask_points) == 0:
+        raise ValueError(f"{frame.name}: the chosen mask has no pixel with valid depth")
+    kept = np.nonzero(keep)[0]
+    coarse = replace(config, cluster_eps=object_eps)
+    groups = [kept[g] for g in clusters(points[kept], coarse)] if len(kept) else []
+    tree = cKDTree(mask_points)
+    overlaps = [int(np.isfinite(tree.query(points[g], distance_upper_bound=config.voxel * 1.5)[0]).sum())
+                for g in groups]
+    if not groups or max(overlaps) == 0:
+        return mask_points, frame.rgb[mask & frame.valid].astype(float) / 255.0, support
+    chosen = [int(np.argmax(overlaps))]
+    grown = True
+    while grown:
+        grown = False
+        current = cKDTree(points[np.concatenate([groups[k] for k in chosen])])
+        for k, group in enumerate(groups):
+            if k in chosen:
+                continue
+            near = np.isfinite(current.query(points[group], distance_upper_bound=merge_distance)[0]).any()
+            union = points[np.concatenate([groups[j] for j in chosen] + [group])]
+            if near and np.linalg.norm(union.max(axis=0) - union.min(axis=0)) <= max_diagonal:
+                chosen.append(k)
+                grown = True
+                break
+    index = np.concatenate([groups[k] for k in chosen])
+    return points[index], colors[index], support
+
+
+def contact_hypotheses(contact_reference: np.ndarray, contact_demo: np.ndarray, steps: int = 24) -> list[np.ndarray]:
+    """Yaw-grid transforms that map the reference contact point onto the demo's."""
+    out = []
+    for yaw in np.linspace(0, 2 * np.pi, steps, endpoint=False):
+        R = rotation_about_z(yaw)
+        out.append(rigid(R, contact_demo - R @ contact_reference))
+    return out
+
+
+def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors: np.ndarray,
+                   config: RegistrationConfig, contacts: list[np.ndarray | None] | None = None,
+                   min_score: float = 0.5, progress=None, support_height: float | None = None,
+                   bound_margin: float = 0.05) -> FusedReference:
+    """Register demos 1..N-1 in order to the growing reference and add the well-registered ones.
+
+    With contacts (where each demo's gripper touched the scene: the same part of the object in every demo), a
+    registration must carry the seed's contact onto the demo's within `config.contact_tolerance`; this rejects the
+    90/180-degree flips that fit the geometry equally well.
+    """
+    contacts = contacts or [None] * len(frames)
+    points, colors = [seed_points], [seed_colors]
+    cloud = make_object_cloud(seed_points, seed_colors, config, frames[0].camera_position)
+    # New views may complete the seed's object, not grow it: a box around the seed object bounds what is added.
+    bounds = (seed_points.min(axis=0) - bound_margin, seed_points.max(axis=0) + bound_margin)
+    transforms: list[np.ndarray | None] = [np.eye(4)]
+    scores = [1.0]
+    fused = [0]
+    for i in range(1, len(frames)):
+        extra = None
+        if contacts[0] is not None and contacts[i] is not None:
+            extra = contact_hypotheses(contacts[0], contacts[i])
+        result = register(cloud, frames[i], config, seed=i, extra=extra, support_height=support_height)
+        if result is not None and extra is not None:
+            result = contact_consistent(result, contacts[0], contacts[i], config.contact_tolerance)
+        if progress is not None:
+            progress(i)
+        if result is None:
+            transforms.append(None)
+            scores.append(0.0)
+            continue
+        transforms.append(result.transform)
+        scores.append(result.score)
+        if result.score < min_score:
+            continue
+        demo_points, demo_colors = _explained_cluster(frames[i], result.transform, cloud, bounds, config,
+                                                      support_height)
+        demo_points, demo_colors = _drop_static(demo_points, demo_colors, result.transform, frames[0], config)
+        if len(demo_points):
+            points.append(transform_points(invert(result.transform), demo_points))
+            colors.append(demo_colors)
+            cloud = make_object_cloud(np.concatenate(points), np.concatenate(colors), config)
+            fused.append(i)
+    return FusedReference(cloud, transforms, scores, fused, support_height)
+
+
+def contact_consistent(result: Registration, seed_contact: np.ndarray, demo_contact: np.ndarray,
+                        tolerance: float) -> Registration | None:
+    """The best of the registration's hypotheses that maps the seed contact onto the demo's, or None."""
+    candidates = [(result.score, result.transform)] + list(result.alternatives)
+    for score, T in sorted(candidates, key=lambda item: -item[0]):
+        if np.linalg.norm(transform_points(T, seed_contact[None])[0] - demo_contact) <= tolerance:
+            return Registration(T, score, result.coverage, result.free_space_violation, result.cluster)
+    return None
+
+
+def _drop_static(points: np.ndarray, colors: np.ndarray, T: np.ndarray, seed: RGBDFrame,
+                 config: RegistrationConfig, min_motion: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """Drop points that the seed frame also sees at the same world position although the object moved there
+    by more than `min_motion`: what stayed put (a wall, a tray the object touches) is background."""
+    if len(points) == 0:
+        return points, colors
+    moved = np.linalg.norm(transform_points(invert(T), points) - points, axis=1) > min_motion
+    camera = transform_points(invert(seed.T_world_cam), points)
+    uv = project(camera, seed.K)
+    inside = in_image(seed, uv) & (camera[:, 2] > 0)
+    static = np.zeros(len(points), dtype=bool)
+    pixels = np.rint(uv[inside]).astype(int)
+    seen = seed.depth[pixels[:, 1], pixels[:, 0]]
+    static[inside] = np.isfinite(seen) & (np.abs(seen - camera[inside, 2]) <= config.free_space_margin)
+    static &= moved
+    return points[~static], colors[~static]
+
+
+def _explained_cluster(frame: RGBDFrame, T: np.ndarray, cloud: ObjectCloud,
+                       bounds: tuple[np.ndarray, np.ndarray], config: RegistrationConfig,
+                       support_height: float | None = None, object_eps: float = OBJECT_EPS
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The demo's cluster that the registered reference overlaps most (new geometry comes with it)."""
+    points, colors = scene_cloud(frame, config)
+    keep, _ = remove_support_planes(points, config, support_height)
+    kept = np.nonzero(keep)[0]
+    moved = cKDTree(transform_points(T, cloud.points))
+    best, best_overlap = None, 0
+    for group in clusters(points[kept], replace(config, cluster_eps=object_eps)):
+        index = kept[group]
+        distance, _ = moved.query(points[index], distance_upper_bound=config.inlier_distance)
+        overlap = int(np.isfinite(distance).sum())
+        if overlap > best_overlap:
+            best, best_overlap = index, overlap
+    if best is None or best_overlap < 0.2 * len(cloud.points) * 0.3:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    # The cluster may be merged with what the object touches: keep what lies within `bounds` (reference frame).
+    back = transform_points(invert(T), points[best])
+    inside = np.all((back >= bounds[0]) & (back <= bounds[1]), axis=1)
+    return points[best][inside], colors[best][inside]

@@ -1,0 +1,478 @@
+"""Object-level registration for wide baselines, with an upright prior and flip rejection.
+
+The scene is reduced to object clusters: points above the support plane (the cell's fixed table height when
+known, else the highest large horizontal RANSAC plane), coloured like the reference (shading-invariant
+chromaticity), clustered with DBSCAN (Open3D). Rotations are yaw-only (objects rest on the table). For each
+plausible cluster the reference is placed on a yaw x translation grid over the cluster's footprint, all cells
+scored against the image at once (vectorised), the best distinct cells searched locally on a finer grid, then
+refined with point-to-plane ICP (Open3D) re-projected to yaw-only; FPFH RANSAC (4-DoF) adds hypotheses and the
+winner's quarter turns are always compared. The score is image-based:
+
+    confirmed fraction (predicted points the camera sees at their depth, in their colour)
+    - free-space violation (predicted points where the camera sees something farther away).
+
+The free-space term is what rejects flips of box-like parts that still fit geometrically. Open3D's own RANSAC
+estimates 6-DoF transforms and cannot take the upright constraint, so the 4-DoF search is written here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from kalm_perception.features import compute_fpfh
+from kalm_perception.geometry import (
+    RGBDFrame,
+    estimate_normals,
+    in_image,
+    invert,
+    project,
+    rigid,
+    rotation_about_z,
+    to_cloud,
+    to_tensor_cloud,
+    transform_points,
+)
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    voxel: float = 0.005
+    fpfh_radius: float = 0.025
+    max_depth: float = 3.5
+    plane_distance: float = 0.006
+    plane_min_points: int = 400
+    up_tolerance_deg: float = 15.0
+    max_planes: int = 3
+    cluster_eps: float = 0.012
+    min_cluster_points: int = 60
+    size_range: tuple[float, float] = (0.25, 3.0)  # cluster diagonal / reference diagonal
+    max_clusters: int = 5
+    yaw_steps: int = 24
+    grid_step: float = 0.03
+    grid_voxel: float = 0.025
+    grid_keep: int = 8
+    grid_margin: float = 0.035
+    ransac_samples: int = 1500
+    ransac_keep: int = 6
+    refine_top: int = 8
+    inlier_distance: float = 0.01
+    colour_tolerance: float = 0.3   # RGB distance in [0, 1] units
+    chroma_tolerance: float = 0.04  # shading-invariant colour distance for the object's points
+    icp_distance: float = 0.015
+    icp_iterations: int = 20
+    free_space_margin: float = 0.015
+    free_space_weight: float = 1.0
+    min_score: float = 0.35
+    min_coverage: float = 0.15
+    contact_tolerance: float = 0.04  # a registration must carry the seed's contact cue this close (m)
+
+
+@dataclass
+class ObjectCloud:
+    """A (reference or scene) object cloud at registration resolution."""
+
+    points: np.ndarray   # (N, 3) world
+    colors: np.ndarray   # (N, 3) in [0, 1]
+    normals: np.ndarray  # (N, 3)
+    fpfh: np.ndarray     # (N, 33)
+
+    @property
+    def diagonal(self) -> float:
+        return float(np.linalg.norm(self.points.max(axis=0) - self.points.min(axis=0)))
+
+
+@dataclass
+class Registration:
+    transform: np.ndarray           # 4x4: reference -> scene
+    score: float
+    coverage: float
+    free_space_violation: float
+    cluster: int                    # index of the scene cluster
+    alternatives: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (score, transform), worse ones
+
+
+def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: RegistrationConfig,
+                      viewpoint: np.ndarray | None = None) -> ObjectCloud:
+    """Downsample to the registration voxel and compute normals and FPFH."""
+    cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
+    down = np.asarray(cloud.points)
+    down_colors = np.asarray(cloud.colors) if cloud.has_colors() else np.full_like(down, 0.5)
+    normals = estimate_normals(down, radius=3 * config.voxel, toward=viewpoint)
+    return ObjectCloud(down, down_colors, normals, compute_fpfh(down, normals, config.fpfh_radius))
+
+
+def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel-downsampled world points and colours ([0, 1]) of a frame."""
+    valid = frame.valid & (frame.depth < config.max_depth)
+    points = frame.points_world()[valid]
+    colors = frame.rgb[valid].astype(np.float64) / 255.0
+    cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
+    return np.asarray(cloud.points), np.asarray(cloud.colors)
+
+
+def remove_support_planes(points: np.ndarray, config: RegistrationConfig,
+                          support_height: float | None = None) -> tuple[np.ndarray, float | None]:
+    """Mask of points above the support plane (table), and its height.
+
+    A known `support_height` (the cell's table, fixed in the robot base frame) is used as it is; otherwise
+
+    horizontal planes (normal within `up_tolerance_deg` of world up) are found with RANSAC; the support is the
+    highest one holding at least 30% of the inliers of the largest (so an object's own top face never counts).
+    Tilted planes (walls, object faces) are skipped in the search but kept in the cloud.
+    """
+    if support_height is not None:
+        return points[:, 2] > support_height + config.plane_distance, support_height
+    search = np.ones(len(points), dtype=bool)
+    cos_tol = np.cos(np.radians(config.up_tolerance_deg))
+    planes: list[tuple[int, float, np.ndarray]] = []
+    rng = np.random.default_rng(0)
+    for _ in range(config.max_planes + 4):
+        remaining = np.nonzero(search)[0]
+        if len(remaining) < config.plane_min_points:
+            break
+        # RANSAC on a subsample (the plane is large), inliers counted on every remaining point.
+        sample = remaining if len(remaining) <= 6000 else rng.choice(remaining, 6000, replace=False)
+        model, _ = to_tensor_cloud(points[sample]).segment_plane(
+            distance_threshold=config.plane_distance, ransac_n=3, num_iterations=150)
+        model = model.numpy()
+        normal = model[:3] / np.linalg.norm(model[:3])
+        distance = np.abs(points[remaining] @ model[:3] + model[3]) / np.linalg.norm(model[:3])
+        inliers = remaining[distance <= config.plane_distance]
+        if len(inliers) < config.plane_min_points:
+            break
+        search[inliers] = False
+        if abs(normal @ UP) >= cos_tol:
+            planes.append((len(inliers), float(np.median(points[inliers, 2])), inliers))
+            if len(planes) >= config.max_planes:
+                break
+    if not planes:
+        return np.ones(len(points), dtype=bool), None
+    largest = max(count for count, _, _ in planes)
+    top = max(height for count, height, _ in planes if count >= 0.3 * largest)
+    return points[:, 2] > top + config.plane_distance, top
+
+
+def clusters(points: np.ndarray, config: RegistrationConfig) -> list[np.ndarray]:
+    """DBSCAN clusters (Open3D), largest first, as index arrays."""
+    if len(points) == 0:
+        return []
+    labels = np.asarray(to_cloud(points).cluster_dbscan(eps=config.cluster_eps,
+                                                        min_points=6, print_progress=False))
+    groups = [np.nonzero(labels == label)[0] for label in range(labels.max() + 1)]
+    groups = [g for g in groups if len(g) >= config.min_cluster_points]
+    return sorted(groups, key=len, reverse=True)
+
+
+def yaw_of(R: np.ndarray) -> float:
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def upright(T: np.ndarray, pivot: np.ndarray) -> np.ndarray:
+    """Nearest yaw-only transform to T that maps `pivot` to the same place."""
+    R = rotation_about_z(yaw_of(T[:3, :3]))
+    target = T[:3, :3] @ pivot + T[:3, 3]
+    return rigid(R, target - R @ pivot)
+
+
+def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer, config: RegistrationConfig,
+                    support_known: bool) -> list[np.ndarray]:
+    """Best yaw x translation grid cells around the cluster, scored against the image in one vectorised pass.
+
+    A partial view's centroid is that of its visible side, so the reference centre is searched over the
+    cluster's xy footprint (`grid_step`); z is kept (both rest on the same fixed table) or, without a known
+    table, lowest points are aligned.
+    """
+    small = coarsened(source, config.grid_voxel)
+    centre = source.points.mean(axis=0)
+    dz = 0.0 if support_known else target.points[:, 2].min() - source.points[:, 2].min()
+    # The object's centre lies within the cluster's footprint (a cluster merged with a neighbour is larger).
+    low, high = target.points[:, :2].min(axis=0), target.points[:, :2].max(axis=0)
+    xs = np.arange(low[0], high[0] + config.grid_step, config.grid_step)
+    ys = np.arange(low[1], high[1] + config.grid_step, config.grid_step)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    yaws = np.linspace(0.0, 2 * np.pi, config.yaw_steps, endpoint=False)
+    transforms = []
+    for yaw in yaws:
+        R = rotation_about_z(yaw)
+        for x, y in zip(gx.ravel(), gy.ravel(), strict=True):
+            transforms.append(rigid(R, np.array([x, y, centre[2] + dz]) - R @ centre))
+    transforms = np.array(transforms)
+    scores = np.concatenate([scorer.many(small.points, small.colors, chunk, config.grid_margin)
+                             for chunk in np.array_split(transforms, max(1, len(transforms) // 400))])
+    coarse = diverse(transforms, scores, centre, config.grid_keep)
+    return [local_search(small, T, centre, scorer, config) for T in coarse]
+
+
+def local_search(small: ObjectCloud, T: np.ndarray, pivot: np.ndarray, scorer: SceneScorer,
+                 config: RegistrationConfig) -> np.ndarray:
+    """Best yaw/shift on a fine grid around T (+-1 coarse yaw step, +-1 coarse grid step), fine depth margin."""
+    yaw_step = 2 * np.pi / config.yaw_steps
+    yaws = np.linspace(-yaw_step, yaw_step, 9)
+    shifts = np.linspace(-config.grid_step, config.grid_step, 7)
+    centre = T[:3, :3] @ pivot + T[:3, 3]
+    R0 = T[:3, :3]
+    candidates = []
+    for dyaw in yaws:
+        R = rotation_about_z(dyaw) @ R0
+        for dx in shifts:
+            for dy in shifts:
+                candidates.append(rigid(R, centre + np.array([dx, dy, 0.0]) - R @ pivot))
+    candidates = np.array(candidates)
+    scores = scorer.many(small.points, small.colors, candidates, config.free_space_margin)
+    return candidates[int(np.argmax(scores))]
+
+
+def diverse(transforms: np.ndarray, scores: np.ndarray, pivot: np.ndarray, count: int,
+            min_yaw_deg: float = 20.0, min_shift: float = 0.05) -> list[np.ndarray]:
+    """The best `count` transforms, each differing from the better ones by a yaw or a shift of the pivot
+    (non-maximum suppression: the best grid cells are otherwise neighbours of a single mode)."""
+    kept: list[np.ndarray] = []
+    for k in np.argsort(-scores):
+        T = transforms[k]
+        centre = T[:3, :3] @ pivot + T[:3, 3]
+        distinct = True
+        for other in kept:
+            yaw = abs(np.degrees(np.angle(np.exp(1j * (yaw_of(T[:3, :3]) - yaw_of(other[:3, :3]))))))
+            if yaw < min_yaw_deg and np.linalg.norm(centre - (other[:3, :3] @ pivot + other[:3, 3])) < min_shift:
+                distinct = False
+                break
+        if distinct:
+            kept.append(T)
+            if len(kept) >= count:
+                break
+    return kept
+
+
+def ransac_hypotheses(source: ObjectCloud, target: ObjectCloud, config: RegistrationConfig,
+                      rng: np.random.Generator) -> list[np.ndarray]:
+    """4-DoF (yaw + translation) RANSAC on mutual-nearest FPFH correspondences."""
+    sample = rng.choice(len(source.points), size=min(600, len(source.points)), replace=False)
+    _, nearest = cKDTree(target.fpfh).query(source.fpfh[sample])
+    a, b = source.points[sample], target.points[nearest]
+    if len(a) < 3:
+        return []
+    i = rng.integers(0, len(a), config.ransac_samples)
+    j = rng.integers(0, len(a), config.ransac_samples)
+    da, db = a[j] - a[i], b[j] - b[i]
+    len_a, len_b = np.linalg.norm(da[:, :2], axis=1), np.linalg.norm(db[:, :2], axis=1)
+    ok = (len_a > 0.02) & (np.abs(len_a - len_b) < 0.01) & (np.abs(da[:, 2] - db[:, 2]) < 0.01)
+    if not ok.any():
+        return []
+    i, j, da, db = i[ok], j[ok], da[ok], db[ok]
+    yaw = np.arctan2(db[:, 1], db[:, 0]) - np.arctan2(da[:, 1], da[:, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.zeros((len(yaw), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    mid_a, mid_b = (a[i] + a[j]) / 2, (b[i] + b[j]) / 2
+    t = mid_b - np.einsum("hij,hj->hi", R, mid_a)
+    moved = np.einsum("hij,nj->hni", R, a) + t[:, None, :]
+    inliers = (np.linalg.norm(moved - b[None], axis=2) < 1.5 * config.inlier_distance).sum(axis=1)
+    order = np.argsort(-inliers)[: config.ransac_keep]
+    return [rigid(R[k], t[k]) for k in order]
+
+
+class SceneScorer:
+    """Scores a reference->scene transform against the depth and colour images of one frame.
+
+    Each reference point that projects into the image is confirmed (the camera sees a surface of similar colour
+    at its depth), occluded (something nearer hides it: neutral), or a free-space violation (the camera sees
+    past it). score = confirmed fraction - free_space_weight * violation fraction.
+    """
+
+    def __init__(self, frame: RGBDFrame, config: RegistrationConfig) -> None:
+        self.frame = frame
+        self.config = config
+        self.T_cam_world = invert(frame.T_world_cam)
+        self.rgb = frame.rgb.astype(np.float32) / 255.0
+
+    def many(self, points: np.ndarray, colors: np.ndarray, transforms: np.ndarray, margin: float) -> np.ndarray:
+        """Scores of (H, 4, 4) transforms of (N, 3) points at once (the coarse search), shape (H,); `margin` is
+        the depth agreement, wider than the fine one since grid cells are a few centimetres off."""
+        R = np.einsum("ij,hjk->hik", self.T_cam_world[:3, :3], transforms[:, :3, :3]).astype(np.float32)
+        t = (transforms[:, :3, 3] @ self.T_cam_world[:3, :3].T + self.T_cam_world[:3, 3]).astype(np.float32)
+        camera_points = np.einsum("hij,nj->hni", R, points.astype(np.float32)) + t[:, None, :]
+        z = camera_points[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.rint(self.frame.K[0, 0] * camera_points[..., 0] / z + self.frame.K[0, 2])
+            v = np.rint(self.frame.K[1, 1] * camera_points[..., 1] / z + self.frame.K[1, 2])
+        height, width = self.frame.shape
+        inside = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        ui, vi = np.where(inside, u, 0).astype(int), np.where(inside, v, 0).astype(int)
+        seen = self.frame.depth[vi, ui]
+        behind = inside & (~np.isfinite(seen) | (seen > z + margin))
+        colour = np.linalg.norm(self.rgb[vi, ui] - colors[None], axis=2)
+        confirmed = inside & np.isfinite(seen) & (np.abs(seen - z) <= margin) & (colour < self.config.colour_tolerance)
+        count = np.maximum(inside.sum(axis=1), 1)
+        score = confirmed.sum(axis=1) / count - self.config.free_space_weight * behind.sum(axis=1) / count
+        return np.where(inside.sum(axis=1) >= 0.2 * len(points), score, -1.0)
+
+    def __call__(self, source: ObjectCloud, T: np.ndarray) -> tuple[float, float, float]:
+        camera_points = transform_points(self.T_cam_world, transform_points(T, source.points))
+        uv = project(camera_points, self.frame.K)
+        inside = in_image(self.frame, uv) & (camera_points[:, 2] > 0)
+        if inside.sum() < 0.2 * len(source.points):
+            return -1.0, 0.0, 1.0
+        pixels = np.rint(uv[inside]).astype(int)
+        seen = self.frame.depth[pixels[:, 1], pixels[:, 0]]
+        predicted = camera_points[inside, 2]
+        margin = self.config.free_space_margin
+        behind = ~np.isfinite(seen) | (seen > predicted + margin)
+        at_depth = np.isfinite(seen) & (np.abs(seen - predicted) <= margin)
+        colour = np.linalg.norm(self.rgb[pixels[:, 1], pixels[:, 0]] - source.colors[inside], axis=1)
+        confirmed = at_depth & (colour < self.config.colour_tolerance)
+        coverage, violation = float(confirmed.mean()), float(behind.mean())
+        return coverage - self.config.free_space_weight * violation, coverage, violation
+
+
+def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: RegistrationConfig,
+               coarse: bool = False) -> np.ndarray:
+    """Open3D ICP from T, re-projected to yaw-only after each stage.
+
+    coarse: point-to-point at 4 cm then 2 cm correspondence distance (pulls in hypotheses a few cm off);
+    otherwise one point-to-plane stage at `icp_distance`.
+    """
+    registration = o3d.pipelines.registration
+    pivot = source.points.mean(axis=0)
+    stages = [(0.04, registration.TransformationEstimationPointToPoint()),
+              (0.02, registration.TransformationEstimationPointToPoint())] if coarse else \
+        [(config.icp_distance, registration.TransformationEstimationPointToPlane())]
+    source_cloud, target_cloud = to_cloud(source.points), _with_normals(target)
+    for distance, estimation in stages:
+        result = registration.registration_icp(source_cloud, target_cloud, distance, T, estimation,
+                                               registration.ICPConvergenceCriteria(max_iteration=config.icp_iterations))
+        moved = upright(np.asarray(result.transformation), pivot)
+        # Point-to-plane ICP can run off on degenerate (flat) overlaps: keep the start if it jumps away.
+        if np.linalg.norm(transform_points(moved, pivot) - transform_points(T, pivot)) > 2 * distance:
+            break
+        T = moved
+    return T
+
+
+def _with_normals(cloud: ObjectCloud) -> o3d.geometry.PointCloud:
+    legacy = to_cloud(cloud.points)
+    legacy.normals = o3d.utility.Vector3dVector(cloud.normals)
+    return legacy
+
+
+def coarsened(cloud: ObjectCloud, voxel: float) -> ObjectCloud:
+    """The same cloud at a coarser voxel (for the many coarse ICP runs)."""
+    legacy = to_cloud(cloud.points, cloud.colors)
+    legacy.normals = o3d.utility.Vector3dVector(cloud.normals)
+    down = legacy.voxel_down_sample(voxel)
+    return ObjectCloud(np.asarray(down.points), np.asarray(down.colors), np.asarray(down.normals),
+                       np.zeros((len(down.points), 0), np.float32))
+
+
+def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer,
+                        config: RegistrationConfig, rng: np.random.Generator,
+                        extra: list[np.ndarray] | None = None, search: bool = True, support_known: bool = False
+                        ) -> list[tuple[float, float, float, np.ndarray]]:
+    """Refined hypotheses for one cluster as (score, coverage, violation, T), best first.
+
+    Every hypothesis (yaw grid, FPFH RANSAC, caller's extras) is scored on 1 cm clouds; the best `refine_top`
+    get a fine ICP, from the hypothesis itself and
+    after a coarse ICP, and a final score.
+    """
+    hypotheses = list(extra or [])
+    if search:
+        hypotheses += grid_hypotheses(source, target, scorer, config, support_known)
+        hypotheses += ransac_hypotheses(source, target, config, rng)
+    if not hypotheses:
+        return []
+    small_source = coarsened(source, 0.01)
+    coarse = sorted(((scorer(small_source, T)[0], k) for k, T in enumerate(hypotheses)), reverse=True)
+    small_target = coarsened(target, 0.01)
+    refined = []
+    for _, k in coarse[: config.refine_top]:
+        pulled_in = icp_refine(small_source, small_target, hypotheses[k], config, coarse=True)
+        for start in (hypotheses[k], pulled_in):
+            T = icp_refine(source, target, start, config)
+            refined.append((*scorer(source, T), T))
+    return sorted(refined, key=lambda item: -item[0])
+
+
+def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig | None = None,
+             seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
+             support_height: float | None = None) -> Registration | None:
+    """Best registration of the reference object into `frame` over all plausible clusters, or None.
+
+    extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
+    (a refinement of a known registration, e.g. after the reference grew). support_height: the table's height
+    when known (skips the plane search).
+    """
+    config = config or RegistrationConfig()
+    rng = np.random.default_rng(seed)
+    points, colors = scene_cloud(frame, config)
+    keep, _ = remove_support_planes(points, config, support_height)
+    scorer = SceneScorer(frame, config)
+    results: list[tuple[float, float, float, np.ndarray, int]] = []
+    targets = []
+    for number, index in enumerate(plausible_clusters(points, colors, keep, source, config)):
+        normals = estimate_normals(points[index], radius=3 * config.voxel, toward=frame.camera_position)
+        fpfh = compute_fpfh(points[index], normals, config.fpfh_radius) if search else np.zeros((len(index), 33))
+        target = ObjectCloud(points[index], colors[index], normals, fpfh)
+        targets.append(target)
+        for score, coverage, violation, T in register_to_cluster(source, target, scorer, config, rng, extra,
+                                                                  search, support_height is not None):
+            results.append((score, coverage, violation, T, number))
+    if search and results:
+        best = max(results, key=lambda item: item[0])
+        results += [(*r, best[4]) for r in flip_alternatives(source, targets[best[4]], best[3], scorer, config)]
+    results = [r for r in results if r[1] >= config.min_coverage]
+    if not results:
+        return None
+    results.sort(key=lambda item: -item[0])
+    score, coverage, violation, T, number = results[0]
+    return Registration(T, score, coverage, violation, number, [(r[0], r[3]) for r in results[1:6]])
+
+
+def shading_invariant(colors: np.ndarray) -> np.ndarray:
+    """Chromaticity (r, g, b over their sum) plus a weak log-brightness term: a face keeps its value whether it
+    is lit or in shade, while grey, wood and green stay apart."""
+    total = colors.sum(axis=1, keepdims=True)
+    chroma = colors / np.maximum(total, 1e-3)
+    return np.concatenate([chroma, 0.05 * np.log(np.maximum(total, 0.03))], axis=1)
+
+
+def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, scorer: SceneScorer,
+                      config: RegistrationConfig) -> list[tuple[float, float, float, np.ndarray]]:
+    """The winner turned by 90, 180 and 270 degrees about its own centre, each searched locally and refined:
+    box-like objects fit their own quarter turns well, so the turns are always compared explicitly."""
+    pivot = source.points.mean(axis=0)
+    centre = T[:3, :3] @ pivot + T[:3, 3]
+    small = coarsened(source, config.grid_voxel)
+    out = []
+    for turn in (0.5 * np.pi, np.pi, 1.5 * np.pi):
+        R = rotation_about_z(turn) @ T[:3, :3]
+        start = local_search(small, rigid(R, centre - R @ pivot), pivot, scorer, config)
+        refined = icp_refine(source, target, start, config)
+        out.append((*scorer(source, refined), refined))
+    return out
+
+
+def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray, source: ObjectCloud,
+                       config: RegistrationConfig) -> list[np.ndarray]:
+    """Clusters above the support, of points coloured like the reference, whose size fits the reference.
+
+    Colour first: it separates the object from a wall or tray it touches, which geometry alone merges. Where
+    too few points match the reference's colours (lighting, a plain object), all points above the support are
+    clustered instead.
+    """
+    kept = np.nonzero(keep)[0]
+    distance, _ = cKDTree(shading_invariant(source.colors)).query(shading_invariant(colors[kept]),
+                                                                  distance_upper_bound=config.chroma_tolerance)
+    coloured = kept[np.isfinite(distance)]
+    pool = coloured if len(coloured) >= 0.3 * len(source.points) else kept
+    out = []
+    for group in clusters(points[pool], config):
+        index = pool[group]
+        extent = float(np.linalg.norm(points[index].max(axis=0) - points[index].min(axis=0)))
+        if config.size_range[0] <= extent / max(source.diagonal, 1e-6) <= config.size_range[1]:
+            out.append(index)
+    return out[: config.max_clusters]

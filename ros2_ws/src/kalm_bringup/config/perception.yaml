@@ -1,0 +1,16 @@
+# kalm_perception (kalm_perception/node.py): detection service /kalm/detect_keypoints, markers ~/markers,
+# annotated image ~/annotated. kalm_distill (kalm_perception/distill_node.py): action /kalm/distill.
+# Every parameter is declared with a description: `ros2 param describe /kalm/perception <name>`.
+/kalm/perception:
+  ros__parameters:
+    skill_dir: ""                     # skill written by `kalm distill` (empty: detection answers "no skill loaded")
+    color_topic: "/camera/camera/color/image_raw"
+    depth_topic: "/camera/camera/aligned_depth_to_color/image_raw"
+    camera_info_topic: "/camera/camera/color/camera_info"
+    camera_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # optical frame in world_frame (x y z qx qy qz qw)
+    world_frame: "world"
+    sync_slop: 0.05                   # s between colour and depth stamps
+/kalm/distill:
+  ros__parameters:
+    skills_root: "skills"             # output when a goal gives a skill_name but no output_dir
+    base_url: ""                      # OpenAI-compatible endpoint for vlm "openai:<model>" (key: $OPENAI_API_KEY)

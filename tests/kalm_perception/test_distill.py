@@ -1,0 +1,125 @@
+"""Algorithm 1 end to end on synthetic demos: a failed round is re-proposed, the skill is written and loads."""
+
+import json
+
+import numpy as np
+import pytest
+
+from kalm_perception.detect import KeypointDetector
+from kalm_perception.distill import DistillationError, DistillConfig, Distiller
+from kalm_perception.geometry import transform_points
+from kalm_perception.proposal import CellProposal, Demo, Grid, MaskChoice
+from kalm_perception.registration import RegistrationConfig
+from kalm_perception.segmentation import OfflineSegmenter
+from kalm_perception.skill import SkillError, load_skill, write_skill
+from tests.kalm_perception.perception_scenes import Part, object_pose, orbit, render
+
+CLUTTER = [Part((0.08, 0.08, 0.06), (-0.35, 0.15, 0.0), (200, 60, 200))]  # only in the seeding demo
+HANDLE = np.array([0.0, -0.06, 0.06])
+REGISTRATION = RegistrationConfig(voxel=0.006, fpfh_radius=0.03, plane_min_points=100, min_cluster_points=30)
+POSES = [(0, (0.0, 0.0), -70), (35, (0.05, 0.02), -40), (-30, (-0.04, 0.03), -100), (60, (0.02, -0.03), -80)]
+
+
+def make_demos():
+    demos = []
+    for k, (yaw, xy, azimuth) in enumerate(POSES):
+        pose = object_pose(yaw, xy)
+        frame, _ = render(orbit(azimuth + yaw, 45), pose, name=f"demo{k}", clutter=CLUTTER if k == 0 else ())
+        handle = transform_points(pose, HANDLE[None])[0]
+        path = np.linspace(handle + [0.0, -0.25, 0.25], handle, 20)
+        demos.append(Demo(frame, path, np.r_[np.zeros(19), 1.0], name=f"demo{k}"))
+    return demos
+
+
+class ScriptedProposer:
+    """Round 1 points at the clutter box (absent from the other demos), later rounds at the object."""
+
+    name = "scripted"
+
+    def __init__(self):
+        self.grid = Grid(4, 4)
+        self.rounds = []
+
+    def propose_cells(self, demo, task, round_index, feedback=""):
+        self.rounds.append((round_index, feedback))
+        target = np.array([-0.31, 0.19, 0.06]) if round_index == 0 else HANDLE + [0.0, 0.02, -0.01]
+        camera = transform_points(np.linalg.inv(demo.frame.T_world_cam), target[None])[0]
+        pixel = demo.frame.K @ (camera / camera[2])
+        self._pixel = (int(pixel[0]), int(pixel[1]))
+        return CellProposal([self.grid.cell_of(demo.frame.shape, pixel[:2])], f"round {round_index}", self._pixel)
+
+    def choose_mask(self, frame, masks, task):
+        u, v = self._pixel
+        containing = [i for i, m in enumerate(masks) if m[v, u]]
+        return MaskChoice(min(containing, key=lambda i: masks[i].sum()) if containing else 0, "contains the cue")
+
+
+@pytest.fixture(scope="module")
+def distilled():
+    demos = make_demos()
+    proposer = ScriptedProposer()
+    stages = []
+    distiller = Distiller(proposer, OfflineSegmenter(), DistillConfig(num_candidates=16, num_keypoints=4,
+                                                                       min_keypoints=4, max_rounds=3),
+                          registration_config=REGISTRATION, progress=lambda s, p, d: stages.append((s, p)))
+    return demos, proposer, distiller.run(demos, "open the drawer"), stages
+
+
+def test_loop_reproposes_after_a_failed_round(distilled):
+    _, proposer, result, stages = distilled
+    assert result.success
+    assert [r for r, _ in proposer.rounds] == [0, 1]
+    first = result.rounds[0]
+    assert first.kept is not None and first.kept.mean() < 0.5
+    assert "candidates verified" in proposer.rounds[1][1]  # the failure is fed back to the proposer
+    assert len(result.keypoints) == 4
+    values = [p for _, p in stages]
+    assert values == sorted(values) and {"propose", "segment", "sample", "verify", "write"} <= {s for s, _ in stages}
+
+
+def test_matches_in_every_demo_are_near_the_truth(distilled):
+    demos, _, result, _ = distilled
+    for k, (yaw, xy, _) in enumerate(POSES[1:], start=1):
+        truth = transform_points(object_pose(yaw, xy), result.keypoints)
+        found = [(m.position, t) for m, t in zip(result.matches[k], truth, strict=True) if m.found]
+        assert found and max(np.linalg.norm(p - t) for p, t in found) < 0.015
+
+
+def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
+    demos, _, result, _ = distilled
+    out = write_skill(tmp_path / "drawer", "drawer", result, [d.frame for d in demos], Grid(4, 4),
+                      np.zeros((4, 64), np.float32), np.zeros((4, 33), np.float32), {"vlm": "scripted"}, {})
+    for name in ("skill.json", "keypoints.json", "keypoints.npz", "reference.npz", "report.md", "keypoints.png",
+                 "round1_candidates.png", "round2_masks.png"):
+        assert (out / name).is_file(), name
+    report = (out / "report.md").read_text()
+    assert "Round 1" in report and "Round failed" in report and "Rejection reasons" in report
+    assert json.loads((out / "keypoints.json").read_text())["keypoints"][0]["id"] == 0
+    skill = load_skill(out)
+    assert skill.num_keypoints == 4
+    pose = object_pose(-80, (0.03, 0.0))
+    frame, _ = render(orbit(-150, 50), pose, name="new view")
+    detection = KeypointDetector(skill, registration_config=REGISTRATION).detect(frame)
+    truth = transform_points(pose, result.keypoints)
+    errors = [np.linalg.norm(m.position - t) for m, t in zip(detection.matches, truth, strict=True) if m.found]
+    assert len(errors) >= 3 and max(errors) < 0.015
+
+
+def test_failure_report_when_no_round_passes():
+    demos = make_demos()
+
+    class AlwaysClutter(ScriptedProposer):
+        def propose_cells(self, demo, task, round_index, feedback=""):
+            return super().propose_cells(demo, task, 0, feedback)
+
+    distiller = Distiller(AlwaysClutter(), OfflineSegmenter(), DistillConfig(num_candidates=8, min_keypoints=4,
+                                                                            max_rounds=2),
+                          registration_config=REGISTRATION)
+    with pytest.raises(DistillationError, match="no keypoint set passed verification in 2 rounds") as error:
+        distiller.run(demos, "open the drawer")
+    assert len(error.value.result.rounds) == 2
+
+
+def test_loading_a_directory_that_is_not_a_skill_names_the_file(tmp_path):
+    with pytest.raises(SkillError, match="skill.json: missing"):
+        load_skill(tmp_path)

@@ -1,0 +1,138 @@
+"""The perception node and the distill action server in their own processes, over the graph."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from visualization_msgs.msg import MarkerArray
+
+from kalm_msgs.action import Distill
+from kalm_msgs.srv import DetectKeypoints
+from kalm_msgs_py.camera import Intrinsics, intrinsics_to_camera_info
+from kalm_msgs_py.image import array_to_image, metres_to_depth_image
+from kalm_msgs_py.poses import matrix_to_pose
+from kalm_perception.distill import DistillConfig, Distiller
+from kalm_perception.geometry import transform_points
+from kalm_perception.proposal import Grid
+from kalm_perception.segmentation import OfflineSegmenter
+from kalm_perception.skill import write_skill
+from tests.kalm_perception.demo_bags import write_demo_bags
+from tests.kalm_perception.perception_scenes import K, object_pose, orbit, render
+from tests.kalm_perception.test_distill import REGISTRATION, ScriptedProposer, make_demos
+from tests.ros_harness import wait_for
+
+pytestmark = pytest.mark.graph
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def start(module: str, name: str, *params: str) -> subprocess.Popen:
+    command = [sys.executable, "-m", module, "--ros-args", "-r", "__ns:=/kalm", "-r", f"__node:={name}"]
+    for param in params:
+        command += ["-p", param]
+    return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def stop(process: subprocess.Popen) -> str:
+    process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=20)
+    assert process.returncode == 0, output
+    return output
+
+
+@pytest.fixture(scope="module")
+def skill_dir(tmp_path_factory):
+    demos = make_demos()
+    distiller = Distiller(ScriptedProposer(), OfflineSegmenter(), DistillConfig(num_candidates=16, num_keypoints=4,
+                                                                                 min_keypoints=4, max_rounds=3),
+                          registration_config=REGISTRATION)
+    result = distiller.run(demos, "open the drawer")
+    out = tmp_path_factory.mktemp("skills") / "drawer"
+    write_skill(out, "drawer", result, [d.frame for d in demos], Grid(4, 4), np.ones((4, 8), np.float32),
+                np.zeros((4, 33), np.float32), {"vlm": "scripted"}, {"registration": vars(REGISTRATION)})
+    return out, result.keypoints
+
+
+def request_for(pose, camera):
+    frame, _ = render(camera, pose, name="request")
+    request = DetectKeypoints.Request(skill="drawer", use_latest=False)
+    request.color = array_to_image(frame.rgb, "rgb8", "camera")
+    request.depth = metres_to_depth_image(frame.depth, "32FC1", "camera")
+    request.camera_info = intrinsics_to_camera_info(Intrinsics(160, 120, K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+                                                    "camera")
+    request.camera_pose = matrix_to_pose(camera)
+    return request
+
+
+def test_detection_service_markers_and_errors(ros, skill_dir):
+    directory, keypoints = skill_dir
+    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}")
+    try:
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        markers = []
+        ros.node.create_subscription(MarkerArray, "/kalm/perception/markers", markers.append, latched)
+        pose = object_pose(-80, (0.03, 0.0))
+        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", request_for(pose, orbit(-150, 50)), 60)
+        assert response.success, response.message
+        truth = transform_points(pose, keypoints)
+        found = [k for k in response.keypoints.keypoints if k.found]
+        assert len(found) >= 3
+        for k in found:
+            position = np.array([k.position.x, k.position.y, k.position.z])
+            assert np.linalg.norm(position - truth[k.id]) < 0.015
+            assert len(k.feature) == 8
+        assert len(response.unmatched_reasons) == 4
+        assert wait_for(lambda: markers and len(markers[-1].markers) == 4, 10)
+
+        latest = ros.call(DetectKeypoints, "/kalm/detect_keypoints", DetectKeypoints.Request(use_latest=True))
+        assert not latest.success and "no synchronised colour + depth + camera_info" in latest.message
+        other = ros.call(DetectKeypoints, "/kalm/detect_keypoints", DetectKeypoints.Request(skill="lever"))
+        assert not other.success and "'lever' requested but 'drawer' is loaded" in other.message
+    finally:
+        stop(process)
+
+
+def test_distill_action_feedback_result_and_cancel(ros, tmp_path):
+    from action_msgs.msg import GoalStatus
+
+    bags = tmp_path / "demos"
+    write_demo_bags(bags)
+    process = start("kalm_perception.distill_node", "distill", "ee_pose_topic:=/ee_pose")
+    try:
+        client = ros.action_client(Distill, "/kalm/distill")
+        assert client.wait_for_server(timeout_sec=30)
+        feedback = []
+        goal = Distill.Goal(task="open the drawer", demo_paths=[str(bags)], skill_name="drawer",
+                            output_dir=str(tmp_path / "skills" / "drawer"))
+        handle = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
+        assert wait_for(handle.done, 30) and handle.result().accepted
+        result_future = handle.result().get_result_async()
+        assert wait_for(result_future.done, 180)
+        result = result_future.result().result
+        assert result.success, result.message
+        assert result.num_keypoints == 8 and Path(result.report_path).is_file()
+        stages = [f.stage for f in feedback]
+        assert stages[0] == "load_demos" and "verify" in stages and stages[-1] == "write"
+        progress = [f.progress for f in feedback]
+        assert progress == sorted(progress) and progress[-1] == pytest.approx(1.0)
+
+        feedback.clear()
+        handle = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
+        assert wait_for(handle.done, 30)
+        assert wait_for(lambda: any(f.stage == "verify" for f in feedback), 120)
+        handle.result().cancel_goal_async()
+        result_future = handle.result().get_result_async()
+        assert wait_for(result_future.done, 120)
+        assert result_future.result().status == GoalStatus.STATUS_CANCELED
+        assert "cancelled during" in result_future.result().result.message
+
+        empty = client.send_goal_async(Distill.Goal(task="", demo_paths=[str(bags)], skill_name="x"))
+        assert wait_for(empty.done, 30) and not empty.result().accepted
+    finally:
+        stop(process)

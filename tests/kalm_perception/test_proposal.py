@@ -1,0 +1,158 @@
+"""Proposal backends: the offline contact cue and the OpenAI-compatible VLM against a stub server."""
+
+import contextlib
+import json
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import numpy as np
+import pytest
+
+from kalm_perception.geometry import transform_points
+from kalm_perception.proposal import (
+    Demo,
+    Grid,
+    OfflineProposer,
+    OpenAIProposer,
+    ProposalError,
+    find_contacts,
+    make_proposer,
+)
+from tests.kalm_perception.perception_scenes import object_pose, orbit, render
+
+
+def demo_touching(point, closes=True):
+    frame, _ = render(orbit(-60, 45), object_pose(), name="seed")
+    start = point + np.array([0.0, -0.3, 0.3])
+    path = np.linspace(start, point, 30)
+    path = np.concatenate([path, path[::-1]])
+    gripper = np.zeros(len(path))
+    if closes:
+        gripper[30:] = 1.0
+    return Demo(frame, path, gripper if closes else None, name="seed demo")
+
+
+def test_offline_contact_is_where_the_gripper_closes_and_picks_its_cell():
+    handle = np.array([0.0, -0.07, 0.06])
+    demo = demo_touching(handle)
+    contact = find_contacts(demo)[0]
+    assert contact.cue == "gripper closes" and np.linalg.norm(contact.position - handle) < 0.02
+    proposer = OfflineProposer(Grid(4, 4))
+    proposal = proposer.propose_cells(demo, "open the drawer", 0)
+    uv = transform_points(np.linalg.inv(demo.frame.T_world_cam), handle[None])[0]
+    pixel = demo.frame.K @ (uv / uv[2])
+    assert proposal.cells == [Grid(4, 4).cell_of(demo.frame.shape, pixel[:2])]
+    wider = proposer.propose_cells(demo, "open the drawer", 1)
+    assert set(proposal.cells) < set(wider.cells)
+
+
+def test_offline_without_gripper_uses_the_nearest_approach():
+    demo = demo_touching(np.array([0.1, -0.06, 0.05]), closes=False)
+    contact = find_contacts(demo)[0]
+    assert contact.cue == "nearest approach"
+    assert np.linalg.norm(contact.position - np.array([0.1, -0.06, 0.05])) < 0.02
+
+
+class StubChat(BaseHTTPRequestHandler):
+    """Answers /chat/completions from a queue of scripted replies: text, an HTTP status, or a delay."""
+
+    replies: list = []
+    requests: list = []
+
+    def do_POST(self):  # noqa: N802 (http.server API)
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        StubChat.requests.append({"body": body, "auth": self.headers.get("Authorization")})
+        reply = StubChat.replies.pop(0)
+        if isinstance(reply, int):
+            self.send_response(reply)
+            self.send_header("Content-Type", "application/json")
+            self.end_headers()
+            self.wfile.write(b'{"error": {"message": "boom"}}')
+            return
+        if isinstance(reply, float):
+            time.sleep(reply)
+            reply = "too late"
+        payload = {"id": "x", "object": "chat.completion", "created": 0, "model": body["model"],
+                   "choices": [{"index": 0, "finish_reason": "stop",
+                                "message": {"role": "assistant", "content": reply}}]}
+        data = json.dumps(payload).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        with contextlib.suppress(BrokenPipeError):  # the client gave up (the timeout case)
+            self.wfile.write(data)
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture
+def stub(monkeypatch):
+    server = ThreadingHTTPServer(("127.0.0.1", 0), StubChat)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    StubChat.replies, StubChat.requests = [], []
+    monkeypatch.setenv("KALM_TEST_KEY", "sk-secret-value")
+    yield f"http://127.0.0.1:{server.server_address[1]}/v1"
+    server.shutdown()
+    server.server_close()
+
+
+def proposer(url, timeout=5.0):
+    return OpenAIProposer("stub-vlm", base_url=url, api_key_env="KALM_TEST_KEY", timeout=timeout, grid=Grid(4, 4))
+
+
+GOOD_CELLS = 'The drawer is green; its handle is the white bar.\n```json\n{"object": "drawer", "part": "handle", ' \
+             '"cells": ["B2", "b3"]}\n```'
+
+
+def test_vlm_good_answers_cells_then_mask_in_one_conversation(stub):
+    StubChat.replies = [GOOD_CELLS, 'Mask 2 covers the handle.\n```json\n{"mask": 2}\n```']
+    vlm = proposer(stub)
+    demo = demo_touching(np.array([0.0, -0.07, 0.06]))
+    proposal = vlm.propose_cells(demo, "open the drawer", 0)
+    assert proposal.cells == ["B2", "B3"] and "handle" in proposal.rationale
+    masks = [np.zeros(demo.frame.shape, bool) for _ in range(3)]
+    for k, m in enumerate(masks):
+        m[10 * k:10 * k + 5, :5] = True
+    choice = vlm.choose_mask(demo.frame, masks, "open the drawer")
+    assert choice.index == 1
+    second = StubChat.requests[1]["body"]["messages"]
+    assert [m["role"] for m in second] == ["user", "assistant", "user"]  # same conversation
+    assert second[0]["content"][1]["image_url"]["url"].startswith("data:image/png;base64,")
+    assert StubChat.requests[0]["auth"] == "Bearer sk-secret-value"
+
+
+def test_vlm_malformed_json_is_retried_with_the_reason(stub):
+    StubChat.replies = ['```json\n{"cells": ["B2",]}\n```', '```json\n{"cells": ["Z9"]}\n```', GOOD_CELLS]
+    vlm = proposer(stub)
+    proposal = vlm.propose_cells(demo_touching(np.array([0.0, -0.07, 0.06])), "open the drawer", 0)
+    assert proposal.cells == ["B2", "B3"]
+    retry = StubChat.requests[1]["body"]["messages"][-1]["content"][0]["text"]
+    assert "invalid" in retry and "JSON does not parse" in retry
+    assert "outside the 4x4 grid" in StubChat.requests[2]["body"]["messages"][-1]["content"][0]["text"]
+
+
+def test_vlm_http_500_and_timeout_fail_with_every_reason_and_no_key(stub):
+    StubChat.replies = [500, 500, 1.5]
+    vlm = proposer(stub, timeout=0.5)
+    with pytest.raises(ProposalError) as error:
+        vlm.propose_cells(demo_touching(np.array([0.0, -0.07, 0.06])), "open the drawer", 0)
+    message = str(error.value)
+    assert "attempt 1: HTTP 500" in message and "attempt 2: HTTP 500" in message
+    assert "attempt 3: no answer within" in message
+    assert "sk-secret-value" not in message
+
+
+def test_vlm_without_key_is_a_clear_error(monkeypatch):
+    monkeypatch.delenv("KALM_TEST_KEY", raising=False)
+    vlm = OpenAIProposer("m", base_url="http://127.0.0.1:9/v1", api_key_env="KALM_TEST_KEY")
+    with pytest.raises(ProposalError, match="KALM_TEST_KEY is not set"):
+        vlm.propose_cells(demo_touching(np.array([0.0, -0.07, 0.06])), "t", 0)
+
+
+def test_unknown_backend_is_named():
+    with pytest.raises(ValueError, match="unknown proposal backend 'gpt'"):
+        make_proposer("gpt")

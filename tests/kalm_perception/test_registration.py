@@ -1,0 +1,104 @@
+"""Object-level registration and the wide-baseline phi on synthetic scenes with known transforms."""
+
+import numpy as np
+import pytest
+
+from kalm_perception.geometry import transform_points
+from kalm_perception.matching import MatchConfig, RegistrationMatcher, make_groups
+from kalm_perception.reference import fuse_reference
+from kalm_perception.registration import RegistrationConfig, SceneScorer, make_object_cloud, register, rotation_about_z
+from tests.kalm_perception.perception_scenes import object_pose, orbit, render
+
+HANDLE = np.array([0.0, -0.06, 0.06])
+CONFIG = RegistrationConfig(voxel=0.006, fpfh_radius=0.03, plane_min_points=100, min_cluster_points=30)
+
+
+def reference_from(views, pose):
+    frames = [render(orbit(az, el), pose, name=f"ref{az}")[0] for az, el in views]
+    points = [f.points_world()[f.valid & (f.points_world()[..., 2] > 0.004)] for f in frames]
+    colours = [f.rgb[f.valid & (f.points_world()[..., 2] > 0.004)] for f in frames]
+    return make_object_cloud(np.concatenate(points), np.concatenate(colours), CONFIG)
+
+
+@pytest.mark.parametrize("yaw, azimuth", [(60.0, -30.0), (-100.0, 20.0), (170.0, -80.0)])
+def test_register_recovers_a_wide_baseline_yaw_and_translation(yaw, azimuth):
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    pose = object_pose(yaw, (0.06, -0.04))
+    frame, _ = render(orbit(azimuth, 45), pose, name="scene")
+    result = register(reference, frame, CONFIG)
+    assert result is not None
+    truth = pose @ np.linalg.inv(pose_ref)
+    corners = np.array([[-0.08, -0.05, 0.0], [0.14, 0.05, 0.1], [0.0, -0.07, 0.06]])
+    error = np.linalg.norm(transform_points(result.transform, corners) - transform_points(truth, corners), axis=1)
+    assert error.max() < 0.01
+
+
+def test_free_space_term_scores_a_180_degree_flip_below_the_truth():
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    frame, _ = render(orbit(-60, 40), pose_ref, name="scene")
+    scorer = SceneScorer(frame, CONFIG)
+    centre = reference.points.mean(axis=0)
+    flip = np.eye(4)
+    flip[:3, :3] = rotation_about_z(np.pi)
+    flip[:3, 3] = centre - flip[:3, :3] @ centre
+    truth_score, _, truth_violation = scorer(reference, np.eye(4))
+    flip_score, _, flip_violation = scorer(reference, flip)
+    assert truth_score > flip_score + 0.2
+    assert flip_violation > truth_violation
+
+
+def test_matcher_finds_keypoints_and_explains_what_it_cannot_see():
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    config = MatchConfig()
+    front = np.array([[-0.02, -0.05, 0.05], [0.0, -0.05, 0.02]])    # on the front face (-y side)
+    back = np.array([[-0.02, 0.05, 0.05]])                           # on the back face (+y side)
+    groups = make_groups(np.concatenate([front, back]), reference, config, np.random.default_rng(0))
+    pose = object_pose(40, (0.03, 0.02))
+    frame, _ = render(orbit(-90 + 40, 35), pose, name="scene")       # looks at the front
+    matches, registration = RegistrationMatcher(reference, config, CONFIG).match(groups, frame, "verify")
+    assert registration is not None
+    truth = transform_points(pose, groups.positions)
+    for k in range(2):
+        assert matches[k].found and np.linalg.norm(matches[k].position - truth[k]) < 0.01
+    assert not matches[2].found and "not visibly confirmed" in matches[2].reason
+    detected, _ = RegistrationMatcher(reference, config, CONFIG).match(groups, frame, "detect", registration)
+    assert detected[2].found and np.linalg.norm(detected[2].position - truth[2]) < 0.01  # occluded, predicted
+
+
+def test_no_object_in_view_is_a_named_no_match():
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50)], pose_ref)
+    groups = make_groups(np.array([[-0.02, -0.05, 0.05]]), reference, MatchConfig(), np.random.default_rng(0))
+    empty, _ = render(orbit(-60, 45), object_pose(0, (5.0, 5.0)), name="empty table")
+    matches, _ = RegistrationMatcher(reference, MatchConfig(), CONFIG).match(groups, empty, "detect")
+    assert not matches[0].found and "object not found in empty table" in matches[0].reason
+
+
+def test_fusion_adds_the_other_demos_views():
+    pose_a, pose_b = object_pose(0), object_pose(30, (0.05, 0.0))
+    frame_a, _ = render(orbit(-90, 40), pose_a, name="a")
+    frame_b, _ = render(orbit(0, 40), pose_b, name="b")  # sees the object's other side
+    on = frame_a.valid & (frame_a.points_world()[..., 2] > 0.004)
+    fused = fuse_reference([frame_a, frame_b], frame_a.points_world()[on], frame_a.rgb[on] / 255.0, CONFIG,
+                           contacts=[HANDLE, transform_points(pose_b, HANDLE)])
+    assert fused.fused_demos == [0, 1]
+    truth = pose_b @ np.linalg.inv(pose_a)
+    assert np.linalg.norm(fused.transforms[1][:3, 3] - truth[:3, 3]) < 0.01
+    single = make_object_cloud(frame_a.points_world()[on], frame_a.rgb[on], CONFIG)
+    side_face = lambda cloud: int(np.sum((cloud.points[:, 0] > 0.133) & (cloud.points[:, 2] < 0.07)))  # noqa: E731
+    assert side_face(fused.cloud) > side_face(single) + 50  # the +x face is seen only from b
+
+
+def test_contact_consistency_rejects_a_flip_that_scores_higher():
+    from kalm_perception.reference import contact_consistent
+    from kalm_perception.registration import Registration, rigid
+
+    flip = rigid(rotation_about_z(np.pi), np.zeros(3))
+    truth = rigid(np.eye(3), np.array([0.05, 0.0, 0.0]))
+    best_is_flip = Registration(flip, 0.9, 0.9, 0.0, 0, alternatives=[(0.7, truth)])
+    chosen = contact_consistent(best_is_flip, HANDLE, HANDLE + [0.05, 0.0, 0.0], tolerance=0.02)
+    assert chosen is not None and np.allclose(chosen.transform, truth)
+    assert contact_consistent(best_is_flip, HANDLE, HANDLE + [0.5, 0.0, 0.0], tolerance=0.02) is None
