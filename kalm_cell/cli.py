@@ -17,7 +17,13 @@ from kalm_cell.errors import CliError
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("kalm_cell.launcher.cli", "run a ROS 2 YAML launch file (the subset our files use) without ros2 launch"),
     "demo": ("kalm_cell.demo_cli", "the main job: record -> distill -> train -> run in the simulated cell"),
+    "run": ("kalm_cell.run_cli", "run a trained skill in the sim cell through /kalm/run_skill, with a report"),
     "interfaces": ("kalm_cell.interfaces_cli", "check that the kalm_msgs interfaces are built and importable"),
+    "distill": ("kalm_cell.distill_cli", "distil task keypoints from recorded demos into a skill directory"),
+    "record": ("kalm_cell.record", "record scripted-expert demos in the sim cell, one rosbag2 (MCAP) per demo"),
+    "replay": ("kalm_cell.replay", "publish rosbag2 demos to the graph with their original timing and QoS"),
+    "train": ("kalm_cell.train_cli", "train a skill's keypoint-conditioned Diffuser from SKILL_DIR/demos"),
+    "bench": ("kalm_cell.bench_metaworld", "benchmarks: `kalm bench metaworld` (the paper's Table 1 protocol)"),
 }
 
 

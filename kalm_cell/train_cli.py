@@ -1,0 +1,45 @@
+"""`kalm train SKILL_DIR`: train the skill's keypoint-conditioned Diffuser from SKILL_DIR/demos/*.npz.
+
+Writes SKILL_DIR/policy/checkpoint.pt (weights + normaliser + config + code version), loss_curve.png and
+train_log.json. Settings come from SKILL_DIR/policy.yaml when present (kalm_policy.config.PolicyConfig), then
+from the flags. The demo format is described in kalm_policy/skill.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from kalm_cell.errors import CliError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("skill_dir", type=Path, help="skill directory with demos/*.npz")
+    parser.add_argument("--steps", type=int, help="training steps (default: the config's train_steps)")
+    parser.add_argument("--seed", type=int, default=0, help="seed for initialisation, batches and noise")
+    parser.add_argument("--frame", choices=("local", "centroid", "world"), help="keypoint frame (default: config)")
+    parser.add_argument("--config", type=Path, help="PolicyConfig YAML (default: SKILL_DIR/policy.yaml if present)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from kalm_policy.config import PolicyConfig, PolicyError
+    from kalm_policy.skill import POLICY_DIR, load_config, load_demos
+    from kalm_policy.train import train_policy, write_training_outputs
+
+    try:
+        config = PolicyConfig.from_yaml(args.config) if args.config else load_config(args.skill_dir)
+        overrides = {k: v for k, v in (("train_steps", args.steps), ("frame_mode", args.frame)) if v is not None}
+        config = dataclasses.replace(config, **overrides)
+        demos = load_demos(args.skill_dir)
+        result = train_policy(demos, config, seed=args.seed, progress=not args.quiet,
+                              metadata={"skill_dir": str(args.skill_dir)})
+    except PolicyError as exc:
+        raise CliError(str(exc)) from None
+    paths = write_training_outputs(result, args.skill_dir / POLICY_DIR)
+    print(f"trained on {len(demos)} demos, {config.train_steps} steps in {result.seconds:.1f} s "
+          f"(final loss {result.policy.metadata['final_loss']:.4f})")
+    for label, path in paths.items():
+        print(f"  {label}: {path}")
+    return 0

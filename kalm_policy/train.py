@@ -1,0 +1,132 @@
+"""Training the keypoint-conditioned Diffuser: augmentation on the fly, AdamW with cosine decay, EMA weights.
+
+Sized for 2 CPU cores (see docs/benchmarks.md, Policy): with the default config one skill trains in a few
+minutes. Reproducible: the seed fixes the network initialisation, batches, augmentation and diffusion noise.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kalm_policy.config import PolicyConfig, PolicyError
+from kalm_policy.dataset import DemoRecord, SkillDataset, augment_batch, build_dataset
+from kalm_policy.policy import DiffusionPolicy, model_shape
+
+
+@dataclass
+class TrainResult:
+    policy: DiffusionPolicy
+    losses: np.ndarray  # (steps,)
+    seconds: float
+    dataset: SkillDataset
+
+
+def prepare_dataset(demos: Sequence[DemoRecord], config: PolicyConfig) -> SkillDataset:
+    try:
+        dataset = build_dataset(demos, config.frame_mode, config.split_distance, config.horizon)
+    except ValueError as exc:
+        raise PolicyError(str(exc)) from None
+    if not config.use_features:  # keep xyz and the found flag only
+        for sample in dataset.samples:
+            sample.keypoints = sample.keypoints[:, [0, 1, 2, -1]]
+    return dataset
+
+
+def train_policy(demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 0, progress: bool = True,
+                 metadata: dict | None = None) -> TrainResult:
+    import torch
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    from kalm_cell.compute import configure_torch
+    from kalm_policy.diffusion import Normaliser, diffusion_loss, make_schedulers
+    from kalm_policy.model import KeypointUNet
+
+    configure_torch()
+    started, cpu_started = time.monotonic(), time.process_time()
+    dataset = prepare_dataset(demos, config)
+    trajectories, keypoints = dataset.arrays()
+    normaliser = Normaliser.fit(trajectories, keypoints)
+    torch.manual_seed(seed)
+    rng, generator = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
+    model = KeypointUNet(model_shape(config, dataset.keypoint_count, dataset.feature_dim))
+    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay,
+                                  foreach=True)
+    schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: learning_rate_factor(step, config.train_steps))
+    training_scheduler, _ = make_schedulers(config.diffusion_steps)
+    weights = torch.tensor([config.loss_weights[0]] * 3 + [config.loss_weights[1]] * 6 + [config.loss_weights[2]],
+                           dtype=torch.float32) / sum(config.loss_weights) * 3.0
+    losses = np.zeros(config.train_steps)
+    model.train()
+    steps = range(config.train_steps)
+    if progress:
+        from tqdm import tqdm
+
+        steps = tqdm(steps, desc="train", unit="step", dynamic_ncols=True)
+    for step in steps:
+        batch = rng.integers(0, len(trajectories), config.batch_size)
+        trajectory_batch, keypoint_batch = augment_batch(trajectories[batch], keypoints[batch], rng,
+                                                         config.augmentation)
+        loss = diffusion_loss(model, training_scheduler,
+                              normaliser.trajectory_in(torch.from_numpy(trajectory_batch)),
+                              normaliser.keypoints_in(torch.from_numpy(keypoint_batch)), weights, generator)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        schedule.step()
+        ema.update_parameters(model)
+        losses[step] = loss.item()
+        if progress and step % 50 == 0:
+            steps.set_postfix(loss=f"{losses[max(0, step - 49):step + 1].mean():.4f}")
+    info = {"seed": seed, "train_steps": config.train_steps, "demos": len(demos), "final_loss":
+            float(losses[-min(100, len(losses)):].mean()), "train_seconds": time.monotonic() - started,
+            "train_cpu_seconds": time.process_time() - cpu_started, "torch_threads": torch.get_num_threads()}
+    policy = DiffusionPolicy(ema.module, config, normaliser, dataset.reference, dataset.feature_dim,
+                             (metadata or {}) | info)
+    return TrainResult(policy, losses, time.monotonic() - started, dataset)
+
+
+def learning_rate_factor(step: int, total: int) -> float:
+    """Linear warm-up over the first 5% of the steps, then cosine decay to 0."""
+    warmup = max(1, total // 20)
+    return min(1.0, (step + 1) / warmup) * 0.5 * (1.0 + math.cos(math.pi * min(step, total) / total))
+
+
+def write_training_outputs(result: TrainResult, out_dir: Path) -> dict[str, Path]:
+    """checkpoint.pt, loss_curve.png and train_log.json in `out_dir`."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"checkpoint": out_dir / "checkpoint.pt", "loss_curve": out_dir / "loss_curve.png",
+             "log": out_dir / "train_log.json"}
+    result.policy.save(paths["checkpoint"])
+    plot_losses(result.losses, paths["loss_curve"])
+    log = result.policy.metadata | {"config": result.policy.config.to_dict(), "demos_used": result.dataset.names}
+    paths["log"].write_text(json.dumps(log, indent=2, default=float))
+    return paths
+
+
+def plot_losses(losses: np.ndarray, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    window = max(1, len(losses) // 100)
+    smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
+    figure, axis = plt.subplots(figsize=(6, 3.5), dpi=100)
+    axis.plot(losses, color="0.8", linewidth=0.5, label="per step")
+    axis.plot(np.arange(len(smooth)) + window - 1, smooth, color="C0", label=f"mean of {window}")
+    axis.set_yscale("log")
+    axis.set_xlabel("training step")
+    axis.set_ylabel("weighted L1 (normalised)")
+    axis.legend()
+    figure.tight_layout()
+    figure.savefig(path)
+    plt.close(figure)

@@ -1,0 +1,115 @@
+"""The policy node in its own process, called over the graph: candidates for a skill, and bad requests."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kalm_msgs.srv import SampleTrajectories
+from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg, msg_to_candidates
+from kalm_policy.train import train_policy, write_training_outputs
+from tests.kalm_policy.test_train import TINY, demo
+from tests.ros_harness import wait_for
+
+pytestmark = pytest.mark.graph
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def node_command(skill_dir: Path) -> list[str]:
+    return [sys.executable, "-m", "kalm_policy.node", "--ros-args", "-r", "__ns:=/kalm", "-r", "__node:=policy",
+            "-p", f"skill_dir:={skill_dir}"]
+
+
+@pytest.fixture(scope="module")
+def skill_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("skill") / "skill_a"  # the skill's name comes from skill.json
+    demos = [demo("pull"), demo("press")]
+    write_training_outputs(train_policy(demos, dataclasses.replace(TINY, train_steps=5), progress=False),
+                           path / "policy")
+    (path / "skill.json").write_text(json.dumps({"format": 1, "name": "pull_handle"}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def policy_process(skill_dir):
+    process = subprocess.Popen(node_command(skill_dir), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                               text=True)
+    yield process
+    process.send_signal(signal.SIGINT)
+    try:
+        output, _ = process.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        raise
+    assert process.returncode == 0, output
+
+
+@pytest.fixture
+def call(policy_process, ros):
+    client = ros.node.create_client(SampleTrajectories, "/kalm/sample_trajectories")
+    assert client.wait_for_service(timeout_sec=90.0), "the policy's service did not appear"
+
+    def send(request):
+        future = client.call_async(request)
+        assert wait_for(future.done, timeout=30.0), "no answer from the policy node"
+        return future.result()
+
+    return send
+
+
+def keypoint_request(positions, skill="pull_handle", frame="world", count=5, seed=3, found=None):
+    keypoints = [Keypoint(id=i, position=np.asarray(p, float), found=True if found is None else bool(found[i]))
+                 for i, p in enumerate(positions)]
+    return SampleTrajectories.Request(keypoints=keypoint_set_to_msg(KeypointSet(skill, keypoints, frame_id=frame)),
+                                      num_samples=count, seed=seed)
+
+
+def test_node_answers_with_candidates_in_the_world(call):
+    keypoints = demo("pull").keypoints
+    response = call(keypoint_request(keypoints))
+    assert response.success, response.message
+    candidates = msg_to_candidates(response.candidates)
+    assert len(candidates) == 5 and response.candidates.header.frame_id == "world"
+    assert all(c.poses.shape == (TINY.horizon, 4, 4) and np.all(np.isfinite(c.poses)) for c in candidates)
+    scores = [c.score for c in candidates]
+    assert scores == sorted(scores, reverse=True) and 0 < scores[-1] <= 1
+    assert response.sampling_time > 0
+    again = msg_to_candidates(call(keypoint_request(keypoints)).candidates)  # same seed, same candidates
+    np.testing.assert_allclose(again[0].poses, candidates[0].poses, atol=1e-5)
+
+
+def test_node_accepts_a_missing_keypoint(call):
+    keypoints = demo("pull").keypoints.copy()
+    keypoints[1] = 0.0  # not detected: the position means nothing
+    response = call(keypoint_request(keypoints, found=[True, False, True, True]))
+    assert response.success, response.message
+    assert len(response.candidates.candidates) == 5
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"positions": demo("pull").keypoints[:3] + 0.0, "count": 2}, None),  # fewer ids: treated as missing
+    ({"skill": "open_drawer"}, "request is for skill 'open_drawer', this node serves 'pull_handle'"),
+    ({"frame": "camera"}, "keypoints are in frame 'camera', expected 'world'"),
+    ({"positions": np.zeros((5, 3))}, "keypoint id 4 is outside the skill's ids 0..3"),
+    ({"count": 1000}, "num_samples 1000 exceeds max_samples 64"),
+])
+def test_node_answers_bad_requests_with_a_reason(call, change, message):
+    arguments = {"positions": demo("pull").keypoints} | change
+    response = call(keypoint_request(**arguments))
+    if message is None:
+        assert response.success, response.message
+    else:
+        assert not response.success and message in response.message
+
+
+def test_node_without_checkpoint_exits_with_one_line(tmp_path):
+    result = subprocess.run(node_command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert "no policy checkpoint at" in result.stderr and "Traceback" not in result.stderr
