@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -61,3 +62,14 @@ def wait_for_graph(domain: int, processes: dict[str, subprocess.Popen], services
             pytest.fail(f"graph not up after {timeout} s; exited: {dead}")
     finally:
         probe.close()
+
+
+@contextlib.contextmanager
+def running(cmd: list, domain_id: int | None = None, stop_timeout: float = 15.0):
+    """A server process for the duration of a fixture; on exit it is stopped with SIGINT and must exit 0."""
+    process = start_process(cmd, domain_id)
+    try:
+        yield process
+    finally:
+        output = stop_process(process, stop_timeout)
+    assert process.returncode == 0, f"{cmd[0]} exited {process.returncode}:\n{output}"

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -14,6 +12,7 @@ from kalm_cell.action_client import ActionClient
 from kalm_msgs.action import Distill
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg, msg_to_candidates
+from tests.processes import running
 from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
@@ -22,16 +21,8 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="module")
 def server_process():
-    process = subprocess.Popen([sys.executable, "-m", "tests.graph.contract_server"], cwd=ROOT,
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    yield process
-    process.send_signal(signal.SIGINT)
-    try:
-        output, _ = process.communicate(timeout=10)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        raise
-    assert process.returncode == 0, output
+    with running([sys.executable, "-m", "tests.graph.contract_server"]) as process:
+        yield process
 
 
 def _wait_result(future, timeout=30.0):

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -23,6 +21,7 @@ from kalm_msgs_py.trajectory import joint_trajectory_to_data
 from kalm_planner.description import FR3_JOINT_NAMES, READY_POSE
 from tests.kalm_planner.conftest import line_candidate
 from tests.kalm_planner.test_scene import looking_down
+from tests.processes import running
 from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
@@ -35,15 +34,8 @@ UNREACHABLE = line_candidate([0.9, 0.0, 1.15], [0.95, 0.0, 1.15])
 def planner_process():
     command = [sys.executable, "-m", "kalm_planner.node", "--ros-args", "-r", "__ns:=/kalm", "-r",
                "__node:=planner", "-p", "planning_time_limit:=0.5"]
-    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    yield process
-    process.send_signal(signal.SIGINT)
-    try:
-        output, _ = process.communicate(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        raise
-    assert process.returncode == 0, output
+    with running(command) as process:
+        yield process
 
 
 @pytest.fixture

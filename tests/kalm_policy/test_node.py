@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +15,7 @@ from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg, msg_to_candidates
 from kalm_policy.train import train_policy, write_training_outputs
 from tests.kalm_policy.test_train import TINY, demo
+from tests.processes import running
 from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
@@ -39,16 +39,8 @@ def skill_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def policy_process(skill_dir):
-    process = subprocess.Popen(node_command(skill_dir), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                               text=True)
-    yield process
-    process.send_signal(signal.SIGINT)
-    try:
-        output, _ = process.communicate(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        raise
-    assert process.returncode == 0, output
+    with running(node_command(skill_dir)) as process:
+        yield process
 
 
 @pytest.fixture

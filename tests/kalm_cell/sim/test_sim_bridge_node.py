@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -24,6 +21,7 @@ from kalm_msgs_py.image import color_to_rgb, depth_to_metres
 from kalm_msgs_py.joints import joint_state_to_data
 from kalm_msgs_py.trajectory import data_to_joint_trajectory, make_trajectory
 from kalm_planner.description import FR3_JOINT_NAMES
+from tests.processes import running
 from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
@@ -33,19 +31,10 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability
 
 @pytest.fixture(scope="module")
 def bridge_process():
-    process = subprocess.Popen(
-        [sys.executable, "-c", "from kalm_cell.sim.bridge_node import main; main()", "--ros-args",
-         "-p", "task:=drawer-open", "-p", "seed:=2", "-p", "real_time:=false", "-p", "camera_rate:=5.0"],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    yield process
-    process.send_signal(signal.SIGINT)
-    try:
-        output, _ = process.communicate(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        output, _ = process.communicate()
-    assert process.returncode == 0, f"sim bridge exited {process.returncode}:\n{output}"
+    with running([sys.executable, "-c", "from kalm_cell.sim.bridge_node import main; main()", "--ros-args",
+                  "-p", "task:=drawer-open", "-p", "seed:=2", "-p", "real_time:=false",
+                  "-p", "camera_rate:=5.0"]) as process:
+        yield process
 
 
 class Latest:
