@@ -39,9 +39,10 @@ def core(seconds: float, camera_rate: float) -> None:
 def graph(seconds: float, camera_rate: float) -> None:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import qos_profile_sensor_data
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image, JointState
+
+    from kalm_cell.qos import camera_qos
 
     node_process = subprocess.Popen(
         [sys.executable, "-c", "from kalm_cell.sim.bridge_node import main; main()", "--ros-args",
@@ -57,9 +58,9 @@ def graph(seconds: float, camera_rate: float) -> None:
     def count(name: str):
         return lambda _msg: counts.__setitem__(name, counts[name] + 1) if measuring.is_set() else None
 
-    node.create_subscription(Image, "/camera/camera/color/image_raw", count("color"), qos_profile_sensor_data)
+    node.create_subscription(Image, "/camera/camera/color/image_raw", count("color"), camera_qos())
     node.create_subscription(Image, "/camera/camera/aligned_depth_to_color/image_raw", count("depth"),
-                             qos_profile_sensor_data)
+                             camera_qos())
     node.create_subscription(JointState, "/joint_states", count("joints"), 10)
     node.create_subscription(Clock, "/clock", lambda m: clock.append(
         (time.monotonic(), m.clock.sec + m.clock.nanosec * 1e-9)) if measuring.is_set() else None, 10)

@@ -85,12 +85,13 @@ def _qos(reliable: bool, depth: int, transient_local: bool = False) -> Any:
                avoid_ros_namespace_conventions=False)
 
 
-# topic -> (message type, reliable, depth, transient local): realsense2_camera publishes sensor-data QoS.
+# topic -> (message type, reliable, depth, transient local): the camera topics as realsense2_camera offers them
+# (SYSTEM_DEFAULT: reliable under Fast DDS; kalm_cell.qos), the tool pose best effort as franka_ros2 publishes it.
 TOPIC_TYPES: dict[str, tuple[str, bool, int, bool]] = {
-    COLOR: ("sensor_msgs/msg/Image", False, 5, False),
-    COLOR_INFO: ("sensor_msgs/msg/CameraInfo", False, 5, False),
-    DEPTH: ("sensor_msgs/msg/Image", False, 5, False),
-    DEPTH_INFO: ("sensor_msgs/msg/CameraInfo", False, 5, False),
+    COLOR: ("sensor_msgs/msg/Image", True, 2, False),
+    COLOR_INFO: ("sensor_msgs/msg/CameraInfo", True, 2, False),
+    DEPTH: ("sensor_msgs/msg/Image", True, 2, False),
+    DEPTH_INFO: ("sensor_msgs/msg/CameraInfo", True, 2, False),
     CAMERA_POSE: ("geometry_msgs/msg/PoseStamped", True, 1, True),
     TF_STATIC: ("tf2_msgs/msg/TFMessage", True, 1, True),
     JOINT_STATES: ("sensor_msgs/msg/JointState", True, 10, False),

@@ -16,11 +16,12 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_cell import graph_names
+from kalm_cell.qos import camera_qos
 from kalm_cell.ros_runtime import run_node
 from kalm_msgs.srv import DetectKeypoints
 from kalm_msgs_py.camera import camera_info_to_intrinsics
@@ -57,6 +58,8 @@ class PerceptionNode(Node):
                                           "publish it); overrides camera_pose once received"))
         p("world_frame", "world", ParameterDescriptor(description="frame of the keypoint positions"))
         p("sync_slop", 0.05, ParameterDescriptor(description="max colour/depth stamp difference (s)"))
+        p("image_reliability", "reliable",
+          ParameterDescriptor(description="camera topics' QoS: reliable (realsense2_camera's default) or best_effort"))
         self._detector: KeypointDetector | None = None
         skill_dir = str(self.get_parameter("skill_dir").value)
         if skill_dir:
@@ -69,10 +72,11 @@ class PerceptionNode(Node):
         self._info = None
         self._camera_pose: np.ndarray | None = None
         self.create_subscription(PoseStamped, self._str("camera_pose_topic"), self._on_camera_pose, LATCHED)
+        images = camera_qos(self._str("image_reliability"))
         for topic, kind, callback in ((self._str("color_topic"), Image, self._on_color),
                                       (self._str("depth_topic"), Image, self._on_depth),
                                       (self._str("camera_info_topic"), CameraInfo, self._on_info)):
-            self.create_subscription(kind, topic, callback, qos_profile_sensor_data)
+            self.create_subscription(kind, topic, callback, images)
         self._markers = self.create_publisher(MarkerArray, "~/markers", LATCHED)
         self._annotated = self.create_publisher(Image, "~/annotated", LATCHED)
         self.create_service(DetectKeypoints, "/kalm/detect_keypoints", self._detect)

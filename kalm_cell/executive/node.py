@@ -17,13 +17,14 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
+from kalm_cell.qos import camera_qos
 from kalm_cell.ros_runtime import run_node
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
 from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
@@ -155,12 +156,13 @@ class ExecutiveNode(Node):
         self.execute_client = ActionClient(self, ExecuteTrajectory, self.execute_action, callback_group=group)
         self._latest: dict[str, object] = {}
         self._lock = threading.Lock()
+        images = camera_qos(str(p("image_reliability", "reliable",
+                                  "camera topics' QoS: reliable (realsense2_camera's default) or best_effort")))
         for key, kind, topic, qos in (
                 ("joint_state", JointState, self.joint_topic, 10),
-                ("depth", Image, str(p("depth_topic", graph_names.ALIGNED_DEPTH, "aligned depth")),
-                 qos_profile_sensor_data),
-                ("camera_info", CameraInfo, str(p("camera_info_topic", graph_names.COLOR_CAMERA_INFO, "intrinsics")),
-                 qos_profile_sensor_data),
+                ("depth", Image, str(p("depth_topic", graph_names.ALIGNED_DEPTH, "aligned depth")), images),
+                ("camera_info", CameraInfo,
+                 str(p("camera_info_topic", graph_names.COLOR_CAMERA_INFO, "intrinsics")), images),
                 ("camera_pose", PoseStamped, str(p("camera_pose_topic", graph_names.CAMERA_POSE, "extrinsics")),
                  LATCHED)):
             self.create_subscription(kind, topic, self._keeper(key), qos, callback_group=group)

@@ -4,7 +4,7 @@ Publishes (stamps in simulation time, also on /clock):
 - /joint_states (sensor_msgs/JointState): arm joints named as configured + the two finger joints;
 - /camera/camera/color/image_raw (rgb8), /camera/camera/color/camera_info,
   /camera/camera/aligned_depth_to_color/image_raw (16UC1 mm) and .../aligned_depth_to_color/camera_info,
-  as realsense2_camera does with align_depth.enable:=true (sensor-data QoS);
+  as realsense2_camera does with align_depth.enable:=true (reliable, keep last 2: kalm_cell.qos);
 - /camera/camera/pose (geometry_msgs/PoseStamped, latched): the colour optical frame in the robot base frame,
   re-published after every reset (the scene camera only moves on reset);
 - optionally the wrist camera on /wrist_camera/camera/... (its pose changes every frame, sensor-data QoS);
@@ -34,6 +34,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 
 from kalm_cell import graph_names
 from kalm_cell.bridge_common import OneTrajectoryAtATime
+from kalm_cell.qos import camera_qos
 from kalm_cell.ros_runtime import run_node
 from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
 from kalm_cell.sim.camera import RgbdFrame
@@ -68,12 +69,11 @@ class CameraPublishers:
 
     def __init__(self, node: Node, prefix: str, frame_id: str):
         self.frame_id = frame_id
-        self.color = node.create_publisher(Image, f"{prefix}/color/image_raw", qos_profile_sensor_data)
-        self.color_info = node.create_publisher(CameraInfo, f"{prefix}/color/camera_info", qos_profile_sensor_data)
-        self.depth = node.create_publisher(Image, f"{prefix}/aligned_depth_to_color/image_raw",
-                                           qos_profile_sensor_data)
-        self.depth_info = node.create_publisher(CameraInfo, f"{prefix}/aligned_depth_to_color/camera_info",
-                                                qos_profile_sensor_data)
+        qos = camera_qos("reliable")  # as realsense2_camera (SYSTEM_DEFAULT); best-effort readers match it too
+        self.color = node.create_publisher(Image, f"{prefix}/color/image_raw", qos)
+        self.color_info = node.create_publisher(CameraInfo, f"{prefix}/color/camera_info", qos)
+        self.depth = node.create_publisher(Image, f"{prefix}/aligned_depth_to_color/image_raw", qos)
+        self.depth_info = node.create_publisher(CameraInfo, f"{prefix}/aligned_depth_to_color/camera_info", qos)
 
     def publish(self, frame: RgbdFrame) -> None:
         k = frame.intrinsics

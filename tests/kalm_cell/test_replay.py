@@ -11,11 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from geometry_msgs.msg import PoseStamped
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, JointState
 
 from kalm_cell.cli import main
 from kalm_cell.errors import CliError
+from kalm_cell.qos import camera_qos
 from kalm_cell.replay import BagMessage, Player, bag_messages, bag_paths, bag_topics
 from kalm_msgs_py.bags import open_bag
 from kalm_msgs_py.image import color_to_rgb
@@ -37,7 +39,8 @@ def test_topics_keep_the_recorded_qos(bag: Path) -> None:
     reader = open_bag(bag)
     infos = {i.topic: i for i in bag_topics(reader, None, bag)}
     reader.close()
-    assert not infos["/camera/camera/color/image_raw"].reliable  # sensor data, as realsense2_camera offers
+    assert infos["/camera/camera/color/image_raw"].reliable  # as realsense2_camera offers it
+    assert not infos["/franka_robot_state_broadcaster/current_pose"].reliable  # best effort, as franka_ros2
     assert infos["/joint_states"].reliable
     assert infos["/tf_static"].transient_local
 
@@ -73,8 +76,7 @@ def test_player_waits_the_scaled_offsets(monkeypatch: pytest.MonkeyPatch) -> Non
 def test_replay_publishes_decodable_messages(ros, bag: Path) -> None:
     received: dict[str, list] = {"joints": [], "color": []}
     ros.node.create_subscription(JointState, "/joint_states", received["joints"].append, 100)
-    ros.node.create_subscription(Image, "/camera/camera/color/image_raw", received["color"].append,
-                                 qos_profile_sensor_data)
+    ros.node.create_subscription(Image, "/camera/camera/color/image_raw", received["color"].append, camera_qos())
     process = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "replay", str(bag), "--rate", "4",
                                 "--wait", "30", "--topics", "/joint_states", "/camera/camera/color/image_raw"],
                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -109,3 +111,69 @@ def test_missing_bag_and_topic_are_clear_errors(bag: Path, tmp_path: Path, capsy
     assert "['/not/there'] not in the bag" in capsys.readouterr().err
     with pytest.raises(CliError, match="neither a rosbag2"):
         bag_paths([tmp_path])
+
+
+FRANKA_STATE = "franka_msgs/msg/FrankaRobotState"  # franka_ros2's robot state; not installed here
+
+
+def _real_cell_bag(path: Path) -> np.ndarray:
+    """A bag laid out as `ros2 bag record -s mcap` writes it on a real cell: realsense2_camera's reliable camera
+    topics, franka_ros2's joint states and best-effort tool pose, and a franka_msgs type this machine lacks."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import get_types_from_msg
+
+    from kalm_cell.record import _qos
+    from kalm_msgs_py.bags import serialize_for_bag, typestore
+    from kalm_msgs_py.image import array_to_image
+    from kalm_msgs_py.joints import data_to_joint_state
+    from kalm_msgs_py.poses import matrix_to_pose
+    from kalm_msgs_py.stamps import make_header
+
+    store = typestore()
+    store.register(get_types_from_msg("float64[7] q\nuint8 robot_mode", FRANKA_STATE))
+    rgb = np.random.default_rng(3).integers(0, 255, (480, 640, 3), dtype=np.uint8)
+    names = [f"fr3_joint{i}" for i in range(1, 8)] + ["fr3_finger_joint1", "fr3_finger_joint2"]
+    topics = {"/camera/camera/color/image_raw": ("sensor_msgs/msg/Image", True),
+              "/joint_states": ("sensor_msgs/msg/JointState", True),
+              "/franka_robot_state_broadcaster/current_pose": ("geometry_msgs/msg/PoseStamped", False),
+              "/franka_robot_state_broadcaster/robot_state": (FRANKA_STATE, True)}
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connections = {topic: writer.add_connection(topic, msgtype, typestore=store,
+                                                    offered_qos_profiles=[_qos(reliable, 5)])
+                       for topic, (msgtype, reliable) in topics.items()}
+        for i in range(20):  # 1 s at 20 Hz
+            stamp = 1_700_000_000 + i * 0.05
+            ns = int(stamp * 1e9)
+            writer.write(connections["/joint_states"], ns, serialize_for_bag(
+                data_to_joint_state(names, np.full(9, 0.01 * i), stamp=stamp)))
+            writer.write(connections["/franka_robot_state_broadcaster/current_pose"], ns, serialize_for_bag(
+                PoseStamped(header=make_header("fr3_link0", stamp), pose=matrix_to_pose(np.eye(4)))))
+            state = store.types[FRANKA_STATE](q=np.zeros(7), robot_mode=2)
+            writer.write(connections["/franka_robot_state_broadcaster/robot_state"], ns,
+                         bytes(store.serialize_cdr(state, FRANKA_STATE)))
+            if i % 4 == 0:
+                writer.write(connections["/camera/camera/color/image_raw"], ns, serialize_for_bag(
+                    array_to_image(rgb, "rgb8", "camera_color_optical_frame", stamp)))
+    return rgb
+
+
+def test_a_real_cell_bag_replays_and_unknown_types_are_skipped_by_name(ros, tmp_path: Path) -> None:
+    bag = tmp_path / "rosbag2_real_cell"
+    rgb = _real_cell_bag(bag)
+    received: dict[str, list] = {"joints": [], "color": [], "pose": []}
+    ros.node.create_subscription(JointState, "/joint_states", received["joints"].append, 100)
+    ros.node.create_subscription(Image, "/camera/camera/color/image_raw", received["color"].append, camera_qos())
+    ros.node.create_subscription(PoseStamped, "/franka_robot_state_broadcaster/current_pose",
+                                 received["pose"].append, qos_profile_sensor_data)
+    process = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "replay", str(bag), "--rate", "2",
+                              "--wait", "30"], cwd=ROOT, capture_output=True, text=True, timeout=90,
+                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    output = process.stdout + process.stderr
+    assert process.returncode == 0, output
+    assert f"skipping /franka_robot_state_broadcaster/robot_state: message type {FRANKA_STATE}" in output
+    assert "published 45 message(s)" in output  # 20 joint states + 20 poses + 5 images; the franka state skipped
+    assert wait_for(lambda: len(received["joints"]) == 20 and len(received["color"]) == 5, timeout=10), \
+        f"{output} received {len(received['joints'])} joint states, {len(received['color'])} images"
+    np.testing.assert_array_equal(color_to_rgb(received["color"][-1]), rgb)
+    assert joint_state_to_data(received["joints"][-1]).names[0] == "fr3_joint1"
+    assert received["pose"], "best-effort tool pose not received"

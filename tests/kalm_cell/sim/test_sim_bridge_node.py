@@ -8,11 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseStamped
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
 from kalm_cell.action_client import ActionClient
+from kalm_cell.qos import camera_qos
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs.msg import TaskState
 from kalm_msgs.srv import ResetCell
@@ -51,11 +52,11 @@ def latest(ros, bridge_process) -> Latest:
     node = ros.node
     node.create_subscription(JointState, "/joint_states", latest.keep("joints"), 10)
     node.create_subscription(Clock, "/clock", latest.keep("clock"), 10)
-    node.create_subscription(Image, "/camera/camera/color/image_raw", latest.keep("color"), qos_profile_sensor_data)
+    node.create_subscription(Image, "/camera/camera/color/image_raw", latest.keep("color"), camera_qos())
     node.create_subscription(Image, "/camera/camera/aligned_depth_to_color/image_raw", latest.keep("depth"),
-                             qos_profile_sensor_data)
+                             camera_qos())
     node.create_subscription(CameraInfo, "/camera/camera/color/camera_info", latest.keep("info"),
-                             qos_profile_sensor_data)
+                             camera_qos("best_effort"))  # a best-effort reader matches the reliable writer
     node.create_subscription(PoseStamped, "/camera/camera/pose", latest.keep("pose"), LATCHED)
     node.create_subscription(TaskState, "/kalm/sim/task_state", latest.keep("task"), 10)
     assert wait_for(lambda: len(latest.messages) == 7, timeout=60), f"got only {sorted(latest.messages)}"
