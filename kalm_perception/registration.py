@@ -17,7 +17,7 @@ estimates 6-DoF transforms and cannot take the upright constraint, so the 4-DoF 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import open3d as o3d
@@ -26,6 +26,7 @@ from scipy.spatial import cKDTree
 from kalm_perception.features import compute_fpfh
 from kalm_perception.geometry import (
     RGBDFrame,
+    backproject,
     estimate_normals,
     in_image,
     invert,
@@ -43,6 +44,7 @@ UP = np.array([0.0, 0.0, 1.0])
 @dataclass(frozen=True)
 class RegistrationConfig:
     voxel: float = 0.005
+    pixel_stride: int = 1  # scene points from every n-th pixel row and column (2 lost accuracy in the cell)
     fpfh_radius: float = 0.025
     max_depth: float = 3.5
     plane_distance: float = 0.006
@@ -56,20 +58,23 @@ class RegistrationConfig:
     yaw_steps: int = 24
     grid_step: float = 0.03
     grid_voxel: float = 0.025
-    grid_keep: int = 8
+    grid_keep: int = 3
     grid_margin: float = 0.035
     ransac_samples: int = 1500
     ransac_keep: int = 6
-    refine_top: int = 8
+    refine_top: int = 2
+    final_top: int = 1  # best 1 cm hypotheses refined and scored at full resolution
     inlier_distance: float = 0.01
     colour_tolerance: float = 0.3   # RGB distance in [0, 1] units
     chroma_tolerance: float = 0.04  # shading-invariant colour distance for the object's points
     icp_distance: float = 0.015
-    icp_iterations: int = 20
+    icp_iterations: int = 10
+    icp_score_drop: float = 0.1  # an ICP result scoring this much below its start is dropped (`better`)
     free_space_margin: float = 0.015
     free_space_weight: float = 1.0
     min_score: float = 0.35
     min_coverage: float = 0.15
+    accept_score: float = 0.6  # a cluster registered this well ends the search (clusters go largest first)
     contact_tolerance: float = 0.04  # a registration must carry the seed's contact cue this close (m)
 
 
@@ -108,10 +113,15 @@ def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: Registrati
 
 
 def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsampled world points and colours ([0, 1]) of a frame."""
-    valid = frame.valid & (frame.depth < config.max_depth)
-    points = frame.points_world()[valid]
-    colors = frame.rgb[valid].astype(np.float64) / 255.0
+    """Voxel-downsampled world points and colours ([0, 1]) of a frame, from every `pixel_stride`-th pixel."""
+    stride = config.pixel_stride
+    depth, rgb = frame.depth[::stride, ::stride], frame.rgb[::stride, ::stride]
+    K = frame.K.copy()
+    K[:2] /= stride  # pixel (u, v) of the strided image is (stride u, stride v) of the full one
+    K[:2, 2] = frame.K[:2, 2] / stride
+    valid = np.isfinite(depth) & (depth > 0) & (depth < config.max_depth)
+    points = transform_points(frame.T_world_cam, backproject(depth, K))[valid]
+    colors = rgb[valid].astype(np.float64) / 255.0
     cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
     return np.asarray(cloud.points), np.asarray(cloud.colors)
 
@@ -180,29 +190,38 @@ def upright(T: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return rigid(R, target - R @ pivot)
 
 
+def yaw_placements(yaws: np.ndarray, centres: np.ndarray, pivot: np.ndarray, base: np.ndarray | None = None
+                   ) -> np.ndarray:
+    """(len(yaws) * len(centres), 4, 4) transforms turning by each yaw (after `base`'s rotation) and putting
+    `pivot` at each centre, yaw-major: all placements of the search grids at once."""
+    c, s = np.cos(yaws), np.sin(yaws)
+    R = np.zeros((len(yaws), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    if base is not None:
+        R = R @ base
+    transforms = np.zeros((len(yaws), len(centres), 4, 4))
+    transforms[:, :, :3, :3] = R[:, None]
+    transforms[:, :, :3, 3] = centres[None] - (R @ pivot)[:, None]
+    transforms[:, :, 3, 3] = 1.0
+    return transforms.reshape(-1, 4, 4)
+
+
 def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer, config: RegistrationConfig,
                     support_known: bool) -> list[np.ndarray]:
-    """Best yaw x translation grid cells around the cluster, scored against the image in one vectorised pass.
-
-    A partial view's centroid is that of its visible side, so the reference centre is searched over the
-    cluster's xy footprint (`grid_step`); z is kept (both rest on the same fixed table) or, without a known
-    table, lowest points are aligned.
-    """
+    """Best yaw x translation grid cells over the cluster's xy footprint, scored against the image in one
+    vectorised pass. z is kept (both rest on the same fixed table) or, without a known table, lowest points are
+    aligned."""
     small = coarsened(source, config.grid_voxel)
     centre = source.points.mean(axis=0)
     dz = 0.0 if support_known else target.points[:, 2].min() - source.points[:, 2].min()
-    # The object's centre lies within the cluster's footprint (a cluster merged with a neighbour is larger).
+    # The object's centre lies near the cluster's footprint (a cluster merged with a neighbour is larger; seen
+    # from the side it lies behind the visible face, which the local search and ICP reach from the grid's edge).
     low, high = target.points[:, :2].min(axis=0), target.points[:, :2].max(axis=0)
-    xs = np.arange(low[0], high[0] + config.grid_step, config.grid_step)
-    ys = np.arange(low[1], high[1] + config.grid_step, config.grid_step)
-    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    gx, gy = np.meshgrid(np.arange(low[0], high[0] + config.grid_step, config.grid_step),
+                         np.arange(low[1], high[1] + config.grid_step, config.grid_step), indexing="ij")
+    centres = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, centre[2] + dz)], axis=1)
     yaws = np.linspace(0.0, 2 * np.pi, config.yaw_steps, endpoint=False)
-    transforms = []
-    for yaw in yaws:
-        R = rotation_about_z(yaw)
-        for x, y in zip(gx.ravel(), gy.ravel(), strict=True):
-            transforms.append(rigid(R, np.array([x, y, centre[2] + dz]) - R @ centre))
-    transforms = np.array(transforms)
+    transforms = yaw_placements(yaws, centres, centre)
     scores = np.concatenate([scorer.many(small.points, small.colors, chunk, config.grid_margin)
                              for chunk in np.array_split(transforms, max(1, len(transforms) // 400))])
     coarse = diverse(transforms, scores, centre, config.grid_keep)
@@ -211,21 +230,21 @@ def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScore
 
 def local_search(small: ObjectCloud, T: np.ndarray, pivot: np.ndarray, scorer: SceneScorer,
                  config: RegistrationConfig) -> np.ndarray:
-    """Best yaw/shift on a fine grid around T (+-1 coarse yaw step, +-1 coarse grid step), fine depth margin."""
-    yaw_step = 2 * np.pi / config.yaw_steps
-    yaws = np.linspace(-yaw_step, yaw_step, 9)
-    shifts = np.linspace(-config.grid_step, config.grid_step, 7)
-    centre = T[:3, :3] @ pivot + T[:3, 3]
-    R0 = T[:3, :3]
-    candidates = []
-    for dyaw in yaws:
-        R = rotation_about_z(dyaw) @ R0
-        for dx in shifts:
-            for dy in shifts:
-                candidates.append(rigid(R, centre + np.array([dx, dy, 0.0]) - R @ pivot))
-    candidates = np.array(candidates)
-    scores = scorer.many(small.points, small.colors, candidates, config.free_space_margin)
-    return candidates[int(np.argmax(scores))]
+    """Best yaw/shift around T within +-1 coarse yaw step and +-1 coarse grid step, at the fine depth margin:
+    a 5 x 5 x 5 grid, then a 3 x 3 x 3 grid at a quarter of its spacing around the best cell."""
+    yaw_span, shift_span = 2 * np.pi / config.yaw_steps, config.grid_step
+    best = T
+    for _ in range(2):
+        yaws = np.linspace(-yaw_span, yaw_span, 5 if best is T else 3)
+        shifts = np.linspace(-shift_span, shift_span, 5 if best is T else 3)
+        gx, gy = np.meshgrid(shifts, shifts, indexing="ij")
+        centre = best[:3, :3] @ pivot + best[:3, 3]
+        centres = centre + np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+        candidates = yaw_placements(yaws, centres, pivot, base=best[:3, :3])
+        scores = scorer.many(small.points, small.colors, candidates, config.free_space_margin)
+        best = candidates[int(np.argmax(scores))]
+        yaw_span, shift_span = yaw_span / 4, shift_span / 4
+    return best
 
 
 def diverse(transforms: np.ndarray, scores: np.ndarray, pivot: np.ndarray, count: int,
@@ -294,9 +313,9 @@ class SceneScorer:
     def many(self, points: np.ndarray, colors: np.ndarray, transforms: np.ndarray, margin: float) -> np.ndarray:
         """Scores of (H, 4, 4) transforms of (N, 3) points at once (the coarse search), shape (H,); `margin` is
         the depth agreement, wider than the fine one since grid cells are a few centimetres off."""
-        R = np.einsum("ij,hjk->hik", self.T_cam_world[:3, :3], transforms[:, :3, :3]).astype(np.float32)
+        R = (self.T_cam_world[:3, :3] @ transforms[:, :3, :3]).astype(np.float32)
         t = (transforms[:, :3, 3] @ self.T_cam_world[:3, :3].T + self.T_cam_world[:3, 3]).astype(np.float32)
-        camera_points = np.einsum("hij,nj->hni", R, points.astype(np.float32)) + t[:, None, :]
+        camera_points = points.astype(np.float32) @ R.transpose(0, 2, 1) + t[:, None, :]  # batched BLAS
         z = camera_points[..., 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = np.rint(self.frame.K[0, 0] * camera_points[..., 0] / z + self.frame.K[0, 2])
@@ -306,8 +325,9 @@ class SceneScorer:
         ui, vi = np.where(inside, u, 0).astype(int), np.where(inside, v, 0).astype(int)
         seen = self.frame.depth[vi, ui]
         behind = inside & (~np.isfinite(seen) | (seen > z + margin))
-        colour = np.linalg.norm(self.rgb[vi, ui] - colors[None], axis=2)
-        confirmed = inside & np.isfinite(seen) & (np.abs(seen - z) <= margin) & (colour < self.config.colour_tolerance)
+        difference = self.rgb[vi, ui] - colors[None].astype(np.float32)
+        colour_ok = np.einsum("hnc,hnc->hn", difference, difference) < self.config.colour_tolerance ** 2
+        confirmed = inside & np.isfinite(seen) & (np.abs(seen - z) <= margin) & colour_ok
         count = np.maximum(inside.sum(axis=1), 1)
         score = confirmed.sum(axis=1) / count - self.config.free_space_weight * behind.sum(axis=1) / count
         return np.where(inside.sum(axis=1) >= 0.2 * len(points), score, -1.0)
@@ -331,11 +351,12 @@ class SceneScorer:
 
 
 def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: RegistrationConfig,
-               coarse: bool = False) -> np.ndarray:
+               coarse: bool = False, keep_height: bool = False) -> np.ndarray:
     """Open3D ICP from T, re-projected to yaw-only after each stage.
 
     coarse: point-to-point at 4 cm then 2 cm correspondence distance (pulls in hypotheses a few cm off);
-    otherwise one point-to-plane stage at `icp_distance`.
+    otherwise one point-to-plane stage at `icp_distance`. keep_height: the object stands on a table of known
+    height, so only x, y and yaw move (seen from the side, a vertical face leaves ICP free to slide it up or down).
     """
     registration = o3d.pipelines.registration
     pivot = source.points.mean(axis=0)
@@ -347,6 +368,8 @@ def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: 
         result = registration.registration_icp(source_cloud, target_cloud, distance, T, estimation,
                                                registration.ICPConvergenceCriteria(max_iteration=config.icp_iterations))
         moved = upright(np.asarray(result.transformation), pivot)
+        if keep_height:
+            moved[2, 3] = T[2, 3]
         # Point-to-plane ICP can run off on degenerate (flat) overlaps: keep the start if it jumps away.
         if np.linalg.norm(transform_points(moved, pivot) - transform_points(T, pivot)) > 2 * distance:
             break
@@ -373,11 +396,11 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
                         config: RegistrationConfig, rng: np.random.Generator,
                         extra: list[np.ndarray] | None = None, search: bool = True, support_known: bool = False
                         ) -> list[tuple[float, float, float, np.ndarray]]:
-    """Refined hypotheses for one cluster as (score, coverage, violation, T), best first.
+    """Refined hypotheses for one cluster as (score, coverage, violation, T), best first, all on 1 cm clouds.
 
-    Every hypothesis (yaw grid, FPFH RANSAC, caller's extras) is scored on 1 cm clouds; the best `refine_top`
-    get a fine ICP, from the hypothesis itself and
-    after a coarse ICP, and a final score.
+    Every hypothesis (yaw grid, FPFH RANSAC, caller's extras) is scored; the best `refine_top` get an ICP from
+    the hypothesis itself and after a coarse ICP, and a new score. `register` refines only the final winner at
+    full resolution.
     """
     hypotheses = list(extra or [])
     if search:
@@ -385,16 +408,24 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
         hypotheses += ransac_hypotheses(source, target, config, rng)
     if not hypotheses:
         return []
-    small_source = coarsened(source, 0.01)
+    small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
     coarse = sorted(((scorer(small_source, T)[0], k) for k, T in enumerate(hypotheses)), reverse=True)
-    small_target = coarsened(target, 0.01)
     refined = []
     for _, k in coarse[: config.refine_top]:
-        pulled_in = icp_refine(small_source, small_target, hypotheses[k], config, coarse=True)
+        pulled_in = icp_refine(small_source, small_target, hypotheses[k], config, True, support_known)
         for start in (hypotheses[k], pulled_in):
-            T = icp_refine(source, target, start, config)
-            refined.append((*scorer(source, T), T))
+            T = icp_refine(small_source, small_target, start, config, keep_height=support_known)
+            refined.append(better(scorer, small_source, T, start))
     return sorted(refined, key=lambda item: -item[0])
+
+
+def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start: np.ndarray
+           ) -> tuple[float, float, float, np.ndarray]:
+    """(score, coverage, violation, T) of the ICP result, or of its start when ICP lost the image's support
+    (score lower by more than `icp_score_drop`): at grazing views ICP can slide a correct placement off the
+    silhouette the image confirms. Small drops are kept: ICP's fit to the geometry is the finer one."""
+    after, before = (*scorer(source, refined), refined), (*scorer(source, start), start)
+    return before if after[0] < before[0] - scorer.config.icp_score_drop else after
 
 
 def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig | None = None,
@@ -404,7 +435,9 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
 
     extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
     (a refinement of a known registration, e.g. after the reference grew). support_height: the table's height
-    when known (skips the plane search).
+    when known (skips the plane search). Clusters are tried largest first; one registered with
+    `accept_score` ends the search. Hypotheses are ranked on 1 cm clouds; the best `final_top` get a final ICP
+    and score at the reference's full resolution.
     """
     config = config or RegistrationConfig()
     rng = np.random.default_rng(seed)
@@ -421,15 +454,25 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
         for score, coverage, violation, T in register_to_cluster(source, target, scorer, config, rng, extra,
                                                                   search, support_height is not None):
             results.append((score, coverage, violation, T, number))
+        if results and max(r[0] for r in results) >= config.accept_score:
+            break
     if search and results:
         best = max(results, key=lambda item: item[0])
-        results += [(*r, best[4]) for r in flip_alternatives(source, targets[best[4]], best[3], scorer, config)]
-    results = [r for r in results if r[1] >= config.min_coverage]
+        results += [(*r, best[4]) for r in flip_alternatives(source, targets[best[4]], best[3], scorer, config,
+                                                                  support_height is not None)]
     if not results:
         return None
     results.sort(key=lambda item: -item[0])
-    score, coverage, violation, T, number = results[0]
-    return Registration(T, score, coverage, violation, number, [(r[0], r[3]) for r in results[1:6]])
+    finals = []
+    final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for few hypotheses
+    for _, _, _, start, number in results[: config.final_top]:
+        fine = icp_refine(source, targets[number], start, final_icp, keep_height=support_height is not None)
+        finals.append((*better(scorer, source, fine, start), number))
+    score, coverage, violation, T, number = max(finals, key=lambda item: item[0])
+    if coverage < config.min_coverage:
+        return None
+    return Registration(T, score, coverage, violation, number,
+                        [(r[0], r[3]) for r in results[1:6] if r[1] >= config.min_coverage])
 
 
 def shading_invariant(colors: np.ndarray) -> np.ndarray:
@@ -441,18 +484,20 @@ def shading_invariant(colors: np.ndarray) -> np.ndarray:
 
 
 def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, scorer: SceneScorer,
-                      config: RegistrationConfig) -> list[tuple[float, float, float, np.ndarray]]:
-    """The winner turned by 90, 180 and 270 degrees about its own centre, each searched locally and refined:
-    box-like objects fit their own quarter turns well, so the turns are always compared explicitly."""
+                      config: RegistrationConfig, keep_height: bool = False
+                      ) -> list[tuple[float, float, float, np.ndarray]]:
+    """The winner turned by 90, 180 and 270 degrees about its own centre, each searched locally and refined on
+    1 cm clouds: box-like objects fit their own quarter turns well, so the turns are always compared explicitly."""
     pivot = source.points.mean(axis=0)
     centre = T[:3, :3] @ pivot + T[:3, 3]
     small = coarsened(source, config.grid_voxel)
+    small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
     out = []
     for turn in (0.5 * np.pi, np.pi, 1.5 * np.pi):
         R = rotation_about_z(turn) @ T[:3, :3]
         start = local_search(small, rigid(R, centre - R @ pivot), pivot, scorer, config)
-        refined = icp_refine(source, target, start, config)
-        out.append((*scorer(source, refined), refined))
+        refined = icp_refine(small_source, small_target, start, config, keep_height=keep_height)
+        out.append(better(scorer, small_source, refined, start))
     return out
 
 

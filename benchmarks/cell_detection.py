@@ -1,0 +1,114 @@
+"""Keypoint detection in the MuJoCo Franka cell: accuracy against the simulator's ground truth, and time.
+
+    python benchmarks/cell_detection.py SKILL_DIR DEMOS_DIR [--task drawer-open] [--views 40] [--first-seed 1000]
+                                        [--camera-distance 0.9 1.3] [--fixed-camera] [--json OUT.json]
+
+SKILL_DIR is a distilled skill (`kalm distill`), DEMOS_DIR the folder of bags it was distilled from (`kalm record`):
+its first bag in name order is the skill's seed demo (checked against the skill's reference camera), and its
+/kalm/sim/object_pose gives the object's pose in the seed frame. Each keypoint is rigidly attached to the object
+(it lies on the closed drawer / the resting part at the start of every episode), so its true position in a new
+scene is T_object(new) @ inv(T_object(seed)) @ keypoint. New scenes are the cell's own randomisation (object pose
+and scene camera by seed, in process, no ROS); detection is `kalm_perception.detect.KeypointDetector`, the core
+the perception node runs. Prints a markdown table for docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+
+def seed_object_pose(demos_dir: Path, reference_camera: np.ndarray) -> np.ndarray:
+    from kalm_msgs_py.bags import open_bag
+    from kalm_msgs_py.poses import pose_to_matrix
+
+    first = sorted(p for p in demos_dir.iterdir() if (p / "metadata.yaml").is_file())[0]
+    reader = open_bag(first)
+    try:
+        poses = {}
+        for topic in ("/kalm/sim/object_pose", "/camera/camera/pose"):
+            connections = [c for c in reader.connections if c.topic == topic]
+            for connection, _, data in reader.messages(connections=connections):
+                poses[topic] = pose_to_matrix(reader.deserialize(data, connection.msgtype).pose, topic)
+                break
+    finally:
+        reader.close()
+    if not np.allclose(poses["/camera/camera/pose"], reference_camera, atol=1e-4):
+        raise SystemExit(f"{first} is not the skill's seed demo (its camera differs from the skill's reference)")
+    return poses["/kalm/sim/object_pose"]
+
+
+def _missed(errors: list[float]) -> bool:
+    errors = np.asarray(errors)
+    found = np.isfinite(errors)
+    return found.sum() < len(errors) / 2 or float(np.median(errors[found])) >= 0.02
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("skill_dir", type=Path)
+    parser.add_argument("demos_dir", type=Path)
+    parser.add_argument("--task", default="drawer-open")
+    parser.add_argument("--views", type=int, default=40)
+    parser.add_argument("--first-seed", type=int, default=1000)
+    parser.add_argument("--camera-distance", type=float, nargs=2, default=(0.9, 1.3))
+    parser.add_argument("--fixed-camera", action="store_true")
+    parser.add_argument("--json", type=Path, help="write every view's figures here")
+    args = parser.parse_args()
+
+    from kalm_cell.compute import configure_torch
+    from kalm_cell.sim.cell import CellConfig, SimCell
+    from kalm_cell.sim.randomization import RandomizationConfig
+    from kalm_perception.detect import KeypointDetector
+    from kalm_perception.geometry import RGBDFrame
+
+    configure_torch()
+    detector = KeypointDetector(args.skill_dir)
+    seed_pose = seed_object_pose(args.demos_dir, detector.skill.reference_frame.T_world_cam)
+    keypoints = detector.skill.groups.positions
+    in_object = (np.linalg.inv(seed_pose) @ np.c_[keypoints, np.ones(len(keypoints))].T).T
+    randomization = RandomizationConfig(camera_pose=not args.fixed_camera,
+                                        distance_range=tuple(args.camera_distance))
+    cell = SimCell(args.task, CellConfig(randomization=randomization))
+    rows = []
+    for seed in tqdm(range(args.first_seed, args.first_seed + args.views), desc="views", unit="view"):
+        sample = cell.reset(seed)
+        rendered = cell.render()
+        k = rendered.intrinsics
+        K = np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]])
+        frame = RGBDFrame(rendered.rgb, rendered.depth, K, rendered.extrinsics, name=f"seed {seed}")
+        truth = (cell.object_pose() @ in_object.T).T[:, :3]
+        started = time.perf_counter()
+        detection = detector.detect(frame)
+        seconds = time.perf_counter() - started
+        errors = np.linalg.norm(detector.positions(detection) - truth, axis=1)  # NaN where not found
+        rows.append({"seed": seed, "seconds": seconds, "found": int(detection.num_found),
+                     "score": detection.registration_score, "errors": errors.tolist(),
+                     "elevation_deg": float(np.degrees(sample.camera_elevation)),
+                     "azimuth_deg": float(np.degrees(sample.camera_azimuth)),
+                     "distance": float(sample.camera_distance)})
+    cell.close()
+    errors = np.array([r["errors"] for r in rows])
+    found = np.isfinite(errors)
+    seconds = np.array([r["seconds"] for r in rows])
+    within = (errors < 0.02) & found
+    print(f"| task | views x keypoints | found | median error (found) | within 2 cm (found) | within 2 cm (all) "
+          f"| detection median | p90 |\n|---|---|---|---|---|---|---|---|\n"
+          f"| {args.task} | {len(rows)} x {errors.shape[1]} | {found.mean():.0%} | "
+          f"{np.nanmedian(errors) * 100:.2f} cm | {within.sum() / max(found.sum(), 1):.0%} | {within.mean():.0%} | "
+          f"{np.median(seconds) * 1000:.0f} ms | {np.percentile(seconds, 90) * 1000:.0f} ms |")
+    misses = [(r["seed"], round(r["elevation_deg"]), round(r["azimuth_deg"])) for r in rows if _missed(r["errors"])]
+    print(f"views with under half the keypoints found or their median >= 2 cm off (seed, elevation, azimuth): "
+          f"{misses}")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
