@@ -1,6 +1,6 @@
 """`kalm replay`: publish rosbag2 bags to the graph with their original timing and QoS.
 
-    kalm replay BAG... [--rate R] [--loop] [--topics T ...] [--clock]
+    kalm replay BAG... [--rate R] [--loop] [--topics T ...] [--clock] [--duration S]
 
 Works for our demos (`kalm record`) and for bags recorded with `ros2 bag record` on a real cell (realsense2 /
 franka_ros2 names): messages are published as the bag's serialized bytes (no decode, no re-encode), each at its
@@ -17,6 +17,7 @@ import importlib
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from itertools import takewhile
 from pathlib import Path
 from typing import Any
 
@@ -189,6 +190,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", action="store_true", help="play the bags again and again until Ctrl-C")
     parser.add_argument("--topics", nargs="+", default=None, help="only these topics (default: all)")
     parser.add_argument("--clock", action="store_true", help="also publish the bag's time on /clock")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="play only each bag's first DURATION s (as ros2 bag play --playback-duration)")
     parser.add_argument("--wait", type=float, default=1.0,
                         help="s to wait at most for every topic to have a subscriber before playing (default 1)")
 
@@ -196,6 +199,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if not args.rate > 0:
         raise CliError(f"--rate must be > 0, got {args.rate}")
+    if args.duration is not None and not args.duration > 0:
+        raise CliError(f"--duration must be > 0 s, got {args.duration}")
+    limit_ns = None if args.duration is None else int(args.duration * 1e9)
     paths = bag_paths(args.bags)
     plans = []
     for path in paths:  # open everything first: a bad bag fails before anything is published
@@ -219,10 +225,16 @@ def run(args: argparse.Namespace) -> int:
         while True:
             for path, infos, start in plans:
                 reader = _open(path)
+                began = time.monotonic()
                 try:
-                    count = player.play(bag_messages(reader, [i.topic for i in infos], path), args.rate, start)
+                    messages = bag_messages(reader, [i.topic for i in infos], path)
+                    if limit_ns is not None:
+                        messages = takewhile(lambda m: m.offset_ns <= limit_ns, messages)
+                    count = player.play(messages, args.rate, start)
                 finally:
                     reader.close()
+                if args.duration is not None:  # a pass lasts its duration, also when it ends on an early message
+                    time.sleep(max(0.0, began + args.duration / args.rate - time.monotonic()))
                 print(f"{path}: published {count} message(s)")
             if not args.loop:
                 break

@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 from collections import deque
 
 import cv2
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
@@ -58,6 +60,7 @@ class PerceptionNode(Node):
                                           "publish it); overrides camera_pose once received"))
         p("world_frame", "world", ParameterDescriptor(description="frame of the keypoint positions"))
         p("sync_slop", 0.05, ParameterDescriptor(description="max colour/depth stamp difference (s)"))
+        p("frame_wait", 5.0, ParameterDescriptor(description="s a detection waits for the camera's first frames"))
         p("image_reliability", "reliable",
           ParameterDescriptor(description="camera topics' QoS: reliable (realsense2_camera's default) or best_effort"))
         self._detector: KeypointDetector | None = None
@@ -71,12 +74,15 @@ class PerceptionNode(Node):
         self._depths: deque = deque(maxlen=5)
         self._info = None
         self._camera_pose: np.ndarray | None = None
-        self.create_subscription(PoseStamped, self._str("camera_pose_topic"), self._on_camera_pose, LATCHED)
+        self._waited_for_pose = False
+        self.create_subscription(PoseStamped, self._str("camera_pose_topic"), self._on_camera_pose, LATCHED,
+                                 callback_group=ReentrantCallbackGroup())
         images = camera_qos(self._str("image_reliability"))
+        sensors = ReentrantCallbackGroup()  # frames keep arriving while a detection waits for them
         for topic, kind, callback in ((self._str("color_topic"), Image, self._on_color),
                                       (self._str("depth_topic"), Image, self._on_depth),
                                       (self._str("camera_info_topic"), CameraInfo, self._on_info)):
-            self.create_subscription(kind, topic, callback, images)
+            self.create_subscription(kind, topic, callback, images, callback_group=sensors)
         self._markers = self.create_publisher(MarkerArray, "~/markers", LATCHED)
         self._annotated = self.create_publisher(Image, "~/annotated", LATCHED)
         self.create_service(DetectKeypoints, "/kalm/detect_keypoints", self._detect)
@@ -107,6 +113,19 @@ class PerceptionNode(Node):
                     return color, depth[1]
         return None
 
+    def _wait_for_frames(self):
+        """The latest synchronised colour + depth, waiting up to `frame_wait` s for the first frames and the
+        camera pose (a detection asked for right after start-up, before the camera's first frames)."""
+        deadline = time.monotonic() + float(self.get_parameter("frame_wait").value)
+        while True:
+            pair = self._latest_pair()
+            # Without a pose publisher the camera_pose parameter serves: wait for the topic only once.
+            pose_ready = self._camera_pose is not None or self._waited_for_pose
+            if (pair is not None and self._info is not None and pose_ready) or time.monotonic() >= deadline:
+                self._waited_for_pose = True
+                return pair
+            time.sleep(0.05)
+
     def _detect(self, request, response):
         if self._detector is None:
             response.success, response.message = False, "no skill loaded (set the skill_dir parameter)"
@@ -133,7 +152,7 @@ class PerceptionNode(Node):
 
     def _frame(self, request) -> tuple[RGBDFrame, Image]:
         if request.use_latest:
-            pair = self._latest_pair()
+            pair = self._wait_for_frames()
             if pair is None or self._info is None:
                 raise LookupError("no synchronised colour + depth + camera_info received yet on "
                                   f"{self._str('color_topic')}, {self._str('depth_topic')}, "

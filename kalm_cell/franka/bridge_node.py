@@ -2,9 +2,11 @@
 
 Every goal goes through the safety layer (kalm_cell.safety) against the latest joint state. Dry run by default:
 with `armed:=false` a checked trajectory is published on `~/planned` (JointTrajectory) and `~/planned_markers`
-(tool path) and nothing is sent to the arm. With `armed:=true` the arm segments go to the FollowJointTrajectory
-controller and the gripper steps to franka_msgs Move / Grasp; a cancel of our goal cancels the controller goal
-(the arm stops), a controller that aborts or is preempted fails our goal with its reason.
+(tool path) and nothing is sent to the arm; since the arm stays put, a trajectory may start where the previous
+dry-run one ended (the skill after its approach) instead of at the arm. With `armed:=true` the arm segments go to
+the FollowJointTrajectory controller and the gripper steps to franka_msgs Move / Grasp; a cancel of our goal
+cancels the controller goal (the arm stops), a controller that aborts or is preempted fails our goal with its
+reason.
 """
 
 from __future__ import annotations
@@ -83,6 +85,7 @@ class FrankaBridge(Node):
         self._relay = (self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
                        if joint_topic != graph_names.JOINT_STATES else None)
         self._planned = self.create_publisher(JointTrajectory, "~/planned", LATCHED)
+        self._dry_run_end: np.ndarray | None = None  # last point of the last dry-run trajectory (URDF order)
         self._markers = self.create_publisher(MarkerArray, "~/planned_markers", LATCHED)
         self._controller = ActionClient(self, FollowJointTrajectory, self.controller_name, callback_group=self._group)
         self._move = ActionClient(self, Move, f"{prefix}/move", callback_group=self._group)
@@ -153,11 +156,17 @@ class FrankaBridge(Node):
             gripper = np.asarray(goal_handle.request.gripper, dtype=float)
             q, age = self._await_first_state()
             violations = self.guard.check(trajectory, q, age, gripper)
+            if violations and not self.armed and self._dry_run_end is not None:
+                # A dry run never moves the arm: the trajectory that follows a dry-run one (the skill after its
+                # approach) starts where that one ended, so it is checked from there.
+                violations = self.guard.check(trajectory, self._dry_run_end, age, gripper) and violations
             if violations:
                 reasons = "; ".join(str(v) for v in violations[:4])
                 return self._fail(goal_handle, result, f"rejected by the safety layer: {reasons}")
             self._publish_plan(goal_handle.request.trajectory, trajectory)
             if not self.armed:
+                order = [list(trajectory.names).index(n) for n in self.guard.joint_names]
+                self._dry_run_end = np.asarray(trajectory.positions, dtype=float)[-1, order]
                 goal_handle.succeed()
                 result.success = True
                 result.message = "dry run (armed:=false): trajectory checked and published on ~/planned; not sent"

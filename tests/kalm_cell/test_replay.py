@@ -177,3 +177,17 @@ def test_a_real_cell_bag_replays_and_unknown_types_are_skipped_by_name(ros, tmp_
     np.testing.assert_array_equal(color_to_rgb(received["color"][-1]), rgb)
     assert joint_state_to_data(received["joints"][-1]).names[0] == "fr3_joint1"
     assert received["pose"], "best-effort tool pose not received"
+
+
+def test_duration_plays_only_the_first_seconds_of_the_bag(bag: Path) -> None:
+    reader = open_bag(bag)
+    offsets = [m.offset_ns for m in bag_messages(reader, ["/joint_states"], bag)]
+    reader.close()
+    expected = sum(offset <= 500_000_000 for offset in offsets)
+    assert 0 < expected < len(offsets)
+    process = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "replay", str(bag), "--duration", "0.5",
+                              "--rate", "4", "--wait", "0", "--topics", "/joint_states"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=60)
+    assert process.returncode == 0, process.stdout + process.stderr
+    assert f"published {expected} message(s)" in process.stdout
+    assert main(["replay", str(bag), "--duration", "0"]) == 2

@@ -213,3 +213,20 @@ def test_dry_run_checks_publishes_and_sends_nothing(cell, ros_module):
     assert read_records(cell)[before:] == []
     assert wait_for(lambda: planned, 10)
     np.testing.assert_array_equal(joint_trajectory_to_data(planned[-1]).positions, trajectory.positions)
+
+
+def test_dry_run_checks_a_follow_up_from_where_the_previous_dry_run_ended(cell, ros_module):
+    ros = ros_module
+    _at_rest_at_start(ros, cell)
+    approach = _trajectory(delta=0.2)
+    follow_up = make_trajectory(FR3_JOINT_NAMES, np.linspace(approach.positions[-1], approach.positions[-1] + 0.1, 11),
+                                np.linspace(0.0, 1.0, 11))
+    elsewhere = make_trajectory(FR3_JOINT_NAMES, np.linspace(READY_POSE + 0.4, READY_POSE + 0.5, 11),
+                                np.linspace(0.0, 1.0, 11))
+    before = len(read_records(cell))
+    for trajectory in (approach, follow_up):
+        outcome, _ = _send(ros, trajectory, action="/dry/execute_trajectory")
+        assert outcome.result.success, outcome.result.message
+    outcome, _ = _send(ros, elsewhere, action="/dry/execute_trajectory")
+    assert not outcome.result.success and "rejected by the safety layer" in outcome.result.message
+    assert read_records(cell)[before:] == []

@@ -10,6 +10,7 @@
     camera_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # optical frame in world_frame (x y z qx qy qz qw)
     world_frame: "world"
     sync_slop: 0.05                   # s between colour and depth stamps
+    frame_wait: 5.0                   # s a detection waits for the camera's first frames
 /kalm/distill:
   ros__parameters:
     skills_root: "skills"             # output when a goal gives a skill_name but no output_dir
