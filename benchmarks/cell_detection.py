@@ -4,8 +4,8 @@
                                         [--camera-distance 0.9 1.3] [--fixed-camera] [--json OUT.json]
 
 SKILL_DIR is a distilled skill (`kalm distill`), DEMOS_DIR the folder of bags it was distilled from (`kalm record`):
-its first bag in name order is the skill's seed demo (checked against the skill's reference camera), and its
-/kalm/sim/object_pose gives the object's pose in the seed frame. Each keypoint is rigidly attached to the object
+the bag whose camera is the skill's reference camera is the seed demo, and its /kalm/sim/object_pose gives the
+object's pose in the seed frame. Each keypoint is rigidly attached to the object
 (it lies on the closed drawer / the resting part at the start of every episode), so its true position in a new
 scene is T_object(new) @ inv(T_object(seed)) @ keypoint. New scenes are the cell's own randomisation (object pose
 and scene camera by seed, in process, no ROS); detection is `kalm_perception.detect.KeypointDetector`, the core
@@ -24,23 +24,24 @@ from tqdm import tqdm
 
 
 def seed_object_pose(demos_dir: Path, reference_camera: np.ndarray) -> np.ndarray:
+    """The object pose in the skill's seed demo: the bag whose camera is the skill's reference camera."""
     from kalm_msgs_py.bags import open_bag
     from kalm_msgs_py.poses import pose_to_matrix
 
-    first = sorted(p for p in demos_dir.iterdir() if (p / "metadata.yaml").is_file())[0]
-    reader = open_bag(first)
-    try:
-        poses = {}
-        for topic in ("/kalm/sim/object_pose", "/camera/camera/pose"):
-            connections = [c for c in reader.connections if c.topic == topic]
-            for connection, _, data in reader.messages(connections=connections):
-                poses[topic] = pose_to_matrix(reader.deserialize(data, connection.msgtype).pose, topic)
-                break
-    finally:
-        reader.close()
-    if not np.allclose(poses["/camera/camera/pose"], reference_camera, atol=1e-4):
-        raise SystemExit(f"{first} is not the skill's seed demo (its camera differs from the skill's reference)")
-    return poses["/kalm/sim/object_pose"]
+    for bag in sorted(p for p in demos_dir.iterdir() if (p / "metadata.yaml").is_file()):
+        reader = open_bag(bag)
+        try:
+            poses = {}
+            for topic in ("/kalm/sim/object_pose", "/camera/camera/pose"):
+                connections = [c for c in reader.connections if c.topic == topic]
+                for connection, _, data in reader.messages(connections=connections):
+                    poses[topic] = pose_to_matrix(reader.deserialize(data, connection.msgtype).pose, topic)
+                    break
+        finally:
+            reader.close()
+        if np.allclose(poses["/camera/camera/pose"], reference_camera, atol=1e-4):
+            return poses["/kalm/sim/object_pose"]
+    raise SystemExit(f"no bag in {demos_dir} has the skill's reference camera: not the demos it was distilled from")
 
 
 def _missed(errors: list[float]) -> bool:

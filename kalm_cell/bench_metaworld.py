@@ -28,7 +28,6 @@ def _int_list(text: str) -> tuple[int, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("suite", choices=("metaworld",), help="benchmark suite")
     parser.add_argument("--tasks", default="all", help="comma-separated tasks or env names, or 'all' "
                         "(drawer-open, drawer-close, button-side, button-top, lever-pull)")
     parser.add_argument("--demos", type=_int_list, default=(10,), help="demos per task, e.g. 10 or 10,20,50,100")

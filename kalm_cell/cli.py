@@ -23,7 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "record": ("kalm_cell.record", "record scripted-expert demos in the sim cell, one rosbag2 (MCAP) per demo"),
     "replay": ("kalm_cell.replay", "publish rosbag2 demos to the graph with their original timing and QoS"),
     "train": ("kalm_cell.train_cli", "train a skill's keypoint-conditioned Diffuser from SKILL_DIR/demos"),
-    "bench": ("kalm_cell.bench_metaworld", "benchmarks: `kalm bench metaworld` (the paper's Table 1 protocol)"),
+    "bench": ("kalm_cell.bench_cli", "benchmarks: `kalm bench metaworld` (the paper's Table 1), `kalm bench cell`"),
 }
 
 

@@ -40,7 +40,7 @@ def _plot_trajectories(path: Path, views: dict, executed: np.ndarray) -> None:
     plt.close(figure)
 
 
-def _plot_success(path: Path, rows: list[tuple[str, float]]) -> None:
+def plot_success(path: Path, rows: list[tuple[str, float]]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -81,7 +81,7 @@ def write_run_report(out: Path, task: str, skill_dir: Path, trials: list, views:
     (out / "table.md").write_text("\n".join(table) + "\n")
     lines = [f"# KALM cell run: {task}", "", f"Skill: `{skill_dir}`", "", *table, "", "## Per-stage time (median)",
              "", "| stage | seconds |", "|---|---|", *[f"| {k} | {v:.3f} |" for k, v in timings.items()], ""]
-    _plot_success(out / "success.png", [(task, rate)])
+    plot_success(out / "success.png", [(task, rate)])
     lines += ["![success](success.png)", ""]
     if views is not None:
         _plot_trajectories(out / "trajectories.png", views, np.zeros((0, 3)) if executed is None else executed)

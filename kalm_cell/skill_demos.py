@@ -2,8 +2,8 @@
 
 Per bag: the tool pose over time (from the franka_ros2 `current_pose` topic when recorded, else forward kinematics
 of `/joint_states` with the planner's Franka model), the gripper opening (`/kalm/demo/gripper` when recorded, else
-the finger joints), and `demo_index`, the bag's row in the distilled matches (distillation sees the bags in sorted
-name order, and so does this). The bags are only read.
+the finger joints), and `demo_index`, the bag's row in the distilled matches (skill.json's `demo_names`: the seed
+demo first). The bags are only read.
 """
 
 from __future__ import annotations
@@ -116,11 +116,28 @@ def export_policy_demos(demos: Path | list[Path], skill_dir: Path,
                         topics: DemoTopicNames = DemoTopicNames()) -> list[Path]:
     """Write SKILL_DIR/demos/demo_XX.npz for every bag; returns the written files."""
     out = Path(skill_dir) / "demos"
+    bags = demo_bags(demos)
+    rows = distilled_rows(Path(skill_dir), bags)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for index, bag in enumerate(demo_bags(demos)):
+    for index, bag in enumerate(bags):
         poses, gripper = read_tool_path(bag, topics)
         path = out / f"demo_{index:02d}.npz"
-        np.savez(path, ee_poses=poses, gripper=gripper, demo_index=np.array(index), source=np.array(str(bag)))
+        np.savez(path, ee_poses=poses, gripper=gripper, demo_index=np.array(rows[index]), source=np.array(str(bag)))
         written.append(path)
     return written
+
+
+def distilled_rows(skill_dir: Path, bags: list[Path]) -> list[int]:
+    """Each bag's row in the skill's distilled matches: distillation puts its seed demo first and records the
+    order in skill.json (`demo_names`); a skill without it saw the bags in sorted name order."""
+    import json
+
+    metadata_file = skill_dir / "skill.json"
+    names = json.loads(metadata_file.read_text()).get("demo_names") if metadata_file.is_file() else None
+    if names is None:
+        return list(range(len(bags)))
+    missing = [bag.name for bag in bags if bag.name not in names]
+    if missing:
+        raise DemoExportError(f"{metadata_file}: bag(s) {missing} were not among the distilled demos {names}")
+    return [names.index(bag.name) for bag in bags]

@@ -21,6 +21,7 @@ from kalm_perception.matching import KeypointGroups, MatchConfig, RegistrationMa
 from kalm_perception.proposal import CellProposal, Demo, MaskChoice, ProposalError
 from kalm_perception.reference import (
     FusedReference,
+    carries_contact,
     contact_consistent,
     contact_hypotheses,
     fuse_reference,
@@ -42,6 +43,24 @@ class DistillationError(RuntimeError):
 
 class Cancelled(RuntimeError):
     """Distillation stopped because the caller asked it to."""
+
+
+def seed_first(demos: list[Demo], elevation_deg: float = 45.0) -> list[Demo]:
+    """The demos with the seed first: the one whose camera sees its gripper contact from closest to
+    `elevation_deg` above the horizontal (a view from 45 degrees shows the top and the sides an object on a
+    table has; a seed seen from table height or from straight above leaves the fused reference without them).
+    Demos without a contact cue rank by the pitch of their camera's optical axis instead. Ties keep the order."""
+    def distance_from_ideal(demo: Demo) -> float:
+        camera = demo.frame.camera_position
+        target = Distiller._contact(demo)
+        if target is None:
+            target = camera + demo.frame.T_world_cam[:3, 2]  # 1 m along the optical axis
+        offset = camera - target
+        elevation = np.degrees(np.arctan2(offset[2], np.linalg.norm(offset[:2])))
+        return abs(elevation - elevation_deg)
+
+    best = min(range(len(demos)), key=lambda i: (distance_from_ideal(demos[i]), i))
+    return [demos[best]] + [d for i, d in enumerate(demos) if i != best]
 
 
 @dataclass(frozen=True)
@@ -233,9 +252,11 @@ class Distiller:
         known = reference.transforms[i]
         extra = [] if known is None else [known]
         has_contacts = contacts[0] is not None and contacts[i] is not None
+        admissible = None
         if has_contacts:
             extra += contact_hypotheses(contacts[0], contacts[i])
-        registration = matcher.register(demo.frame, extra or None, search=known is None)
+            admissible = carries_contact(contacts[0], contacts[i], matcher.registration_config.contact_tolerance)
+        registration = matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible)
         if registration is not None and has_contacts:
             registration = contact_consistent(registration, contacts[0], contacts[i],
                                               matcher.registration_config.contact_tolerance)

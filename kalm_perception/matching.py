@@ -11,6 +11,7 @@ depth), *occluded* (something nearer hides it), *seen past* (I sees farther: the
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -102,10 +103,10 @@ class RegistrationMatcher:
         self.config = match_config or MatchConfig()
         self.registration_config = registration_config or RegistrationConfig()
 
-    def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True
-                 ) -> Registration | None:
+    def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True,
+                 admissible: Callable[[np.ndarray], bool] | None = None) -> Registration | None:
         return register(self.reference, frame, self.registration_config, extra=extra, search=search,
-                        support_height=self.support_height)
+                        support_height=self.support_height, admissible=admissible)
 
     def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str = "detect",
               registration: Registration | None = None, extra: list[np.ndarray] | None = None,

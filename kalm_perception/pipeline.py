@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from kalm_perception.demos import DemoTopics, read_demos
-from kalm_perception.distill import DistillationError, DistillConfig, Distiller, Progress
+from kalm_perception.distill import DistillationError, DistillConfig, Distiller, Progress, seed_first
 from kalm_perception.features import FeatureCache, make_descriptor_backend
 from kalm_perception.proposal import make_proposer
 from kalm_perception.segmentation import make_segmenter
@@ -50,6 +50,9 @@ def distill_skill(request: DistillRequest, progress: Progress | None = None, can
     progress("load_demos", 0.0, f"reading {len(request.demos)} path(s)")
     demos = read_demos(request.demos, request.topics, request.camera_pose,
                        progress=lambda k, n: progress("load_demos", 0.05 * k / n, f"demo {k}/{n}"))
+
+    demos = seed_first(demos)
+    progress("load_demos", 0.05, f"seed demo {demos[0].name}: its camera sees the contact closest to 45 deg")
 
     def scaled(stage: str, value: float, detail: str) -> None:
         progress(stage, 0.05 + 0.9 * value, detail)

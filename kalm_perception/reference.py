@@ -8,6 +8,7 @@ is good its object cluster is mapped back and added. The per-demo transforms are
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -106,10 +107,12 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
     scores = [1.0]
     fused = [0]
     for i in range(1, len(frames)):
-        extra = None
+        extra, admissible = None, None
         if contacts[0] is not None and contacts[i] is not None:
             extra = contact_hypotheses(contacts[0], contacts[i])
-        result = register(cloud, frames[i], config, seed=i, extra=extra, support_height=support_height)
+            admissible = carries_contact(contacts[0], contacts[i], config.contact_tolerance)
+        result = register(cloud, frames[i], config, seed=i, extra=extra, support_height=support_height,
+                          admissible=admissible)
         if result is not None and extra is not None:
             result = contact_consistent(result, contacts[0], contacts[i], config.contact_tolerance)
         if progress is not None:
@@ -133,12 +136,19 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
     return FusedReference(cloud, transforms, scores, fused, support_height)
 
 
+def carries_contact(seed_contact: np.ndarray, demo_contact: np.ndarray, tolerance: float
+                    ) -> Callable[[np.ndarray], bool]:
+    """Whether a seed -> demo transform maps the seed's gripper contact within `tolerance` of the demo's."""
+    return lambda T: bool(np.linalg.norm(transform_points(T, seed_contact[None])[0] - demo_contact) <= tolerance)
+
+
 def contact_consistent(result: Registration, seed_contact: np.ndarray, demo_contact: np.ndarray,
                         tolerance: float) -> Registration | None:
     """The best of the registration's hypotheses that maps the seed contact onto the demo's, or None."""
+    carries = carries_contact(seed_contact, demo_contact, tolerance)
     candidates = [(result.score, result.transform)] + list(result.alternatives)
     for score, T in sorted(candidates, key=lambda item: -item[0]):
-        if np.linalg.norm(transform_points(T, seed_contact[None])[0] - demo_contact) <= tolerance:
+        if carries(T):
             return Registration(T, score, result.coverage, result.free_space_violation, result.cluster)
     return None
 

@@ -17,6 +17,7 @@ estimates 6-DoF transforms and cannot take the upright constraint, so the 4-DoF 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -394,7 +395,8 @@ def coarsened(cloud: ObjectCloud, voxel: float) -> ObjectCloud:
 
 def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer,
                         config: RegistrationConfig, rng: np.random.Generator,
-                        extra: list[np.ndarray] | None = None, search: bool = True, support_known: bool = False
+                        extra: list[np.ndarray] | None = None, search: bool = True, support_known: bool = False,
+                        admissible: Callable[[np.ndarray], bool] = lambda _T: True
                         ) -> list[tuple[float, float, float, np.ndarray]]:
     """Refined hypotheses for one cluster as (score, coverage, violation, T), best first, all on 1 cm clouds.
 
@@ -406,6 +408,7 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
     if search:
         hypotheses += grid_hypotheses(source, target, scorer, config, support_known)
         hypotheses += ransac_hypotheses(source, target, config, rng)
+    hypotheses = [T for T in hypotheses if admissible(T)]  # before ranking: refinement is spent on these only
     if not hypotheses:
         return []
     small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
@@ -430,15 +433,18 @@ def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start:
 
 def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig | None = None,
              seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
-             support_height: float | None = None) -> Registration | None:
+             support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None
+             ) -> Registration | None:
     """Best registration of the reference object into `frame` over all plausible clusters, or None.
 
     extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
     (a refinement of a known registration, e.g. after the reference grew). support_height: the table's height
     when known (skips the plane search). Clusters are tried largest first; one registered with
     `accept_score` ends the search. Hypotheses are ranked on 1 cm clouds; the best `final_top` get a final ICP
-    and score at the reference's full resolution.
+    and score at the reference's full resolution. admissible: only transforms it accepts count (e.g. those that
+    carry the seed's gripper contact onto this demo's), so a flip that scores higher cannot end the search.
     """
+    admissible = admissible or (lambda _T: True)
     config = config or RegistrationConfig()
     rng = np.random.default_rng(seed)
     points, colors = scene_cloud(frame, config)
@@ -452,14 +458,15 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
         target = ObjectCloud(points[index], colors[index], normals, fpfh)
         targets.append(target)
         for score, coverage, violation, T in register_to_cluster(source, target, scorer, config, rng, extra,
-                                                                  search, support_height is not None):
-            results.append((score, coverage, violation, T, number))
+                                                                  search, support_height is not None, admissible):
+            if admissible(T):
+                results.append((score, coverage, violation, T, number))
         if results and max(r[0] for r in results) >= config.accept_score:
             break
     if search and results:
         best = max(results, key=lambda item: item[0])
         results += [(*r, best[4]) for r in flip_alternatives(source, targets[best[4]], best[3], scorer, config,
-                                                                  support_height is not None)]
+                                                                  support_height is not None) if admissible(r[3])]
     if not results:
         return None
     results.sort(key=lambda item: -item[0])
@@ -467,7 +474,7 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for few hypotheses
     for _, _, _, start, number in results[: config.final_top]:
         fine = icp_refine(source, targets[number], start, final_icp, keep_height=support_height is not None)
-        finals.append((*better(scorer, source, fine, start), number))
+        finals.append((*better(scorer, source, fine if admissible(fine) else start, start), number))
     score, coverage, violation, T, number = max(finals, key=lambda item: item[0])
     if coverage < config.min_coverage:
         return None

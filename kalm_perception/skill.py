@@ -90,6 +90,7 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
     metadata = {"format": FORMAT_VERSION, "name": name, "task": result.task,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "backends": backends,
                 "parameters": parameters, "num_keypoints": len(keypoints), "num_demos": len(frames),
+                "demo_names": [frame.name for frame in frames],  # the rows of match_positions, seed first
                 "fused_demos": reference.fused_demos, "registration_scores": reference.scores,
                 "support_height": reference.support_height, "descriptor_dim": int(descriptors.shape[1]),
                 "timings_s": {k: round(v, 3) for k, v in result.timings.items()}, "message": result.message}
@@ -103,7 +104,8 @@ def write_report(out: Path, result: DistillResult, frames: list[RGBDFrame], grid
     out.mkdir(parents=True, exist_ok=True)
     seed = frames[0]
     lines = [f"# Distillation report: {result.task}", "", f"**{'Success' if result.success else 'Failure'}**: "
-             f"{result.message}", "", f"Demos: {len(frames)}; rounds: {len(result.rounds)}.", ""]
+             f"{result.message}", "", f"Demos: {len(frames)} (seed: {seed.name}, the view closest to 45 deg above "
+             f"the contact); rounds: {len(result.rounds)}.", ""]
     for record in result.rounds:
         lines += _round_lines(out, record, seed, grid)
     if result.success:

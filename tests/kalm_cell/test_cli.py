@@ -56,3 +56,13 @@ def test_test_runner_treats_no_tests_as_failure(tmp_path):
                             text=True, timeout=120)
     assert result.returncode == 1
     assert "collected no tests" in result.stderr
+
+
+def test_bench_cell_names_unknown_tasks_and_bad_counts(tmp_path, capsys):
+    from kalm_cell.cli import main
+
+    assert main(["bench", "cell", "--tasks", "drawer-open,fly", "--out", str(tmp_path)]) == 2
+    assert "unknown task(s) ['fly']" in capsys.readouterr().err
+    assert main(["bench", "cell", "--demos", "1", "--out", str(tmp_path)]) == 2
+    assert "--demos must be >= 2" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # nothing recorded before the arguments were checked

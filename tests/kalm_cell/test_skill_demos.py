@@ -61,3 +61,20 @@ def test_bag_without_poses_or_joints_is_named(tmp_path):
     (tmp_path / "no_bags").mkdir()
     with pytest.raises(DemoExportError, match="no rosbag2 demos inside"):
         export_policy_demos(tmp_path / "no_bags", tmp_path / "skill")
+
+
+def test_demo_index_follows_the_distilled_order_seed_first(tmp_path):
+    import json
+
+    demos = tmp_path / "demos"
+    demos.mkdir()
+    for name in ("a_first", "b_second", "c_third"):
+        _write_demo(demos / name, with_tool_pose=True, steps=6)
+    skill = tmp_path / "skill"
+    skill.mkdir()
+    (skill / "skill.json").write_text(json.dumps({"demo_names": ["b_second", "a_first", "c_third"]}))
+    written = export_policy_demos(demos, skill)
+    assert [int(np.load(p)["demo_index"]) for p in written] == [1, 0, 2]  # a, b, c in name order
+    (skill / "skill.json").write_text(json.dumps({"demo_names": ["b_second", "a_first"]}))
+    with pytest.raises(DemoExportError, match=r"\['c_third'\] were not among the distilled demos"):
+        export_policy_demos(demos, skill)

@@ -123,3 +123,17 @@ def test_failure_report_when_no_round_passes():
 def test_loading_a_directory_that_is_not_a_skill_names_the_file(tmp_path):
     with pytest.raises(SkillError, match="skill.json: missing"):
         load_skill(tmp_path)
+
+
+def test_the_seed_is_the_demo_seen_closest_to_45_degrees_above_its_contact():
+    from kalm_perception.distill import seed_first
+
+    pose = object_pose(0)
+    handle = transform_points(pose, HANDLE[None])[0]
+    demos = []
+    for k, elevation in enumerate((8, 80, 65, 42)):
+        frame, _ = render(orbit(-70, elevation), pose, name=f"elevation{elevation}")
+        path = np.linspace(handle + [0.0, -0.25, 0.25], handle, 20)
+        demos.append(Demo(frame, path, np.r_[np.zeros(19), 1.0], name=f"demo{k}"))
+    ordered = seed_first(demos)
+    assert [d.name for d in ordered] == ["demo3", "demo0", "demo1", "demo2"]  # 42 deg first, the rest in order

@@ -21,6 +21,7 @@ setup(
         (f"share/{package}", ["package.xml"]),
         data("launch"),
         data("config"),
+        data("rviz"),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

@@ -1,0 +1,77 @@
+"""`kalm bench cell`: every sim task through the full graph, as `make demo` runs one.
+
+    kalm bench cell --tasks all --demos 10 --trials 50 --out DIR [--steps N] [--camera-distance 0.9 1.3]
+
+Per task: record demos with the scripted expert, distill through the /kalm/distill action (offline backends),
+train the Diffuser, launch sim_cell.launch.yaml and run trials on new scenes through /kalm/run_skill (perception,
+policy and planner nodes included). Writes DIR/TASK/ (demos, skill, run report) and, over all tasks,
+DIR/results.json, DIR/table.md and DIR/success.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from kalm_cell.demo_cli import CELL_CAMERA_DISTANCE, _step, prepare_skill
+from kalm_cell.errors import CliError
+from kalm_cell.run_cli import SIM_TASKS, run_trials
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tasks", default="all", help=f"comma-separated tasks or 'all' ({', '.join(SIM_TASKS)})")
+    parser.add_argument("--demos", type=int, default=10, help="demos recorded per task (default 10)")
+    parser.add_argument("--trials", type=int, default=50, help="trials per task on new scenes (default 50)")
+    parser.add_argument("--steps", type=int, help="training steps (default: the policy config's)")
+    parser.add_argument("--first-seed", type=int, default=1000, help="scene seed of each task's first trial")
+    parser.add_argument("--camera-distance", type=float, nargs=2, default=CELL_CAMERA_DISTANCE,
+                        metavar=("MIN", "MAX"), help="scene camera distance range in m (default 0.9 1.3)")
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+
+
+def parse_tasks(text: str) -> list[str]:
+    tasks = list(SIM_TASKS) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in SIM_TASKS]
+    if unknown or not tasks:
+        raise CliError(f"--tasks: unknown task(s) {unknown or [text]} (known: {', '.join(SIM_TASKS)}, or all)")
+    return tasks
+
+
+def run(args: argparse.Namespace) -> int:
+    from kalm_cell.report import plot_success
+
+    tasks = parse_tasks(args.tasks)
+    if args.demos < 2 or args.trials < 1:
+        raise CliError(f"--demos must be >= 2 and --trials >= 1 (got {args.demos}, {args.trials})")
+    out = args.out.resolve()
+    results: dict[str, dict] = {}
+    for number, task in enumerate(tasks, start=1):
+        _step(f"task {number}/{len(tasks)}: {task}")
+        started = time.monotonic()
+        skill_dir, timings = prepare_skill(task, args.demos, out / task, tuple(args.camera_distance), args.steps)
+        t = _step(f"4/4 run {args.trials} trials of {task} through /kalm/run_skill")
+        report = run_trials(skill_dir, task, skill_dir.name, args.trials, args.first_seed, False, out / task / "run",
+                            camera_distance=tuple(args.camera_distance))
+        timings["run"] = time.monotonic() - t
+        timings["total"] = time.monotonic() - started
+        run_results = json.loads((report.parent / "results.json").read_text())
+        results[task] = {"success_rate": run_results["success_rate"], "trials": len(run_results["trials"]),
+                         "report": str(report), "seconds": {k: round(v, 1) for k, v in timings.items()}}
+        _write_summary(out, results, args)
+    plot_success(out / "success.png", [(task, r["success_rate"]) for task, r in results.items()])
+    print(f"\n{(out / 'table.md').read_text()}")
+    return 0
+
+
+def _write_summary(out: Path, results: dict[str, dict], args: argparse.Namespace) -> None:
+    mean = sum(r["success_rate"] for r in results.values()) / len(results)
+    (out / "results.json").write_text(json.dumps({"demos": args.demos, "trials": args.trials,
+                                                  "camera_distance": list(args.camera_distance),
+                                                  "tasks": results, "mean_success_rate": mean}, indent=2))
+    lines = ["| task | trials | success % | minutes (record + distill + train + trials) |", "|---|---|---|---|"]
+    lines += [f"| {task} | {r['trials']} | {100 * r['success_rate']:.0f} | {r['seconds']['total'] / 60:.1f} |"
+              for task, r in results.items()]
+    lines.append(f"| **mean** | | **{100 * mean:.0f}** | |")
+    (out / "table.md").write_text("\n".join(lines) + "\n")
