@@ -119,7 +119,6 @@ def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarra
     depth, rgb = frame.depth[::stride, ::stride], frame.rgb[::stride, ::stride]
     K = frame.K.copy()
     K[:2] /= stride  # pixel (u, v) of the strided image is (stride u, stride v) of the full one
-    K[:2, 2] = frame.K[:2, 2] / stride
     valid = np.isfinite(depth) & (depth > 0) & (depth < config.max_depth)
     points = transform_points(frame.T_world_cam, backproject(depth, K))[valid]
     colors = rgb[valid].astype(np.float64) / 255.0

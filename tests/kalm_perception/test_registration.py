@@ -104,3 +104,18 @@ def test_contact_consistency_rejects_a_flip_that_scores_higher():
     chosen = contact_consistent(best_is_flip, HANDLE, HANDLE + [0.05, 0.0, 0.0], tolerance=0.02)
     assert chosen is not None and np.allclose(chosen.transform, truth)
     assert contact_consistent(best_is_flip, HANDLE, HANDLE + [0.5, 0.0, 0.0], tolerance=0.02) is None
+
+
+def test_strided_scene_cloud_lies_on_the_full_one():
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    from kalm_perception.registration import scene_cloud
+
+    frame, _ = render(orbit(-60, 45), object_pose(20.0), name="scene")
+    full, _ = scene_cloud(frame, CONFIG)
+    strided, colours = scene_cloud(frame, replace(CONFIG, pixel_stride=2))
+    assert 0.15 * len(full) < len(strided) < len(full)
+    distance, _ = cKDTree(full).query(strided)
+    assert distance.max() < 2 * CONFIG.voxel and colours.shape == strided.shape
