@@ -5,7 +5,8 @@
 Per task: record demos with the scripted expert, distill through the /kalm/distill action (offline backends),
 train the Diffuser, launch sim_cell.launch.yaml and run trials on new scenes through /kalm/run_skill (perception,
 policy and planner nodes included). Writes DIR/TASK/ (demos, skill, run report) and, over all tasks,
-DIR/results.json, DIR/table.md and DIR/success.png.
+DIR/results.json, DIR/table.md and DIR/success.png. A task whose skill cannot be made (its distillation fails)
+scores 0 with the reason, and the benchmark goes on.
 """
 
 from __future__ import annotations
@@ -50,7 +51,15 @@ def run(args: argparse.Namespace) -> int:
     for number, task in enumerate(tasks, start=1):
         _step(f"task {number}/{len(tasks)}: {task}")
         started = time.monotonic()
-        skill_dir, timings = prepare_skill(task, args.demos, out / task, tuple(args.camera_distance), args.steps)
+        try:
+            skill_dir, timings = prepare_skill(task, args.demos, out / task, tuple(args.camera_distance),
+                                               args.steps)
+        except CliError as exc:  # a task whose skill could not be made scores 0 and the benchmark goes on
+            print(f"{task}: {exc}", flush=True)
+            results[task] = {"success_rate": 0.0, "trials": 0, "error": str(exc),
+                             "seconds": {"total": round(time.monotonic() - started, 1)}}
+            _write_summary(out, results, args)
+            continue
         t = _step(f"4/4 run {args.trials} trials of {task} through /kalm/run_skill")
         report = run_trials(skill_dir, task, skill_dir.name, args.trials, args.first_seed, False, out / task / "run",
                             camera_distance=tuple(args.camera_distance))
@@ -70,8 +79,9 @@ def _write_summary(out: Path, results: dict[str, dict], args: argparse.Namespace
     (out / "results.json").write_text(json.dumps({"demos": args.demos, "trials": args.trials,
                                                   "camera_distance": list(args.camera_distance),
                                                   "tasks": results, "mean_success_rate": mean}, indent=2))
-    lines = ["| task | trials | success % | minutes (record + distill + train + trials) |", "|---|---|---|---|"]
-    lines += [f"| {task} | {r['trials']} | {100 * r['success_rate']:.0f} | {r['seconds']['total'] / 60:.1f} |"
-              for task, r in results.items()]
-    lines.append(f"| **mean** | | **{100 * mean:.0f}** | |")
+    lines = ["| task | trials | success % | minutes (record + distill + train + trials) | note |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {task} | {r['trials']} | {100 * r['success_rate']:.0f} | {r['seconds']['total'] / 60:.1f} | "
+              f"{r.get('error', '')[:160]} |" for task, r in results.items()]
+    lines.append(f"| **mean** | | **{100 * mean:.0f}** | | |")
     (out / "table.md").write_text("\n".join(lines) + "\n")

@@ -140,8 +140,10 @@ class Contact:
 
 
 def find_contacts(demo: Demo, count: int = 3, min_separation: float = 0.05, ignore_start: float = 0.1,
-                  close_threshold: float = 0.5) -> list[Contact]:
-    """Contact cues in order of preference: the first gripper closing, then the nearest approaches to the scene.
+                  close_threshold: float = 0.5, grasp_distance: float = 0.05) -> list[Contact]:
+    """Contact cues in order of preference: the first closing of the gripper within `grasp_distance` of the scene
+    (fingers that close away from everything, as a pushing expert's do at the start, grasp nothing), then the
+    nearest approaches to the scene.
 
     The scene is the first frame's cloud above the support plane (touching the table is no cue), without the
     points within `ignore_start` of the path's first position (the gripper itself). A contact's position and
@@ -177,9 +179,11 @@ def find_contacts(demo: Demo, count: int = 3, min_separation: float = 0.05, igno
 
     contacts: list[Contact] = []
     if demo.gripper_closed is not None:
-        closed = np.nonzero((np.asarray(demo.gripper_closed) >= close_threshold) & visible)[0]
-        if len(closed):
-            contacts.append(contact(int(closed[0]), "gripper closes"))
+        closed = np.asarray(demo.gripper_closed) >= close_threshold
+        closing = closed & ~np.r_[False, closed[:-1]]  # the steps where the fingers start to close
+        grasps = np.nonzero(closing & (distance <= grasp_distance))[0]
+        if len(grasps):
+            contacts.append(contact(int(grasps[0]), "gripper closes"))
     for k in np.argsort(distance):
         if not np.isfinite(distance[k]) or len(contacts) >= count:
             break

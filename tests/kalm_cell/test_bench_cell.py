@@ -31,3 +31,31 @@ def test_one_task_runs_through_the_graph_and_writes_the_tables(tmp_path):
     assert f"| drawer-open | 2 | {100 * task['success_rate']:.0f} |" in (out / "table.md").read_text()
     assert (out / "success.png").stat().st_size > 0
     assert (out / "drawer-open" / "skills" / "drawer-open" / "policy" / "checkpoint.pt").is_file()
+
+
+def test_a_task_whose_skill_fails_scores_zero_and_the_others_still_run(tmp_path, monkeypatch):
+    import kalm_cell.bench_cell as bench
+    from kalm_cell.cli import main
+    from kalm_cell.errors import CliError
+
+    def prepare(task, demos, out, camera_distance, steps):
+        if task == "drawer-close":
+            raise CliError("distillation failed: 0/50 candidates verified")
+        return out / "skills" / task, {"record": 1.0}
+
+    def trials(skill_dir, task, skill, count, first_seed, dry_run, out, camera_distance):
+        out.mkdir(parents=True)
+        (out / "results.json").write_text(json.dumps({"success_rate": 0.5, "trials": [{"seed": s} for s in
+                                                                                      range(count)]}))
+        return out / "report.md"
+
+    monkeypatch.setattr(bench, "prepare_skill", prepare)
+    monkeypatch.setattr(bench, "run_trials", trials)
+    assert main(["bench", "cell", "--tasks", "drawer-open,drawer-close,lever-pull", "--trials", "4",
+                 "--out", str(tmp_path)]) == 0
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert {t: r["success_rate"] for t, r in results["tasks"].items()} == \
+        {"drawer-open": 0.5, "drawer-close": 0.0, "lever-pull": 0.5}
+    assert results["mean_success_rate"] == pytest.approx(1 / 3)
+    table = (tmp_path / "table.md").read_text()
+    assert "| drawer-close | 0 | 0 |" in table and "distillation failed" in table and "**33**" in table

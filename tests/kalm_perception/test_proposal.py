@@ -54,6 +54,16 @@ def test_offline_without_gripper_uses_the_nearest_approach():
     assert np.linalg.norm(contact.position - np.array([0.1, -0.06, 0.05])) < 0.02
 
 
+def test_a_gripper_closing_away_from_the_scene_is_no_contact():
+    """A pushing expert closes its fingers at the start, far from everything: the push is the contact."""
+    target = np.array([0.1, -0.06, 0.05])
+    demo = demo_touching(target, closes=False)
+    closed_early = np.zeros(len(demo.ee_positions))
+    closed_early[2:] = 1.0
+    contact = find_contacts(Demo(demo.frame, demo.ee_positions, closed_early, name="push demo"))[0]
+    assert np.linalg.norm(contact.position - target) < 0.02  # not the scene point nearest the start
+
+
 class StubChat(BaseHTTPRequestHandler):
     """Answers /chat/completions from a queue of scripted replies: text, an HTTP status, or a delay."""
 
