@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
+import warnings
 from pathlib import Path
 
 from kalm_cell.errors import CliError
@@ -32,7 +34,11 @@ def run(args: argparse.Namespace) -> int:
         config = PolicyConfig.from_yaml(args.config) if args.config else load_config(args.skill_dir)
         overrides = {k: v for k, v in (("train_steps", args.steps), ("frame_mode", args.frame)) if v is not None}
         config = dataclasses.replace(config, **overrides)
-        demos = load_demos(args.skill_dir)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            demos = load_demos(args.skill_dir)
+        for warning in caught:
+            print(f"kalm train: warning: {warning.message}", file=sys.stderr)
         result = train_policy(demos, config, seed=args.seed, progress=not args.quiet,
                               metadata={"skill_dir": str(args.skill_dir)})
     except PolicyError as exc:

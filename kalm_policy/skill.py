@@ -19,6 +19,7 @@ SKILL_DIR/
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +83,30 @@ def load_demos(skill_dir: Path) -> list[DemoRecord]:
     files = sorted((skill_dir / DEMOS_DIR).glob("*.npz"))
     if not files:
         raise PolicyError(f"{skill_dir / DEMOS_DIR}: no demo .npz files (see kalm_policy/skill.py for the format)")
-    return [load_demo(f) for f in files]
+    demos, unmatched = [], []
+    for path in files:
+        if _unmatched_by_distillation(path):
+            unmatched.append(path.name)
+        else:
+            demos.append(load_demo(path))
+    if unmatched:
+        # Verification keeps a keypoint found in 70% of the demos: a demo where distillation registered no
+        # keypoint at all has nothing to condition on and is left out of training.
+        warnings.warn(f"{skill_dir / DEMOS_DIR}: left out {', '.join(unmatched)}: distillation matched no "
+                      "keypoint in them", stacklevel=2)
+    if not demos:
+        raise PolicyError(f"{skill_dir / DEMOS_DIR}: distillation matched no keypoint in any demo")
+    return demos
+
+
+def _unmatched_by_distillation(path: Path) -> bool:
+    """A demo referring to the distilled matches (demo_index) in which no keypoint was found."""
+    with np.load(path) as data:
+        if "keypoints" in data.files or "demo_index" not in data.files:
+            return False
+        index = int(data["demo_index"])
+    matches = distilled_matches(path.parent.parent / "keypoints.npz", index, path)
+    return not matches["keypoint_found"].any()
 
 
 def load_config(skill_dir: Path) -> PolicyConfig:

@@ -183,3 +183,21 @@ def test_demos_can_take_their_keypoints_from_the_distilled_matches(tmp_path):
     np.savez(tmp_path / "demos" / "demo_2.npz", ee_poses=pull.ee_poses, gripper=pull.gripper, demo_index=5)
     with pytest.raises(PolicyError, match="demo_index 5 outside the 2 demos"):
         load_demos(tmp_path)
+
+
+def test_a_demo_distillation_matched_nothing_in_is_left_out_with_a_warning(tmp_path):
+    from kalm_policy.skill import load_demos
+
+    pull = demo("pull")
+    matches = np.stack([pull.keypoints, np.full_like(pull.keypoints, np.nan)])
+    np.savez(tmp_path / "keypoints.npz", match_positions=matches, match_found=np.array([[True] * 4, [False] * 4]))
+    (tmp_path / "demos").mkdir()
+    for index in (0, 1):
+        np.savez(tmp_path / "demos" / f"demo_{index}.npz", ee_poses=pull.ee_poses, gripper=pull.gripper,
+                 demo_index=index)
+    with pytest.warns(UserWarning, match="left out demo_1.npz: distillation matched no keypoint"):
+        [kept] = load_demos(tmp_path)
+    np.testing.assert_allclose(kept.keypoints, pull.keypoints)
+    (tmp_path / "demos" / "demo_0.npz").unlink()
+    with pytest.raises(PolicyError, match="matched no keypoint in any demo"), pytest.warns(UserWarning):
+        load_demos(tmp_path)
