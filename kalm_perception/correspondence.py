@@ -48,6 +48,7 @@ class Match:
     pixel: tuple[int, int] | None
     score: float
     reason: str = ""
+    occluded: bool = False  # not found because a nearer surface hides it (verification does not count the demo)
 
     @property
     def found(self) -> bool:

@@ -3,7 +3,9 @@
 Per round: the proposer picks grid cells of the seeding frame; query points sampled in them prompt the
 segmenter; after NMS and confidence filtering the proposer picks one mask; farthest point sampling (Open3D) in
 the mask gives N_c candidates; phi is run in every other demo; a candidate is kept if it is found in at least
-(1 - delta) of them; the round succeeds if kept / N_c >= gamma and at least `min_keypoints` are kept.
+(1 - delta) of the demos in which it is not occluded, and unoccluded in at least `min_visible` of them (the
+paper counts every demo; with its camera range a point is often hidden by the object itself, see `found_rate`);
+the round succeeds if kept / N_c >= gamma and at least `min_keypoints` are kept.
 Otherwise the proposer is asked again with the failure as feedback, up to `max_rounds`.
 """
 
@@ -45,6 +47,13 @@ class Cancelled(RuntimeError):
     """Distillation stopped because the caller asked it to."""
 
 
+def found_rate(found: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """Per candidate, the fraction of the demos that can see it in which it was found. Under the paper's
+    camera range a point on one face is hidden in many views (by the object itself); those demos cannot tell
+    whether the candidate is consistent, so they do not count against it (`min_visible` bounds how few may)."""
+    return found.sum(axis=0) / np.maximum(visible.sum(axis=0), 1)
+
+
 def seed_first(demos: list[Demo], elevation_deg: float = 45.0) -> list[Demo]:
     """The demos with the seed first: the one whose camera sees its gripper contact from closest to
     `elevation_deg` above the horizontal (a view from 45 degrees shows the top and the sides an object on a
@@ -70,6 +79,7 @@ class DistillConfig:
     min_keypoints: int = 8
     delta: float = 0.3
     gamma: float = 0.5
+    min_visible: float = 0.5      # a candidate must be unoccluded in this fraction of the verifying demos
     max_rounds: int = 4
     prompts_per_cell: int = 4
     seed: int = 0
@@ -84,6 +94,7 @@ class RoundRecord:
     candidates: np.ndarray | None = None         # (N_c, 3) reference world
     candidate_pixels: np.ndarray | None = None   # (N_c, 2)
     found: np.ndarray | None = None              # (D - 1, N_c) bool
+    visible: np.ndarray | None = None            # (D - 1, N_c) bool: not occluded (the demo can tell)
     reasons: list[list[str]] = field(default_factory=list)  # per demo, per candidate
     kept: np.ndarray | None = None               # (N_c,) bool
     registration_scores: list[float] = field(default_factory=list)  # per demo (seed = 1)
@@ -207,7 +218,7 @@ class Distiller:
                                 self.registration_config, contacts, progress=fused, support_height=support)
         matcher = RegistrationMatcher(reference.cloud, self.match_config, self.registration_config, support)
         groups = make_groups(record.candidates, reference.cloud, self.match_config, rng)
-        found, reasons, all_matches = [], [], []
+        found, occluded, reasons, all_matches = [], [], [], []
         record.registration_scores = [1.0]
         for i, demo in enumerate(demos[1:], start=1):
             self._stage("verify", base + (0.6 + 0.35 * i / len(demos)) * span,
@@ -220,11 +231,14 @@ class Distiller:
                                      min_score=0.0 if contact_checked else None)
             record.registration_scores.append(0.0 if registration is None else float(registration.score))
             found.append([m.found for m in matches])
+            occluded.append([m.occluded for m in matches])
             reasons.append([m.reason for m in matches])
             all_matches.append(matches)
         record.found, record.reasons = np.array(found, dtype=bool), reasons
-        rate = record.found.mean(axis=0)
-        record.kept = rate >= 1.0 - self.config.delta
+        record.visible = ~np.array(occluded, dtype=bool)
+        rate = found_rate(record.found, record.visible)
+        record.kept = (rate >= 1.0 - self.config.delta) & \
+            (record.visible.mean(axis=0) >= self.config.min_visible)
         kept = int(record.kept.sum())
         if kept / len(rate) < self.config.gamma or kept < self.config.min_keypoints:
             common = _most_common([r for per_demo in reasons for r in per_demo if r])

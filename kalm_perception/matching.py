@@ -5,7 +5,8 @@ for all keypoints), transfers k and its N' group neighbours (within r of k on th
 against I's depth and colour: a point is *confirmed* (I sees a surface of the right colour at its predicted
 depth), *occluded* (something nearer hides it), *seen past* (I sees farther: the transfer is wrong there) or
 *outside* the image. The group check asks a majority of the group to agree:
-- mode "verify" (distillation): a majority confirmed, so the keypoint is visibly found in that demo;
+- mode "verify" (distillation): a majority confirmed, so the keypoint is visibly found in that demo; a majority
+  occluded (a nearer surface, often the object's own front, hides it) marks the demo as one that cannot tell;
 - mode "detect" (run time): no majority seen past, so occluded keypoints keep their predicted position.
 """
 
@@ -148,6 +149,10 @@ class RegistrationMatcher:
         if seen_past > majority:
             return Match(None, None, 0.0, f"the camera sees past {seen_past:.0%} of its group "
                                           "(registration does not hold here)")
+        occluded = float(np.mean(group == OCCLUDED))
+        if mode == "verify" and occluded > majority:
+            return Match(None, None, 0.0, f"occluded: {occluded:.0%} of its group behind a nearer surface",
+                         occluded=True)
         if mode == "verify" and confirmed <= majority:
             return Match(None, None, 0.0, f"not visibly confirmed: {confirmed:.0%} of its group at the "
                                           f"predicted depth and colour (need > {majority:.0%})")

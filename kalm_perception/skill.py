@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kalm_perception.distill import DistillResult, RoundRecord
+from kalm_perception.distill import DistillResult, RoundRecord, found_rate
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import KeypointGroups
 from kalm_perception.proposal import Grid, draw_grid, draw_masks
@@ -146,7 +146,7 @@ def _round_lines(out: Path, record: RoundRecord, seed: RGBDFrame, grid: Grid) ->
         overlay = _draw_points(seed.rgb, record.candidate_pixels[record.kept], (0, 255, 0), labels=False)
         overlay = _draw_points(overlay, record.candidate_pixels[~record.kept], (255, 0, 0), labels=False)
         _write_png(out / f"round{n}_candidates.png", overlay)
-        rate = record.found.mean(axis=0)
+        rate = found_rate(record.found, record.visible)
         lines += [f"Candidates: {int(record.kept.sum())}/{len(record.kept)} kept (green), rejected in red.", "",
                   f"![candidates](round{n}_candidates.png)", ""]
         reasons = Counter(r for per_demo in record.reasons for r in per_demo if r)
@@ -154,7 +154,8 @@ def _round_lines(out: Path, record: RoundRecord, seed: RGBDFrame, grid: Grid) ->
             lines += ["Rejection reasons (candidate x demo):", ""]
             lines += [f"- {count} x {reason}" for reason, count in reasons.most_common(8)]
             lines.append("")
-        lines.append(f"Found-rate per candidate: {', '.join(f'{r:.0%}' for r in rate)}")
+        lines.append(f"Found-rate per candidate (of the demos where it is not occluded): "
+                     f"{', '.join(f'{r:.0%}' for r in rate)}")
         lines.append("")
         lines.append("Registration score per demo (seed first): " +
                      ", ".join(f"{s:.2f}" for s in record.registration_scores))

@@ -137,3 +137,12 @@ def test_the_seed_is_the_demo_seen_closest_to_45_degrees_above_its_contact():
         demos.append(Demo(frame, path, np.r_[np.zeros(19), 1.0], name=f"demo{k}"))
     ordered = seed_first(demos)
     assert [d.name for d in ordered] == ["demo3", "demo0", "demo1", "demo2"]  # 42 deg first, the rest in order
+
+
+def test_found_rate_counts_only_the_demos_that_can_see_the_candidate():
+    from kalm_perception.distill import found_rate
+
+    found = np.array([[True, False, False], [True, False, True], [False, False, False]])
+    visible = np.array([[True, True, False], [True, True, True], [False, True, False]])
+    np.testing.assert_allclose(found_rate(found, visible), [1.0, 0.0, 1.0])  # hidden demos do not count
+    assert found_rate(np.zeros((2, 1), bool), np.zeros((2, 1), bool))[0] == 0.0  # never visible: never found

@@ -65,7 +65,8 @@ def test_matcher_finds_keypoints_and_explains_what_it_cannot_see():
     truth = transform_points(pose, groups.positions)
     for k in range(2):
         assert matches[k].found and np.linalg.norm(matches[k].position - truth[k]) < 0.01
-    assert not matches[2].found and "not visibly confirmed" in matches[2].reason
+    assert not matches[2].found and matches[2].occluded and "occluded" in matches[2].reason  # the front hides it
+    assert not matches[0].occluded
     detected, _ = RegistrationMatcher(reference, config, CONFIG).match(groups, frame, "detect", registration)
     assert detected[2].found and np.linalg.norm(detected[2].position - truth[2]) < 0.01  # occluded, predicted
 
