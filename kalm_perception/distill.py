@@ -218,7 +218,7 @@ class Distiller:
                                 self.registration_config, contacts, progress=fused, support_height=support)
         matcher = RegistrationMatcher(reference.cloud, self.match_config, self.registration_config, support)
         groups = make_groups(record.candidates, reference.cloud, self.match_config, rng)
-        found, occluded, reasons, all_matches = [], [], [], []
+        found, occluded, reasons, registrations = [], [], [], []
         record.registration_scores = [1.0]
         for i, demo in enumerate(demos[1:], start=1):
             self._stage("verify", base + (0.6 + 0.35 * i / len(demos)) * span,
@@ -233,7 +233,7 @@ class Distiller:
             found.append([m.found for m in matches])
             occluded.append([m.occluded for m in matches])
             reasons.append([m.reason for m in matches])
-            all_matches.append(matches)
+            registrations.append((registration, 0.0 if contact_checked else None))
         record.found, record.reasons = np.array(found, dtype=bool), reasons
         record.visible = ~np.array(occluded, dtype=bool)
         rate = found_rate(record.found, record.visible)
@@ -252,7 +252,10 @@ class Distiller:
                                          groups.neighbour_colors[pick])
         seed_matches = [Match(p.copy(), (int(px[0]), int(px[1])), 1.0)
                         for p, px in zip(record.candidates[pick], record.candidate_pixels[pick], strict=True)]
-        matches = [seed_matches] + [[per_demo[k] for k in pick] for per_demo in all_matches]
+        # Each demo's keypoints as run-time detection places them (an occluded one keeps its registered position),
+        # from the registrations verification made: the policy trains on what it will be given.
+        matches = [seed_matches] + [matcher.match(keypoint_groups, demo.frame, "detect", registration, min_score=m)[0]
+                                    for demo, (registration, m) in zip(demos[1:], registrations, strict=True)]
         return DistillResult(task, True, [], record.candidates[pick], record.candidate_pixels[pick], keypoint_groups,
                              reference, matches,
                              message=f"{len(pick)} keypoints from {kept}/{len(rate)} verified candidates in round "
