@@ -25,22 +25,13 @@ from tqdm import tqdm
 
 def seed_object_pose(demos_dir: Path, reference_camera: np.ndarray) -> np.ndarray:
     """The object pose in the skill's seed demo: the bag whose camera is the skill's reference camera."""
-    from kalm_msgs_py.bags import open_bag
+    from kalm_msgs_py.bags import first_message
     from kalm_msgs_py.poses import pose_to_matrix
 
     for bag in sorted(p for p in demos_dir.iterdir() if (p / "metadata.yaml").is_file()):
-        reader = open_bag(bag)
-        try:
-            poses = {}
-            for topic in ("/kalm/sim/object_pose", "/camera/camera/pose"):
-                connections = [c for c in reader.connections if c.topic == topic]
-                for connection, _, data in reader.messages(connections=connections):
-                    poses[topic] = pose_to_matrix(reader.deserialize(data, connection.msgtype).pose, topic)
-                    break
-        finally:
-            reader.close()
-        if np.allclose(poses["/camera/camera/pose"], reference_camera, atol=1e-4):
-            return poses["/kalm/sim/object_pose"]
+        camera = pose_to_matrix(first_message(bag, "/camera/camera/pose").pose)
+        if np.allclose(camera, reference_camera, atol=1e-4):
+            return pose_to_matrix(first_message(bag, "/kalm/sim/object_pose").pose)
     raise SystemExit(f"no bag in {demos_dir} has the skill's reference camera: not the demos it was distilled from")
 
 

@@ -16,7 +16,7 @@ import json
 import time
 from pathlib import Path
 
-from kalm_cell.demo_cli import CELL_CAMERA_DISTANCE, _step, prepare_skill
+from kalm_cell.demo_cli import CELL_CAMERA_DISTANCE, prepare_skill, step_banner
 from kalm_cell.errors import CliError
 from kalm_cell.run_cli import SIM_TASKS, run_trials
 
@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out.resolve()
     results: dict[str, dict] = {}
     for number, task in enumerate(tasks, start=1):
-        _step(f"task {number}/{len(tasks)}: {task}")
+        step_banner(f"task {number}/{len(tasks)}: {task}")
         started = time.monotonic()
         try:
             skill_dir, timings = prepare_skill(task, args.demos, out / task, tuple(args.camera_distance),
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
                              "seconds": {"total": round(time.monotonic() - started, 1)}}
             _write_summary(out, results, args)
             continue
-        t = _step(f"4/4 run {args.trials} trials of {task} through /kalm/run_skill")
+        t = step_banner(f"4/4 run {args.trials} trials of {task} through /kalm/run_skill")
         report = run_trials(skill_dir, task, skill_dir.name, args.trials, args.first_seed, False, out / task / "run",
                             camera_distance=tuple(args.camera_distance))
         timings["run"] = time.monotonic() - t

@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the paper's Meta-World range is 1.5 2.0)")
 
 
-def _step(title: str) -> float:
+def step_banner(title: str) -> float:
     print(f"\n=== {title} ===", flush=True)
     return time.monotonic()
 
@@ -77,7 +77,7 @@ def _distill(bags: list[Path], task_text: str, skill_dir: Path, log_path: Path) 
 
 
 def prepare_skill(task: str, demos: int, out: Path, camera_distance: tuple[float, float],
-                  steps: int | None = None, steps_total: int = 4) -> tuple[Path, dict[str, float]]:
+                  steps: int | None = None) -> tuple[Path, dict[str, float]]:
     """Steps 1-3 of the main job for one task: record demos into out/demos/TASK, distill them through the
     /kalm/distill action into out/skills/TASK, train its Diffuser. Returns the skill directory and step times."""
     from kalm_cell.sim.tasks import TASKS
@@ -85,17 +85,17 @@ def prepare_skill(task: str, demos: int, out: Path, camera_distance: tuple[float
 
     demos_dir, skill_dir = out / "demos" / task, out / "skills" / task
     timings: dict[str, float] = {}
-    t = _step(f"1/{steps_total} record {demos} demos of {task} in the MuJoCo Franka cell")
+    t = step_banner(f"1/4 record {demos} demos of {task} in the MuJoCo Franka cell")
     _kalm("record", "--task", task, "--demos", str(demos), "--out", str(demos_dir), "--camera-distance",
           *[str(d) for d in camera_distance])
     bags = demo_bags(demos_dir)
     timings["record"] = time.monotonic() - t
 
-    t = _step(f"2/{steps_total} distill keypoints through /kalm/distill (offline backends)")
+    t = step_banner("2/4 distill keypoints through /kalm/distill (offline backends)")
     _distill(bags, TASKS[task].text, skill_dir, out / f"distill_{task}.log")
     timings["distill"] = time.monotonic() - t
 
-    t = _step(f"3/{steps_total} train the keypoint-conditioned Diffuser")
+    t = step_banner("3/4 train the keypoint-conditioned Diffuser")
     export_policy_demos(bags, skill_dir)
     _kalm("train", str(skill_dir), *(["--steps", str(steps)] if steps else []))
     timings["train"] = time.monotonic() - t
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     out = (args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-demo").resolve()
     skill_dir, timings = prepare_skill(args.task, args.demos, out, tuple(args.camera_distance), args.steps)
 
-    t = _step(f"4/4 run {args.trials} trials on new scenes through /kalm/run_skill")
+    t = step_banner(f"4/4 run {args.trials} trials on new scenes through /kalm/run_skill")
     report = run_trials(skill_dir, args.task, skill_dir.name, args.trials, 1000, False, out,
                         camera_distance=tuple(args.camera_distance))
     timings["run"] = time.monotonic() - t

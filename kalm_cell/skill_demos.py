@@ -53,7 +53,7 @@ def read_tool_path(bag: Path, topics: DemoTopicNames = DemoTopicNames()) -> tupl
         stream: dict[str, list[tuple[int, object]]] = {t: [] for t in (topics.tool_pose, topics.joint_states,
                                                                          topics.gripper) if t in present}
         connections = [c for c in reader.connections if c.topic in stream]
-        for connection, stamp, raw in reader.messages(connections=connections):
+        for connection, stamp, raw in reader.messages(connections=connections) if connections else ():  # none: all
             stream[connection.topic].append((stamp, reader.deserialize(raw, connection.msgtype)))
     except MessageFormatError as exc:
         raise DemoExportError(str(exc)) from None

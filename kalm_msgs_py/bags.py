@@ -56,6 +56,19 @@ def open_bag(path: str | Path) -> Any:
     return reader
 
 
+def first_message(path: str | Path, topic: str) -> Any:
+    """The first message on `topic` in a bag (deserialised, rosbags type); an error names a missing topic."""
+    reader = open_bag(path)
+    try:
+        connections = [c for c in reader.connections if c.topic == topic]
+        # rosbags reads every topic when given no connection: a missing topic must not get there
+        for connection, _, data in reader.messages(connections=connections) if connections else ():
+            return reader.deserialize(data, connection.msgtype)
+    finally:
+        reader.close()
+    raise MessageFormatError(f"{path}: {topic}", "no message on this topic in the bag")
+
+
 # rclpy field type -> numpy dtype of the matching rosbags array field
 _NUMERIC = {"double": np.float64, "float": np.float32, "int8": np.int8, "uint8": np.uint8, "octet": np.uint8,
             "int16": np.int16, "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32, "int64": np.int64,

@@ -24,7 +24,6 @@ from kalm_perception.proposal import CellProposal, Demo, MaskChoice, ProposalErr
 from kalm_perception.reference import (
     FusedReference,
     carries_contact,
-    contact_consistent,
     contact_hypotheses,
     fuse_reference,
     object_points,
@@ -54,22 +53,30 @@ def found_rate(found: np.ndarray, visible: np.ndarray) -> np.ndarray:
     return found.sum(axis=0) / np.maximum(visible.sum(axis=0), 1)
 
 
-def seed_first(demos: list[Demo], elevation_deg: float = 45.0) -> list[Demo]:
-    """The demos with the seed first: the one whose camera sees its gripper contact from closest to
+def contact_cue(demo: Demo) -> np.ndarray | None:
+    """Where the demo's gripper touched the object (proposal.find_contacts), or None when it shows no contact."""
+    from kalm_perception.proposal import find_contacts
+
+    try:
+        return find_contacts(demo, count=1)[0].position
+    except ProposalError:
+        return None
+
+
+def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_deg: float = 45.0) -> list[int]:
+    """Demo indices with the seed first: the demo whose camera sees its contact cue from closest to
     `elevation_deg` above the horizontal (a view from 45 degrees shows the top and the sides an object on a
     table has; a seed seen from table height or from straight above leaves the fused reference without them).
     Demos without a contact cue rank by the pitch of their camera's optical axis instead. Ties keep the order."""
-    def distance_from_ideal(demo: Demo) -> float:
-        camera = demo.frame.camera_position
-        target = Distiller._contact(demo)
-        if target is None:
-            target = camera + demo.frame.T_world_cam[:3, 2]  # 1 m along the optical axis
+    def distance_from_ideal(i: int) -> float:
+        camera = demos[i].frame.camera_position
+        target = contacts[i] if contacts[i] is not None else camera + demos[i].frame.T_world_cam[:3, 2]
         offset = camera - target
         elevation = np.degrees(np.arctan2(offset[2], np.linalg.norm(offset[:2])))
         return abs(elevation - elevation_deg)
 
-    best = min(range(len(demos)), key=lambda i: (distance_from_ideal(demos[i]), i))
-    return [demos[best]] + [d for i, d in enumerate(demos) if i != best]
+    best = min(range(len(demos)), key=lambda i: (distance_from_ideal(i), i))
+    return [best] + [i for i in range(len(demos)) if i != best]
 
 
 @dataclass(frozen=True)
@@ -153,9 +160,11 @@ class Distiller:
         finally:
             self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
 
-    def run(self, demos: list[Demo], task: str) -> DistillResult:
+    def run(self, demos: list[Demo], task: str, contacts: list[np.ndarray | None] | None = None) -> DistillResult:
+        """Algorithm 1 with demos[0] as the seed; `contacts`: each demo's contact_cue, when already known."""
         if len(demos) < 2:
             raise ValueError(f"distillation needs at least 2 demos (one to seed, one to verify), got {len(demos)}")
+        contacts = [contact_cue(d) for d in demos] if contacts is None else contacts
         rng = np.random.default_rng(self.config.seed)
         rounds: list[RoundRecord] = []
         feedback = ""
@@ -163,7 +172,7 @@ class Distiller:
             base = index / self.config.max_rounds
             record = RoundRecord(index)
             rounds.append(record)
-            result = self._round(demos, task, record, feedback, rng, base)
+            result = self._round(demos, contacts, task, record, feedback, rng, base)
             if result is not None:
                 result.rounds = rounds
                 result.timings = dict(self.timings)
@@ -174,8 +183,8 @@ class Distiller:
                                message=f"no keypoint set passed verification in {len(rounds)} rounds: {summary}")
         raise DistillationError(result.message, result)
 
-    def _round(self, demos: list[Demo], task: str, record: RoundRecord, feedback: str, rng: np.random.Generator,
-               base: float) -> DistillResult | None:
+    def _round(self, demos: list[Demo], contacts: list[np.ndarray | None], task: str, record: RoundRecord,
+               feedback: str, rng: np.random.Generator, base: float) -> DistillResult | None:
         span = 1.0 / self.config.max_rounds
         seed = demos[0]
         self._stage("propose", base, f"round {record.index + 1}: asking {self.proposer.name} for cells")
@@ -209,7 +218,6 @@ class Distiller:
 
         obj_points, obj_colors, support = self._timed("reference", object_points, seed.frame, mask,
                                                       self.registration_config)
-        contacts = [self._contact(d) for d in demos]
 
         def fused(i: int) -> None:
             self._stage("verify", base + (0.25 + 0.35 * i / len(demos)) * span, f"fusing demo {i + 1}/{len(demos)}")
@@ -273,20 +281,7 @@ class Distiller:
         if has_contacts:
             extra += contact_hypotheses(contacts[0], contacts[i])
             admissible = carries_contact(contacts[0], contacts[i], matcher.registration_config.contact_tolerance)
-        registration = matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible)
-        if registration is not None and has_contacts:
-            registration = contact_consistent(registration, contacts[0], contacts[i],
-                                              matcher.registration_config.contact_tolerance)
-        return registration
-
-    @staticmethod
-    def _contact(demo: Demo) -> np.ndarray | None:
-        from kalm_perception.proposal import find_contacts
-
-        try:
-            return find_contacts(demo, count=1)[0].position
-        except ProposalError:
-            return None
+        return matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible)
 
 
 def _most_common(reasons: list[str]) -> str:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from kalm_perception.demos import DemoTopics, read_demos
-from kalm_perception.distill import DistillationError, DistillConfig, Distiller, Progress, seed_first
+from kalm_perception.distill import DistillationError, DistillConfig, Distiller, Progress, contact_cue, seed_order
 from kalm_perception.features import FeatureCache, make_descriptor_backend
 from kalm_perception.proposal import make_proposer
 from kalm_perception.segmentation import make_segmenter
@@ -51,7 +51,9 @@ def distill_skill(request: DistillRequest, progress: Progress | None = None, can
     demos = read_demos(request.demos, request.topics, request.camera_pose,
                        progress=lambda k, n: progress("load_demos", 0.05 * k / n, f"demo {k}/{n}"))
 
-    demos = seed_first(demos)
+    contacts = [contact_cue(d) for d in demos]
+    order = seed_order(demos, contacts)
+    demos, contacts = [demos[i] for i in order], [contacts[i] for i in order]
     progress("load_demos", 0.05, f"seed demo {demos[0].name}: its camera sees the contact closest to 45 deg")
 
     def scaled(stage: str, value: float, detail: str) -> None:
@@ -61,7 +63,7 @@ def distill_skill(request: DistillRequest, progress: Progress | None = None, can
                           cancelled=cancelled)
     name = request.out_dir.name
     try:
-        result = distiller.run(demos, request.task)
+        result = distiller.run(demos, request.task, contacts)
     except DistillationError as exc:
         report = write_report(request.out_dir, exc.result, [d.frame for d in demos], proposer.grid)
         return DistillOutcome(False, str(exc), request.out_dir, report, 0)

@@ -17,7 +17,6 @@ from scipy.spatial import cKDTree
 from kalm_perception.geometry import RGBDFrame, in_image, invert, project, rigid, rotation_about_z, transform_points
 from kalm_perception.registration import (
     ObjectCloud,
-    Registration,
     RegistrationConfig,
     clusters,
     make_object_cloud,
@@ -113,8 +112,6 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
             admissible = carries_contact(contacts[0], contacts[i], config.contact_tolerance)
         result = register(cloud, frames[i], config, seed=i, extra=extra, support_height=support_height,
                           admissible=admissible)
-        if result is not None and extra is not None:
-            result = contact_consistent(result, contacts[0], contacts[i], config.contact_tolerance)
         if progress is not None:
             progress(i)
         if result is None:
@@ -140,17 +137,6 @@ def carries_contact(seed_contact: np.ndarray, demo_contact: np.ndarray, toleranc
                     ) -> Callable[[np.ndarray], bool]:
     """Whether a seed -> demo transform maps the seed's gripper contact within `tolerance` of the demo's."""
     return lambda T: bool(np.linalg.norm(transform_points(T, seed_contact[None])[0] - demo_contact) <= tolerance)
-
-
-def contact_consistent(result: Registration, seed_contact: np.ndarray, demo_contact: np.ndarray,
-                        tolerance: float) -> Registration | None:
-    """The best of the registration's hypotheses that maps the seed contact onto the demo's, or None."""
-    carries = carries_contact(seed_contact, demo_contact, tolerance)
-    candidates = [(result.score, result.transform)] + list(result.alternatives)
-    for score, T in sorted(candidates, key=lambda item: -item[0]):
-        if carries(T):
-            return Registration(T, score, result.coverage, result.free_space_violation, result.cluster)
-    return None
 
 
 def _drop_static(points: np.ndarray, colors: np.ndarray, T: np.ndarray, seed: RGBDFrame,

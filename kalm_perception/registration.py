@@ -27,7 +27,6 @@ from scipy.spatial import cKDTree
 from kalm_perception.features import compute_fpfh
 from kalm_perception.geometry import (
     RGBDFrame,
-    backproject,
     estimate_normals,
     in_image,
     invert,
@@ -45,7 +44,6 @@ UP = np.array([0.0, 0.0, 1.0])
 @dataclass(frozen=True)
 class RegistrationConfig:
     voxel: float = 0.005
-    pixel_stride: int = 1  # scene points from every n-th pixel row and column (2 lost accuracy in the cell)
     fpfh_radius: float = 0.025
     max_depth: float = 3.5
     plane_distance: float = 0.006
@@ -64,7 +62,6 @@ class RegistrationConfig:
     ransac_samples: int = 1500
     ransac_keep: int = 6
     refine_top: int = 2
-    final_top: int = 1  # best 1 cm hypotheses refined and scored at full resolution
     inlier_distance: float = 0.01
     colour_tolerance: float = 0.3   # RGB distance in [0, 1] units
     chroma_tolerance: float = 0.04  # shading-invariant colour distance for the object's points
@@ -114,14 +111,10 @@ def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: Registrati
 
 
 def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsampled world points and colours ([0, 1]) of a frame, from every `pixel_stride`-th pixel."""
-    stride = config.pixel_stride
-    depth, rgb = frame.depth[::stride, ::stride], frame.rgb[::stride, ::stride]
-    K = frame.K.copy()
-    K[:2] /= stride  # pixel (u, v) of the strided image is (stride u, stride v) of the full one
-    valid = np.isfinite(depth) & (depth > 0) & (depth < config.max_depth)
-    points = transform_points(frame.T_world_cam, backproject(depth, K))[valid]
-    colors = rgb[valid].astype(np.float64) / 255.0
+    """Voxel-downsampled world points and colours ([0, 1]) of a frame."""
+    valid = frame.valid & (frame.depth < config.max_depth)
+    points = frame.points_world()[valid]
+    colors = frame.rgb[valid].astype(np.float64) / 255.0
     cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
     return np.asarray(cloud.points), np.asarray(cloud.colors)
 
@@ -190,13 +183,19 @@ def upright(T: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     return rigid(R, target - R @ pivot)
 
 
+def yaw_rotations(yaws: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations about world z, one per yaw (rotation_about_z for many at once)."""
+    c, s = np.cos(yaws), np.sin(yaws)
+    R = np.zeros((len(yaws), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
 def yaw_placements(yaws: np.ndarray, centres: np.ndarray, pivot: np.ndarray, base: np.ndarray | None = None
                    ) -> np.ndarray:
     """(len(yaws) * len(centres), 4, 4) transforms turning by each yaw (after `base`'s rotation) and putting
     `pivot` at each centre, yaw-major: all placements of the search grids at once."""
-    c, s = np.cos(yaws), np.sin(yaws)
-    R = np.zeros((len(yaws), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    R = yaw_rotations(yaws)
     if base is not None:
         R = R @ base
     transforms = np.zeros((len(yaws), len(centres), 4, 4))
@@ -285,9 +284,7 @@ def ransac_hypotheses(source: ObjectCloud, target: ObjectCloud, config: Registra
         return []
     i, j, da, db = i[ok], j[ok], da[ok], db[ok]
     yaw = np.arctan2(db[:, 1], db[:, 0]) - np.arctan2(da[:, 1], da[:, 0])
-    c, s = np.cos(yaw), np.sin(yaw)
-    R = np.zeros((len(yaw), 3, 3))
-    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    R = yaw_rotations(yaw)
     mid_a, mid_b = (a[i] + a[j]) / 2, (b[i] + b[j]) / 2
     t = mid_b - np.einsum("hij,hj->hi", R, mid_a)
     moved = np.einsum("hij,nj->hni", R, a) + t[:, None, :]
@@ -439,8 +436,8 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
     (a refinement of a known registration, e.g. after the reference grew). support_height: the table's height
     when known (skips the plane search). Clusters are tried largest first; one registered with
-    `accept_score` ends the search. Hypotheses are ranked on 1 cm clouds; the best `final_top` get a final ICP
-    and score at the reference's full resolution. admissible: only transforms it accepts count (e.g. those that
+    `accept_score` ends the search. Hypotheses are ranked on 1 cm clouds; the best gets a final ICP and score
+    at the reference's full resolution. admissible: only transforms it accepts count (e.g. those that
     carry the seed's gripper contact onto this demo's), so a flip that scores higher cannot end the search.
     """
     admissible = admissible or (lambda _T: True)
@@ -469,12 +466,10 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     if not results:
         return None
     results.sort(key=lambda item: -item[0])
-    finals = []
-    final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for few hypotheses
-    for _, _, _, start, number in results[: config.final_top]:
-        fine = icp_refine(source, targets[number], start, final_icp, keep_height=support_height is not None)
-        finals.append((*better(scorer, source, fine if admissible(fine) else start, start), number))
-    score, coverage, violation, T, number = max(finals, key=lambda item: item[0])
+    _, _, _, start, number = results[0]
+    final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for one hypothesis
+    fine = icp_refine(source, targets[number], start, final_icp, keep_height=support_height is not None)
+    score, coverage, violation, T = better(scorer, source, fine if admissible(fine) else start, start)
     if coverage < config.min_coverage:
         return None
     return Registration(T, score, coverage, violation, number,

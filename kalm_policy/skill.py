@@ -43,14 +43,25 @@ def save_demo(path: Path, demo: DemoRecord) -> None:
 
 
 def load_demo(path: Path) -> DemoRecord:
+    return _demo_record(path, _demo_arrays(path)[0])
+
+
+def _demo_arrays(path: Path) -> tuple[dict[str, np.ndarray], bool]:
+    """A demo file's arrays, with its keypoints taken from the distilled matches when it refers to them (then
+    the flag is True)."""
     path = Path(path)
     try:
         with np.load(path) as data:
             arrays = {k: data[k] for k in data.files}
     except (OSError, ValueError) as exc:
         raise PolicyError(f"{path}: not a readable demo .npz ({exc})") from None
-    if "keypoints" not in arrays and "demo_index" in arrays:
+    distilled = "keypoints" not in arrays and "demo_index" in arrays
+    if distilled:
         arrays |= distilled_matches(path.parent.parent / "keypoints.npz", int(arrays["demo_index"]), path)
+    return arrays, distilled
+
+
+def _demo_record(path: Path, arrays: dict[str, np.ndarray]) -> DemoRecord:
     missing = [k for k in ("ee_poses", "gripper", "keypoints") if k not in arrays]
     if missing:
         raise PolicyError(f"{path}: missing array(s) {', '.join(missing)} (a demo needs ee_poses, gripper and "
@@ -85,28 +96,19 @@ def load_demos(skill_dir: Path) -> list[DemoRecord]:
         raise PolicyError(f"{skill_dir / DEMOS_DIR}: no demo .npz files (see kalm_policy/skill.py for the format)")
     demos, unmatched = [], []
     for path in files:
-        if _unmatched_by_distillation(path):
+        arrays, distilled = _demo_arrays(path)
+        if distilled and not arrays["keypoint_found"].any():
             unmatched.append(path.name)
         else:
-            demos.append(load_demo(path))
+            demos.append(_demo_record(path, arrays))
     if unmatched:
-        # Verification keeps a keypoint found in 70% of the demos: a demo where distillation registered no
+        # Verification keeps keypoints found in most demos, not all: a demo where distillation registered no
         # keypoint at all has nothing to condition on and is left out of training.
         warnings.warn(f"{skill_dir / DEMOS_DIR}: left out {', '.join(unmatched)}: distillation matched no "
                       "keypoint in them", stacklevel=2)
     if not demos:
         raise PolicyError(f"{skill_dir / DEMOS_DIR}: distillation matched no keypoint in any demo")
     return demos
-
-
-def _unmatched_by_distillation(path: Path) -> bool:
-    """A demo referring to the distilled matches (demo_index) in which no keypoint was found."""
-    with np.load(path) as data:
-        if "keypoints" in data.files or "demo_index" not in data.files:
-            return False
-        index = int(data["demo_index"])
-    matches = distilled_matches(path.parent.parent / "keypoints.npz", index, path)
-    return not matches["keypoint_found"].any()
 
 
 def load_config(skill_dir: Path) -> PolicyConfig:

@@ -39,12 +39,14 @@ class RosHarness:
             clients[name] = ActionClient(self.node, action_type, name)
         return clients[name]
 
-    def call(self, service_type, name: str, request, timeout: float = 30.0):
-        """Call a service and wait for its answer (fails the test if none comes)."""
+    def call(self, service_type, name: str, request, timeout: float = 30.0, appear_timeout: float | None = None):
+        """Call a service and wait for its answer (fails the test if none comes); the service may take
+        `appear_timeout` s (default `timeout`) to appear, e.g. a node process still starting."""
         clients = self.__dict__.setdefault("_service_clients", {})
         if name not in clients:
             clients[name] = self.node.create_client(service_type, name)
-        assert clients[name].wait_for_service(timeout_sec=timeout), f"service {name} did not appear"
+        appear = timeout if appear_timeout is None else appear_timeout
+        assert clients[name].wait_for_service(timeout_sec=appear), f"service {name} did not appear"
         future = clients[name].call_async(request)
         assert wait_for(future.done, timeout), f"service {name} did not answer"
         return future.result()

@@ -78,3 +78,18 @@ def test_demo_index_follows_the_distilled_order_seed_first(tmp_path):
     (skill / "skill.json").write_text(json.dumps({"demo_names": ["b_second", "a_first"]}))
     with pytest.raises(DemoExportError, match=r"\['c_third'\] were not among the distilled demos"):
         export_policy_demos(demos, skill)
+
+
+
+def test_bag_with_none_of_the_demo_topics_is_named(tmp_path):
+    """A foreign bag (no tool pose, joint state or gripper connection at all) is named, not read whole."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from std_msgs.msg import String
+
+    from kalm_msgs_py.bags import serialize_for_bag, typestore
+
+    with Writer(tmp_path / "text_only", version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection("/task", "std_msgs/msg/String", typestore=typestore())
+        writer.write(connection, 1, serialize_for_bag(String(data="open the drawer")))
+    with pytest.raises(DemoExportError, match="text_only: neither"):
+        read_tool_path(tmp_path / "text_only")

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from kalm_msgs_py import MessageFormatError
-from kalm_msgs_py.bags import open_bag, serialize_for_bag, typestore
+from kalm_msgs_py.bags import first_message, open_bag, serialize_for_bag, typestore
 from kalm_msgs_py.image import array_to_image, image_to_array
 from kalm_msgs_py.kalm_types import (
     Keypoint,
@@ -74,6 +74,10 @@ def test_bag_with_our_types_reads_without_the_ros_build(tmp_path):
         reader.close()
     np.testing.assert_array_equal(msg_to_keypoint_set(decoded["/kalm/keypoints"]).positions(), keypoints.positions())
     np.testing.assert_array_equal(image_to_array(decoded["/camera/camera/color/image_raw"]), image)
+    first = first_message(bag, "/camera/camera/color/image_raw")
+    np.testing.assert_array_equal(image_to_array(first), image)
+    with pytest.raises(MessageFormatError, match="/kalm/nothing: no message on this topic"):
+        first_message(bag, "/kalm/nothing")
 
 
 def test_unreadable_bag_names_the_path(tmp_path):

@@ -126,7 +126,7 @@ def test_loading_a_directory_that_is_not_a_skill_names_the_file(tmp_path):
 
 
 def test_the_seed_is_the_demo_seen_closest_to_45_degrees_above_its_contact():
-    from kalm_perception.distill import seed_first
+    from kalm_perception.distill import contact_cue, seed_order
 
     pose = object_pose(0)
     handle = transform_points(pose, HANDLE[None])[0]
@@ -135,8 +135,7 @@ def test_the_seed_is_the_demo_seen_closest_to_45_degrees_above_its_contact():
         frame, _ = render(orbit(-70, elevation), pose, name=f"elevation{elevation}")
         path = np.linspace(handle + [0.0, -0.25, 0.25], handle, 20)
         demos.append(Demo(frame, path, np.r_[np.zeros(19), 1.0], name=f"demo{k}"))
-    ordered = seed_first(demos)
-    assert [d.name for d in ordered] == ["demo3", "demo0", "demo1", "demo2"]  # 42 deg first, the rest in order
+    assert seed_order(demos, [contact_cue(d) for d in demos]) == [3, 0, 1, 2]  # 42 deg first, the rest in order
 
 
 def test_found_rate_counts_only_the_demos_that_can_see_the_candidate():

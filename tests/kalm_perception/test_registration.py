@@ -95,28 +95,19 @@ def test_fusion_adds_the_other_demos_views():
     assert side_face(fused.cloud) > side_face(single) + 50  # the +x face is seen only from b
 
 
-def test_contact_consistency_rejects_a_flip_that_scores_higher():
-    from kalm_perception.reference import contact_consistent
-    from kalm_perception.registration import Registration, rigid
+def test_registration_keeps_only_transforms_that_carry_the_contact():
+    from kalm_perception.reference import carries_contact
 
-    flip = rigid(rotation_about_z(np.pi), np.zeros(3))
-    truth = rigid(np.eye(3), np.array([0.05, 0.0, 0.0]))
-    best_is_flip = Registration(flip, 0.9, 0.9, 0.0, 0, alternatives=[(0.7, truth)])
-    chosen = contact_consistent(best_is_flip, HANDLE, HANDLE + [0.05, 0.0, 0.0], tolerance=0.02)
-    assert chosen is not None and np.allclose(chosen.transform, truth)
-    assert contact_consistent(best_is_flip, HANDLE, HANDLE + [0.5, 0.0, 0.0], tolerance=0.02) is None
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    pose = object_pose(60.0, (0.06, -0.04))
+    frame, _ = render(orbit(-30, 45), pose, name="scene")
+    truth = pose @ np.linalg.inv(pose_ref)
+    seed_contact = transform_points(pose_ref, HANDLE[None])[0]
+    demo_contact = transform_points(pose, HANDLE[None])[0]
+    carried = register(reference, frame, CONFIG, admissible=carries_contact(seed_contact, demo_contact, 0.04))
+    assert carried is not None and np.linalg.norm(carried.transform[:3, 3] - truth[:3, 3]) < 0.01
+    assert register(reference, frame, CONFIG, admissible=lambda _T: False) is None
+    elsewhere = demo_contact + np.array([0.3, 0.0, 0.0])  # no placement of the object puts the handle there
+    assert register(reference, frame, CONFIG, admissible=carries_contact(seed_contact, elsewhere, 0.04)) is None
 
-
-def test_strided_scene_cloud_lies_on_the_full_one():
-    from dataclasses import replace
-
-    from scipy.spatial import cKDTree
-
-    from kalm_perception.registration import scene_cloud
-
-    frame, _ = render(orbit(-60, 45), object_pose(20.0), name="scene")
-    full, _ = scene_cloud(frame, CONFIG)
-    strided, colours = scene_cloud(frame, replace(CONFIG, pixel_stride=2))
-    assert 0.15 * len(full) < len(strided) < len(full)
-    distance, _ = cKDTree(full).query(strided)
-    assert distance.max() < 2 * CONFIG.voxel and colours.shape == strided.shape

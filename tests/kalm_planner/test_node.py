@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import sys
 from pathlib import Path
 
@@ -40,15 +41,8 @@ def planner_process():
 
 @pytest.fixture
 def call(planner_process, ros):
-    client = ros.node.create_client(CheckFeasibility, "/kalm/check_feasibility")
-    assert client.wait_for_service(timeout_sec=60.0), "the planner's service did not appear"
-
-    def send(request):
-        future = client.call_async(request)
-        assert wait_for(future.done, timeout=30.0), "no answer from the planner"
-        return future.result()
-
-    return send
+    return functools.partial(ros.call, CheckFeasibility, "/kalm/check_feasibility", timeout=30.0,
+                             appear_timeout=60.0)
 
 
 def _request(candidates, names=FR3_JOINT_NAMES, positions=READY_POSE):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import subprocess
 import sys
@@ -16,7 +17,6 @@ from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg, 
 from kalm_policy.train import train_policy, write_training_outputs
 from tests.kalm_policy.test_train import TINY, demo
 from tests.processes import running
-from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
 ROOT = Path(__file__).resolve().parents[2]
@@ -45,15 +45,8 @@ def policy_process(skill_dir):
 
 @pytest.fixture
 def call(policy_process, ros):
-    client = ros.node.create_client(SampleTrajectories, "/kalm/sample_trajectories")
-    assert client.wait_for_service(timeout_sec=90.0), "the policy's service did not appear"
-
-    def send(request):
-        future = client.call_async(request)
-        assert wait_for(future.done, timeout=30.0), "no answer from the policy node"
-        return future.result()
-
-    return send
+    return functools.partial(ros.call, SampleTrajectories, "/kalm/sample_trajectories", timeout=30.0,
+                             appear_timeout=90.0)
 
 
 def keypoint_request(positions, skill="pull_handle", frame="world", count=5, seed=3, found=None):

@@ -24,7 +24,10 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from kalm_cell.cli import main  # noqa: E402
+from kalm_cell.graph_names import CAMERA_POSE  # noqa: E402
 from kalm_msgs.action import RunSkill  # noqa: E402
+from kalm_msgs_py.bags import first_message  # noqa: E402
+from kalm_msgs_py.poses import pose_to_matrix  # noqa: E402
 from kalm_msgs_py.trajectory import joint_trajectory_to_data  # noqa: E402
 from tests.processes import read_records, start_process, stop_process, wait_for_graph  # noqa: E402
 from tests.ros_harness import wait_for  # noqa: E402
@@ -34,20 +37,6 @@ pytestmark = pytest.mark.graph
 CAMERA_TOPICS = ["/camera/camera/color/image_raw", "/camera/camera/aligned_depth_to_color/image_raw",
                  "/camera/camera/color/camera_info"]
 PLANNED = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def _first_pose(bag: Path, topic: str) -> np.ndarray:
-    from kalm_msgs_py.bags import open_bag
-    from kalm_msgs_py.poses import pose_to_matrix
-
-    reader = open_bag(bag)
-    try:
-        connections = [c for c in reader.connections if c.topic == topic]
-        for connection, _, data in reader.messages(connections=connections):
-            return pose_to_matrix(reader.deserialize(data, connection.msgtype).pose, topic)
-    finally:
-        reader.close()
-    raise AssertionError(f"{bag} has no {topic}")
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +58,7 @@ def robot_cell(tmp_path_factory) -> dict[str, Path]:
     scene_bag = next(p for p in scene.iterdir() if (p / "metadata.yaml").is_file())
     calibration = root / "hand_eye.yaml"
     calibration.write_text(yaml.safe_dump({"frame_id": "base", "camera_in_base":
-                                           _first_pose(scene_bag, "/camera/camera/pose").tolist()}))
+                                           pose_to_matrix(first_message(scene_bag, CAMERA_POSE).pose).tolist()}))
     return {"skill": skill, "scene_bag": scene_bag, "calibration": calibration, "root": root}
 
 
