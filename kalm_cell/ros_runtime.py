@@ -36,7 +36,11 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
             stop.set()
 
     try:
-        node = make_node()
+        try:
+            node = make_node()
+        except ValueError as exc:  # our user-fixable errors (SkillError, PolicyError, bad parameters) say what
+            print(f"{getattr(make_node, '__name__', 'node')}: {exc}", file=sys.stderr)
+            return 2
         executor.add_node(node)
         thread = threading.Thread(target=spin, name="kalm-spin", daemon=True)
         thread.start()

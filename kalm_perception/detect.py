@@ -1,4 +1,8 @@
-"""Run-time detection: find a loaded skill's keypoints in one RGBD frame (no demo, no model needed)."""
+"""Run-time detection: find a loaded skill's keypoints in one RGBD frame (no demo, no model needed).
+
+With a VLM (`locator`, an OpenAIProposer) the new view is first shown to the model with the skill's task, as the
+paper does; its cells are tried first by the registration. Without one, every plausible cluster is searched.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ import numpy as np
 from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
+from kalm_perception.proposal import CellProposal, OpenAIProposer
 from kalm_perception.registration import Registration, RegistrationConfig
 from kalm_perception.skill import Skill, load_skill
 
@@ -22,6 +27,7 @@ class Detection:
     seconds: float
     timings: dict[str, float] = field(default_factory=dict)
     registration: Registration | None = None
+    located: CellProposal | None = None  # the VLM's answer for this view, when a locator is configured
 
     @property
     def num_found(self) -> int:
@@ -32,20 +38,28 @@ class KeypointDetector:
     """Localises the skill's reference object in the frame (registration), then checks every keypoint."""
 
     def __init__(self, skill: Skill | str | Path, match_config: MatchConfig | None = None,
-                 registration_config: RegistrationConfig | None = None) -> None:
+                 registration_config: RegistrationConfig | None = None,
+                 locator: OpenAIProposer | None = None) -> None:
         self.skill = skill if isinstance(skill, Skill) else load_skill(skill)
         support = self.skill.metadata.get("support_height")
         self.matcher = RegistrationMatcher(self.skill.reference, match_config, registration_config, support)
+        self.locator = locator
 
     def detect(self, frame: RGBDFrame) -> Detection:
+        """Raises ProposalError when a configured VLM gives no valid answer (the message names every attempt)."""
         start = time.perf_counter()
-        registration = self.matcher.register(frame)
+        located = self.locator.locate(frame, self.skill.task) if self.locator is not None else None
+        region = self.locator.grid.region(frame.shape, located.cells) if located is not None else None
+        asked = time.perf_counter()
+        registration = self.matcher.register(frame, region=region)
         registered = time.perf_counter()
         matches, registration = self.matcher.match(self.skill.groups, frame, "detect", registration)
         end = time.perf_counter()
         score = 0.0 if registration is None else float(registration.score)
-        return Detection(matches, score, end - start, {"register": registered - start, "check": end - registered},
-                         registration)
+        timings = {"register": registered - asked, "check": end - registered}
+        if located is not None:
+            timings["locate"] = asked - start
+        return Detection(matches, score, end - start, timings, registration, located)
 
     def positions(self, detection: Detection) -> np.ndarray:
         """(K, 3) positions, NaN for keypoints not found."""

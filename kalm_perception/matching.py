@@ -105,9 +105,10 @@ class RegistrationMatcher:
         self.registration_config = registration_config or RegistrationConfig()
 
     def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True,
-                 admissible: Callable[[np.ndarray], bool] | None = None) -> Registration | None:
+                 admissible: Callable[[np.ndarray], bool] | None = None, region: np.ndarray | None = None
+                 ) -> Registration | None:
         return register(self.reference, frame, self.registration_config, extra=extra, search=search,
-                        support_height=self.support_height, admissible=admissible)
+                        support_height=self.support_height, admissible=admissible, region=region)
 
     def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str = "detect",
               registration: Registration | None = None, extra: list[np.ndarray] | None = None,

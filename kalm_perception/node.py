@@ -34,6 +34,7 @@ from kalm_msgs_py.poses import pose_to_matrix
 from kalm_msgs_py.stamps import time_to_seconds
 from kalm_perception.detect import Detection, KeypointDetector
 from kalm_perception.geometry import FrameError, RGBDFrame
+from kalm_perception.proposal import ProposalError, make_proposer
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -63,12 +64,19 @@ class PerceptionNode(Node):
         p("frame_wait", 5.0, ParameterDescriptor(description="s a detection waits for the camera's first frames"))
         p("image_reliability", "reliable",
           ParameterDescriptor(description="camera topics' QoS: reliable (realsense2_camera's default) or best_effort"))
+        p("vlm", "offline", ParameterDescriptor(description="offline (search every cluster) or openai:<model>: "
+                                                         "ask the VLM where the task object is in each view"))
+        p("base_url", "", ParameterDescriptor(description="OpenAI-compatible endpoint (default $OPENAI_BASE_URL); "
+                                                          "the key is read from $OPENAI_API_KEY"))
         self._detector: KeypointDetector | None = None
         skill_dir = str(self.get_parameter("skill_dir").value)
         if skill_dir:
-            self._detector = KeypointDetector(skill_dir)
+            vlm = self._str("vlm")
+            locator = make_proposer(vlm, self._str("base_url") or None) if vlm != "offline" else None
+            self._detector = KeypointDetector(skill_dir, locator=locator)
             self.get_logger().info(f"loaded skill '{self._detector.skill.name}' "
-                                   f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}")
+                                   f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}, "
+                                   f"run-time proposals: {vlm}")
         self._lock = threading.Lock()
         self._colors: deque = deque(maxlen=5)
         self._depths: deque = deque(maxlen=5)
@@ -139,7 +147,11 @@ class PerceptionNode(Node):
         except (MessageFormatError, FrameError, LookupError) as exc:
             response.success, response.message = False, str(exc)
             return response
-        detection = self._detector.detect(frame)
+        try:
+            detection = self._detector.detect(frame)
+        except ProposalError as exc:
+            response.success, response.message = False, f"VLM ({self._str('vlm')}): {exc}"
+            return response
         keypoints = self._keypoints(detection, color_msg)
         response.keypoints = keypoint_set_to_msg(keypoints)
         response.unmatched_reasons = [m.reason for m in detection.matches]

@@ -8,7 +8,9 @@ Backends:
 - `openai:<model>`: any OpenAI-compatible endpoint (base_url; API key from an environment variable, never logged).
   A labelled grid overlay is sent with the task; the model reasons first, then answers JSON that is validated and
   retried with the reason on failure. The mask choice is a second query with numbered mask overlays in the same
-  conversation.
+  conversation. At run time (`locate`) the same grid query on the new view says where the task object is; the
+  detector tries the scene clusters inside those cells first. The offline backend has no run-time query: without
+  a demo there is nothing to ground it in, so detection searches every plausible cluster.
 """
 
 from __future__ import annotations
@@ -274,6 +276,15 @@ Then, on the last lines, answer with a JSON block exactly like
 using only cell labels drawn in the image (rows {rows}, columns 1-{cols}); list every cell the part
 overlaps.{feedback}"""
 
+LOCATE_PROMPT = """You see the robot's camera view of a new scene with a labelled grid drawn over it.
+Task: "{task}".
+First think step by step: which object in this image is the one the task acts on, and where is it?
+Then, on the last lines, answer with a JSON block exactly like
+```json
+{{"object": "...", "cells": ["B3", "B4"]}}
+```
+using only cell labels drawn in the image (rows {rows}, columns 1-{cols}); list every cell the object overlaps."""
+
 MASK_PROMPT = """Here is the same image with {count} candidate masks, numbered 1 to {count}.
 Think step by step about which mask covers the task-relevant part you described, then answer with a JSON block
 ```json
@@ -354,24 +365,31 @@ class OpenAIProposer:
             raise ValueError("JSON answer is not an object")
         return value
 
-    def propose_cells(self, demo: Demo, task: str, round_index: int, feedback: str = "") -> CellProposal:
-        self.messages = []  # each round starts a fresh conversation (the mask query continues it)
-        extra = f"\nA previous answer did not work: {feedback}. Choose differently." if feedback else ""
-        prompt = CELL_PROMPT.format(task=task, rows=f"A-{string.ascii_uppercase[self.grid.rows - 1]}",
-                                    cols=self.grid.cols, feedback=extra)
+    def _rows(self) -> str:
+        return f"A-{string.ascii_uppercase[self.grid.rows - 1]}"
 
-        def validate(text: str) -> list[str]:
-            value = self._json(text)
-            cells = value.get("cells")
-            if not isinstance(cells, list) or not cells or not all(isinstance(c, str) for c in cells):
-                raise ValueError("'cells' must be a non-empty list of labels")
-            for cell in cells:
-                self.grid.parse(cell)
-            return [c.strip().upper() for c in cells]
+    def _cells(self, text: str) -> list[str]:
+        cells = self._json(text).get("cells")
+        if not isinstance(cells, list) or not cells or not all(isinstance(c, str) for c in cells):
+            raise ValueError("'cells' must be a non-empty list of labels")
+        for cell in cells:
+            self.grid.parse(cell)
+        return [c.strip().upper() for c in cells]
 
-        content = [{"type": "text", "text": prompt}, _image_content(draw_grid(demo.frame.rgb, self.grid))]
-        cells, text = self._ask(content, validate)
+    def _ask_cells(self, frame: RGBDFrame, prompt: str) -> CellProposal:
+        self.messages = []  # a fresh conversation (the mask query continues it)
+        content = [{"type": "text", "text": prompt}, _image_content(draw_grid(frame.rgb, self.grid))]
+        cells, text = self._ask(content, self._cells)
         return CellProposal(list(cells), text.strip())
+
+    def propose_cells(self, demo: Demo, task: str, round_index: int, feedback: str = "") -> CellProposal:
+        extra = f"\nA previous answer did not work: {feedback}. Choose differently." if feedback else ""
+        return self._ask_cells(demo.frame, CELL_PROMPT.format(task=task, rows=self._rows(), cols=self.grid.cols,
+                                                              feedback=extra))
+
+    def locate(self, frame: RGBDFrame, task: str) -> CellProposal:
+        """Run time: the grid cells of `frame` that hold the task object."""
+        return self._ask_cells(frame, LOCATE_PROMPT.format(task=task, rows=self._rows(), cols=self.grid.cols))
 
     def choose_mask(self, frame: RGBDFrame, masks: list[np.ndarray], task: str) -> MaskChoice:
         if not masks:

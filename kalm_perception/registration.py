@@ -30,12 +30,14 @@ from kalm_perception.geometry import (
     estimate_normals,
     in_image,
     invert,
+    pixel_index,
     project,
     rigid,
     rotation_about_z,
     to_cloud,
     to_tensor_cloud,
     transform_points,
+    world_to_pixels,
 )
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -429,8 +431,8 @@ def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start:
 
 def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig | None = None,
              seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
-             support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None
-             ) -> Registration | None:
+             support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None,
+             region: np.ndarray | None = None) -> Registration | None:
     """Best registration of the reference object into `frame` over all plausible clusters, or None.
 
     extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
@@ -439,6 +441,8 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     `accept_score` ends the search. Hypotheses are ranked on 1 cm clouds; the best gets a final ICP and score
     at the reference's full resolution. admissible: only transforms it accepts count (e.g. those that
     carry the seed's gripper contact onto this demo's), so a flip that scores higher cannot end the search.
+    region: an (H, W) image mask where the task object should be (a VLM's answer at run time): clusters seen
+    inside it are tried first, most inside first.
     """
     admissible = admissible or (lambda _T: True)
     config = config or RegistrationConfig()
@@ -448,7 +452,10 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     scorer = SceneScorer(frame, config)
     results: list[tuple[float, float, float, np.ndarray, int]] = []
     targets = []
-    for number, index in enumerate(plausible_clusters(points, colors, keep, source, config)):
+    candidates = plausible_clusters(points, colors, keep, source, config)
+    if region is not None:
+        candidates = in_region_first(candidates, points, frame, region)
+    for number, index in enumerate(candidates):
         normals = estimate_normals(points[index], radius=3 * config.voxel, toward=frame.camera_position)
         fpfh = compute_fpfh(points[index], normals, config.fpfh_radius) if search else np.zeros((len(index), 33))
         target = ObjectCloud(points[index], colors[index], normals, fpfh)
@@ -500,6 +507,21 @@ def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, s
         refined = icp_refine(small_source, small_target, start, config, keep_height=keep_height)
         out.append(better(scorer, small_source, refined, start))
     return out
+
+
+def in_region_first(groups: list[np.ndarray], points: np.ndarray, frame: RGBDFrame, region: np.ndarray
+                    ) -> list[np.ndarray]:
+    """Clusters reordered by the share of their points that project into `region`, highest first (stable: the
+    largest-first order stays among equals). Clusters outside it are kept, after the others."""
+    if region.shape != frame.shape:
+        raise ValueError(f"region mask {region.shape} does not match the frame's {frame.shape}")
+
+    def inside(index: np.ndarray) -> float:
+        uv = pixel_index(frame, world_to_pixels(frame, points[index]))
+        return float(region[uv[:, 1], uv[:, 0]].mean())
+
+    shares = [inside(index) for index in groups]
+    return [groups[k] for k in sorted(range(len(groups)), key=lambda k: -shares[k])]
 
 
 def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray, source: ObjectCloud,

@@ -105,3 +105,14 @@ def descriptor_field(local: np.ndarray, dim: int = 16, seed: int = 0, frequency:
     values = np.cos(np.nan_to_num(local) @ directions + phases)
     values[~np.isfinite(local).all(axis=2)] = rng.normal(size=dim)  # background: one arbitrary descriptor
     return values / np.linalg.norm(values, axis=2, keepdims=True)
+
+
+def copy_at(xy: tuple[float, float], parts: list[Part] = OBJECT) -> list[Part]:
+    """A second, unrotated copy of the object at `xy`, as world-placed clutter for `render`."""
+    return [Part(p.size, (p.offset[0] + xy[0], p.offset[1] + xy[1], p.offset[2]), p.colour) for p in parts]
+
+
+def clutter_mask(frame: RGBDFrame, local: np.ndarray) -> np.ndarray:
+    """Pixels above the table that are not the object (`local` from `render`): the clutter."""
+    above = frame.valid & (np.nan_to_num(frame.points_world()[..., 2], nan=-1.0) > 0.004)
+    return above & ~np.isfinite(local).all(axis=2)

@@ -8,11 +8,12 @@ import pytest
 from kalm_perception.detect import KeypointDetector
 from kalm_perception.distill import DistillationError, DistillConfig, Distiller
 from kalm_perception.geometry import transform_points
-from kalm_perception.proposal import CellProposal, Demo, Grid, MaskChoice
+from kalm_perception.proposal import CellProposal, Demo, Grid, MaskChoice, OpenAIProposer, ProposalError
 from kalm_perception.registration import RegistrationConfig
 from kalm_perception.segmentation import OfflineSegmenter
 from kalm_perception.skill import SkillError, load_skill, write_skill
-from tests.kalm_perception.perception_scenes import Part, object_pose, orbit, render
+from tests.kalm_perception.perception_scenes import Part, clutter_mask, copy_at, object_pose, orbit, render
+from tests.kalm_perception.stub_vlm import StubChat
 
 CLUTTER = [Part((0.08, 0.08, 0.06), (-0.35, 0.15, 0.0), (200, 60, 200))]  # only in the seeding demo
 HANDLE = np.array([0.0, -0.06, 0.06])
@@ -85,10 +86,15 @@ def test_matches_in_every_demo_are_near_the_truth(distilled):
         assert found and max(np.linalg.norm(p - t) for p, t in found) < 0.015
 
 
-def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
+def written(distilled, tmp_path):
     demos, _, result, _ = distilled
-    out = write_skill(tmp_path / "drawer", "drawer", result, [d.frame for d in demos], Grid(4, 4),
-                      np.zeros((4, 64), np.float32), np.zeros((4, 33), np.float32), {"vlm": "scripted"}, {})
+    return write_skill(tmp_path / "drawer", "drawer", result, [d.frame for d in demos], Grid(4, 4),
+                       np.zeros((4, 64), np.float32), np.zeros((4, 33), np.float32), {"vlm": "scripted"}, {})
+
+
+def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
+    _, _, result, _ = distilled
+    out = written(distilled, tmp_path)
     for name in ("skill.json", "keypoints.json", "keypoints.npz", "reference.npz", "report.md", "keypoints.png",
                  "round1_candidates.png", "round2_masks.png"):
         assert (out / name).is_file(), name
@@ -103,6 +109,34 @@ def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
     truth = transform_points(pose, result.keypoints)
     errors = [np.linalg.norm(m.position - t) for m, t in zip(detection.matches, truth, strict=True) if m.found]
     assert len(errors) >= 3 and max(errors) < 0.015
+
+
+def test_run_time_vlm_says_which_object_to_detect(distilled, tmp_path, stub):
+    """Two identical objects in view: the keypoints land on the one whose cells the VLM names."""
+    _, _, result, _ = distilled
+    skill = load_skill(written(distilled, tmp_path))
+    pose, copy_xy = object_pose(30, (-0.05, -0.16)), (0.05, 0.16)
+    frame, local = render(orbit(-20, 50, distance=1.0), pose, clutter=copy_at(copy_xy), name="two objects")
+    grid = Grid(4, 4)
+    truths = {"object": transform_points(pose, result.keypoints), "copy": result.keypoints + [*copy_xy, 0.0]}
+    masks = {"object": np.isfinite(local).all(axis=2), "copy": clutter_mask(frame, local)}
+    locator = OpenAIProposer("stub-vlm", base_url=stub, api_key_env="KALM_TEST_KEY", grid=grid)
+    detector = KeypointDetector(skill, registration_config=REGISTRATION, locator=locator)
+    for name in ("copy", "object"):
+        v, u = np.nonzero(masks[name])
+        cells = sorted({grid.cell_of(frame.shape, (a, b)) for a, b in zip(u, v, strict=True)})
+        StubChat.replies = [f"The drawer is the {name}.\n```json\n" + json.dumps({"object": "drawer", "cells": cells})
+                            + "\n```"]
+        detection = detector.detect(frame)
+        assert detection.located.cells == cells and "locate" in detection.timings
+        errors = [np.linalg.norm(m.position - t) for m, t in zip(detection.matches, truths[name], strict=True)
+                  if m.found]
+        assert len(errors) >= 3 and max(errors) < 0.015, name
+    prompt = StubChat.requests[-1]["body"]["messages"][0]["content"]
+    assert "open the drawer" in prompt[0]["text"] and prompt[1]["image_url"]["url"].startswith("data:image/png")
+    StubChat.replies = [500, 500, 500]
+    with pytest.raises(ProposalError, match="attempt 3: HTTP 500"):
+        detector.detect(frame)
 
 
 def test_failure_report_when_no_round_passes():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
@@ -23,7 +24,8 @@ from kalm_perception.proposal import Grid
 from kalm_perception.segmentation import OfflineSegmenter
 from kalm_perception.skill import write_skill
 from tests.kalm_perception.demo_bags import write_demo_bags
-from tests.kalm_perception.perception_scenes import K, object_pose, orbit, render
+from tests.kalm_perception.perception_scenes import K, clutter_mask, copy_at, object_pose, orbit, render
+from tests.kalm_perception.stub_vlm import StubChat
 from tests.kalm_perception.test_distill import REGISTRATION, ScriptedProposer, make_demos
 from tests.ros_harness import wait_for
 
@@ -58,8 +60,8 @@ def skill_dir(tmp_path_factory):
     return out, result.keypoints
 
 
-def request_for(pose, camera):
-    frame, _ = render(camera, pose, name="request")
+def request_for(pose, camera, clutter=()):
+    frame, _ = render(camera, pose, name="request", clutter=clutter)
     request = DetectKeypoints.Request(skill="drawer", use_latest=False)
     request.color = array_to_image(frame.rgb, "rgb8", "camera")
     request.depth = metres_to_depth_image(frame.depth, "32FC1", "camera")
@@ -96,6 +98,38 @@ def test_detection_service_markers_and_errors(ros, skill_dir):
         assert not other.success and "'lever' requested but 'drawer' is loaded" in other.message
     finally:
         stop(process)
+
+
+def test_detection_asks_the_configured_vlm_and_names_it_when_it_fails(ros, skill_dir, stub, monkeypatch):
+    directory, keypoints = skill_dir
+    monkeypatch.setenv("OPENAI_API_KEY", "sk-node-key")
+    pose, copy_xy = object_pose(30, (-0.05, -0.16)), (0.05, 0.16)
+    camera = orbit(-20, 50, distance=1.0)
+    frame, local = render(camera, pose, clutter=copy_at(copy_xy))
+    v, u = np.nonzero(clutter_mask(frame, local))
+    cells = sorted({Grid().cell_of(frame.shape, (a, b)) for a, b in zip(u, v, strict=True)})  # the node's grid
+    StubChat.replies = ['The copy.\n```json\n{"object": "drawer", "cells": ' + json.dumps(cells) + '}\n```',
+                        500, 500, 500]
+    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "vlm:=openai:stub-vlm",
+                    f"base_url:={stub}")
+    try:
+        request = request_for(pose, camera, copy_at(copy_xy))
+        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", request, 60)
+        assert response.success, response.message
+        found = [k for k in response.keypoints.keypoints if k.found]
+        truth = keypoints + [*copy_xy, 0.0]  # on the copy the VLM named, not on the object it would register
+        assert len(found) >= 3 and all(np.linalg.norm([k.position.x - truth[k.id][0], k.position.y - truth[k.id][1],
+                                                       k.position.z - truth[k.id][2]]) < 0.015 for k in found)
+        assert StubChat.requests[0]["auth"] == "Bearer sk-node-key"
+        failed = ros.call(DetectKeypoints, "/kalm/detect_keypoints", request, 60)
+        assert not failed.success and failed.message.startswith("VLM (openai:stub-vlm)")
+        assert "HTTP 500" in failed.message
+    finally:
+        output = stop(process)
+    assert "sk-node-key" not in output
+    bad = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "vlm:=gpt")
+    output, _ = bad.communicate(timeout=60)
+    assert bad.returncode == 2 and "unknown proposal backend 'gpt'" in output and "Traceback" not in output
 
 
 def test_distill_action_feedback_result_and_cancel(ros, tmp_path):

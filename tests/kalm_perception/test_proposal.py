@@ -1,11 +1,5 @@
 """Proposal backends: the offline contact cue and the OpenAI-compatible VLM against a stub server."""
 
-import contextlib
-import json
-import threading
-import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-
 import numpy as np
 import pytest
 
@@ -20,6 +14,7 @@ from kalm_perception.proposal import (
     make_proposer,
 )
 from tests.kalm_perception.perception_scenes import object_pose, orbit, render
+from tests.kalm_perception.stub_vlm import StubChat
 
 
 def demo_touching(point, closes=True):
@@ -62,52 +57,6 @@ def test_a_gripper_closing_away_from_the_scene_is_no_contact():
     closed_early[2:] = 1.0
     contact = find_contacts(Demo(demo.frame, demo.ee_positions, closed_early, name="push demo"))[0]
     assert np.linalg.norm(contact.position - target) < 0.02  # not the scene point nearest the start
-
-
-class StubChat(BaseHTTPRequestHandler):
-    """Answers /chat/completions from a queue of scripted replies: text, an HTTP status, or a delay."""
-
-    replies: list = []
-    requests: list = []
-
-    def do_POST(self):  # noqa: N802 (http.server API)
-        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-        StubChat.requests.append({"body": body, "auth": self.headers.get("Authorization")})
-        reply = StubChat.replies.pop(0)
-        if isinstance(reply, int):
-            self.send_response(reply)
-            self.send_header("Content-Type", "application/json")
-            self.end_headers()
-            self.wfile.write(b'{"error": {"message": "boom"}}')
-            return
-        if isinstance(reply, float):
-            time.sleep(reply)
-            reply = "too late"
-        payload = {"id": "x", "object": "chat.completion", "created": 0, "model": body["model"],
-                   "choices": [{"index": 0, "finish_reason": "stop",
-                                "message": {"role": "assistant", "content": reply}}]}
-        data = json.dumps(payload).encode()
-        self.send_response(200)
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(data)))
-        self.end_headers()
-        with contextlib.suppress(BrokenPipeError):  # the client gave up (the timeout case)
-            self.wfile.write(data)
-
-    def log_message(self, *args):
-        pass
-
-
-@pytest.fixture
-def stub(monkeypatch):
-    server = ThreadingHTTPServer(("127.0.0.1", 0), StubChat)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    StubChat.replies, StubChat.requests = [], []
-    monkeypatch.setenv("KALM_TEST_KEY", "sk-secret-value")
-    yield f"http://127.0.0.1:{server.server_address[1]}/v1"
-    server.shutdown()
-    server.server_close()
 
 
 def proposer(url, timeout=5.0):

@@ -7,7 +7,7 @@ from kalm_perception.geometry import transform_points
 from kalm_perception.matching import MatchConfig, RegistrationMatcher, make_groups
 from kalm_perception.reference import fuse_reference
 from kalm_perception.registration import RegistrationConfig, SceneScorer, make_object_cloud, register, rotation_about_z
-from tests.kalm_perception.perception_scenes import object_pose, orbit, render
+from tests.kalm_perception.perception_scenes import clutter_mask, copy_at, object_pose, orbit, render
 
 HANDLE = np.array([0.0, -0.06, 0.06])
 CONFIG = RegistrationConfig(voxel=0.006, fpfh_radius=0.03, plane_min_points=100, min_cluster_points=30)
@@ -111,3 +111,22 @@ def test_registration_keeps_only_transforms_that_carry_the_contact():
     elsewhere = demo_contact + np.array([0.3, 0.0, 0.0])  # no placement of the object puts the handle there
     assert register(reference, frame, CONFIG, admissible=carries_contact(seed_contact, elsewhere, 0.04)) is None
 
+
+
+def test_a_region_picks_which_of_two_identical_objects_is_registered():
+    """The run-time VLM answer: clusters inside its cells are tried first."""
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    pose, copy_xy = object_pose(30, (-0.05, -0.16)), (0.05, 0.16)
+    frame, local = render(orbit(-20, 50, distance=1.0), pose, clutter=copy_at(copy_xy), name="two objects")
+    on_object, on_copy = np.isfinite(local).all(axis=2), clutter_mask(frame, local)
+    assert on_object.sum() > 300 and on_copy.sum() > 300  # both in view
+    handle_on = {"object": transform_points(pose, HANDLE[None])[0],
+                 "copy": HANDLE + np.array([copy_xy[0], copy_xy[1], 0.0])}
+    for name, region in (("object", on_object), ("copy", on_copy)):
+        result = register(reference, frame, CONFIG, region=region)
+        assert result is not None
+        handle = transform_points(result.transform, HANDLE[None])[0]
+        assert np.linalg.norm(handle - handle_on[name]) < 0.01, name
+    with pytest.raises(ValueError, match="region mask"):
+        register(reference, frame, CONFIG, region=np.ones((4, 4), bool))

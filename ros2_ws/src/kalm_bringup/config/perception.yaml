@@ -11,6 +11,8 @@
     world_frame: "world"
     sync_slop: 0.05                   # s between colour and depth stamps
     frame_wait: 5.0                   # s a detection waits for the camera's first frames
+    vlm: "offline"                    # or openai:<model>: ask the VLM where the task object is in each view
+    base_url: ""                      # OpenAI-compatible endpoint (empty: $OPENAI_BASE_URL); key in $OPENAI_API_KEY
 /kalm/distill:
   ros__parameters:
     skills_root: "skills"             # output when a goal gives a skill_name but no output_dir
