@@ -1,6 +1,7 @@
 """`kalm bench cell`: every sim task through the full graph, as `make demo` runs one.
 
     kalm bench cell --tasks all --demos 10 --trials 50 --out DIR [--steps N] [--camera-distance 0.9 1.3]
+    kalm bench cell --tasks all --trials 50 --reuse EARLIER_OUT --out DIR   (trials only, with earlier skills)
 
 Per task: record demos with the scripted expert, distill through the /kalm/distill action (offline backends),
 train the Diffuser, launch sim_cell.launch.yaml and run trials on new scenes through /kalm/run_skill (perception,
@@ -29,6 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--first-seed", type=int, default=1000, help="scene seed of each task's first trial")
     parser.add_argument("--camera-distance", type=float, nargs=2, default=CELL_CAMERA_DISTANCE,
                         metavar=("MIN", "MAX"), help="scene camera distance range in m (default 0.9 1.3)")
+    parser.add_argument("--reuse", type=Path, help="an earlier run's --out: run trials with its trained skills "
+                        "(EARLIER/TASK/skills/TASK), no recording, distillation or training")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
 
 
@@ -38,6 +41,13 @@ def parse_tasks(text: str) -> list[str]:
     if unknown or not tasks:
         raise CliError(f"--tasks: unknown task(s) {unknown or [text]} (known: {', '.join(SIM_TASKS)}, or all)")
     return tasks
+
+
+def reused_skill(earlier: Path, task: str) -> tuple[Path, dict[str, float]]:
+    skill_dir = earlier.resolve() / task / "skills" / task
+    if not (skill_dir / "policy" / "checkpoint.pt").is_file():
+        raise CliError(f"--reuse: {skill_dir} holds no trained skill (policy/checkpoint.pt missing)")
+    return skill_dir, {}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -52,8 +62,8 @@ def run(args: argparse.Namespace) -> int:
         step_banner(f"task {number}/{len(tasks)}: {task}")
         started = time.monotonic()
         try:
-            skill_dir, timings = prepare_skill(task, args.demos, out / task, tuple(args.camera_distance),
-                                               args.steps)
+            skill_dir, timings = (reused_skill(args.reuse, task) if args.reuse else
+                                  prepare_skill(task, args.demos, out / task, tuple(args.camera_distance), args.steps))
         except CliError as exc:  # a task whose skill could not be made scores 0 and the benchmark goes on
             print(f"{task}: {exc}", flush=True)
             results[task] = {"success_rate": 0.0, "trials": 0, "error": str(exc),

@@ -82,6 +82,7 @@ class PerceptionNode(Node):
         self._depths: deque = deque(maxlen=5)
         self._info = None
         self._camera_pose: np.ndarray | None = None
+        self._camera_pose_stamp = -np.inf
         self._waited_for_pose = False
         self.create_subscription(PoseStamped, self._str("camera_pose_topic"), self._on_camera_pose, LATCHED,
                                  callback_group=ReentrantCallbackGroup())
@@ -110,15 +111,21 @@ class PerceptionNode(Node):
         self._info = msg
 
     def _on_camera_pose(self, msg: PoseStamped) -> None:
-        self._camera_pose = pose_to_matrix(msg.pose, self._str("camera_pose_topic"))
+        pose = pose_to_matrix(msg.pose, self._str("camera_pose_topic"))
+        with self._lock:
+            self._camera_pose, self._camera_pose_stamp = pose, time_to_seconds(msg.header.stamp)
 
     def _latest_pair(self):
+        """(colour, depth, camera pose or None): the newest pair taken no earlier than the camera pose (a camera
+        that moved, e.g. the simulator's after a reset, makes older frames belong to its old pose), or None."""
         slop = float(self.get_parameter("sync_slop").value)
         with self._lock:
             for stamp, color in reversed(self._colors):
+                if stamp < self._camera_pose_stamp - slop:
+                    break
                 depth = nearest(self._depths, stamp, slop)
                 if depth is not None:
-                    return color, depth[1]
+                    return color, depth[1], self._camera_pose
         return None
 
     def _wait_for_frames(self):
@@ -165,13 +172,16 @@ class PerceptionNode(Node):
     def _frame(self, request) -> tuple[RGBDFrame, Image]:
         if request.use_latest:
             pair = self._wait_for_frames()
+            if pair is None and self._colors and np.isfinite(self._camera_pose_stamp):
+                raise LookupError(f"no colour + depth frame taken since the camera pose on "
+                                  f"{self._str('camera_pose_topic')} changed (stamp {self._camera_pose_stamp:.3f} s)")
             if pair is None or self._info is None:
                 raise LookupError("no synchronised colour + depth + camera_info received yet on "
                                   f"{self._str('color_topic')}, {self._str('depth_topic')}, "
                                   f"{self._str('camera_info_topic')}")
-            color, depth = pair
+            color, depth, pose = pair
             info = self._info
-            pose = self._camera_pose if self._camera_pose is not None else self._static_camera_pose()
+            pose = pose if pose is not None else self._static_camera_pose()
         else:
             color, depth, info = request.color, request.depth, request.camera_info
             pose = pose_to_matrix(request.camera_pose, "camera_pose")

@@ -117,7 +117,7 @@ class SimBridgeNode(Node):
         self.bridge = SimBridge(config)
         self._latest: BridgeOutputs | None = None
         self._gate = OneTrajectoryAtATime(self.get_logger())
-        self._pose_due = True
+        self._published_camera: np.ndarray | None = None  # extrinsics last sent on the camera-pose topic
         self._clock_publisher = self.create_publisher(Clock, "/clock", 10)
         self._joints = self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
         self._tool = self.create_publisher(PoseStamped, "/franka_robot_state_broadcaster/current_pose", BEST_EFFORT)
@@ -179,9 +179,12 @@ class SimBridgeNode(Node):
         self._tool.publish(self._pose(out.tool_pose, stamp, self.base_frame))
         if out.scene_frame is not None:
             self._scene.publish(out.scene_frame)
-            if self._pose_due:
-                self._camera_pose.publish(self._pose(out.scene_frame.extrinsics, stamp, self.base_frame))
-                self._pose_due = False
+            # Sent with the first frame seen from a new camera pose, stamped like it: frames rendered before a
+            # reset still sit in the outbox, so a flag set by the reset would send their (old) pose instead.
+            extrinsics = out.scene_frame.extrinsics
+            if self._published_camera is None or not np.array_equal(extrinsics, self._published_camera):
+                self._camera_pose.publish(self._pose(extrinsics, stamp, self.base_frame))
+                self._published_camera = extrinsics.copy()
         if out.wrist_frame is not None:
             self._wrist.publish(out.wrist_frame)
             self._wrist_pose.publish(self._pose(out.wrist_frame.extrinsics, stamp, self.base_frame))
@@ -212,7 +215,6 @@ class SimBridgeNode(Node):
         except ValueError as exc:
             response.success, response.message = False, str(exc)
             return response
-        self._pose_due = True
         response.success = True
         response.message = (f"task {sample.task} seed {sample.seed}: object at "
                             f"({sample.object_xy[0]:.3f}, {sample.object_xy[1]:.3f}) yaw "

@@ -59,3 +59,32 @@ def test_a_task_whose_skill_fails_scores_zero_and_the_others_still_run(tmp_path,
     assert results["mean_success_rate"] == pytest.approx(1 / 3)
     table = (tmp_path / "table.md").read_text()
     assert "| drawer-close | 0 | 0 |" in table and "distillation failed" in table and "**33**" in table
+
+
+def test_reuse_runs_trials_with_the_earlier_skills_and_trains_nothing(tmp_path, monkeypatch):
+    import kalm_cell.bench_cell as bench
+    from kalm_cell.cli import main
+
+    earlier = tmp_path / "earlier"
+    checkpoint = earlier / "drawer-open" / "skills" / "drawer-open" / "policy" / "checkpoint.pt"
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b"weights")
+    used = []
+
+    def prepare(*_args):
+        raise AssertionError("--reuse must not record, distill or train")
+
+    def trials(skill_dir, task, skill, count, first_seed, dry_run, out, camera_distance):
+        used.append(skill_dir)
+        out.mkdir(parents=True)
+        (out / "results.json").write_text(json.dumps({"success_rate": 1.0, "trials": [{"seed": 0}] * count}))
+        return out / "report.md"
+
+    monkeypatch.setattr(bench, "prepare_skill", prepare)
+    monkeypatch.setattr(bench, "run_trials", trials)
+    assert main(["bench", "cell", "--tasks", "drawer-open,lever-pull", "--trials", "3", "--reuse", str(earlier),
+                 "--out", str(tmp_path / "again")]) == 0
+    assert used == [checkpoint.parents[1].resolve()]
+    results = json.loads((tmp_path / "again" / "results.json").read_text())
+    assert results["tasks"]["drawer-open"]["success_rate"] == 1.0
+    assert "no trained skill" in results["tasks"]["lever-pull"]["error"]

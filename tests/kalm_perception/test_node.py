@@ -100,6 +100,49 @@ def test_detection_service_markers_and_errors(ros, skill_dir):
         stop(process)
 
 
+def test_latest_frame_must_be_newer_than_the_camera_pose(ros, skill_dir):
+    """A camera that moved (the simulator's after a reset) makes older frames useless: they are not detected in."""
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from kalm_cell.qos import camera_qos
+    from kalm_msgs_py.stamps import make_header
+
+    directory, keypoints = skill_dir
+    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=1.0")
+    try:
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        images = {name: ros.node.create_publisher(kind, topic, camera_qos()) for name, kind, topic in (
+            ("color", Image, "/camera/camera/color/image_raw"),
+            ("depth", Image, "/camera/camera/aligned_depth_to_color/image_raw"),
+            ("info", CameraInfo, "/camera/camera/color/camera_info"))}
+        pose_publisher = ros.node.create_publisher(PoseStamped, "/camera/camera/pose", latched)
+        pose, camera = object_pose(-80, (0.03, 0.0)), orbit(-150, 50)
+        frame = request_for(pose, camera)
+
+        def publish_frame(stamp: float) -> None:
+            for name, msg in (("color", frame.color), ("depth", frame.depth), ("info", frame.camera_info)):
+                msg.header = make_header("camera", stamp)
+                images[name].publish(msg)
+
+        assert wait_for(lambda: all(p.get_subscription_count() for p in (*images.values(), pose_publisher)), 30)
+        publish_frame(1.0)
+        pose_publisher.publish(PoseStamped(header=make_header("world", 2.0), pose=frame.camera_pose))
+        latest = DetectKeypoints.Request(skill="drawer", use_latest=True)
+        stale = ros.call(DetectKeypoints, "/kalm/detect_keypoints", latest, 60, appear_timeout=30)
+        assert not stale.success and "no colour + depth frame taken since the camera pose" in stale.message
+        publish_frame(3.0)
+        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", latest, 60)
+        assert response.success, response.message
+        truth = transform_points(pose, keypoints)
+        found = [k for k in response.keypoints.keypoints if k.found]
+        assert len(found) >= 3 and all(np.linalg.norm([k.position.x - truth[k.id][0], k.position.y - truth[k.id][1],
+                                                       k.position.z - truth[k.id][2]]) < 0.015 for k in found)
+    finally:
+        stop(process)
+
+
 def test_detection_asks_the_configured_vlm_and_names_it_when_it_fails(ros, skill_dir, stub, monkeypatch):
     directory, keypoints = skill_dir
     monkeypatch.setenv("OPENAI_API_KEY", "sk-node-key")

@@ -117,14 +117,37 @@ def test_trajectory_beyond_a_joint_limit_is_rejected_and_nothing_moves(ros, late
     assert np.abs(_arm(latest) - start).max() < 1e-3
 
 
+def _stamp(msg) -> float:
+    return msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+
+
+def _table_height_seen(latest: Latest) -> float:
+    """Median world height of the depth frame's points, placed with the camera-pose topic: ~0 (the table top)
+    only when that pose is the pose the frame was rendered from."""
+    from kalm_msgs_py.poses import pose_to_matrix
+    from kalm_perception.geometry import backproject
+
+    depth = depth_to_metres(latest.messages["depth"])
+    K = camera_info_to_intrinsics(latest.messages["info"]).matrix
+    points = backproject(depth, K)[np.isfinite(depth) & (depth > 0)]
+    T = pose_to_matrix(latest.messages["pose"].pose)
+    return float(np.median(points @ T[:3, :3].T[:, 2] + T[2, 3]))
+
+
 def test_reset_service_changes_task_and_seed(ros, latest: Latest) -> None:
     client = ros.node.create_client(ResetCell, "/kalm/sim/reset")
     assert client.wait_for_service(timeout_sec=30)
+    assert abs(_table_height_seen(latest)) < 0.03
+    before = latest.messages["pose"]
     answer = client.call_async(ResetCell.Request(task="button-top", seed=3))
     assert wait_for(answer.done, timeout=60)
     assert answer.result().success, answer.result().message
     assert wait_for(lambda: latest.messages["task"].task == "button-top" and latest.messages["task"].seed == 3,
                     timeout=30)
+    # The camera moved: its new pose is published with (and stamped like) the first frame rendered from it.
+    assert wait_for(lambda: latest.messages["pose"] is not before
+                    and _stamp(latest.messages["depth"]) >= _stamp(latest.messages["pose"]), timeout=30)
+    assert abs(_table_height_seen(latest)) < 0.03
     bad = client.call_async(ResetCell.Request(task="juggle", seed=0))
     assert wait_for(bad.done, timeout=30)
     assert not bad.result().success and "unknown task 'juggle'" in bad.result().message
