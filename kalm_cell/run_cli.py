@@ -53,12 +53,16 @@ def skill_identity(skill_dir: Path, task: str | None) -> tuple[str, str]:
 @contextmanager
 def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
               camera_distance: tuple[float, float] = (1.5, 2.0)):
-    """The sim cell graph as a `kalm launch` child process, stopped with SIGINT on exit."""
+    """The sim cell graph as a `kalm launch` child process, stopped with SIGINT on exit.
+
+    The simulator runs in real time, as the arm would: as fast as possible, it renders the camera without pause
+    and takes a core from the nodes that are deciding (motion then lasts its real duration).
+    """
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "w") as log:
         process = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup",
                                     "sim_cell.launch.yaml", f"skill_dir:={skill_dir.resolve()}", f"task:={task}",
-                                    f"seed:={first_seed}", "real_time:=false",
+                                    f"seed:={first_seed}", "real_time:=true",
                                     f"camera_distance:=[{camera_distance[0]}, {camera_distance[1]}]"],
                                    stdout=log, stderr=subprocess.STDOUT)
         try:
