@@ -21,6 +21,9 @@ from tqdm import tqdm
 from kalm_cell.errors import CliError
 
 SIM_TASKS = ("drawer-open", "drawer-close", "button-side", "button-top", "lever-pull")
+# Hz of the simulated scene camera during trials. A trial needs one frame per decision; at the bridge's 30 Hz the
+# software renderer takes about half a core from the nodes that are deciding, which a real camera does not.
+TRIAL_CAMERA_RATE = 10.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -56,13 +59,14 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
     """The sim cell graph as a `kalm launch` child process, stopped with SIGINT on exit.
 
     The simulator runs in real time, as the arm would: as fast as possible, it renders the camera without pause
-    and takes a core from the nodes that are deciding (motion then lasts its real duration).
+    and takes a core from the nodes that are deciding (motion then lasts its real duration). The camera renders
+    at TRIAL_CAMERA_RATE.
     """
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "w") as log:
         process = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup",
                                     "sim_cell.launch.yaml", f"skill_dir:={skill_dir.resolve()}", f"task:={task}",
-                                    f"seed:={first_seed}", "real_time:=true",
+                                    f"seed:={first_seed}", "real_time:=true", f"camera_rate:={TRIAL_CAMERA_RATE}",
                                     f"camera_distance:=[{camera_distance[0]}, {camera_distance[1]}]"],
                                    stdout=log, stderr=subprocess.STDOUT)
         try:

@@ -116,14 +116,17 @@ class PerceptionNode(Node):
             self._camera_pose, self._camera_pose_stamp = pose, time_to_seconds(msg.header.stamp)
 
     def _latest_pair(self):
-        """(colour, depth, camera pose or None): the newest pair taken no earlier than the camera pose (a camera
-        that moved, e.g. the simulator's after a reset, makes older frames belong to its old pose), or None."""
+        """(colour, depth, camera pose or None): the newest pair whose colour and depth are both stamped no earlier
+        than the camera pose (a camera that moved, e.g. the simulator's after a reset, makes older frames belong
+        to its old pose), or None."""
         slop = float(self.get_parameter("sync_slop").value)
         with self._lock:
+            since = self._camera_pose_stamp
+            depths = [item for item in self._depths if item[0] >= since]
             for stamp, color in reversed(self._colors):
-                if stamp < self._camera_pose_stamp - slop:
-                    break
-                depth = nearest(self._depths, stamp, slop)
+                if stamp < since:
+                    continue
+                depth = nearest(depths, stamp, slop)
                 if depth is not None:
                     return color, depth[1], self._camera_pose
         return None

@@ -83,6 +83,12 @@ class SimBridge:
         self._steps_per_tick = max(1, int(round(self.config.control_period / self.cell.timestep)))
         self._next_frame = 0.0
         self._next_state = 0.0
+        self._epoch = 0.0  # simulation time of the resets so far: stamps (and /clock) never run backwards
+
+    @property
+    def time(self) -> float:
+        """Simulation time since start-up, over resets (the cell's own clock restarts at each reset)."""
+        return self._epoch + self.cell.time
 
     # -- called from any thread --------------------------------------------------------------------------------
     def request(self, call: Callable[[SimCell], T]) -> Future[T]:
@@ -115,14 +121,15 @@ class SimBridge:
         def check_and_start(cell: SimCell) -> tuple[CheckedTrajectory, float]:
             checked = cell.check(names, positions, times, gripper)
             cell.start_trajectory(checked)
-            return checked, cell.time
+            return checked, self.time
 
         return self.request(check_and_start)
 
     def reset(self, seed: int, task: str | None = None) -> SceneSample:
         """Reset the cell now (stepping thread only; other threads use `request(lambda c: ...)`)."""
+        self._epoch += self.cell.time
         self.sample = self.cell.reset(seed, task)
-        self._next_frame = self._next_state = 0.0
+        self._next_frame = self._next_state = self.time  # the new scene is published at once
         return self.sample
 
     def tick(self) -> BridgeOutputs:
@@ -131,7 +138,7 @@ class SimBridge:
         return self._outputs()
 
     def _outputs(self) -> BridgeOutputs:
-        cell, now = self.cell, self.cell.time
+        cell, now = self.cell, self.time
         scene = wrist = truth = None
         if now + 1e-9 >= self._next_frame:
             scene = cell.render("scene")
@@ -150,13 +157,11 @@ class SimBridge:
 
     def run(self, publish: Callable[[BridgeOutputs], None], stop: threading.Event) -> None:
         """Tick and publish until `stop` is set; paced to the wall clock in real-time mode."""
-        wall_start, sim_start = time.monotonic(), self.cell.time
+        wall_start, sim_start = time.monotonic(), self.time
         while not stop.is_set():
             outputs = self.tick()
             publish(outputs)
             if self.config.real_time:
-                if outputs.time < sim_start:  # a reset rewound simulation time
-                    wall_start, sim_start = time.monotonic(), outputs.time
                 ahead = (outputs.time - sim_start) - (time.monotonic() - wall_start)
                 if ahead > 0:
                     stop.wait(ahead)

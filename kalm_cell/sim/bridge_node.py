@@ -236,7 +236,7 @@ class SimBridgeNode(Node):
 
     def _follow(self, goal_handle, result, checked, start_time: float) -> ExecuteTrajectory.Result:
         duration = float(checked.times[-1])
-        next_feedback, started = 0.0, False
+        next_feedback = 0.0
         while True:
             out = self._latest
             if goal_handle.is_cancel_requested:
@@ -244,10 +244,7 @@ class SimBridgeNode(Node):
                 goal_handle.canceled()
                 result.message = "cancelled: the arm holds its position"
                 return self._final_state(result)
-            if out is not None and out.time < start_time and started:  # the cell was reset under the trajectory
-                return self._finish(goal_handle, result, False, "interrupted by a reset")
             if out is not None and out.time >= start_time:
-                started = True
                 elapsed = out.time - start_time
                 if time.monotonic() >= next_feedback:
                     goal_handle.publish_feedback(ExecuteTrajectory.Feedback(

@@ -138,7 +138,7 @@ def test_reset_service_changes_task_and_seed(ros, latest: Latest) -> None:
     client = ros.node.create_client(ResetCell, "/kalm/sim/reset")
     assert client.wait_for_service(timeout_sec=30)
     assert abs(_table_height_seen(latest)) < 0.03
-    before = latest.messages["pose"]
+    before, clock_before = latest.messages["pose"], latest.messages["clock"].clock
     answer = client.call_async(ResetCell.Request(task="button-top", seed=3))
     assert wait_for(answer.done, timeout=60)
     assert answer.result().success, answer.result().message
@@ -148,6 +148,8 @@ def test_reset_service_changes_task_and_seed(ros, latest: Latest) -> None:
     assert wait_for(lambda: latest.messages["pose"] is not before
                     and _stamp(latest.messages["depth"]) >= _stamp(latest.messages["pose"]), timeout=30)
     assert abs(_table_height_seen(latest)) < 0.03
+    clock_after = latest.messages["clock"].clock
+    assert (clock_after.sec, clock_after.nanosec) >= (clock_before.sec, clock_before.nanosec)  # never backwards
     bad = client.call_async(ResetCell.Request(task="juggle", seed=0))
     assert wait_for(bad.done, timeout=30)
     assert not bad.result().success and "unknown task 'juggle'" in bad.result().message

@@ -7,6 +7,7 @@ launch:
 - arg: {name: seed, default: "0", description: "scene seed at start-up"}
 - arg: {name: real_time, default: "true", description: "false = simulate as fast as possible"}
 - arg: {name: camera_distance, default: "[1.5, 2.0]", description: "scene camera distance range [min, max] in m"}
+- arg: {name: camera_rate, default: "30.0", description: "Hz (simulation time) of the scene camera's RGBD frames"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
 - node:
     pkg: kalm_bringup
@@ -18,6 +19,7 @@ launch:
     - {name: seed, value: "$(var seed)"}
     - {name: real_time, value: "$(var real_time)"}
     - {name: camera_distance, value: "$(var camera_distance)"}
+    - {name: camera_rate, value: "$(var camera_rate)"}
     on_exit: shutdown
 - include:
     file: "$(find-pkg-share kalm_bringup)/launch/cell_nodes.launch.yaml"
