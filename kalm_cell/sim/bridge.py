@@ -17,7 +17,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
 import numpy as np
@@ -140,10 +140,10 @@ class SimBridge:
     def _outputs(self) -> BridgeOutputs:
         cell, now = self.cell, self.time
         scene = wrist = truth = None
-        if now + 1e-9 >= self._next_frame:
-            scene = cell.render("scene")
+        if now + 1e-9 >= self._next_frame:  # frames carry the bridge's clock, not the cell's (it restarts)
+            scene = replace(cell.render("scene"), stamp=now)
             if self.config.wrist_camera:
-                wrist = cell.render("wrist")
+                wrist = replace(cell.render("wrist"), stamp=now)
             self._next_frame = max(self._next_frame + 1.0 / self.config.camera_rate, now)
         if now + 1e-9 >= self._next_state:
             truth = GroundTruth(task=cell.task.name, seed=self.sample.seed, status=cell.task_status(),

@@ -150,6 +150,8 @@ def test_reset_service_changes_task_and_seed(ros, latest: Latest) -> None:
     assert abs(_table_height_seen(latest)) < 0.03
     clock_after = latest.messages["clock"].clock
     assert (clock_after.sec, clock_after.nanosec) >= (clock_before.sec, clock_before.nanosec)  # never backwards
+    # frames carry the same clock (the cell's own restarts at a reset): a frame is at most a camera period old
+    assert abs(_stamp(latest.messages["depth"]) - (clock_after.sec + 1e-9 * clock_after.nanosec)) < 1.0
     bad = client.call_async(ResetCell.Request(task="juggle", seed=0))
     assert wait_for(bad.done, timeout=30)
     assert not bad.result().success and "unknown task 'juggle'" in bad.result().message
