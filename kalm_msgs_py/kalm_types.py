@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from kalm_msgs_py.errors import MessageFormatError
-from kalm_msgs_py.poses import matrix_to_pose, poses_to_matrices
+from kalm_msgs_py.poses import matrices_to_poses, poses_to_matrices
 from kalm_msgs_py.stamps import make_header, time_to_seconds
 
 
@@ -91,7 +91,7 @@ def candidate_to_msg(candidate: TrajectoryCandidate, stamp: float | Any = 0.0) -
     if gripper.shape != (poses.shape[0],):
         raise MessageFormatError("candidate.gripper", f"{gripper.size} values for {poses.shape[0]} poses")
     return CandidateMsg(header=make_header(candidate.frame_id, stamp), score=float(candidate.score),
-                        poses=[matrix_to_pose(p, f"candidate.poses[{i}]") for i, p in enumerate(poses)],
+                        poses=matrices_to_poses(poses, "candidate.poses"),
                         gripper=gripper.astype(np.float32).tolist())
 
 

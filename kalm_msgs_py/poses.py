@@ -41,6 +41,23 @@ def check_rigid(matrix: np.ndarray, field: str = "matrix") -> np.ndarray:
     return matrix
 
 
+def check_rigid_many(matrices: np.ndarray, field: str = "matrices") -> np.ndarray:
+    """check_rigid for an (N, 4, 4) stack at once; the error names the first bad one as field[i]."""
+    matrices = np.asarray(matrices, dtype=float)
+    if matrices.ndim != 3 or matrices.shape[1:] != (4, 4):
+        raise MessageFormatError(field, f"expected (N, 4, 4) matrices, got shape {matrices.shape}")
+    rotations = matrices[:, :3, :3]
+    with np.errstate(invalid="ignore"):
+        bad = (~np.isfinite(matrices).all(axis=(1, 2))
+               | (np.abs(rotations @ rotations.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) > RIGID_TOLERANCE)
+               | (np.linalg.det(np.nan_to_num(rotations)) < 0)
+               | (np.abs(matrices[:, 3] - [0, 0, 0, 1]).max(axis=1) > RIGID_TOLERANCE))
+    if bad.any():
+        first = int(np.argmax(bad))
+        check_rigid(matrices[first], f"{field}[{first}]")  # raises with the precise reason
+    return matrices
+
+
 def matrix_to_pose(matrix: np.ndarray, field: str = "matrix") -> Any:
     from geometry_msgs.msg import Point, Pose, Quaternion
 
@@ -52,8 +69,32 @@ def matrix_to_pose(matrix: np.ndarray, field: str = "matrix") -> Any:
 
 
 def poses_to_matrices(poses: Any, field: str = "poses") -> np.ndarray:
-    return np.stack([pose_to_matrix(p, f"{field}[{i}]") for i, p in enumerate(poses)]) if len(poses) else \
-        np.zeros((0, 4, 4))
+    """(N, 4, 4) from a sequence of Pose messages, converted at once (a skill trajectory has hundreds)."""
+    if not len(poses):
+        return np.zeros((0, 4, 4))
+    values = np.array([(p.position.x, p.position.y, p.position.z, p.orientation.x, p.orientation.y,
+                        p.orientation.z, p.orientation.w) for p in poses], dtype=float)
+    norms = np.linalg.norm(values[:, 3:], axis=1)
+    bad = ~np.isfinite(values).all(axis=1) | (np.abs(norms - 1.0) > 1e-3)
+    if bad.any():
+        first = int(np.argmax(bad))
+        pose_to_matrix(poses[first], f"{field}[{first}]")  # raises with the precise reason
+    matrices = np.tile(np.eye(4), (len(values), 1, 1))
+    matrices[:, :3, :3] = Rotation.from_quat(values[:, 3:] / norms[:, None]).as_matrix()
+    matrices[:, :3, 3] = values[:, :3]
+    return matrices
+
+
+def matrices_to_poses(matrices: np.ndarray, field: str = "matrices") -> list[Any]:
+    """Pose messages of an (N, 4, 4) stack, checked and converted at once."""
+    from geometry_msgs.msg import Point, Pose, Quaternion
+
+    matrices = check_rigid_many(matrices, field)
+    if not len(matrices):
+        return []
+    quaternions = Rotation.from_matrix(matrices[:, :3, :3]).as_quat().tolist()
+    return [Pose(position=Point(x=t[0], y=t[1], z=t[2]), orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]))
+            for t, q in zip(matrices[:, :3, 3].tolist(), quaternions, strict=True)]
 
 
 def pose_array_to_matrices(msg: Any) -> np.ndarray:
@@ -63,8 +104,7 @@ def pose_array_to_matrices(msg: Any) -> np.ndarray:
 def matrices_to_pose_array(matrices: np.ndarray, frame_id: str = "", stamp: float | Any = 0.0) -> Any:
     from geometry_msgs.msg import PoseArray
 
-    return PoseArray(header=make_header(frame_id, stamp),
-                     poses=[matrix_to_pose(m, f"matrices[{i}]") for i, m in enumerate(np.asarray(matrices))])
+    return PoseArray(header=make_header(frame_id, stamp), poses=matrices_to_poses(matrices))
 
 
 def path_to_matrices(msg: Any) -> np.ndarray:
@@ -76,6 +116,5 @@ def matrices_to_path(matrices: np.ndarray, frame_id: str = "", stamp: float | An
     from nav_msgs.msg import Path
 
     header = make_header(frame_id, stamp)
-    stamped = [PoseStamped(header=header, pose=matrix_to_pose(m, f"matrices[{i}]"))
-               for i, m in enumerate(np.asarray(matrices))]
+    stamped = [PoseStamped(header=header, pose=pose) for pose in matrices_to_poses(matrices)]
     return Path(header=header, poses=stamped)
