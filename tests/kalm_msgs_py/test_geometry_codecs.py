@@ -56,6 +56,21 @@ def test_pose_rejects_non_rigid_and_nan():
         pose_to_matrix(pose)
 
 
+def test_a_bad_pose_in_a_stack_is_named_by_its_index():
+    transforms = _random_transforms(5, 1)
+    transforms[3, 0, 0] = 2.0
+    with pytest.raises(MessageFormatError, match=r"matrices\[3\]: is not a rigid transform"):
+        matrices_to_pose_array(transforms)
+    transforms = _random_transforms(5, 1)
+    transforms[2, 1, 3] = float("nan")
+    with pytest.raises(MessageFormatError, match=r"matrices\[2\]: contains NaN"):
+        matrices_to_path(transforms)
+    array = matrices_to_pose_array(_random_transforms(4, 2))
+    array.poses[1].orientation.w = 3.0
+    with pytest.raises(MessageFormatError, match=r"pose_array.poses\[1\].orientation"):
+        pose_array_to_matrices(array)
+
+
 def test_camera_info_round_trip_and_bad_k():
     intrinsics = Intrinsics(width=640, height=480, fx=610.5, fy=611.25, cx=320.1, cy=239.7)
     msg = intrinsics_to_camera_info(intrinsics, "camera_color_optical_frame")
