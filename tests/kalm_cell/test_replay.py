@@ -172,8 +172,17 @@ def test_a_real_cell_bag_replays_and_unknown_types_are_skipped_by_name(ros, tmp_
     assert process.returncode == 0, output
     assert f"skipping /franka_robot_state_broadcaster/robot_state: message type {FRANKA_STATE}" in output
     assert "published 45 message(s)" in output  # 20 joint states + 20 poses + 5 images; the franka state skipped
-    assert wait_for(lambda: len(received["joints"]) == 20 and len(received["color"]) == 5, timeout=10), \
-        f"{output} received {len(received['joints'])} joint states, {len(received['color'])} images"
+    # The writers are keep-last as recorded (joint states 5 deep) and the camera reader keep-last 2: a reader
+    # slower than the 2x replay may miss older samples, but what arrives is the bag's, in order, up to the last.
+    last_joint = lambda: joint_state_to_data(received["joints"][-1]).position[0]  # noqa: E731
+    last_image = lambda: received["color"][-1].header.stamp  # noqa: E731  (the bag's last, i = 16: t0 + 0.8 s)
+    assert wait_for(lambda: received["joints"] and np.isclose(last_joint(), 0.19) and received["color"]
+                    and abs(last_image().sec + 1e-9 * last_image().nanosec - 1_700_000_000.8) < 1e-3,
+                    timeout=10), f"{output} received {len(received['joints'])} joint states, " \
+                                 f"{len(received['color'])} images"
+    values = [joint_state_to_data(m).position[0] for m in received["joints"]]
+    assert values == sorted(values) and len(received["joints"]) >= 5
+    assert all(np.isclose(v * 100, round(v * 100)) for v in values)  # each one a recorded sample (0.01 * i)
     np.testing.assert_array_equal(color_to_rgb(received["color"][-1]), rgb)
     assert joint_state_to_data(received["joints"][-1]).names[0] == "fr3_joint1"
     assert received["pose"], "best-effort tool pose not received"
