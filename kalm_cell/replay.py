@@ -181,7 +181,6 @@ class Player:
                 self.clock.publish(Clock(clock=seconds_to_time((bag_start_ns + message.offset_ns) * 1e-9)))
             publisher.publish(message.data)  # rclpy publishes serialized bytes as they are
             published += 1
-        self.wait_for_delivery()
         return published
 
     def wait_for_delivery(self, timeout: float = 2.0) -> None:
@@ -190,8 +189,7 @@ class Player:
         from rclpy.duration import Duration
 
         for publisher in self.publishers.values():
-            if hasattr(publisher, "wait_for_all_acked"):  # rclpy publishers (not the tests' recording doubles)
-                publisher.wait_for_all_acked(Duration(seconds=timeout))
+            publisher.wait_for_all_acked(Duration(seconds=timeout))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -248,6 +246,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{path}: published {count} message(s)")
             if not args.loop:
                 break
+        player.wait_for_delivery()
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)

@@ -58,9 +58,8 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
               camera_distance: tuple[float, float] = (1.5, 2.0)):
     """The sim cell graph as a `kalm launch` child process, stopped with SIGINT on exit.
 
-    The simulator runs in real time, as the arm would: as fast as possible, it renders the camera without pause
-    and takes a core from the nodes that are deciding (motion then lasts its real duration). The camera renders
-    at TRIAL_CAMERA_RATE.
+    The simulator runs in real time, as the arm would, with the camera at TRIAL_CAMERA_RATE: run as fast as
+    possible, it renders without pause and takes a core from the nodes that are deciding.
     """
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "w") as log:

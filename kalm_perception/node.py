@@ -34,7 +34,7 @@ from kalm_msgs_py.poses import pose_to_matrix
 from kalm_msgs_py.stamps import time_to_seconds
 from kalm_perception.detect import Detection, KeypointDetector
 from kalm_perception.geometry import FrameError, RGBDFrame
-from kalm_perception.proposal import ProposalError, make_proposer
+from kalm_perception.proposal import ProposalError, make_locator
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -72,8 +72,7 @@ class PerceptionNode(Node):
         skill_dir = str(self.get_parameter("skill_dir").value)
         if skill_dir:
             vlm = self._str("vlm")
-            locator = make_proposer(vlm, self._str("base_url") or None) if vlm != "offline" else None
-            self._detector = KeypointDetector(skill_dir, locator=locator)
+            self._detector = KeypointDetector(skill_dir, locator=make_locator(vlm, self._str("base_url") or None))
             self.get_logger().info(f"loaded skill '{self._detector.skill.name}' "
                                    f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}, "
                                    f"run-time proposals: {vlm}")

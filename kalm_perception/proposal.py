@@ -407,6 +407,12 @@ class OpenAIProposer:
         return MaskChoice(int(index), text.strip())
 
 
+def make_locator(spec: str, base_url: str | None = None) -> OpenAIProposer | None:
+    """The run-time query of a proposal backend: a VLM's `locate`, or None for `offline` (nothing to ground it)."""
+    proposer = make_proposer(spec, base_url)
+    return proposer if isinstance(proposer, OpenAIProposer) else None
+
+
 def make_proposer(spec: str, base_url: str | None = None, grid: Grid | None = None):
     """`offline` (default) or `openai:<model>`."""
     grid = grid or Grid()

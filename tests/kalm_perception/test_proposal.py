@@ -11,6 +11,7 @@ from kalm_perception.proposal import (
     OpenAIProposer,
     ProposalError,
     find_contacts,
+    make_locator,
     make_proposer,
 )
 from tests.kalm_perception.perception_scenes import object_pose, orbit, render
@@ -110,6 +111,12 @@ def test_vlm_without_key_is_a_clear_error(monkeypatch):
     vlm = OpenAIProposer("m", base_url="http://127.0.0.1:9/v1", api_key_env="KALM_TEST_KEY")
     with pytest.raises(ProposalError, match="KALM_TEST_KEY is not set"):
         vlm.propose_cells(demo_touching(np.array([0.0, -0.07, 0.06])), "t", 0)
+
+
+def test_only_a_vlm_backend_has_a_run_time_query():
+    assert make_locator("offline") is None and make_locator("") is None
+    locator = make_locator("openai:stub-vlm", "http://127.0.0.1:9/v1")
+    assert isinstance(locator, OpenAIProposer) and locator.base_url == "http://127.0.0.1:9/v1"
 
 
 def test_unknown_backend_is_named():
