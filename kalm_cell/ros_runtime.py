@@ -3,6 +3,13 @@
 `run_node(MyNode)` inits rclpy, spins the node on a MultiThreadedExecutor in a background thread, waits for
 SIGINT/SIGTERM, then shuts down in the order that does not abort: executor.shutdown(), join the spin thread,
 destroy the node, rclpy.shutdown() (calling rclpy.shutdown() while an executor still spins aborts, exit 134).
+
+High-rate subscriptions (joint states, camera frames) go on a `sensor_node(owner)`: a companion node that
+`run_node` spins on a SingleThreadedExecutor of its own. rclpy 7.1's MultiThreadedExecutor wakes several times
+per message with nothing to take: for a 100 Hz /joint_states subscriber in the sim cell graph, 1,300 wake-ups a
+second against 200 for a SingleThreadedExecutor, and up to 4,300 (with 45% of the messages lost) while the
+graph's own nodes did the same; the idle executive then took 0.76 of a core, 0.04 after the move
+(`docs/benchmarks.md`, executor wake-ups).
 """
 
 from __future__ import annotations
@@ -13,19 +20,34 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+SENSOR_NODES = "_kalm_sensor_nodes"
+
+
+def sensor_node(owner: Any) -> Any:
+    """A companion node `<owner>_sensors` (same namespace) for the owner's high-rate subscriptions; `run_node`
+    spins it on its own SingleThreadedExecutor. It takes no command-line arguments (a `__node:=` remap would give
+    it the owner's name): topics come from the owner's parameters."""
+    import rclpy
+
+    node = rclpy.create_node(f"{owner.get_name()}_sensors", namespace=owner.get_namespace(), context=owner.context,
+                             use_global_arguments=False, start_parameter_services=False)
+    owner.__dict__.setdefault(SENSOR_NODES, []).append(node)
+    return node
+
 
 def run_node(make_node: Callable[[], Any], args: list[str] | None = None, threads: int = 4) -> int:
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 
     rclpy.init(args=sys.argv if args is None else args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     executor = MultiThreadedExecutor(num_threads=threads)
+    executors = [executor]
     spin_error: list[BaseException] = []
 
-    def spin() -> None:
+    def spin(executor) -> None:
         try:
             executor.spin()
         except ExternalShutdownException:
@@ -42,14 +64,23 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
             print(f"{getattr(make_node, '__name__', 'node')}: {exc}", file=sys.stderr)
             return 2
         executor.add_node(node)
-        thread = threading.Thread(target=spin, name="kalm-spin", daemon=True)
-        thread.start()
+        for sensors in getattr(node, SENSOR_NODES, []):
+            executors.append(SingleThreadedExecutor())
+            executors[-1].add_node(sensors)
+        spinners = [threading.Thread(target=spin, args=(e,), name=f"kalm-spin-{i}", daemon=True)
+                    for i, e in enumerate(executors)]
+        for thread in spinners:
+            thread.start()
         while not stop.wait(0.1):
             pass
-        executor.shutdown(timeout_sec=2.0)
-        thread.join(timeout=5.0)
+        for each in executors:
+            each.shutdown(timeout_sec=2.0)
+        for thread in spinners:
+            thread.join(timeout=5.0)
     finally:
         if node is not None:
+            for sensors in getattr(node, SENSOR_NODES, []):
+                sensors.destroy_node()
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

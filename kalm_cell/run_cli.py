@@ -144,6 +144,8 @@ def _wait_for_first_frame(cell, task: str, skill: str, seed: int, timeout: float
 def run(args: argparse.Namespace) -> int:
     skill, task = skill_identity(args.skill_dir, args.task)
     out = args.out or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-{task}"
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: exists and is not a directory")
     run_trials(args.skill_dir, task, skill, args.trials, args.first_seed, args.dry_run, out,
                launch=not args.no_launch, camera_distance=tuple(args.camera_distance))
     return 0

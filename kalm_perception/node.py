@@ -24,13 +24,13 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_cell import graph_names
 from kalm_cell.qos import camera_qos
-from kalm_cell.ros_runtime import run_node
+from kalm_cell.ros_runtime import run_node, sensor_node
 from kalm_msgs.srv import DetectKeypoints
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError
 from kalm_msgs_py.image import array_to_image, color_to_rgb, depth_to_metres
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg
-from kalm_msgs_py.poses import pose_to_matrix
+from kalm_msgs_py.poses import matrix_to_pose, pose_to_matrix
 from kalm_msgs_py.stamps import time_to_seconds
 from kalm_perception.detect import Detection, KeypointDetector
 from kalm_perception.geometry import FrameError, RGBDFrame
@@ -86,11 +86,11 @@ class PerceptionNode(Node):
         self.create_subscription(PoseStamped, self._str("camera_pose_topic"), self._on_camera_pose, LATCHED,
                                  callback_group=ReentrantCallbackGroup())
         images = camera_qos(self._str("image_reliability"))
-        sensors = ReentrantCallbackGroup()  # frames keep arriving while a detection waits for them
+        sensors = sensor_node(self)  # its own executor: frames keep arriving while a detection waits for them
         for topic, kind, callback in ((self._str("color_topic"), Image, self._on_color),
                                       (self._str("depth_topic"), Image, self._on_depth),
                                       (self._str("camera_info_topic"), CameraInfo, self._on_info)):
-            self.create_subscription(kind, topic, callback, images, callback_group=sensors)
+            sensors.create_subscription(kind, topic, callback, images)
         self._markers = self.create_publisher(MarkerArray, "~/markers", LATCHED)
         self._annotated = self.create_publisher(Image, "~/annotated", LATCHED)
         self.create_service(DetectKeypoints, "/kalm/detect_keypoints", self._detect)
@@ -151,11 +151,13 @@ class PerceptionNode(Node):
             response.success = False
             response.message = f"skill '{request.skill}' requested but '{self._detector.skill.name}' is loaded"
             return response
+        started = time.perf_counter()
         try:
-            frame, color_msg = self._frame(request)
+            frame, color_msg, depth_msg, info_msg = self._frame(request)
         except (MessageFormatError, FrameError, LookupError) as exc:
             response.success, response.message = False, str(exc)
             return response
+        framed = time.perf_counter()
         try:
             detection = self._detector.detect(frame)
         except ProposalError as exc:
@@ -165,13 +167,18 @@ class PerceptionNode(Node):
         response.keypoints = keypoint_set_to_msg(keypoints)
         response.unmatched_reasons = [m.reason for m in detection.matches]
         response.success = detection.num_found > 0
-        response.message = (f"{detection.num_found}/{len(detection.matches)} keypoints found in "
-                            f"{detection.seconds * 1000:.0f} ms "
-                            f"(registration score {detection.registration_score:.2f})")
+        response.depth, response.camera_info = depth_msg, info_msg
+        response.camera_pose = matrix_to_pose(frame.T_world_cam, "camera pose")
         self._publish(frame, detection, keypoints, color_msg)
+        stages = {"frame": framed - started, **detection.timings,
+                  "total": time.perf_counter() - started}
+        response.message = (f"{detection.num_found}/{len(detection.matches)} keypoints found "
+                            f"(registration score {detection.registration_score:.2f}; ms: "
+                            + ", ".join(f"{name} {seconds * 1000:.0f}" for name, seconds in stages.items()) + ")")
+        self.get_logger().info(response.message)
         return response
 
-    def _frame(self, request) -> tuple[RGBDFrame, Image]:
+    def _frame(self, request) -> tuple[RGBDFrame, Image, Image, CameraInfo]:
         if request.use_latest:
             pair = self._wait_for_frames()
             if pair is None and self._colors and np.isfinite(self._camera_pose_stamp):
@@ -189,7 +196,7 @@ class PerceptionNode(Node):
             pose = pose_to_matrix(request.camera_pose, "camera_pose")
         intrinsics = camera_info_to_intrinsics(info)
         frame = RGBDFrame(color_to_rgb(color), depth_to_metres(depth), intrinsics.matrix, pose, name="request")
-        return frame, color
+        return frame, color, depth, info
 
     def _static_camera_pose(self) -> np.ndarray:
         from scipy.spatial.transform import Rotation

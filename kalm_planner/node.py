@@ -8,6 +8,7 @@ Requests are served one at a time (the node's default mutually exclusive callbac
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -115,15 +116,22 @@ class PlannerNode(Node):
 
     def _serve(self, request: Any, response: Any) -> Any:
         count = len(request.candidates.candidates)
+        started = time.perf_counter()
         try:
             q_start = self._start_state(request)
             scene = self._scene(request, q_start)
-            result = self.checker.check(self._candidates(request), q_start, scene, request.planning_time_limit)
+            scened = time.perf_counter()
+            candidates = self._candidates(request)
+            decoded = time.perf_counter()
+            result = self.checker.check(candidates, q_start, scene, request.planning_time_limit)
         except (MessageFormatError, InvalidRequestError, ValueError) as exc:
             self.get_logger().warning(f"invalid request: {exc}")
             return self._invalid(response, count, str(exc))
         self._fill(response, result)
-        self.get_logger().info(f"{result.message} ({result.seconds.get('total', 0.0) * 1e3:.0f} ms)")
+        stages = {"scene": scened - started, "decode": decoded - scened, **result.seconds,
+                  "served": time.perf_counter() - started}
+        self.get_logger().info(f"{result.message} (ms: "
+                               + ", ".join(f"{name} {seconds * 1e3:.0f}" for name, seconds in stages.items()) + ")")
         if result.success:
             self._publish_markers(result)
         return response

@@ -84,10 +84,14 @@ class PolicyNode(Node):
         except (PolicyError, MessageFormatError) as exc:
             response.success, response.message = False, str(exc)
             return response
+        sampled = time.perf_counter()
         response.candidates = candidates_to_msg(candidates, self.frame, request.keypoints.header.stamp)
         response.sampling_time = time.perf_counter() - started
         response.success = True
-        response.message = f"{len(candidates)} candidates for skill '{self.skill}'"
+        encode = response.sampling_time - (sampled - started)
+        response.message = (f"{len(candidates)} candidates for skill '{self.skill}' "
+                            f"(ms: sample {(sampled - started) * 1e3:.0f}, encode {encode * 1e3:.0f})")
+        self.get_logger().info(response.message)
         return response
 
     def _candidates(self, request: SampleTrajectories.Request) -> list[TrajectoryCandidate]:

@@ -1,7 +1,8 @@
 """kalm_executive: serves /kalm/run_skill; the only node that commands motion.
 
 Per trial: ask the perception node for keypoints in its latest frame, the policy node for candidates, the planner
-for the first feasible one (with the latest joint state and depth as the collision scene), then the bridge's
+for the first feasible one (with the latest joint state, and the depth image the keypoints were found in as the
+collision scene: perception returns it, so this node reads no camera topic), then the bridge's
 ExecuteTrajectory for the approach and the skill. Feedback per stage; cancel stops motion at once; every stage has
 a time limit; the result says which stage failed and why. Publishes `~/markers` (keypoints, candidates, chosen).
 """
@@ -12,20 +13,19 @@ import threading
 import time
 
 import numpy as np
-from geometry_msgs.msg import Point, PoseStamped
+from geometry_msgs.msg import Point
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image, JointState
+from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
-from kalm_cell.qos import camera_qos
-from kalm_cell.ros_runtime import run_node
+from kalm_cell.ros_runtime import run_node, sensor_node
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
 from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
 from kalm_msgs_py.kalm_types import (
@@ -48,6 +48,7 @@ class RosBackends:
     def __init__(self, node: ExecutiveNode, goal_handle):
         self.node = node
         self.goal_handle = goal_handle
+        self.detection: DetectKeypoints.Response | None = None  # the latest, with the frame it was found in
 
     def cancelled(self) -> bool:
         return bool(self.goal_handle.is_cancel_requested)
@@ -72,6 +73,7 @@ class RosBackends:
     def detect(self, skill: str, timeout: float) -> KeypointSet:
         response = self._call(Stage.DETECT, "perception", self.node.detect_client,
                               DetectKeypoints.Request(skill=skill, use_latest=True), timeout)
+        self.detection = response
         keypoints = msg_to_keypoint_set(response.keypoints)
         self.node.show(keypoints=keypoints)
         return keypoints
@@ -84,7 +86,7 @@ class RosBackends:
         return candidates
 
     def plan(self, candidates: list[TrajectoryCandidate], keypoints: KeypointSet, timeout: float) -> Plan:
-        request = self.node.feasibility_request(candidates, keypoints)
+        request = self.node.feasibility_request(candidates, keypoints, self.detection)
         if request is None:
             raise StageFailed(Stage.FEASIBILITY, f"no joint state on {self.node.joint_topic} yet")
         client = self.node.feasibility_client
@@ -154,18 +156,9 @@ class ExecutiveNode(Node):
         self.feasibility_client = self.create_client(CheckFeasibility, str(p(
             "feasibility_service", graph_names.CHECK_FEASIBILITY, "planner service")), callback_group=group)
         self.execute_client = ActionClient(self, ExecuteTrajectory, self.execute_action, callback_group=group)
-        self._latest: dict[str, object] = {}
+        self._joint_state: JointState | None = None
         self._lock = threading.Lock()
-        images = camera_qos(str(p("image_reliability", "reliable",
-                                  "camera topics' QoS: reliable (realsense2_camera's default) or best_effort")))
-        for key, kind, topic, qos in (
-                ("joint_state", JointState, self.joint_topic, 10),
-                ("depth", Image, str(p("depth_topic", graph_names.ALIGNED_DEPTH, "aligned depth")), images),
-                ("camera_info", CameraInfo,
-                 str(p("camera_info_topic", graph_names.COLOR_CAMERA_INFO, "intrinsics")), images),
-                ("camera_pose", PoseStamped, str(p("camera_pose_topic", graph_names.CAMERA_POSE, "extrinsics")),
-                 LATCHED)):
-            self.create_subscription(kind, topic, self._keeper(key), qos, callback_group=group)
+        sensor_node(self).create_subscription(JointState, self.joint_topic, self._on_joint_state, 10)
         self.markers = self.create_publisher(MarkerArray, "~/markers", LATCHED)
         self._busy = threading.Lock()
         ActionServer(self, RunSkill, graph_names.RUN_SKILL, execute_callback=self._run,
@@ -174,25 +167,22 @@ class ExecutiveNode(Node):
     def _declare(self, name: str, default, description: str):
         return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
 
-    def _keeper(self, key: str):
-        def keep(msg) -> None:
-            with self._lock:
-                self._latest[key] = msg
-        return keep
-
-    def feasibility_request(self, candidates: list[TrajectoryCandidate], keypoints: KeypointSet
-                            ) -> CheckFeasibility.Request | None:
+    def _on_joint_state(self, msg: JointState) -> None:
         with self._lock:
-            latest = dict(self._latest)
-        if "joint_state" not in latest:
+            self._joint_state = msg
+
+    def feasibility_request(self, candidates: list[TrajectoryCandidate], keypoints: KeypointSet,
+                            detection: DetectKeypoints.Response | None = None) -> CheckFeasibility.Request | None:
+        """None without a joint state yet. The detection's depth (if it carries one) is the collision scene."""
+        with self._lock:
+            joint_state = self._joint_state
+        if joint_state is None:
             return None
         request = CheckFeasibility.Request(candidates=candidates_to_msg(candidates, keypoints.frame_id),
-                                           start_state=latest["joint_state"],
-                                           planning_time_limit=self.planning_time_limit)
-        if all(k in latest for k in ("depth", "camera_info", "camera_pose")):
-            request.depth = latest["depth"]
-            request.camera_info = latest["camera_info"]
-            request.camera_pose = latest["camera_pose"].pose
+                                           start_state=joint_state, planning_time_limit=self.planning_time_limit)
+        if detection is not None and len(detection.depth.data):
+            request.depth, request.camera_info = detection.depth, detection.camera_info
+            request.camera_pose = detection.camera_pose
         request.keypoint_positions = [Point(x=float(x), y=float(y), z=float(z))
                                       for x, y, z in keypoints.positions()[[k.found for k in keypoints.keypoints]]]
         return request

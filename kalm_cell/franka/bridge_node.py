@@ -33,7 +33,7 @@ from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.bridge_common import OneTrajectoryAtATime
 from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
-from kalm_cell.ros_runtime import run_node
+from kalm_cell.ros_runtime import run_node, sensor_node
 from kalm_cell.safety import SafetyGuard, SafetySettings
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs_py import MessageFormatError
@@ -80,8 +80,7 @@ class FrankaBridge(Node):
         self._joint_state: tuple[np.ndarray, float] | None = None  # URDF-order positions, receive time
         self._gripper_open: bool | None = None
         self._gate = OneTrajectoryAtATime(self.get_logger())
-        self.create_subscription(JointState, joint_topic, self._on_joint_state, JOINT_STATE_QOS,
-                                 callback_group=self._group)
+        sensor_node(self).create_subscription(JointState, joint_topic, self._on_joint_state, JOINT_STATE_QOS)
         self._relay = (self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
                        if joint_topic != graph_names.JOINT_STATES else None)
         self._planned = self.create_publisher(JointTrajectory, "~/planned", LATCHED)

@@ -17,7 +17,7 @@ from kalm_msgs.action import Distill
 from kalm_msgs.srv import DetectKeypoints
 from kalm_msgs_py.camera import Intrinsics, intrinsics_to_camera_info
 from kalm_msgs_py.image import array_to_image, metres_to_depth_image
-from kalm_msgs_py.poses import matrix_to_pose
+from kalm_msgs_py.poses import matrix_to_pose, pose_to_matrix
 from kalm_perception.distill import DistillConfig, Distiller
 from kalm_perception.geometry import transform_points
 from kalm_perception.proposal import Grid
@@ -139,6 +139,10 @@ def test_latest_frame_must_be_newer_than_the_camera_pose(ros, skill_dir):
         found = [k for k in response.keypoints.keypoints if k.found]
         assert len(found) >= 3 and all(np.linalg.norm([k.position.x - truth[k.id][0], k.position.y - truth[k.id][1],
                                                        k.position.z - truth[k.id][2]]) < 0.015 for k in found)
+        # The answer carries the frame it was found in (the executive's collision scene): the one stamped 3.0 s.
+        assert response.depth.header.stamp.sec == 3 and bytes(response.depth.data) == bytes(frame.depth.data)
+        assert response.camera_info.k[0] == frame.camera_info.k[0]
+        assert np.allclose(pose_to_matrix(response.camera_pose), camera, atol=1e-6)
     finally:
         stop(process)
 

@@ -1,6 +1,7 @@
 """Stand-in perception and policy nodes for executive tests (`python -m tests.kalm_cell.executive.standins ROLE`).
 
-perception: serves /kalm/detect_keypoints with four fixed keypoints of skill `test-skill` around (0.5, 0, 0.2).
+perception: serves /kalm/detect_keypoints with four fixed keypoints of skill `test-skill` around (0.5, 0, 0.2);
+`~/bad_scene` (SetBool) makes its answers carry a depth frame whose size disagrees with its camera_info.
 policy: serves /kalm/sample_trajectories with straight descents onto the keypoint centroid, tool pointing down;
 `~/reachable` (SetBool) switches to candidates 3 m away that no Franka can reach.
 """
@@ -11,6 +12,7 @@ import sys
 
 import numpy as np
 from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import SetBool
 
 from kalm_cell import graph_names
@@ -33,12 +35,22 @@ TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
 class StandInPerception(Node):
     def __init__(self) -> None:
         super().__init__("standin_perception")
+        self.bad_scene = False
         self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect)
+        self.create_service(SetBool, "~/bad_scene", self._set_bad_scene)
+
+    def _set_bad_scene(self, request, response):
+        self.bad_scene = request.data
+        response.success = True
+        return response
 
     def _detect(self, request, response):
         offsets = np.array([[0.03, 0, 0], [-0.03, 0, 0], [0, 0.03, 0], [0, -0.03, 0]])
         keypoints = KeypointSet(SKILL, [Keypoint(i, CENTRE + o, score=0.9) for i, o in enumerate(offsets)])
         response.keypoints = keypoint_set_to_msg(keypoints)
+        if self.bad_scene:
+            response.depth = Image(height=6, width=8, encoding="32FC1", step=32, data=bytes(6 * 32))
+            response.camera_info = CameraInfo(width=640, height=480, k=[500.0, 0, 320, 0, 500, 240, 0, 0, 1])
         response.success = True
         return response
 

@@ -116,6 +116,17 @@ def test_no_feasible_candidate_fails_without_motion(graph, ros_module):
     assert len(_motion(record)) == before
 
 
+def test_the_planner_checks_against_the_frame_the_keypoints_came_from(graph, ros_module):
+    """The executive reads no camera: the collision scene is the depth frame in perception's answer."""
+    ros = ros_module
+    ros.call(SetBool, "/standin_perception/bad_scene", SetBool.Request(data=True))
+    try:
+        outcome, _ = _run(ros, dry_run=True)
+    finally:
+        ros.call(SetBool, "/standin_perception/bad_scene", SetBool.Request(data=False))
+    assert not outcome.result.success and "depth is 8x6 but camera_info says 640x480" in outcome.result.reason
+
+
 def test_cancel_during_execution_stops_the_arm(graph, ros_module):
     ros = ros_module
     record = graph.record
