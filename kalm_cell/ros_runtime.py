@@ -23,6 +23,30 @@ from typing import Any
 SENSOR_NODES = "_kalm_sensor_nodes"
 
 
+def declare(node: Any, name: str, default: Any, description: str) -> Any:
+    """Declare a parameter with its description and return its value.
+
+    A float parameter also takes an integer (`camera_rate:=10`; rclpy alone refuses it with a traceback), and
+    any other wrong type is a ValueError naming the parameter (`run_node` prints it on one line).
+    """
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import InvalidParameterTypeException
+    from rclpy.parameter import Parameter
+
+    number = isinstance(default, float)
+    descriptor = ParameterDescriptor(description=description, dynamic_typing=number)
+    try:
+        value = node.declare_parameter(name, default, descriptor).value
+    except InvalidParameterTypeException as exc:
+        raise ValueError(f"parameter {name}: {exc}") from None
+    if number:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"parameter {name}: expected a number, got {value!r}")
+        value = float(value)
+        node.set_parameters([Parameter(name, value=value)])
+    return value
+
+
 def sensor_node(owner: Any) -> Any:
     """A companion node `<owner>_sensors` (same namespace) for the owner's high-rate subscriptions; `run_node`
     spins it on its own SingleThreadedExecutor. It takes no command-line arguments (a `__node:=` remap would give

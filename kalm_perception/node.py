@@ -24,7 +24,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_cell import graph_names
 from kalm_cell.qos import camera_qos
-from kalm_cell.ros_runtime import run_node, sensor_node
+from kalm_cell.ros_runtime import declare, run_node, sensor_node
 from kalm_msgs.srv import DetectKeypoints
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError
@@ -48,7 +48,9 @@ def nearest(buffer: deque, stamp: float, slop: float):
 class PerceptionNode(Node):
     def __init__(self) -> None:
         super().__init__("kalm_perception")
-        p = self.declare_parameter
+        def p(name: str, default, descriptor: ParameterDescriptor):
+            return declare(self, name, default, descriptor.description)
+
         p("skill_dir", "", ParameterDescriptor(description="skill directory written by `kalm distill`"))
         p("color_topic", "/camera/camera/color/image_raw", ParameterDescriptor(description="colour image"))
         p("depth_topic", "/camera/camera/aligned_depth_to_color/image_raw",

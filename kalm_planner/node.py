@@ -13,13 +13,12 @@ from typing import Any
 
 import numpy as np
 from geometry_msgs.msg import Point
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_cell.ros_runtime import run_node
+from kalm_cell.ros_runtime import declare, run_node
 from kalm_msgs.srv import CheckFeasibility
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError
@@ -79,7 +78,7 @@ class PlannerNode(Node):
     def __init__(self) -> None:
         super().__init__("kalm_planner")
         for name, (default, description) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
+            declare(self, name, default, description)
         joint_names = tuple(n for n in self._param("joint_names") if n)
         self.description = FrankaDescription(variant=str(self._param("robot_variant")), joint_names=joint_names)
         self.base_frame = str(self._param("base_frame"))

@@ -18,7 +18,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
 from kalm_cell import graph_names
-from kalm_cell.ros_runtime import run_node
+from kalm_cell.ros_runtime import declare, run_node
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.errors import MessageFormatError
 from kalm_msgs_py.kalm_types import KeypointSet, TrajectoryCandidate, candidates_to_msg, msg_to_keypoint_set
@@ -58,7 +58,9 @@ def skill_name(skill_dir: Path) -> str:
 class PolicyNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("kalm_policy", **kwargs)
-        p = self.declare_parameter
+        def p(name: str, default, descriptor: ParameterDescriptor):
+            return declare(self, name, default, descriptor.description)
+
         p("skill_dir", "", ParameterDescriptor(description="skill directory with policy/checkpoint.pt (`kalm train`)"))
         p("skill", "", ParameterDescriptor(description="skill name requests must carry ('' = skill.json's name, "
                                                      "else the skill directory's name)"))

@@ -14,7 +14,6 @@ import time
 
 import numpy as np
 from geometry_msgs.msg import Point
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -25,7 +24,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
-from kalm_cell.ros_runtime import run_node, sensor_node
+from kalm_cell.ros_runtime import declare, run_node, sensor_node
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
 from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
 from kalm_msgs_py.kalm_types import (
@@ -165,7 +164,7 @@ class ExecutiveNode(Node):
                      cancel_callback=lambda _: CancelResponse.ACCEPT, callback_group=group)
 
     def _declare(self, name: str, default, description: str):
-        return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+        return declare(self, name, default, description)
 
     def _on_joint_state(self, msg: JointState) -> None:
         with self._lock:

@@ -20,7 +20,6 @@ import yaml
 from control_msgs.action import FollowJointTrajectory
 from franka_msgs.action import Grasp, Move
 from geometry_msgs.msg import Point, PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -33,7 +32,7 @@ from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.bridge_common import OneTrajectoryAtATime
 from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
-from kalm_cell.ros_runtime import run_node, sensor_node
+from kalm_cell.ros_runtime import declare, run_node, sensor_node
 from kalm_cell.safety import SafetyGuard, SafetySettings
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs_py import MessageFormatError
@@ -97,7 +96,7 @@ class FrankaBridge(Node):
                                f"(controller {self.controller_name}, joints {list(self.guard.joint_names)})")
 
     def _declare(self, name: str, default, description: str):
-        return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+        return declare(self, name, default, description)
 
     # --- inputs -------------------------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:

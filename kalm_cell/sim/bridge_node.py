@@ -24,7 +24,6 @@ import time
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -35,7 +34,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 from kalm_cell import graph_names
 from kalm_cell.bridge_common import OneTrajectoryAtATime
 from kalm_cell.qos import camera_qos
-from kalm_cell.ros_runtime import run_node
+from kalm_cell.ros_runtime import declare, run_node
 from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
 from kalm_cell.sim.camera import RgbdFrame
 from kalm_cell.sim.cell import CellConfig
@@ -145,7 +144,7 @@ class SimBridgeNode(Node):
                                f"camera {config.camera_rate} Hz, joints {self.arm_joint_names}")
 
     def _declare(self, name: str, default, description: str):
-        return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+        return declare(self, name, default, description)
 
     def _run(self) -> None:
         try:
