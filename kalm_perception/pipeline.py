@@ -10,7 +10,7 @@ import numpy as np
 from kalm_perception.demos import DemoTopics, read_demos
 from kalm_perception.distill import DistillationError, DistillConfig, Distiller, Progress, contact_cue, seed_order
 from kalm_perception.features import FeatureCache, make_descriptor_backend
-from kalm_perception.proposal import make_proposer
+from kalm_perception.proposal import Demo, make_proposer
 from kalm_perception.segmentation import make_segmenter
 from kalm_perception.skill import write_report, write_skill
 
@@ -44,13 +44,21 @@ def distill_skill(request: DistillRequest, progress: Progress | None = None, can
     if not request.task.strip():
         raise ValueError("the task description is empty")
     # Backends are built first so a bad specification fails before any demo is read.
-    proposer = make_proposer(request.vlm, request.base_url)
-    segmenter = make_segmenter(request.segmenter)
-    descriptor_backend = make_descriptor_backend(request.features)
+    backends = (make_proposer(request.vlm, request.base_url), make_segmenter(request.segmenter),
+                make_descriptor_backend(request.features))
     progress("load_demos", 0.0, f"reading {len(request.demos)} path(s)")
     demos = read_demos(request.demos, request.topics, request.camera_pose,
                        progress=lambda k, n: progress("load_demos", 0.05 * k / n, f"demo {k}/{n}"))
+    return distill_demos(demos, request, progress, cancelled, backends)
 
+
+def distill_demos(demos: list[Demo], request: DistillRequest, progress: Progress | None = None, cancelled=None,
+                  backends: tuple | None = None) -> DistillOutcome:
+    """Algorithm 1 on demos already in memory (request.demos is not read); writes the skill or the report."""
+    progress = progress or (lambda stage, value, detail: None)
+    proposer, segmenter, descriptor_backend = backends or (
+        make_proposer(request.vlm, request.base_url), make_segmenter(request.segmenter),
+        make_descriptor_backend(request.features))
     contacts = [contact_cue(d) for d in demos]
     order = seed_order(demos, contacts)
     demos, contacts = [demos[i] for i in order], [contacts[i] for i in order]

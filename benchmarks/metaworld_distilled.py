@@ -1,0 +1,186 @@
+"""Policy success with distilled keypoints against oracle keypoints, in the Meta-World benchmark's own scenes.
+
+    MUJOCO_GL=osmesa python benchmarks/metaworld_distilled.py --tasks all --seed 0 --episodes 100 \
+        --oracle /tmp/mw_main --out /tmp/mw_distilled
+
+Per task, with the Meta-World benchmark's demo and test scenes of `--seed` (kalm_policy.metaworld.benchmark: same
+scene seeds, same training seed, same 16 candidates): the 10 expert demos' initial RGBD views (the paper's random
+camera) are distilled with the offline backends through `kalm_perception.pipeline.distill_demos` (what
+`kalm distill` runs); the Diffuser is trained on the distilled keypoints as distillation matched them in each demo;
+each test episode detects the keypoints in its own random view (`KeypointDetector`, what the perception node runs)
+and executes the best-scored sample. An episode whose detection finds fewer than 3 keypoints fails. The oracle
+column is the same seed's Diffuser result from an earlier `kalm bench metaworld` run (`--oracle`: its
+results.json; same scenes, same training seed).
+Writes OUT/results.json and OUT/table.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+MIN_KEYPOINTS = 3
+
+
+def frame_of(scene, name: str | None = None):
+    from kalm_perception.geometry import RGBDFrame
+
+    depth = np.asarray(scene.depth, dtype=np.float32).copy()
+    depth[~np.isfinite(depth) | (depth <= 0) | (depth > 10)] = np.nan
+    return RGBDFrame(scene.rgb, depth, scene.camera.intrinsics, scene.camera.world_from_camera,
+                     name=name or f"{scene.task} seed {scene.seed}")
+
+
+def demo_scenes(world, bench_seed: int, count: int) -> list[tuple]:
+    """(scene, expert demo) of the benchmark's first `count` successful demo episodes (collect_demos' scenes)."""
+    from kalm_policy.metaworld.benchmark import DEMO_SPLIT, scene_seed
+
+    kept, index = [], 0
+    while len(kept) < count:
+        scene = world.reset(scene_seed(bench_seed, DEMO_SPLIT, index))
+        demo = world.run_expert()
+        index += 1
+        if demo.success:
+            kept.append((scene, demo))
+        elif index > 3 * count:
+            raise RuntimeError(f"{world.spec.name}: the expert failed too often")
+    return kept
+
+
+def distill(task: str, kept: list[tuple], out_dir: Path):
+    """The skill directory distilled from the demos' views, and the demos in its row order."""
+    from kalm_perception.pipeline import DistillRequest, distill_demos
+    from kalm_perception.proposal import Demo
+
+    demos = [Demo(frame_of(scene, f"demo{k}"), demo.ee_poses[:, :3, 3], 1.0 - demo.gripper, name=f"demo{k}")
+             for k, (scene, demo) in enumerate(kept)]
+    started = time.perf_counter()
+    outcome = distill_demos(demos, DistillRequest(task=task, demos=[], out_dir=out_dir))
+    seconds = time.perf_counter() - started
+    if not outcome.success:
+        return None, seconds, outcome.message
+    return outcome.skill_dir, seconds, outcome.message
+
+
+def training_demos(skill_dir: Path, kept: list[tuple]):
+    """DemoRecords with the keypoints distillation matched in each demo (rows follow skill.json's demo_names,
+    the demos' frame names)."""
+    from kalm_policy.dataset import DemoRecord
+
+    names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
+    with np.load(skill_dir / "keypoints.npz") as data:
+        positions, found = data["match_positions"], data["match_found"].astype(bool)
+    records = []
+    for row, name in enumerate(names):
+        _, demo = kept[int(name.removeprefix("demo"))]
+        if found[row].any():
+            records.append(DemoRecord(demo.ee_poses, demo.gripper, np.where(found[row][:, None], positions[row], 0.0),
+                                      None, found[row], name=name))
+    return records
+
+
+def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates: int) -> list[dict]:
+    from kalm_policy.metaworld.benchmark import TEST_SPLIT, scene_seed
+
+    records = []
+    for index in tqdm(range(episodes), desc=f"  eval {world.spec.name}", unit="ep", leave=False):
+        seed = scene_seed(bench_seed, TEST_SPLIT, index)
+        scene = world.reset(seed)
+        started = time.perf_counter()
+        detection = detector.detect(frame_of(scene))
+        detect_seconds = time.perf_counter() - started
+        record = {"scene_seed": seed, "detect_seconds": round(detect_seconds, 3), "found": detection.num_found}
+        if detection.num_found < MIN_KEYPOINTS:
+            records.append(record | {"success": False, "reason": "detection"})
+            continue
+        found = np.array([m.found for m in detection.matches])
+        sampled = policy.sample(detector.positions(detection), None, found, count=candidates, seed=seed % 2**31)
+        outcome = world.execute(sampled.poses[0], sampled.gripper[0])
+        records.append(record | {"success": bool(outcome.success), "reason": "" if outcome.success else "execution"})
+    return records
+
+
+def oracle_rates(path: Path | None, bench_seed: int) -> dict[str, float]:
+    if path is None or not (path / "results.json").is_file():
+        return {}
+    runs = json.loads((path / "results.json").read_text())["runs"]
+    return {r["task"]: r["success_rate"] for r in runs
+            if r["policy"] == "diffuser" and r["seed"] == bench_seed and r["demos"] == 10}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tasks", default="all")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--demos", type=int, default=10)
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--candidates", type=int, default=16)
+    parser.add_argument("--train-steps", type=int)
+    parser.add_argument("--image-size", default="320x240", help="render size WIDTHxHEIGHT (the policy benchmark's "
+                                                                 "default is 320x240)")
+    parser.add_argument("--oracle", type=Path, help="an earlier `kalm bench metaworld` --out (its results.json)")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+
+    from kalm_cell.compute import configure_torch
+    from kalm_perception.detect import KeypointDetector
+    from kalm_policy.config import PolicyConfig
+    from kalm_policy.metaworld.tasks import TASKS
+    from kalm_policy.metaworld.world import MetaWorldWorld
+    from kalm_policy.train import train_policy
+
+    configure_torch()
+    tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
+    config = PolicyConfig() if args.train_steps is None else PolicyConfig(train_steps=args.train_steps)
+    oracle = oracle_rates(args.oracle, args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for task in tasks:
+        width, height = (int(v) for v in args.image_size.split("x"))
+        world = MetaWorldWorld(task, render=True, width=width, height=height)
+        try:
+            kept = demo_scenes(world, args.seed, args.demos)
+            skill_dir, distill_seconds, message = distill(task, kept, args.out / "skills" / task)
+            row = {"task": task, "seed": args.seed, "distill_seconds": round(distill_seconds, 1),
+                   "distill_message": message, "oracle_success_rate": oracle.get(task)}
+            if skill_dir is None:
+                results.append(row | {"success_rate": 0.0, "episodes": []})
+                print(f"{task}: distillation failed: {message}", file=sys.stderr)
+                continue
+            demos = training_demos(skill_dir, kept)
+            trained = train_policy(demos, config, seed=args.seed)
+            episodes = evaluate(world, KeypointDetector(skill_dir), trained.policy, args.seed, args.episodes,
+                                args.candidates)
+            row |= {"train_seconds": round(trained.seconds, 1), "training_demos": len(demos),
+                    "success_rate": 100.0 * float(np.mean([e["success"] for e in episodes])),
+                    "detection_failures": sum(e["reason"] == "detection" for e in episodes),
+                    "detect_ms_median": round(1000 * float(np.median([e["detect_seconds"] for e in episodes])), 1),
+                    "episodes": episodes}
+            results.append(row)
+            print(f"{task}: distilled {row['success_rate']:.0f}% (oracle {row['oracle_success_rate']}), "
+                  f"{row['detection_failures']} detection failures", flush=True)
+        finally:
+            world.close()
+        (args.out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
+                                                           "results": results}, indent=1))
+    table = ["| task | oracle keypoints | distilled keypoints | difference | detection failures | detection median |",
+             "|---|---|---|---|---|---|"]
+    for row in results:
+        oracle_rate = row["oracle_success_rate"]
+        difference = "" if oracle_rate is None else f"{row['success_rate'] - oracle_rate:+.0f}"
+        table.append(f"| {row['task']} | {oracle_rate if oracle_rate is not None else '-'} | "
+                     f"{row['success_rate']:.0f} | {difference} | {row.get('detection_failures', '-')} | "
+                     f"{row.get('detect_ms_median', '-')} ms |")
+    (args.out / "table.md").write_text("\n".join(table) + "\n")
+    print("\n".join(table))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
