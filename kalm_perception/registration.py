@@ -74,7 +74,9 @@ class RegistrationConfig:
     free_space_weight: float = 1.0
     min_score: float = 0.35
     min_coverage: float = 0.15
-    accept_score: float = 0.6  # a cluster registered this well ends the search (clusters go largest first)
+    # A cluster registered this well ends the search (clusters go largest first). 0.45 against 0.6 before: the same
+    # accuracy over 30 cell views of each of the five tasks, drawer-close detection 434 -> 358 ms (docs/benchmarks.md).
+    accept_score: float = 0.45
     contact_tolerance: float = 0.04  # a registration must carry the seed's contact cue this close (m)
 
 
@@ -308,6 +310,9 @@ class SceneScorer:
         self.config = config
         self.T_cam_world = invert(frame.T_world_cam)
         self.rgb = frame.rgb.astype(np.float32) / 255.0
+        # flat copies for `many`: one gather per array instead of 2-D fancy indexing
+        self._flat_depth = np.ascontiguousarray(frame.depth, dtype=np.float32).ravel()
+        self._flat_rgb = self.rgb.reshape(-1, 3)
 
     def many(self, points: np.ndarray, colors: np.ndarray, transforms: np.ndarray, margin: float) -> np.ndarray:
         """Scores of (H, 4, 4) transforms of (N, 3) points at once (the coarse search), shape (H,); `margin` is
@@ -321,15 +326,19 @@ class SceneScorer:
             v = np.rint(self.frame.K[1, 1] * camera_points[..., 1] / z + self.frame.K[1, 2])
         height, width = self.frame.shape
         inside = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
-        ui, vi = np.where(inside, u, 0).astype(int), np.where(inside, v, 0).astype(int)
-        seen = self.frame.depth[vi, ui]
+        flat = np.where(inside, v * width + u, 0).astype(np.intp)
+        seen = self._flat_depth[flat]
         behind = inside & (~np.isfinite(seen) | (seen > z + margin))
-        difference = self.rgb[vi, ui] - colors[None].astype(np.float32)
-        colour_ok = np.einsum("hnc,hnc->hn", difference, difference) < self.config.colour_tolerance ** 2
-        confirmed = inside & np.isfinite(seen) & (np.abs(seen - z) <= margin) & colour_ok
-        count = np.maximum(inside.sum(axis=1), 1)
+        at_depth = inside & (np.abs(seen - z) <= margin)  # NaN (no depth) compares False
+        # colour is checked only where the depth agrees (the rest cannot be confirmed anyway)
+        hits = np.nonzero(at_depth)
+        difference = self._flat_rgb[flat[hits]] - colors.astype(np.float32)[hits[1]]
+        confirmed = np.zeros_like(at_depth)
+        confirmed[hits] = np.einsum("nc,nc->n", difference, difference) < self.config.colour_tolerance ** 2
+        inside_count = inside.sum(axis=1)
+        count = np.maximum(inside_count, 1)
         score = confirmed.sum(axis=1) / count - self.config.free_space_weight * behind.sum(axis=1) / count
-        return np.where(inside.sum(axis=1) >= 0.2 * len(points), score, -1.0)
+        return np.where(inside_count >= 0.2 * len(points), score, -1.0)
 
     def __call__(self, source: ObjectCloud, T: np.ndarray) -> tuple[float, float, float]:
         camera_points = transform_points(self.T_cam_world, transform_points(T, source.points))

@@ -51,6 +51,25 @@ def test_free_space_term_scores_a_180_degree_flip_below_the_truth():
     assert flip_violation > truth_violation
 
 
+def test_the_batched_scorer_agrees_with_the_single_one():
+    """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone."""
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    frame, _ = render(orbit(-60, 40), pose_ref, name="scene")
+    scorer = SceneScorer(frame, CONFIG)
+    centre = reference.points.mean(axis=0)
+    transforms = []
+    for yaw, shift in ((0.0, 0.0), (0.3, 0.01), (np.pi, 0.0), (1.0, 0.05), (0.0, 2.0)):  # the last is out of view
+        T = np.eye(4)
+        T[:3, :3] = rotation_about_z(yaw)
+        T[:3, 3] = centre - T[:3, :3] @ centre + [shift, 0.0, 0.0]
+        transforms.append(T)
+    batched = scorer.many(reference.points, reference.colors, np.array(transforms), CONFIG.free_space_margin)
+    single = [scorer(reference, T)[0] for T in transforms]
+    assert np.allclose(batched, single, atol=0.02)
+    assert batched[0] > 0.5 and batched[-1] == -1.0
+
+
 def test_matcher_finds_keypoints_and_explains_what_it_cannot_see():
     pose_ref = object_pose(0)
     reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
