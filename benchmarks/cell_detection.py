@@ -2,6 +2,7 @@
 
     python benchmarks/cell_detection.py SKILL_DIR DEMOS_DIR [--task drawer-open] [--views 40] [--first-seed 1000]
                                         [--camera-distance 0.9 1.3] [--fixed-camera] [--json OUT.json]
+                                        [--set accept_score=0.6 ...]
 
 SKILL_DIR is a distilled skill (`kalm distill`), DEMOS_DIR the folder of bags it was distilled from (`kalm record`):
 the bag whose camera is the skill's reference camera is the seed demo, and its /kalm/sim/object_pose gives the
@@ -9,7 +10,8 @@ object's pose in the seed frame. Each keypoint is rigidly attached to the object
 (it lies on the closed drawer / the resting part at the start of every episode), so its true position in a new
 scene is T_object(new) @ inv(T_object(seed)) @ keypoint. New scenes are the cell's own randomisation (object pose
 and scene camera by seed, in process, no ROS); detection is `kalm_perception.detect.KeypointDetector`, the core
-the perception node runs. Prints a markdown table for docs/benchmarks.md.
+the perception node runs; `--set NAME=VALUE` overrides a RegistrationConfig field (to compare settings). Prints a
+markdown table for docs/benchmarks.md.
 """
 
 from __future__ import annotations
@@ -35,6 +37,23 @@ def seed_object_pose(demos_dir: Path, reference_camera: np.ndarray) -> np.ndarra
     raise SystemExit(f"no bag in {demos_dir} has the skill's reference camera: not the demos it was distilled from")
 
 
+def registration_config(settings: list[str]):
+    """RegistrationConfig with NAME=VALUE overrides (values parsed as the field's default type)."""
+    from dataclasses import fields, replace
+
+    from kalm_perception.registration import RegistrationConfig
+
+    config = RegistrationConfig()
+    types = {f.name: type(getattr(config, f.name)) for f in fields(config)}
+    overrides = {}
+    for setting in settings:
+        name, _, value = setting.partition("=")
+        if name not in types or types[name] not in (int, float):
+            raise SystemExit(f"--set {setting}: not a numeric RegistrationConfig field ({', '.join(types)})")
+        overrides[name] = types[name](value)
+    return replace(config, **overrides)
+
+
 def _missed(errors: list[float]) -> bool:
     errors = np.asarray(errors)
     found = np.isfinite(errors)
@@ -51,6 +70,8 @@ def main() -> int:
     parser.add_argument("--camera-distance", type=float, nargs=2, default=(0.9, 1.3))
     parser.add_argument("--fixed-camera", action="store_true")
     parser.add_argument("--json", type=Path, help="write every view's figures here")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a RegistrationConfig field, e.g. accept_score=0.6 (repeatable)")
     args = parser.parse_args()
 
     from kalm_cell.compute import configure_torch
@@ -60,7 +81,7 @@ def main() -> int:
     from kalm_perception.geometry import RGBDFrame
 
     configure_torch()
-    detector = KeypointDetector(args.skill_dir)
+    detector = KeypointDetector(args.skill_dir, registration_config=registration_config(args.set))
     seed_pose = seed_object_pose(args.demos_dir, detector.skill.reference_frame.T_world_cam)
     keypoints = detector.skill.groups.positions
     in_object = (np.linalg.inv(seed_pose) @ np.c_[keypoints, np.ones(len(keypoints))].T).T
