@@ -38,6 +38,9 @@ from kalm_msgs_py.kalm_types import (
 from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory, joint_trajectory_to_data
 
 POLL = 0.01
+# s to wait for the bridge's action server; 2 s was too short for a graph just started on 2 loaded cores (the
+# executive then failed a trial that the bridge would have run). Nothing moves while waiting.
+BRIDGE_WAIT = 10.0
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
@@ -113,7 +116,7 @@ class RosBackends:
 
     def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float) -> None:
         client = self.node.execute_client
-        if not client.wait_for_server(timeout_sec=2.0):
+        if not client.wait_for_server(timeout_sec=BRIDGE_WAIT):
             raise StageFailed(stage, f"bridge action {self.node.execute_action} is not available")
         goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory),
                                       gripper=[float(g) for g in gripper])
