@@ -54,7 +54,7 @@ def demo_scenes(world, bench_seed: int, count: int) -> list[tuple]:
 
 
 def distill(task: str, kept: list[tuple], out_dir: Path):
-    """The skill directory distilled from the demos' views, and the demos in its row order."""
+    """(skill directory or None when distillation failed, seconds, distillation message)."""
     from kalm_perception.pipeline import DistillRequest, distill_demos
     from kalm_perception.proposal import Demo
 
@@ -62,10 +62,7 @@ def distill(task: str, kept: list[tuple], out_dir: Path):
              for k, (scene, demo) in enumerate(kept)]
     started = time.perf_counter()
     outcome = distill_demos(demos, DistillRequest(task=task, demos=[], out_dir=out_dir))
-    seconds = time.perf_counter() - started
-    if not outcome.success:
-        return None, seconds, outcome.message
-    return outcome.skill_dir, seconds, outcome.message
+    return outcome.skill_dir if outcome.success else None, time.perf_counter() - started, outcome.message
 
 
 def training_demos(skill_dir: Path, kept: list[tuple]):

@@ -7,9 +7,8 @@ destroy the node, rclpy.shutdown() (calling rclpy.shutdown() while an executor s
 High-rate subscriptions (joint states, camera frames) go on a `sensor_node(owner)`: a companion node that
 `run_node` spins on a SingleThreadedExecutor of its own. rclpy 7.1's MultiThreadedExecutor wakes several times
 per message with nothing to take: for a 100 Hz /joint_states subscriber in the sim cell graph, 1,300 wake-ups a
-second against 200 for a SingleThreadedExecutor, and up to 4,300 (with 45% of the messages lost) while the
-graph's own nodes did the same; the idle executive then took 0.76 of a core, 0.04 after the move
-(`docs/benchmarks.md`, executor wake-ups).
+second against 200 for a SingleThreadedExecutor (benchmarks/executor_wakeups.py); the idle executive took 0.76 of
+a core before its subscriptions moved, 0.04 after (`docs/benchmarks.md`, node CPU and executors).
 """
 
 from __future__ import annotations

@@ -11,11 +11,11 @@ import sys
 import threading
 import time
 from collections import deque
+from functools import partial
 
 import cv2
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -48,28 +48,26 @@ def nearest(buffer: deque, stamp: float, slop: float):
 class PerceptionNode(Node):
     def __init__(self) -> None:
         super().__init__("kalm_perception")
-        def p(name: str, default, descriptor: ParameterDescriptor):
-            return declare(self, name, default, descriptor.description)
-
-        p("skill_dir", "", ParameterDescriptor(description="skill directory written by `kalm distill`"))
-        p("color_topic", "/camera/camera/color/image_raw", ParameterDescriptor(description="colour image"))
+        p = partial(declare, self)
+        p("skill_dir", "", "skill directory written by `kalm distill`")
+        p("color_topic", "/camera/camera/color/image_raw", "colour image")
         p("depth_topic", "/camera/camera/aligned_depth_to_color/image_raw",
-          ParameterDescriptor(description="depth aligned to colour (16UC1 mm or 32FC1 m)"))
-        p("camera_info_topic", "/camera/camera/color/camera_info", ParameterDescriptor(description="intrinsics"))
+          "depth aligned to colour (16UC1 mm or 32FC1 m)")
+        p("camera_info_topic", "/camera/camera/color/camera_info", "intrinsics")
         p("camera_pose", [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
-          ParameterDescriptor(description="camera optical frame in world_frame, x y z qx qy qz qw (use_latest)"))
+          "camera optical frame in world_frame, x y z qx qy qz qw (use_latest)")
         p("camera_pose_topic", graph_names.CAMERA_POSE,
-          ParameterDescriptor(description="PoseStamped of the optical frame in world_frame (latched; bridges "
-                                          "publish it); overrides camera_pose once received"))
-        p("world_frame", "world", ParameterDescriptor(description="frame of the keypoint positions"))
-        p("sync_slop", 0.05, ParameterDescriptor(description="max colour/depth stamp difference (s)"))
-        p("frame_wait", 5.0, ParameterDescriptor(description="s a detection waits for the camera's first frames"))
+          "PoseStamped of the optical frame in world_frame (latched; bridges "
+          "publish it); overrides camera_pose once received")
+        p("world_frame", "world", "frame of the keypoint positions")
+        p("sync_slop", 0.05, "max colour/depth stamp difference (s)")
+        p("frame_wait", 5.0, "s a detection waits for the camera's first frames")
         p("image_reliability", "reliable",
-          ParameterDescriptor(description="camera topics' QoS: reliable (realsense2_camera's default) or best_effort"))
-        p("vlm", "offline", ParameterDescriptor(description="offline (search every cluster) or openai:<model>: "
-                                                         "ask the VLM where the task object is in each view"))
-        p("base_url", "", ParameterDescriptor(description="OpenAI-compatible endpoint (default $OPENAI_BASE_URL); "
-                                                          "the key is read from $OPENAI_API_KEY"))
+          "camera topics' QoS: reliable (realsense2_camera's default) or best_effort")
+        p("vlm", "offline", "offline (search every cluster) or openai:<model>: "
+                            "ask the VLM where the task object is in each view")
+        p("base_url", "", "OpenAI-compatible endpoint (default $OPENAI_BASE_URL); "
+                          "the key is read from $OPENAI_API_KEY")
         self._detector: KeypointDetector | None = None
         skill_dir = str(self.get_parameter("skill_dir").value)
         if skill_dir:

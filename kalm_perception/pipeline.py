@@ -38,14 +38,18 @@ class DistillOutcome:
     num_keypoints: int
 
 
+def make_backends(request: DistillRequest) -> tuple:
+    """(proposer, segmenter, descriptor backend) the request names."""
+    return (make_proposer(request.vlm, request.base_url), make_segmenter(request.segmenter),
+            make_descriptor_backend(request.features))
+
+
 def distill_skill(request: DistillRequest, progress: Progress | None = None, cancelled=None) -> DistillOutcome:
     """Read the demos, run Algorithm 1 and write the skill (or, on failure, the report alone)."""
     progress = progress or (lambda stage, value, detail: None)
     if not request.task.strip():
         raise ValueError("the task description is empty")
-    # Backends are built first so a bad specification fails before any demo is read.
-    backends = (make_proposer(request.vlm, request.base_url), make_segmenter(request.segmenter),
-                make_descriptor_backend(request.features))
+    backends = make_backends(request)  # first: a bad specification fails before any demo is read
     progress("load_demos", 0.0, f"reading {len(request.demos)} path(s)")
     demos = read_demos(request.demos, request.topics, request.camera_pose,
                        progress=lambda k, n: progress("load_demos", 0.05 * k / n, f"demo {k}/{n}"))
@@ -56,9 +60,7 @@ def distill_demos(demos: list[Demo], request: DistillRequest, progress: Progress
                   backends: tuple | None = None) -> DistillOutcome:
     """Algorithm 1 on demos already in memory (request.demos is not read); writes the skill or the report."""
     progress = progress or (lambda stage, value, detail: None)
-    proposer, segmenter, descriptor_backend = backends or (
-        make_proposer(request.vlm, request.base_url), make_segmenter(request.segmenter),
-        make_descriptor_backend(request.features))
+    proposer, segmenter, descriptor_backend = backends or make_backends(request)
     contacts = [contact_cue(d) for d in demos]
     order = seed_order(demos, contacts)
     demos, contacts = [demos[i] for i in order], [contacts[i] for i in order]

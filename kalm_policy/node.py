@@ -11,10 +11,10 @@ from __future__ import annotations
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
 from kalm_cell import graph_names
@@ -58,17 +58,15 @@ def skill_name(skill_dir: Path) -> str:
 class PolicyNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("kalm_policy", **kwargs)
-        def p(name: str, default, descriptor: ParameterDescriptor):
-            return declare(self, name, default, descriptor.description)
-
-        p("skill_dir", "", ParameterDescriptor(description="skill directory with policy/checkpoint.pt (`kalm train`)"))
-        p("skill", "", ParameterDescriptor(description="skill name requests must carry ('' = skill.json's name, "
-                                                     "else the skill directory's name)"))
-        p("world_frame", "world", ParameterDescriptor(description="frame of request keypoints and of the candidates"))
-        p("num_samples", 16, ParameterDescriptor(description="candidates per request when the request says 0"))
-        p("max_samples", 64, ParameterDescriptor(description="refuse requests for more candidates than this"))
-        p("sampling_steps", 0, ParameterDescriptor(description="DDIM steps (0 = the checkpoint's config)"))
-        p("service", graph_names.SAMPLE_TRAJECTORIES, ParameterDescriptor(description="service name to serve"))
+        p = partial(declare, self)
+        p("skill_dir", "", "skill directory with policy/checkpoint.pt (`kalm train`)")
+        p("skill", "", "skill name requests must carry ('' = skill.json's name, "
+                       "else the skill directory's name)")
+        p("world_frame", "world", "frame of request keypoints and of the candidates")
+        p("num_samples", 16, "candidates per request when the request says 0")
+        p("max_samples", 64, "refuse requests for more candidates than this")
+        p("sampling_steps", 0, "DDIM steps (0 = the checkpoint's config)")
+        p("service", graph_names.SAMPLE_TRAJECTORIES, "service name to serve")
         skill_dir = str(self.get_parameter("skill_dir").value)
         if not skill_dir:
             raise PolicyError("parameter 'skill_dir' is empty: give the skill directory trained with `kalm train`")

@@ -36,12 +36,16 @@ def test_register_recovers_a_wide_baseline_yaw_and_translation(yaw, azimuth):
     assert error.max() < 0.012
 
 
-def test_free_space_term_scores_a_180_degree_flip_below_the_truth():
+def scored_view():
+    """(reference cloud, scorer of a view of it in place, the reference's centre)."""
     pose_ref = object_pose(0)
     reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
     frame, _ = render(orbit(-60, 40), pose_ref, name="scene")
-    scorer = SceneScorer(frame, CONFIG)
-    centre = reference.points.mean(axis=0)
+    return reference, SceneScorer(frame, CONFIG), reference.points.mean(axis=0)
+
+
+def test_free_space_term_scores_a_180_degree_flip_below_the_truth():
+    reference, scorer, centre = scored_view()
     flip = np.eye(4)
     flip[:3, :3] = rotation_about_z(np.pi)
     flip[:3, 3] = centre - flip[:3, :3] @ centre
@@ -53,11 +57,7 @@ def test_free_space_term_scores_a_180_degree_flip_below_the_truth():
 
 def test_the_batched_scorer_agrees_with_the_single_one():
     """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone."""
-    pose_ref = object_pose(0)
-    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
-    frame, _ = render(orbit(-60, 40), pose_ref, name="scene")
-    scorer = SceneScorer(frame, CONFIG)
-    centre = reference.points.mean(axis=0)
+    reference, scorer, centre = scored_view()
     transforms = []
     for yaw, shift in ((0.0, 0.0), (0.3, 0.01), (np.pi, 0.0), (1.0, 0.05), (0.0, 2.0)):  # the last is out of view
         T = np.eye(4)
