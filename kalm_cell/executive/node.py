@@ -89,8 +89,15 @@ class RosBackends:
 
     def plan(self, candidates: list[TrajectoryCandidate], keypoints: KeypointSet, timeout: float) -> Plan:
         request = self.node.feasibility_request(candidates, keypoints, self.detection)
-        if request is None:
-            raise StageFailed(Stage.FEASIBILITY, f"no joint state on {self.node.joint_topic} yet")
+        deadline = time.monotonic() + self.node.joint_state_wait
+        while request is None:  # just started: the arm's first joint state may still be on its way
+            if self.cancelled():
+                raise StageFailed(Stage.FEASIBILITY, "cancelled")
+            if time.monotonic() > deadline:
+                raise StageFailed(Stage.FEASIBILITY, f"no joint state on {self.node.joint_topic} within "
+                                                     f"{self.node.joint_state_wait:.1f} s (is the arm bridge up?)")
+            time.sleep(POLL)
+            request = self.node.feasibility_request(candidates, keypoints, self.detection)
         client = self.node.feasibility_client
         if not client.wait_for_service(timeout_sec=timeout):
             raise StageFailed(Stage.FEASIBILITY, f"planner service {client.srv_name} is not available")
@@ -149,6 +156,7 @@ class ExecutiveNode(Node):
             motion_margin=float(p("motion_margin", 10.0, "s allowed beyond a trajectory's duration")))
         self.planning_time_limit = float(p("planning_time_limit", 0.0, "s per candidate; 0 = planner default"))
         self.joint_topic = str(p("joint_states_topic", graph_names.JOINT_STATES, "joint states"))
+        self.joint_state_wait = float(p("joint_state_wait", 5.0, "s to wait for the first joint state"))
         self.execute_action = str(p("execute_action", graph_names.EXECUTE_TRAJECTORY, "the bridge's action"))
         group = ReentrantCallbackGroup()
         self.detect_client = self.create_client(DetectKeypoints, str(p(

@@ -1,0 +1,63 @@
+"""The executive just after start-up, before the arm's first joint state: it waits a bounded time for one (a graph
+launched together races), then fails naming the topic. No planner or bridge runs here: a trial that got its joint
+state goes on to the planner and fails there, naming it."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+from sensor_msgs.msg import JointState
+
+from kalm_msgs.action import RunSkill
+from kalm_planner.description import FR3_JOINT_NAMES, READY_POSE
+from tests.processes import node_command, start_process, stop_process, wait_for_graph
+from tests.ros_harness import wait_for
+
+pytestmark = pytest.mark.graph
+STANDINS = [sys.executable, "-m", "tests.kalm_cell.executive.standins"]
+
+
+@pytest.fixture(scope="module")
+def graph(graph_domain):
+    commands = {
+        "perception": [*STANDINS, "perception"],
+        "policy": [*STANDINS, "policy"],
+        "executive": node_command("kalm_executive", "-p", "joint_state_wait:=3.0", "-p", "feasibility_timeout:=1.0",
+                                  "-p", "candidates:=2"),
+    }
+    processes = {name: start_process(cmd, graph_domain) for name, cmd in commands.items()}
+    wait_for_graph(graph_domain, processes, services=[
+        "/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/run_skill/_action/send_goal"])
+    yield processes
+    for name, process in processes.items():
+        output = stop_process(process)
+        assert process.returncode in (0, -9), f"{name} exited {process.returncode}:\n{output}"
+
+
+def _send(ros, feedback: list):
+    client = ros.action_client(RunSkill, "/kalm/run_skill")
+    assert client.wait_for_server(timeout_sec=30), "executive not up"
+    future = client.send_goal_async(RunSkill.Goal(skill="test-skill", trials=1, dry_run=True),
+                                    feedback_callback=lambda f: feedback.append(f.feedback))
+    assert wait_for(future.done, 30) and future.result().accepted
+    return future.result().get_result_async()
+
+
+def test_without_a_joint_state_the_trial_fails_naming_the_topic(graph, ros_module):
+    result = _send(ros_module, [])
+    assert wait_for(result.done, 30)
+    reason = result.result().result.reason
+    assert reason == "feasibility: no joint state on /joint_states within 3.0 s (is the arm bridge up?)"
+
+
+def test_a_joint_state_arriving_during_the_wait_is_used(graph, ros_module):
+    publisher = ros_module.node.create_publisher(JointState, "/joint_states", 10)
+    assert wait_for(lambda: publisher.get_subscription_count() > 0, 30), "executive never subscribed"
+    feedback = []
+    result = _send(ros_module, feedback)
+    assert wait_for(lambda: any(f.stage == "feasibility" for f in feedback), 30)
+    publisher.publish(JointState(name=list(FR3_JOINT_NAMES), position=list(READY_POSE)))
+    assert wait_for(result.done, 30)
+    # past the joint-state wait: the planner (not running here) is what it now fails on
+    assert result.result().result.reason.startswith("feasibility: planner service /kalm/check_feasibility")
