@@ -27,6 +27,7 @@ from kalm_perception.reference import (
     contact_hypotheses,
     fuse_reference,
     object_points,
+    stands_apart,
 )
 from kalm_perception.registration import RegistrationConfig
 from kalm_perception.segmentation import ScoredMask, filter_masks
@@ -63,11 +64,16 @@ def contact_cue(demo: Demo) -> np.ndarray | None:
         return None
 
 
-def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_deg: float = 45.0) -> list[int]:
-    """Demo indices with the seed first: the demo whose camera sees its contact cue from closest to
-    `elevation_deg` above the horizontal (a view from 45 degrees shows the top and the sides an object on a
-    table has; a seed seen from table height or from straight above leaves the fused reference without them).
-    Demos without a contact cue rank by the pitch of their camera's optical axis instead. Ties keep the order."""
+def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_deg: float = 45.0,
+               config: RegistrationConfig | None = None) -> list[int]:
+    """Demo indices with the seed first. Preferred: a demo whose object stands apart from what it touches in
+    its view (`reference.stands_apart`: otherwise the seed's reference holds the table's rim or the arm too, and
+    the other demos do not register to it); among those, the one whose camera sees its contact cue from closest
+    to `elevation_deg` above the horizontal (a view from 45 degrees shows the top and the sides an object on a
+    table has). Demos without a contact cue rank by the pitch of their camera's optical axis instead. Ties keep
+    the order."""
+    config = config or RegistrationConfig()
+
     def distance_from_ideal(i: int) -> float:
         camera = demos[i].frame.camera_position
         target = contacts[i] if contacts[i] is not None else camera + demos[i].frame.T_world_cam[:3, 2]
@@ -75,7 +81,9 @@ def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_d
         elevation = np.degrees(np.arctan2(offset[2], np.linalg.norm(offset[:2])))
         return abs(elevation - elevation_deg)
 
-    best = min(range(len(demos)), key=lambda i: (distance_from_ideal(i), i))
+    apart = [contacts[i] is not None and stands_apart(demos[i].frame, contacts[i], config)
+             for i in range(len(demos))]
+    best = min(range(len(demos)), key=lambda i: (not apart[i], distance_from_ideal(i), i))
     return [best] + [i for i in range(len(demos)) if i != best]
 
 

@@ -104,8 +104,8 @@ def write_report(out: Path, result: DistillResult, frames: list[RGBDFrame], grid
     out.mkdir(parents=True, exist_ok=True)
     seed = frames[0]
     lines = [f"# Distillation report: {result.task}", "", f"**{'Success' if result.success else 'Failure'}**: "
-             f"{result.message}", "", f"Demos: {len(frames)} (seed: {seed.name}, the view closest to 45 deg above "
-             f"the contact); rounds: {len(result.rounds)}.", ""]
+             f"{result.message}", "", f"Demos: {len(frames)} (seed: {seed.name}: its object stands apart, its "
+             f"contact seen nearest 45 deg above); rounds: {len(result.rounds)}.", ""]
     for record in result.rounds:
         lines += _round_lines(out, record, seed, grid)
     if result.success:

@@ -179,3 +179,22 @@ def test_found_rate_counts_only_the_demos_that_can_see_the_candidate():
     visible = np.array([[True, True, False], [True, True, True], [False, True, False]])
     np.testing.assert_allclose(found_rate(found, visible), [1.0, 0.0, 1.0])  # hidden demos do not count
     assert found_rate(np.zeros((2, 1), bool), np.zeros((2, 1), bool))[0] == 0.0  # never visible: never found
+
+
+def test_a_seed_whose_object_is_one_piece_with_a_rim_it_touches_is_not_chosen():
+    """A long rim along the object's back (a table's border) makes object and rim one cluster in that view: the
+    seed is the demo where the object stands apart, even though the other is seen nearer 45 degrees."""
+    from kalm_perception.distill import contact_cue, seed_order
+    from kalm_perception.reference import stands_apart
+
+    rim = [Part((1.0, 0.03, 0.1), (-0.9, 0.05, 0.0), (90, 90, 90))]  # along the back, off to one side
+    pose = object_pose(0)
+    handle = transform_points(pose, HANDLE[None])[0]
+    path = np.linspace(handle + [0.0, -0.25, 0.25], handle, 20)
+    views = [(45, rim), (75, ())]
+    demos = [Demo(render(orbit(-70, elevation, distance=1.2), pose, name=f"demo{k}", clutter=clutter)[0], path,
+                  np.r_[np.zeros(19), 1.0], name=f"demo{k}") for k, (elevation, clutter) in enumerate(views)]
+    contacts = [contact_cue(d) for d in demos]
+    assert [stands_apart(d.frame, c, REGISTRATION) for d, c in zip(demos, contacts, strict=True)] == [False, True]
+    assert seed_order(demos, contacts, config=REGISTRATION) == [1, 0]
+    assert seed_order(demos[:1] * 2, contacts[:1] * 2, config=REGISTRATION) == [0, 1]  # none apart: by view
