@@ -33,7 +33,13 @@ from perception_metaworld import MetaWorldScenes, Scene, SceneParams, ground_tru
 
 from kalm_perception.correspondence import PhiConfig, make_queries, phi  # noqa: E402
 from kalm_perception.detect import KeypointDetector  # noqa: E402
-from kalm_perception.distill import DistillationError, DistillConfig, Distiller  # noqa: E402
+from kalm_perception.distill import (  # noqa: E402
+    DistillationError,
+    DistillConfig,
+    Distiller,
+    contact_cue,
+    seed_order,
+)
 from kalm_perception.features import FeatureCache, XFeatBackend  # noqa: E402
 from kalm_perception.geometry import farthest_points, rotation_about_z  # noqa: E402
 from kalm_perception.matching import make_groups  # noqa: E402
@@ -118,12 +124,16 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
     scenes = MetaWorldScenes(task, args.width, args.height)
     yaw_range = np.radians(args.yaw)
     demos, demo_scenes = make_demos(scenes, args.demos, rng, yaw_range)
+    contacts = [contact_cue(d) for d in demos]
+    # "chosen": the seed the product picks (what `kalm distill` runs); "first": the first demo rendered
+    order = seed_order(demos, contacts) if args.seed_demo == "chosen" else list(range(len(demos)))
+    demos, demo_scenes, contacts = ([items[i] for i in order] for items in (demos, demo_scenes, contacts))
     start = time.perf_counter()
     distiller = Distiller(OfflineProposer(), OfflineSegmenter(), DistillConfig(),
                           progress=lambda stage, value, detail: print(f"  [{time.perf_counter() - start:6.1f} s] "
                                                                       f"{stage} {value:.0%} {detail}", file=sys.stderr))
     try:
-        result = distiller.run(demos, task)
+        result = distiller.run(demos, task, contacts)
     except DistillationError as exc:
         scenes.close()
         return {"task": task, "distill_s": time.perf_counter() - start, "distill_message": str(exc),
@@ -173,7 +183,8 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
             truth = ground_truth_world(scene, bodies, local)
             records.append({"method": method, "angle": angle, "errors": errors_of(found, truth)})
     scenes.close()
-    return {"task": task, "distill_s": distill_s, "distill_message": result.message, "found_rate_per_candidate":
+    return {"task": task, "distill_s": distill_s, "distill_message": result.message, "seed_demo": demos[0].name,
+            "found_rate_per_candidate":
             final.found.mean(axis=0).round(2).tolist(),
             "distill_timings_s": result.timings, "rounds": len(result.rounds),
             "detect_ms_median": float(np.median(detect_s) * 1000), "summary": summarise(records),
@@ -189,6 +200,8 @@ def main() -> int:
     parser.add_argument("--height", type=int, default=240)
     parser.add_argument("--yaw", type=float, default=45.0, help="object yaw range +- (deg)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed-demo", choices=["chosen", "first"], default="chosen",
+                        help="seed demo: the one distillation picks (default) or the first rendered")
     parser.add_argument("--methods", nargs="+", default=["distilled", "unverified", "pixel", "unverified-pixel"])
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()

@@ -16,7 +16,7 @@ from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
-from kalm_perception.registration import Registration, RegistrationConfig
+from kalm_perception.registration import Registration, RegistrationConfig, yaw_window
 from kalm_perception.skill import Skill, load_skill
 
 
@@ -44,6 +44,9 @@ class KeypointDetector:
         support = self.skill.metadata.get("support_height")
         self.matcher = RegistrationMatcher(self.skill.reference, match_config, registration_config, support)
         self.locator = locator
+        # The yaws the object had across the demos (skills from before they were recorded: any yaw).
+        self.admissible = yaw_window(self.skill.metadata.get("demo_yaws_deg", []),
+                                     self.matcher.registration_config.yaw_margin_deg)
 
     def detect(self, frame: RGBDFrame) -> Detection:
         """Raises ProposalError when a configured VLM gives no valid answer (the message names every attempt)."""
@@ -51,9 +54,10 @@ class KeypointDetector:
         located = self.locator.locate(frame, self.skill.task) if self.locator is not None else None
         region = self.locator.grid.region(frame.shape, located.cells) if located is not None else None
         asked = time.perf_counter()
-        registration = self.matcher.register(frame, region=region)
+        registration = self.matcher.register(frame, region=region, admissible=self.admissible)
         registered = time.perf_counter()
-        matches, registration = self.matcher.match(self.skill.groups, frame, "detect", registration)
+        matches, registration = self.matcher.match(self.skill.groups, frame, "detect", registration,
+                                                   admissible=self.admissible)
         end = time.perf_counter()
         score = 0.0 if registration is None else float(registration.score)
         timings = {"register": registered - asked, "check": end - registered}

@@ -26,10 +26,10 @@ from kalm_perception.reference import (
     carries_contact,
     contact_hypotheses,
     fuse_reference,
+    object_extent,
     object_points,
-    stands_apart,
 )
-from kalm_perception.registration import RegistrationConfig
+from kalm_perception.registration import RegistrationConfig, yaw_of
 from kalm_perception.segmentation import ScoredMask, filter_masks
 
 Progress = Callable[[str, float, str], None]  # (stage, overall progress in [0, 1], detail)
@@ -65,13 +65,13 @@ def contact_cue(demo: Demo) -> np.ndarray | None:
 
 
 def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_deg: float = 45.0,
-               config: RegistrationConfig | None = None) -> list[int]:
-    """Demo indices with the seed first. Preferred: a demo whose object stands apart from what it touches in
-    its view (`reference.stands_apart`: otherwise the seed's reference holds the table's rim or the arm too, and
-    the other demos do not register to it); among those, the one whose camera sees its contact cue from closest
-    to `elevation_deg` above the horizontal (a view from 45 degrees shows the top and the sides an object on a
-    table has). Demos without a contact cue rank by the pitch of their camera's optical axis instead. Ties keep
-    the order."""
+               config: RegistrationConfig | None = None, whole: float = 0.75) -> list[int]:
+    """Demo indices with the seed first. Preferred: a demo where the object is seen alone and whole
+    (`reference.object_extent`: not one piece with the table's rim or the arm, whose reference the other demos
+    do not register to; and at least `whole` of the largest such extent, not a handle seen apart from its
+    drawer); among those, the one whose camera sees its contact cue from closest to `elevation_deg` above the
+    horizontal (a view from 45 degrees shows the top and the sides an object on a table has). Demos without a
+    contact cue rank by the pitch of their camera's optical axis instead. Ties keep the order."""
     config = config or RegistrationConfig()
 
     def distance_from_ideal(i: int) -> float:
@@ -81,9 +81,11 @@ def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_d
         elevation = np.degrees(np.arctan2(offset[2], np.linalg.norm(offset[:2])))
         return abs(elevation - elevation_deg)
 
-    apart = [contacts[i] is not None and stands_apart(demos[i].frame, contacts[i], config)
-             for i in range(len(demos))]
-    best = min(range(len(demos)), key=lambda i: (not apart[i], distance_from_ideal(i), i))
+    extents = [None if contacts[i] is None else object_extent(demos[i].frame, contacts[i], config)
+               for i in range(len(demos))]
+    largest = max((e for e in extents if e is not None), default=0.0)
+    alone_and_whole = [e is not None and e >= whole * largest for e in extents]
+    best = min(range(len(demos)), key=lambda i: (not alone_and_whole[i], distance_from_ideal(i), i))
     return [best] + [i for i in range(len(demos)) if i != best]
 
 
@@ -128,6 +130,7 @@ class DistillResult:
     matches: list[list[Match]] = field(default_factory=list)  # per demo (seed first), per keypoint
     timings: dict[str, float] = field(default_factory=dict)
     message: str = ""
+    demo_yaws_deg: list[float] = field(default_factory=list)  # the object's turn from the seed in each matched demo
 
 
 def sample_prompts(demo: Demo, proposal: CellProposal, grid, per_cell: int, rng: np.random.Generator) -> np.ndarray:
@@ -272,10 +275,13 @@ class Distiller:
         # from the registrations verification made: the policy trains on what it will be given.
         matches = [seed_matches] + [matcher.match(keypoint_groups, demo.frame, "detect", registration, min_score=m)[0]
                                     for demo, (registration, m) in zip(demos[1:], registrations, strict=True)]
+        yaws = [0.0] + [round(float(np.degrees(yaw_of(r.transform[:3, :3]))), 1)
+                        for (r, _), per_demo in zip(registrations, matches[1:], strict=True)
+                        if r is not None and any(m.found for m in per_demo)]
         return DistillResult(task, True, [], record.candidates[pick], record.candidate_pixels[pick], keypoint_groups,
                              reference, matches,
                              message=f"{len(pick)} keypoints from {kept}/{len(rate)} verified candidates in round "
-                                     f"{record.index + 1}")
+                                     f"{record.index + 1}", demo_yaws_deg=yaws)
 
     @staticmethod
     def _register_demo(matcher: RegistrationMatcher, reference: FusedReference, demo: Demo, i: int,

@@ -112,13 +112,15 @@ class RegistrationMatcher:
 
     def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str = "detect",
               registration: Registration | None = None, extra: list[np.ndarray] | None = None,
-              min_score: float | None = None) -> tuple[list[Match], Registration | None]:
-        """phi for every keypoint in one frame; `registration` reuses an earlier one for this frame;
-        `min_score` overrides the registration threshold (e.g. for a registration a contact cue confirmed)."""
+              min_score: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None
+              ) -> tuple[list[Match], Registration | None]:
+        """phi for every keypoint in one frame; `registration` reuses an earlier one for this frame (else it
+        registers, with `extra` hypotheses and `admissible` as in `register`); `min_score` overrides the
+        registration threshold (e.g. for a registration a contact cue confirmed)."""
         if mode not in ("detect", "verify"):
             raise ValueError(f"mode must be 'detect' or 'verify', got '{mode}'")
         if registration is None:
-            registration = self.register(frame, extra)
+            registration = self.register(frame, extra, admissible=admissible)
         count = len(groups.positions)
         threshold = self.config.min_registration_score if min_score is None else min_score
         if registration is None or registration.score < threshold:

@@ -64,8 +64,8 @@ def distill_demos(demos: list[Demo], request: DistillRequest, progress: Progress
     contacts = [contact_cue(d) for d in demos]
     order = seed_order(demos, contacts)
     demos, contacts = [demos[i] for i in order], [contacts[i] for i in order]
-    progress("load_demos", 0.05, f"seed demo {demos[0].name}: its object stands apart, its contact seen "
-                                 "nearest 45 deg above")
+    progress("load_demos", 0.05, f"seed demo {demos[0].name}: its object seen alone and whole, its "
+                                 "contact nearest 45 deg above")
 
     def scaled(stage: str, value: float, detail: str) -> None:
         progress(stage, 0.05 + 0.9 * value, detail)

@@ -38,36 +38,19 @@ class FusedReference:
     support_height: float | None = None
 
 
-def _mask_clusters(frame: RGBDFrame, mask: np.ndarray, config: RegistrationConfig, object_eps: float):
-    """Scene points and colours, support height, the object-scale clusters above the support (index arrays) and
-    how many points of `mask` each holds."""
-    points, colors = scene_cloud(frame, config)
-    keep, support = remove_support_planes(points, config)
-    mask_points = frame.points_world()[mask & frame.valid]
-    if len(mask_points) == 0:
-        raise ValueError(f"{frame.name}: the chosen mask has no pixel with valid depth")
-    kept = np.nonzero(keep)[0]
-    coarse = replace(config, cluster_eps=object_eps)
-    groups = [kept[g] for g in clusters(points[kept], coarse)] if len(kept) else []
-    tree = cKDTree(mask_points)
-    overlaps = [int(np.isfinite(tree.query(points[g], distance_upper_bound=config.voxel * 1.5)[0]).sum())
-                for g in groups]
-    return points, colors, support, groups, overlaps
-
-
 def _diagonal(points: np.ndarray) -> float:
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
-def stands_apart(frame: RGBDFrame, point: np.ndarray, config: RegistrationConfig, radius: float = 0.03,
-                 max_diagonal: float = 0.8, object_eps: float = OBJECT_EPS) -> bool:
-    """Whether the object at `point` (a demo's contact) is a cluster of its own in `frame`, not one piece with
-    what it touches in that view (the arm, a table's rim): seeded there, the reference is the object alone."""
+def object_extent(frame: RGBDFrame, point: np.ndarray, config: RegistrationConfig, radius: float = 0.03,
+                  max_diagonal: float = 0.8) -> float | None:
+    """Diagonal (m) of the object at `point` (a demo's contact) as `object_points` cuts it from `frame`, or None
+    when it is one piece with what it touches there (the arm, a table's rim: larger than `max_diagonal`)."""
     near = np.linalg.norm(np.nan_to_num(frame.points_world() - point, nan=np.inf), axis=-1) < radius
     if not (near & frame.valid).any():
-        return False
-    points, _, _, groups, overlaps = _mask_clusters(frame, near, config, object_eps)
-    return bool(groups) and max(overlaps) > 0 and _diagonal(points[groups[int(np.argmax(overlaps))]]) <= max_diagonal
+        return None
+    diagonal = _diagonal(object_points(frame, near, config, max_diagonal=max_diagonal)[0])
+    return diagonal if diagonal <= max_diagonal else None
 
 
 def object_points(frame: RGBDFrame, mask: np.ndarray, config: RegistrationConfig, merge_distance: float = 0.05,
@@ -79,9 +62,19 @@ def object_points(frame: RGBDFrame, mask: np.ndarray, config: RegistrationConfig
     within `merge_distance` of it while its diagonal stays under `max_diagonal`: a part seen detached from its
     body (a handle in front of a drawer) still brings the body along, which registration needs.
     """
-    points, colors, support, groups, overlaps = _mask_clusters(frame, mask, config, object_eps)
+    points, colors = scene_cloud(frame, config)
+    keep, support = remove_support_planes(points, config)
+    mask_points = frame.points_world()[mask & frame.valid]
+    if len(mask_points) == 0:
+        raise ValueError(f"{frame.name}: the chosen mask has no pixel with valid depth")
+    kept = np.nonzero(keep)[0]
+    coarse = replace(config, cluster_eps=object_eps)
+    groups = [kept[g] for g in clusters(points[kept], coarse)] if len(kept) else []
+    tree = cKDTree(mask_points)
+    overlaps = [int(np.isfinite(tree.query(points[g], distance_upper_bound=config.voxel * 1.5)[0]).sum())
+                for g in groups]
     if not groups or max(overlaps) == 0:
-        return frame.points_world()[mask & frame.valid], frame.rgb[mask & frame.valid].astype(float) / 255.0, support
+        return mask_points, frame.rgb[mask & frame.valid].astype(float) / 255.0, support
     chosen = [int(np.argmax(overlaps))]
     grown = True
     while grown:

@@ -78,6 +78,9 @@ class RegistrationConfig:
     # accuracy over 30 cell views of each of the five tasks, drawer-close detection 434 -> 358 ms (docs/benchmarks.md).
     accept_score: float = 0.45
     contact_tolerance: float = 0.04  # a registration must carry the seed's contact cue this close (m)
+    # At run time the object turns at most this much beyond the yaws it had across the demos (negative: any yaw).
+    # Box-like objects fit their own quarter and half turns nearly as well as the truth (docs/benchmarks.md).
+    yaw_margin_deg: float = 45.0
 
 
 @dataclass
@@ -180,6 +183,19 @@ def yaw_of(R: np.ndarray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
+def yaw_window(yaws_deg: list[float], margin_deg: float) -> Callable[[np.ndarray], bool] | None:
+    """Admissible test for transforms whose yaw lies within `margin_deg` of the range `yaws_deg` spans (circular);
+    None when that leaves every yaw open (or margin_deg < 0)."""
+    if margin_deg < 0 or not yaws_deg:
+        return None
+    yaws = np.radians(np.asarray(yaws_deg, dtype=float))
+    centre = float(np.angle(np.exp(1j * yaws).mean()))
+    half_width = float(np.abs(np.angle(np.exp(1j * (yaws - centre)))).max()) + np.radians(margin_deg)
+    if half_width >= np.pi:
+        return None
+    return lambda T: bool(abs(float(np.angle(np.exp(1j * (yaw_of(T[:3, :3]) - centre))))) <= half_width)
+
+
 def upright(T: np.ndarray, pivot: np.ndarray) -> np.ndarray:
     """Nearest yaw-only transform to T that maps `pivot` to the same place."""
     R = rotation_about_z(yaw_of(T[:3, :3]))
@@ -210,10 +226,11 @@ def yaw_placements(yaws: np.ndarray, centres: np.ndarray, pivot: np.ndarray, bas
 
 
 def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer, config: RegistrationConfig,
-                    support_known: bool) -> list[np.ndarray]:
+                    support_known: bool, admissible: Callable[[np.ndarray], bool] = lambda _T: True
+                    ) -> list[np.ndarray]:
     """Best yaw x translation grid cells over the cluster's xy footprint, scored against the image in one
-    vectorised pass. z is kept (both rest on the same fixed table) or, without a known table, lowest points are
-    aligned."""
+    vectorised pass (admissible yaws only). z is kept (both rest on the same fixed table) or, without a known
+    table, lowest points are aligned."""
     small = coarsened(source, config.grid_voxel)
     centre = source.points.mean(axis=0)
     dz = 0.0 if support_known else target.points[:, 2].min() - source.points[:, 2].min()
@@ -224,6 +241,9 @@ def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScore
                          np.arange(low[1], high[1] + config.grid_step, config.grid_step), indexing="ij")
     centres = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, centre[2] + dz)], axis=1)
     yaws = np.linspace(0.0, 2 * np.pi, config.yaw_steps, endpoint=False)
+    yaws = yaws[[admissible(rigid(rotation_about_z(yaw), np.zeros(3))) for yaw in yaws]]
+    if len(yaws) == 0:
+        return []
     transforms = yaw_placements(yaws, centres, centre)
     scores = np.concatenate([scorer.many(small.points, small.colors, chunk, config.grid_margin)
                              for chunk in np.array_split(transforms, max(1, len(transforms) // 400))])
@@ -413,7 +433,7 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
     """
     hypotheses = list(extra or [])
     if search:
-        hypotheses += grid_hypotheses(source, target, scorer, config, support_known)
+        hypotheses += grid_hypotheses(source, target, scorer, config, support_known, admissible)
         hypotheses += ransac_hypotheses(source, target, config, rng)
     hypotheses = [T for T in hypotheses if admissible(T)]  # before ranking: refinement is spent on these only
     if not hypotheses:

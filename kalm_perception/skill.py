@@ -92,7 +92,8 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
                 "parameters": parameters, "num_keypoints": len(keypoints), "num_demos": len(frames),
                 "demo_names": [frame.name for frame in frames],  # the rows of match_positions, seed first
                 "fused_demos": reference.fused_demos, "registration_scores": reference.scores,
-                "support_height": reference.support_height, "descriptor_dim": int(descriptors.shape[1]),
+                "support_height": reference.support_height, "demo_yaws_deg": result.demo_yaws_deg,
+                "descriptor_dim": int(descriptors.shape[1]),
                 "timings_s": {k: round(v, 3) for k, v in result.timings.items()}, "message": result.message}
     (out / "skill.json").write_text(json.dumps(metadata, indent=2))
     write_report(out, result, frames, grid)
@@ -104,8 +105,8 @@ def write_report(out: Path, result: DistillResult, frames: list[RGBDFrame], grid
     out.mkdir(parents=True, exist_ok=True)
     seed = frames[0]
     lines = [f"# Distillation report: {result.task}", "", f"**{'Success' if result.success else 'Failure'}**: "
-             f"{result.message}", "", f"Demos: {len(frames)} (seed: {seed.name}: its object stands apart, its "
-             f"contact seen nearest 45 deg above); rounds: {len(result.rounds)}.", ""]
+             f"{result.message}", "", f"Demos: {len(frames)} (seed: {seed.name}: its object seen alone and whole, "
+             f"its contact nearest 45 deg above); rounds: {len(result.rounds)}.", ""]
     for record in result.rounds:
         lines += _round_lines(out, record, seed, grid)
     if result.success:

@@ -12,7 +12,7 @@ from kalm_perception.proposal import CellProposal, Demo, Grid, MaskChoice, OpenA
 from kalm_perception.registration import RegistrationConfig
 from kalm_perception.segmentation import OfflineSegmenter
 from kalm_perception.skill import SkillError, load_skill, write_skill
-from tests.kalm_perception.perception_scenes import Part, clutter_mask, copy_at, object_pose, orbit, render
+from tests.kalm_perception.perception_scenes import OBJECT, Part, clutter_mask, copy_at, object_pose, orbit, render
 from tests.kalm_perception.stub_vlm import StubChat
 
 CLUTTER = [Part((0.08, 0.08, 0.06), (-0.35, 0.15, 0.0), (200, 60, 200))]  # only in the seeding demo
@@ -103,8 +103,9 @@ def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
     assert json.loads((out / "keypoints.json").read_text())["keypoints"][0]["id"] == 0
     skill = load_skill(out)
     assert skill.num_keypoints == 4
-    pose = object_pose(-80, (0.03, 0.0))
-    frame, _ = render(orbit(-150, 50), pose, name="new view")
+    assert skill.metadata["demo_yaws_deg"][0] == 0.0 and len(skill.metadata["demo_yaws_deg"]) >= 3
+    pose = object_pose(-60, (0.03, 0.0))  # 30 deg beyond the demos' yaws (-30..60)
+    frame, _ = render(orbit(-130, 50), pose, name="new view")
     detection = KeypointDetector(skill, registration_config=REGISTRATION).detect(frame)
     truth = transform_points(pose, result.keypoints)
     errors = [np.linalg.norm(m.position - t) for m, t in zip(detection.matches, truth, strict=True) if m.found]
@@ -181,20 +182,24 @@ def test_found_rate_counts_only_the_demos_that_can_see_the_candidate():
     assert found_rate(np.zeros((2, 1), bool), np.zeros((2, 1), bool))[0] == 0.0  # never visible: never found
 
 
-def test_a_seed_whose_object_is_one_piece_with_a_rim_it_touches_is_not_chosen():
-    """A long rim along the object's back (a table's border) makes object and rim one cluster in that view: the
-    seed is the demo where the object stands apart, even though the other is seen nearer 45 degrees."""
+def test_the_seed_is_a_demo_where_the_object_is_seen_alone_and_whole():
+    """A long rim along the object's back (a table's border) makes object and rim one cluster in that view; a
+    view that shows the handle apart from its body gives a handle-sized object. The seed is the demo where the
+    object is alone and whole, though the others are seen nearer 45 degrees."""
     from kalm_perception.distill import contact_cue, seed_order
-    from kalm_perception.reference import stands_apart
+    from kalm_perception.reference import object_extent
 
     rim = [Part((1.0, 0.03, 0.1), (-0.9, 0.05, 0.0), (90, 90, 90))]  # along the back, off to one side
     pose = object_pose(0)
     handle = transform_points(pose, HANDLE[None])[0]
     path = np.linspace(handle + [0.0, -0.25, 0.25], handle, 20)
-    views = [(45, rim), (75, ())]
-    demos = [Demo(render(orbit(-70, elevation, distance=1.2), pose, name=f"demo{k}", clutter=clutter)[0], path,
-                  np.r_[np.zeros(19), 1.0], name=f"demo{k}") for k, (elevation, clutter) in enumerate(views)]
+    handle_only = [Part((0.06, 0.02, 0.02), (-0.03, -0.07, 0.05), (240, 240, 240))]
+    views = [(45, OBJECT, rim), (40, handle_only, ()), (75, OBJECT, ())]
+    demos = [Demo(render(orbit(-70, elevation, distance=1.2), pose, parts, name=f"demo{k}", clutter=clutter)[0],
+                  path, np.r_[np.zeros(19), 1.0], name=f"demo{k}")
+             for k, (elevation, parts, clutter) in enumerate(views)]
     contacts = [contact_cue(d) for d in demos]
-    assert [stands_apart(d.frame, c, REGISTRATION) for d, c in zip(demos, contacts, strict=True)] == [False, True]
-    assert seed_order(demos, contacts, config=REGISTRATION) == [1, 0]
-    assert seed_order(demos[:1] * 2, contacts[:1] * 2, config=REGISTRATION) == [0, 1]  # none apart: by view
+    extents = [object_extent(d.frame, c, REGISTRATION) for d, c in zip(demos, contacts, strict=True)]
+    assert extents[0] is None and extents[1] < 0.1 < 0.15 < extents[2] < 0.3, extents
+    assert seed_order(demos, contacts, config=REGISTRATION) == [2, 0, 1]
+    assert seed_order(demos[:1] * 2, contacts[:1] * 2, config=REGISTRATION) == [0, 1]  # none alone: by view

@@ -79,8 +79,8 @@ def test_detection_service_markers_and_errors(ros, skill_dir):
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         markers = []
         ros.node.create_subscription(MarkerArray, "/kalm/perception/markers", markers.append, latched)
-        pose = object_pose(-80, (0.03, 0.0))
-        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", request_for(pose, orbit(-150, 50)), 60)
+        pose = object_pose(-60, (0.03, 0.0))
+        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", request_for(pose, orbit(-130, 50)), 60)
         assert response.success, response.message
         truth = transform_points(pose, keypoints)
         found = [k for k in response.keypoints.keypoints if k.found]
@@ -118,7 +118,7 @@ def test_latest_frame_must_be_newer_than_the_camera_pose(ros, skill_dir):
             ("depth", Image, "/camera/camera/aligned_depth_to_color/image_raw"),
             ("info", CameraInfo, "/camera/camera/color/camera_info"))}
         pose_publisher = ros.node.create_publisher(PoseStamped, "/camera/camera/pose", latched)
-        pose, camera = object_pose(-80, (0.03, 0.0)), orbit(-150, 50)
+        pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
         frame = request_for(pose, camera)
 
         def publish_frame(stamp: float) -> None:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from kalm_perception.geometry import transform_points
+from kalm_perception.geometry import rigid, transform_points
 from kalm_perception.matching import MatchConfig, RegistrationMatcher, make_groups
 from kalm_perception.reference import fuse_reference
 from kalm_perception.registration import RegistrationConfig, SceneScorer, make_object_cloud, register, rotation_about_z
@@ -149,3 +149,16 @@ def test_a_region_picks_which_of_two_identical_objects_is_registered():
         assert np.linalg.norm(handle - handle_on[name]) < 0.01, name
     with pytest.raises(ValueError, match="region mask"):
         register(reference, frame, CONFIG, region=np.ones((4, 4), bool))
+
+
+def test_the_yaw_window_spans_the_demos_yaws_plus_the_margin_across_the_wrap():
+    from kalm_perception.registration import yaw_window
+
+    def turned(deg: float) -> np.ndarray:
+        return rigid(rotation_about_z(np.radians(deg)), np.zeros(3))
+
+    admissible = yaw_window([170.0, -170.0, 180.0], 20.0)  # 160..200 deg (across the wrap), plus 20 each side
+    assert [admissible(turned(d)) for d in (155.0, -155.0, 180.0, 140.0, 0.0)] == [True, True, True, False, False]
+    assert yaw_window([0.0, 90.0, 180.0], 45.0)(turned(-90.0)) is False  # -45..225 deg
+    assert yaw_window([0.0, 90.0, 180.0], 100.0) is None  # every yaw open
+    assert yaw_window([0.0], -1.0) is None and yaw_window([], 45.0) is None
