@@ -125,21 +125,20 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
     yaw_range = np.radians(args.yaw)
     demos, demo_scenes = make_demos(scenes, args.demos, rng, yaw_range)
     contacts = [contact_cue(d) for d in demos]
-    # "chosen": the seed the product picks (what `kalm distill` runs); "first": the first demo rendered
-    order = seed_order(demos, contacts) if args.seed_demo == "chosen" else list(range(len(demos)))
-    demos, demo_scenes, contacts = ([items[i] for i in order] for items in (demos, demo_scenes, contacts))
+    # "chosen": the seeds the product tries (what `kalm distill` runs); "first": the first demo rendered
+    seeds = seed_order(demos, contacts) if args.seed_demo == "chosen" else [0]
     start = time.perf_counter()
     distiller = Distiller(OfflineProposer(), OfflineSegmenter(), DistillConfig(),
                           progress=lambda stage, value, detail: print(f"  [{time.perf_counter() - start:6.1f} s] "
                                                                       f"{stage} {value:.0%} {detail}", file=sys.stderr))
     try:
-        result = distiller.run(demos, task, contacts)
+        result = distiller.run(demos, task, contacts, seeds)
     except DistillationError as exc:
         scenes.close()
         return {"task": task, "distill_s": time.perf_counter() - start, "distill_message": str(exc),
                 "rounds": len(exc.result.rounds), "detect_ms_median": float("nan"), "summary": {}, "records": []}
     distill_s = time.perf_counter() - start
-    seed_scene = demo_scenes[0]
+    seed_scene = demo_scenes[result.demo_order[0]]
     features = FeatureCache(XFeatBackend(), capacity=4)
     seed_features = features.get(seed_scene.frame)
     with tempfile.TemporaryDirectory() as tmp:
@@ -183,9 +182,9 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
             truth = ground_truth_world(scene, bodies, local)
             records.append({"method": method, "angle": angle, "errors": errors_of(found, truth)})
     scenes.close()
-    return {"task": task, "distill_s": distill_s, "distill_message": result.message, "seed_demo": demos[0].name,
-            "found_rate_per_candidate":
-            final.found.mean(axis=0).round(2).tolist(),
+    return {"task": task, "distill_s": distill_s, "distill_message": result.message,
+            "seed_demo": demos[result.demo_order[0]].name,
+            "found_rate_per_candidate": final.found.mean(axis=0).round(2).tolist(),
             "distill_timings_s": result.timings, "rounds": len(result.rounds),
             "detect_ms_median": float(np.median(detect_s) * 1000), "summary": summarise(records),
             "records": records}

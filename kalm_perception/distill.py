@@ -29,7 +29,7 @@ from kalm_perception.reference import (
     object_extent,
     object_points,
 )
-from kalm_perception.registration import RegistrationConfig, yaw_of
+from kalm_perception.registration import Registration, RegistrationConfig, yaw_of
 from kalm_perception.segmentation import ScoredMask, filter_masks
 
 Progress = Callable[[str, float, str], None]  # (stage, overall progress in [0, 1], detail)
@@ -66,9 +66,9 @@ def contact_cue(demo: Demo) -> np.ndarray | None:
 
 def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_deg: float = 45.0,
                config: RegistrationConfig | None = None, whole: float = 0.75) -> list[int]:
-    """Demo indices with the seed first. Preferred: a demo where the object is seen alone and whole
-    (`reference.object_extent`: not one piece with the table's rim or the arm, whose reference the other demos
-    do not register to; and at least `whole` of the largest such extent, not a handle seen apart from its
+    """All demo indices, the best seed first. Preferred: a demo where the object is seen alone and whole
+    (`reference.object_extent` within a factor `whole` of the demos' median extent: not one piece with the table's
+    rim or the arm, whose reference the other demos do not register to, nor a handle seen apart from its
     drawer); among those, the one whose camera sees its contact cue from closest to `elevation_deg` above the
     horizontal (a view from 45 degrees shows the top and the sides an object on a table has). Demos without a
     contact cue rank by the pitch of their camera's optical axis instead. Ties keep the order."""
@@ -83,10 +83,9 @@ def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_d
 
     extents = [None if contacts[i] is None else object_extent(demos[i].frame, contacts[i], config)
                for i in range(len(demos))]
-    largest = max((e for e in extents if e is not None), default=0.0)
-    alone_and_whole = [e is not None and e >= whole * largest for e in extents]
-    best = min(range(len(demos)), key=lambda i: (not alone_and_whole[i], distance_from_ideal(i), i))
-    return [best] + [i for i in range(len(demos)) if i != best]
+    typical = float(np.median([e for e in extents if e is not None])) if any(e is not None for e in extents) else 0
+    alone_and_whole = [e is not None and whole * typical <= e <= typical / whole for e in extents]
+    return sorted(range(len(demos)), key=lambda i: (not alone_and_whole[i], distance_from_ideal(i), i))
 
 
 @dataclass(frozen=True)
@@ -99,12 +98,14 @@ class DistillConfig:
     min_visible: float = 0.5      # a candidate must be unoccluded in this fraction of the verifying demos
     max_rounds: int = 4
     prompts_per_cell: int = 4
+    seed_demos: int = 3           # seed demos tried, round-robin, when `run` is given several
     seed: int = 0
 
 
 @dataclass
 class RoundRecord:
     index: int
+    seed: int = 0                                # the seed demo (index into the demos given to `run`)
     proposal: CellProposal | None = None
     masks: list[ScoredMask] = field(default_factory=list)
     choice: MaskChoice | None = None
@@ -131,6 +132,7 @@ class DistillResult:
     timings: dict[str, float] = field(default_factory=dict)
     message: str = ""
     demo_yaws_deg: list[float] = field(default_factory=list)  # the object's turn from the seed in each matched demo
+    demo_order: list[int] = field(default_factory=list)  # the rows of `matches`: indices into run's demos, seed first
 
 
 def sample_prompts(demo: Demo, proposal: CellProposal, grid, per_cell: int, rng: np.random.Generator) -> np.ndarray:
@@ -171,36 +173,47 @@ class Distiller:
         finally:
             self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
 
-    def run(self, demos: list[Demo], task: str, contacts: list[np.ndarray | None] | None = None) -> DistillResult:
-        """Algorithm 1 with demos[0] as the seed; `contacts`: each demo's contact_cue, when already known."""
+    def run(self, demos: list[Demo], task: str, contacts: list[np.ndarray | None] | None = None,
+            seeds: list[int] | None = None) -> DistillResult:
+        """Algorithm 1; `contacts`: each demo's contact_cue, when already known. `seeds`: demo indices to seed
+        from, best first (default: demos[0]); rounds go round-robin over the first `config.seed_demos` of them,
+        each seed's proposer asked for its next proposal on its next turn (a seed whose reference the other demos
+        do not register to fails whatever cells are proposed on it)."""
         if len(demos) < 2:
             raise ValueError(f"distillation needs at least 2 demos (one to seed, one to verify), got {len(demos)}")
         contacts = [contact_cue(d) for d in demos] if contacts is None else contacts
+        seeds = (list(seeds) if seeds else [0])[: max(1, self.config.seed_demos)]
         rng = np.random.default_rng(self.config.seed)
         rounds: list[RoundRecord] = []
         feedback = ""
         for index in range(self.config.max_rounds):
             base = index / self.config.max_rounds
-            record = RoundRecord(index)
+            seed = seeds[index % len(seeds)]
+            order = [seed] + [i for i in range(len(demos)) if i != seed]
+            record = RoundRecord(index, seed)
             rounds.append(record)
-            result = self._round(demos, contacts, task, record, feedback, rng, base)
+            result = self._round([demos[i] for i in order], [contacts[i] for i in order], task, record, feedback,
+                                 rng, base, index // len(seeds))
             if result is not None:
-                result.rounds = rounds
+                result.rounds, result.demo_order = rounds, order
                 result.timings = dict(self.timings)
                 return result
             feedback = record.failure
-        summary = "; ".join(f"round {r.index + 1}: {r.failure}" for r in rounds)
+        summary = "; ".join(f"round {r.index + 1} (seed {demos[r.seed].name}): {r.failure}" for r in rounds)
         result = DistillResult(task, False, rounds, timings=dict(self.timings),
                                message=f"no keypoint set passed verification in {len(rounds)} rounds: {summary}")
         raise DistillationError(result.message, result)
 
     def _round(self, demos: list[Demo], contacts: list[np.ndarray | None], task: str, record: RoundRecord,
-               feedback: str, rng: np.random.Generator, base: float) -> DistillResult | None:
+               feedback: str, rng: np.random.Generator, base: float, proposal_round: int) -> DistillResult | None:
+        """One round with demos[0] as the seed (`proposal_round`: how many rounds this seed had before)."""
         span = 1.0 / self.config.max_rounds
         seed = demos[0]
-        self._stage("propose", base, f"round {record.index + 1}: asking {self.proposer.name} for cells")
+        self._stage("propose", base, f"round {record.index + 1} (seed {seed.name}): asking {self.proposer.name} "
+                                     "for cells")
         try:
-            record.proposal = self._timed("propose", self.proposer.propose_cells, seed, task, record.index, feedback)
+            record.proposal = self._timed("propose", self.proposer.propose_cells, seed, task, proposal_round,
+                                          feedback)
         except ProposalError as exc:
             record.failure = f"proposal failed: {exc}"
             return None
@@ -242,17 +255,15 @@ class Distiller:
         for i, demo in enumerate(demos[1:], start=1):
             self._stage("verify", base + (0.6 + 0.35 * i / len(demos)) * span,
                         f"matching {len(groups.positions)} candidates in {demo.name}")
-            registration = self._timed("verify", self._register_demo, matcher, reference, demo, i, contacts)
-            # A registration that carries the seed's contact onto this demo's needs no score threshold: the
-            # keypoint-level group check decides.
-            contact_checked = contacts[0] is not None and contacts[i] is not None
-            matches, _ = self._timed("verify", matcher.match, groups, demo.frame, "verify", registration,
-                                     min_score=0.0 if contact_checked else None)
+            registration, min_score = self._timed("verify", self._register_demo, matcher, reference, demo, i,
+                                                  contacts)
+            matches = self._timed("verify", _matches_in, matcher, groups, demo.frame, "verify", registration,
+                                  min_score)
             record.registration_scores.append(0.0 if registration is None else float(registration.score))
             found.append([m.found for m in matches])
             occluded.append([m.occluded for m in matches])
             reasons.append([m.reason for m in matches])
-            registrations.append((registration, 0.0 if contact_checked else None))
+            registrations.append((registration, min_score))
         record.found, record.reasons = np.array(found, dtype=bool), reasons
         record.visible = ~np.array(occluded, dtype=bool)
         rate = found_rate(record.found, record.visible)
@@ -273,7 +284,7 @@ class Distiller:
                         for p, px in zip(record.candidates[pick], record.candidate_pixels[pick], strict=True)]
         # Each demo's keypoints as run-time detection places them (an occluded one keeps its registered position),
         # from the registrations verification made: the policy trains on what it will be given.
-        matches = [seed_matches] + [matcher.match(keypoint_groups, demo.frame, "detect", registration, min_score=m)[0]
+        matches = [seed_matches] + [_matches_in(matcher, keypoint_groups, demo.frame, "detect", registration, m)
                                     for demo, (registration, m) in zip(demos[1:], registrations, strict=True)]
         yaws = [0.0] + [round(float(np.degrees(yaw_of(r.transform[:3, :3]))), 1)
                         for (r, _), per_demo in zip(registrations, matches[1:], strict=True)
@@ -285,9 +296,11 @@ class Distiller:
 
     @staticmethod
     def _register_demo(matcher: RegistrationMatcher, reference: FusedReference, demo: Demo, i: int,
-                       contacts: list[np.ndarray | None]):
-        """Demo i against the final reference: refine the fusion's transform, or search again where fusion
-        failed; with contact cues, only registrations that carry the seed's contact onto demo i's count."""
+                       contacts: list[np.ndarray | None]) -> tuple[Registration | None, float | None]:
+        """Demo i against the final reference, and the score threshold it is held to: refine the fusion's
+        transform, or search again where fusion failed; with contact cues only registrations that carry the
+        seed's contact onto demo i's count, and such a registration needs no threshold (the keypoint-level group
+        check decides). When that finds nothing, a full search held to the usual threshold."""
         known = reference.transforms[i]
         extra = [] if known is None else [known]
         has_contacts = contacts[0] is not None and contacts[i] is not None
@@ -295,7 +308,21 @@ class Distiller:
         if has_contacts:
             extra += contact_hypotheses(contacts[0], contacts[i])
             admissible = carries_contact(contacts[0], contacts[i], matcher.registration_config.contact_tolerance)
-        return matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible)
+        registration = matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible)
+        if registration is not None:
+            return registration, 0.0 if has_contacts else None
+        if has_contacts or known is not None:
+            return matcher.register(demo.frame), None
+        return None, None
+
+
+def _matches_in(matcher: RegistrationMatcher, groups: KeypointGroups, frame, mode: str, registration,
+                min_score: float | None) -> list[Match]:
+    """phi in a demo under its registration; none (every search failed there) finds nothing."""
+    if registration is None:
+        reason = f"object not found in {frame.name}: no registration to the reference"
+        return [Match(None, None, 0.0, reason) for _ in range(len(groups.positions))]
+    return matcher.match(groups, frame, mode, registration, min_score=min_score)[0]
 
 
 def _most_common(reasons: list[str]) -> str:

@@ -35,6 +35,7 @@ from kalm_msgs_py.stamps import time_to_seconds
 from kalm_perception.detect import Detection, KeypointDetector
 from kalm_perception.geometry import FrameError, RGBDFrame
 from kalm_perception.proposal import ProposalError, make_locator
+from kalm_perception.registration import RegistrationConfig
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -68,14 +69,21 @@ class PerceptionNode(Node):
                             "ask the VLM where the task object is in each view")
         p("base_url", "", "OpenAI-compatible endpoint (default $OPENAI_BASE_URL); "
                           "the key is read from $OPENAI_API_KEY")
+        p("yaw_margin", RegistrationConfig().yaw_margin_deg,
+          "deg the object may turn beyond the yaws it had across the demos; negative: any yaw")
         self._detector: KeypointDetector | None = None
         skill_dir = str(self.get_parameter("skill_dir").value)
         if skill_dir:
             vlm = self._str("vlm")
-            self._detector = KeypointDetector(skill_dir, locator=make_locator(vlm, self._str("base_url") or None))
+            config = RegistrationConfig(yaw_margin_deg=float(self.get_parameter("yaw_margin").value))
+            self._detector = KeypointDetector(skill_dir, registration_config=config,
+                                              locator=make_locator(vlm, self._str("base_url") or None))
+            yaws = self._detector.skill.metadata.get("demo_yaws_deg") or []
+            window = (f"yaws {min(yaws):.0f}..{max(yaws):.0f} deg of the demos +- {config.yaw_margin_deg:.0f}"
+                      if yaws and self._detector.admissible is not None else "any yaw")
             self.get_logger().info(f"loaded skill '{self._detector.skill.name}' "
                                    f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}, "
-                                   f"run-time proposals: {vlm}")
+                                   f"run-time proposals: {vlm}, {window}")
         self._lock = threading.Lock()
         self._colors: deque = deque(maxlen=5)
         self._depths: deque = deque(maxlen=5)

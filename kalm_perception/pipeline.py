@@ -62,10 +62,9 @@ def distill_demos(demos: list[Demo], request: DistillRequest, progress: Progress
     progress = progress or (lambda stage, value, detail: None)
     proposer, segmenter, descriptor_backend = backends or make_backends(request)
     contacts = [contact_cue(d) for d in demos]
-    order = seed_order(demos, contacts)
-    demos, contacts = [demos[i] for i in order], [contacts[i] for i in order]
-    progress("load_demos", 0.05, f"seed demo {demos[0].name}: its object seen alone and whole, its "
-                                 "contact nearest 45 deg above")
+    seeds = seed_order(demos, contacts)
+    progress("load_demos", 0.05, f"seed demo {demos[seeds[0]].name} (the object seen alone and whole, its "
+                                 "contact nearest 45 deg above)")
 
     def scaled(stage: str, value: float, detail: str) -> None:
         progress(stage, 0.05 + 0.9 * value, detail)
@@ -74,12 +73,12 @@ def distill_demos(demos: list[Demo], request: DistillRequest, progress: Progress
                           cancelled=cancelled)
     name = request.out_dir.name
     try:
-        result = distiller.run(demos, request.task, contacts)
+        result = distiller.run(demos, request.task, contacts, seeds)
     except DistillationError as exc:
         report = write_report(request.out_dir, exc.result, [d.frame for d in demos], proposer.grid)
         return DistillOutcome(False, str(exc), request.out_dir, report, 0)
     progress("write", 0.95, "describing keypoints and writing the skill")
-    features = FeatureCache(descriptor_backend).get(demos[0].frame)
+    features = FeatureCache(descriptor_backend).get(demos[result.demo_order[0]].frame)
     descriptors = features.descriptors.sample(result.keypoint_pixels.astype(np.float32))
     voxels = features.geometry.pixel_voxel[result.keypoint_pixels[:, 1], result.keypoint_pixels[:, 0]]
     fpfh = features.geometry.fpfh[voxels]

@@ -183,10 +183,11 @@ def yaw_of(R: np.ndarray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
-def yaw_window(yaws_deg: list[float], margin_deg: float) -> Callable[[np.ndarray], bool] | None:
+def yaw_window(yaws_deg: list[float], margin_deg: float, min_yaws: int = 3) -> Callable[[np.ndarray], bool] | None:
     """Admissible test for transforms whose yaw lies within `margin_deg` of the range `yaws_deg` spans (circular);
-    None when that leaves every yaw open (or margin_deg < 0)."""
-    if margin_deg < 0 or not yaws_deg:
+    None when that leaves every yaw open, when margin_deg < 0, or with fewer than `min_yaws` yaws (too few
+    demos registered to bound the turn)."""
+    if margin_deg < 0 or len(yaws_deg) < min_yaws:
         return None
     yaws = np.radians(np.asarray(yaws_deg, dtype=float))
     centre = float(np.angle(np.exp(1j * yaws).mean()))

@@ -65,9 +65,11 @@ def _draw_points(rgb: np.ndarray, pixels: np.ndarray, colour: tuple[int, int, in
 
 def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: list[RGBDFrame], grid: Grid,
                 descriptors: np.ndarray, fpfh: np.ndarray, backends: dict[str, str], parameters: dict) -> Path:
-    """Write a successful distillation (result.success) as a skill directory; returns it."""
+    """Write a successful distillation (result.success) as a skill directory; returns it. `frames`: the demos'
+    frames in the order distillation was given them."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    given, frames = frames, in_result_order(frames, result)
     seed = frames[0]
     groups, reference = result.groups, result.reference
     positions = np.full((len(result.matches), len(result.keypoints), 3), np.nan)
@@ -96,19 +98,27 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
                 "descriptor_dim": int(descriptors.shape[1]),
                 "timings_s": {k: round(v, 3) for k, v in result.timings.items()}, "message": result.message}
     (out / "skill.json").write_text(json.dumps(metadata, indent=2))
-    write_report(out, result, frames, grid)
+    write_report(out, result, given, grid)
     return out
 
 
+def in_result_order(frames: list, result: DistillResult) -> list:
+    """The demos (frames) in the order of the result's match rows: its seed first."""
+    return [frames[i] for i in result.demo_order] if result.demo_order else list(frames)
+
+
 def write_report(out: Path, result: DistillResult, frames: list[RGBDFrame], grid: Grid) -> Path:
-    """report.md with overlay PNGs; also written for a failed distillation (then without keypoints)."""
+    """report.md with overlay PNGs; also written for a failed distillation (then without keypoints). `frames`:
+    the demos' frames in the order distillation was given them."""
     out.mkdir(parents=True, exist_ok=True)
-    seed = frames[0]
+    seeds = ", ".join(dict.fromkeys(frames[r.seed].name for r in result.rounds))
     lines = [f"# Distillation report: {result.task}", "", f"**{'Success' if result.success else 'Failure'}**: "
-             f"{result.message}", "", f"Demos: {len(frames)} (seed: {seed.name}: its object seen alone and whole, "
-             f"its contact nearest 45 deg above); rounds: {len(result.rounds)}.", ""]
+             f"{result.message}", "", f"Demos: {len(frames)}; seed demos tried: {seeds} (the object seen alone "
+             f"and whole, its contact nearest 45 deg above first); rounds: {len(result.rounds)}.", ""]
     for record in result.rounds:
-        lines += _round_lines(out, record, seed, grid)
+        lines += _round_lines(out, record, frames[record.seed], grid)
+    frames = in_result_order(frames, result)
+    seed = frames[0]
     if result.success:
         _write_png(out / "keypoints.png", _draw_points(seed.rgb, result.keypoint_pixels, (0, 255, 0)))
         lines += ["## Keypoints", "", "![keypoints](keypoints.png)", "",
@@ -132,7 +142,7 @@ def write_report(out: Path, result: DistillResult, frames: list[RGBDFrame], grid
 
 def _round_lines(out: Path, record: RoundRecord, seed: RGBDFrame, grid: Grid) -> list[str]:
     n = record.index + 1
-    lines = [f"## Round {n}", ""]
+    lines = [f"## Round {n} (seed {seed.name})", ""]
     if record.proposal is not None:
         _write_png(out / f"round{n}_grid.png", draw_grid(seed.rgb, grid))
         lines += [f"Cells: {', '.join(record.proposal.cells)}", "", "Proposal rationale:", "",

@@ -160,7 +160,7 @@ def test_loading_a_directory_that_is_not_a_skill_names_the_file(tmp_path):
         load_skill(tmp_path)
 
 
-def test_the_seed_is_the_demo_seen_closest_to_45_degrees_above_its_contact():
+def test_seeds_rank_by_how_near_45_degrees_above_its_contact_the_demo_is_seen():
     from kalm_perception.distill import contact_cue, seed_order
 
     pose = object_pose(0)
@@ -170,7 +170,7 @@ def test_the_seed_is_the_demo_seen_closest_to_45_degrees_above_its_contact():
         frame, _ = render(orbit(-70, elevation), pose, name=f"elevation{elevation}")
         path = np.linspace(handle + [0.0, -0.25, 0.25], handle, 20)
         demos.append(Demo(frame, path, np.r_[np.zeros(19), 1.0], name=f"demo{k}"))
-    assert seed_order(demos, [contact_cue(d) for d in demos]) == [3, 0, 1, 2]  # 42 deg first, the rest in order
+    assert seed_order(demos, [contact_cue(d) for d in demos])[:2] == [3, 2]  # 42 then 65 deg (80 and 8: a tie)
 
 
 def test_found_rate_counts_only_the_demos_that_can_see_the_candidate():
@@ -185,7 +185,7 @@ def test_found_rate_counts_only_the_demos_that_can_see_the_candidate():
 def test_the_seed_is_a_demo_where_the_object_is_seen_alone_and_whole():
     """A long rim along the object's back (a table's border) makes object and rim one cluster in that view; a
     view that shows the handle apart from its body gives a handle-sized object. The seed is the demo where the
-    object is alone and whole, though the others are seen nearer 45 degrees."""
+    object is alone and whole (near the demos' median extent), though the others are seen nearer 45 degrees."""
     from kalm_perception.distill import contact_cue, seed_order
     from kalm_perception.reference import object_extent
 
@@ -194,12 +194,12 @@ def test_the_seed_is_a_demo_where_the_object_is_seen_alone_and_whole():
     handle = transform_points(pose, HANDLE[None])[0]
     path = np.linspace(handle + [0.0, -0.25, 0.25], handle, 20)
     handle_only = [Part((0.06, 0.02, 0.02), (-0.03, -0.07, 0.05), (240, 240, 240))]
-    views = [(45, OBJECT, rim), (40, handle_only, ()), (75, OBJECT, ())]
+    views = [(45, OBJECT, rim), (40, handle_only, ()), (75, OBJECT, ()), (10, OBJECT, ())]
     demos = [Demo(render(orbit(-70, elevation, distance=1.2), pose, parts, name=f"demo{k}", clutter=clutter)[0],
                   path, np.r_[np.zeros(19), 1.0], name=f"demo{k}")
              for k, (elevation, parts, clutter) in enumerate(views)]
     contacts = [contact_cue(d) for d in demos]
     extents = [object_extent(d.frame, c, REGISTRATION) for d, c in zip(demos, contacts, strict=True)]
     assert extents[0] is None and extents[1] < 0.1 < 0.15 < extents[2] < 0.3, extents
-    assert seed_order(demos, contacts, config=REGISTRATION) == [2, 0, 1]
+    assert seed_order(demos, contacts, config=REGISTRATION) == [2, 3, 0, 1]  # whole (75 before 10 deg) first
     assert seed_order(demos[:1] * 2, contacts[:1] * 2, config=REGISTRATION) == [0, 1]  # none alone: by view

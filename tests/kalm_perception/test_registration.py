@@ -161,4 +161,4 @@ def test_the_yaw_window_spans_the_demos_yaws_plus_the_margin_across_the_wrap():
     assert [admissible(turned(d)) for d in (155.0, -155.0, 180.0, 140.0, 0.0)] == [True, True, True, False, False]
     assert yaw_window([0.0, 90.0, 180.0], 45.0)(turned(-90.0)) is False  # -45..225 deg
     assert yaw_window([0.0, 90.0, 180.0], 100.0) is None  # every yaw open
-    assert yaw_window([0.0], -1.0) is None and yaw_window([], 45.0) is None
+    assert yaw_window([0.0, 5.0, 10.0], -1.0) is None and yaw_window([0.0, 5.0], 45.0) is None  # too few
