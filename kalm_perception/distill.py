@@ -299,8 +299,9 @@ class Distiller:
                        contacts: list[np.ndarray | None]) -> tuple[Registration | None, float | None]:
         """Demo i against the final reference, and the score threshold it is held to: refine the fusion's
         transform, or search again where fusion failed; with contact cues only registrations that carry the
-        seed's contact onto demo i's count, and such a registration needs no threshold (the keypoint-level group
-        check decides). When that finds nothing, a full search held to the usual threshold."""
+        seed's contact onto demo i's count. When that finds nothing, a full search. With contact cues no score
+        threshold: the keypoint-level group check decides (holding the fallback to the usual threshold failed the
+        cell's drawer-close seed, and the next seed's keypoints detected worse: 58% within 2 cm against 96%)."""
         known = reference.transforms[i]
         extra = [] if known is None else [known]
         has_contacts = contacts[0] is not None and contacts[i] is not None
@@ -309,11 +310,10 @@ class Distiller:
             extra += contact_hypotheses(contacts[0], contacts[i])
             admissible = carries_contact(contacts[0], contacts[i], matcher.registration_config.contact_tolerance)
         registration = matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible)
-        if registration is not None:
-            return registration, 0.0 if has_contacts else None
-        if has_contacts or known is not None:
-            return matcher.register(demo.frame), None
-        return None, None
+        threshold = 0.0 if has_contacts else None
+        if registration is None and (has_contacts or known is not None):
+            registration = matcher.register(demo.frame)
+        return registration, threshold
 
 
 def _matches_in(matcher: RegistrationMatcher, groups: KeypointGroups, frame, mode: str, registration,

@@ -183,18 +183,30 @@ def yaw_of(R: np.ndarray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
-def yaw_window(yaws_deg: list[float], margin_deg: float, min_yaws: int = 3) -> Callable[[np.ndarray], bool] | None:
-    """Admissible test for transforms whose yaw lies within `margin_deg` of the range `yaws_deg` spans (circular);
-    None when that leaves every yaw open, when margin_deg < 0, or with fewer than `min_yaws` yaws (too few
-    demos registered to bound the turn)."""
+@dataclass(frozen=True)
+class YawWindow:
+    """Admissible registrations: yaw within `half_width` (rad) of `centre` (rad). Callable on one transform, and
+    on many yaws at once (the search grid)."""
+
+    centre: float
+    half_width: float
+
+    def allows(self, yaws: np.ndarray) -> np.ndarray:
+        return np.abs(np.angle(np.exp(1j * (np.asarray(yaws) - self.centre)))) <= self.half_width
+
+    def __call__(self, T: np.ndarray) -> bool:
+        return bool(self.allows(np.array([yaw_of(T[:3, :3])]))[0])
+
+
+def yaw_window(yaws_deg: list[float], margin_deg: float, min_yaws: int = 3) -> YawWindow | None:
+    """The yaws within `margin_deg` of the range `yaws_deg` spans (circular); None when that leaves every yaw
+    open, when margin_deg < 0, or with fewer than `min_yaws` yaws (too few demos registered to bound the turn)."""
     if margin_deg < 0 or len(yaws_deg) < min_yaws:
         return None
     yaws = np.radians(np.asarray(yaws_deg, dtype=float))
     centre = float(np.angle(np.exp(1j * yaws).mean()))
     half_width = float(np.abs(np.angle(np.exp(1j * (yaws - centre)))).max()) + np.radians(margin_deg)
-    if half_width >= np.pi:
-        return None
-    return lambda T: bool(abs(float(np.angle(np.exp(1j * (yaw_of(T[:3, :3]) - centre))))) <= half_width)
+    return None if half_width >= np.pi else YawWindow(centre, half_width)
 
 
 def upright(T: np.ndarray, pivot: np.ndarray) -> np.ndarray:
@@ -227,11 +239,10 @@ def yaw_placements(yaws: np.ndarray, centres: np.ndarray, pivot: np.ndarray, bas
 
 
 def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer, config: RegistrationConfig,
-                    support_known: bool, admissible: Callable[[np.ndarray], bool] = lambda _T: True
-                    ) -> list[np.ndarray]:
+                    support_known: bool, yaw_window: YawWindow | None = None) -> list[np.ndarray]:
     """Best yaw x translation grid cells over the cluster's xy footprint, scored against the image in one
-    vectorised pass (admissible yaws only). z is kept (both rest on the same fixed table) or, without a known
-    table, lowest points are aligned."""
+    vectorised pass (yaws inside `yaw_window` only, when given). z is kept (both rest on the same fixed table)
+    or, without a known table, lowest points are aligned."""
     small = coarsened(source, config.grid_voxel)
     centre = source.points.mean(axis=0)
     dz = 0.0 if support_known else target.points[:, 2].min() - source.points[:, 2].min()
@@ -242,9 +253,10 @@ def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScore
                          np.arange(low[1], high[1] + config.grid_step, config.grid_step), indexing="ij")
     centres = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, centre[2] + dz)], axis=1)
     yaws = np.linspace(0.0, 2 * np.pi, config.yaw_steps, endpoint=False)
-    yaws = yaws[[admissible(rigid(rotation_about_z(yaw), np.zeros(3))) for yaw in yaws]]
-    if len(yaws) == 0:
-        return []
+    if yaw_window is not None:
+        yaws = yaws[yaw_window.allows(yaws)]
+        if len(yaws) == 0:
+            return []
     transforms = yaw_placements(yaws, centres, centre)
     scores = np.concatenate([scorer.many(small.points, small.colors, chunk, config.grid_margin)
                              for chunk in np.array_split(transforms, max(1, len(transforms) // 400))])
@@ -434,7 +446,8 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
     """
     hypotheses = list(extra or [])
     if search:
-        hypotheses += grid_hypotheses(source, target, scorer, config, support_known, admissible)
+        window = admissible if isinstance(admissible, YawWindow) else None
+        hypotheses += grid_hypotheses(source, target, scorer, config, support_known, window)
         hypotheses += ransac_hypotheses(source, target, config, rng)
     hypotheses = [T for T in hypotheses if admissible(T)]  # before ranking: refinement is spent on these only
     if not hypotheses:
