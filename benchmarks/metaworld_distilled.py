@@ -127,7 +127,7 @@ def main() -> int:
 
     from kalm_cell.compute import configure_torch
     from kalm_perception.detect import KeypointDetector
-    from kalm_policy.config import PolicyConfig
+    from kalm_policy.config import PolicyConfig, PolicyError
     from kalm_policy.metaworld.tasks import TASKS
     from kalm_policy.metaworld.world import MetaWorldWorld
     from kalm_policy.train import train_policy
@@ -151,7 +151,12 @@ def main() -> int:
                 print(f"{task}: distillation failed: {message}", file=sys.stderr)
                 continue
             demos = training_demos(skill_dir, kept)
-            trained = train_policy(demos, config, seed=args.seed)
+            try:
+                trained = train_policy(demos, config, seed=args.seed)
+            except PolicyError as exc:  # e.g. keypoints so wrong that no demo's path comes near them
+                results.append(row | {"success_rate": 0.0, "training_error": str(exc), "episodes": []})
+                print(f"{task}: training failed: {exc}", file=sys.stderr)
+                continue
             episodes = evaluate(world, KeypointDetector(skill_dir), trained.policy, args.seed, args.episodes,
                                 args.candidates)
             row |= {"train_seconds": round(trained.seconds, 1), "training_demos": len(demos),
