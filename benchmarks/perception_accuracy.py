@@ -169,7 +169,7 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
         detection = detector.detect(scene.frame)
         detect_s.append(time.perf_counter() - t0)
         matches = {"distilled": detection.matches}
-        matches["unverified"], _ = detector.matcher.match(unverified, scene.frame, "detect", detection.registration)
+        matches["unverified"] = detector.matcher.match(unverified, scene.frame, "detect", detection.registration)
         if "pixel" in args.methods:
             matches["pixel"] = phi(queries, scene.frame, features.get(scene.frame), config=PhiConfig())
         if "unverified-pixel" in args.methods:

@@ -12,7 +12,8 @@ backends once per seed demo (each demo as the seed in turn, the others verifying
 Each skill then detects its keypoints in the first `--views` test episodes' views. Ground truth: keypoints are
 rigid with the object's root body in the initial state (the articulation starts where the env's reset leaves
 it), so a keypoint's true position in a test scene is the seed scene's, moved by the change of the object pose.
-"within 2 cm (all)" counts a keypoint that was not found as a miss.
+"within 2 cm (all)" counts a keypoint that was not found as a miss. `--set NAME=VALUE` overrides a
+RegistrationConfig field for detection (e.g. yaw_margin_deg=-1: no yaw window).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from cell_detection import registration_config  # noqa: E402
 from metaworld_distilled import demo_scenes, frame_of  # noqa: E402
 
 UNVERIFIED = {"delta": 1.0, "gamma": 0.0, "min_visible": 0.0, "min_keypoints": 1, "max_rounds": 1}
@@ -64,10 +66,10 @@ def distilled_skill(demos, contacts, task: str, config, out: Path):
     return out, result.message
 
 
-def score(skill_dir: Path, seed_scene, test_scenes: list) -> dict:
+def score(skill_dir: Path, seed_scene, test_scenes: list, config) -> dict:
     from kalm_perception.detect import KeypointDetector
 
-    detector = KeypointDetector(skill_dir)
+    detector = KeypointDetector(skill_dir, registration_config=config)
     with np.load(skill_dir / "keypoints.npz") as data:
         local = object_local(data["positions"], seed_scene.object_pose)
     errors, found = [], []
@@ -91,6 +93,8 @@ def main() -> int:
     parser.add_argument("--views", type=int, default=40)
     parser.add_argument("--image-size", default="320x240")
     parser.add_argument("--seed-demos", default="all", help="comma-separated demo indices to seed from (default all)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a RegistrationConfig field for detection, e.g. yaw_margin_deg=-1 (repeatable)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
 
@@ -101,6 +105,7 @@ def main() -> int:
     from kalm_policy.metaworld.world import MetaWorldWorld
 
     configure_torch()
+    detection_config = registration_config(args.set)
     width, height = (int(v) for v in args.image_size.split("x"))
     world = MetaWorldWorld(args.task, render=True, width=width, height=height)
     kept = demo_scenes(world, args.seed, args.demos)
@@ -121,7 +126,7 @@ def main() -> int:
                                                  args.task, config, Path(tmp) / f"{method}{seed}")
                 row[method] = {"message": message[:300], "distill_s": round(time.perf_counter() - started, 1)}
                 if skill is not None:
-                    row[method] |= score(skill, kept[seed][0], test_scenes)
+                    row[method] |= score(skill, kept[seed][0], test_scenes, detection_config)
             rows.append(row)
             print(json.dumps(row), flush=True)
     args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=1))

@@ -56,8 +56,7 @@ class KeypointDetector:
         asked = time.perf_counter()
         registration = self.matcher.register(frame, region=region, admissible=self.admissible)
         registered = time.perf_counter()
-        matches, registration = self.matcher.match(self.skill.groups, frame, "detect", registration,
-                                                   admissible=self.admissible)
+        matches = self.matcher.match(self.skill.groups, frame, "detect", registration)
         end = time.perf_counter()
         score = 0.0 if registration is None else float(registration.score)
         timings = {"register": registered - asked, "check": end - registered}

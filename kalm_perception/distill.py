@@ -257,8 +257,7 @@ class Distiller:
                         f"matching {len(groups.positions)} candidates in {demo.name}")
             registration, min_score = self._timed("verify", self._register_demo, matcher, reference, demo, i,
                                                   contacts)
-            matches = self._timed("verify", _matches_in, matcher, groups, demo.frame, "verify", registration,
-                                  min_score)
+            matches = self._timed("verify", matcher.match, groups, demo.frame, "verify", registration, min_score)
             record.registration_scores.append(0.0 if registration is None else float(registration.score))
             found.append([m.found for m in matches])
             occluded.append([m.occluded for m in matches])
@@ -284,7 +283,7 @@ class Distiller:
                         for p, px in zip(record.candidates[pick], record.candidate_pixels[pick], strict=True)]
         # Each demo's keypoints as run-time detection places them (an occluded one keeps its registered position),
         # from the registrations verification made: the policy trains on what it will be given.
-        matches = [seed_matches] + [_matches_in(matcher, keypoint_groups, demo.frame, "detect", registration, m)
+        matches = [seed_matches] + [matcher.match(keypoint_groups, demo.frame, "detect", registration, m)
                                     for demo, (registration, m) in zip(demos[1:], registrations, strict=True)]
         yaws = [0.0] + [round(float(np.degrees(yaw_of(r.transform[:3, :3]))), 1)
                         for (r, _), per_demo in zip(registrations, matches[1:], strict=True)
@@ -300,8 +299,7 @@ class Distiller:
         """Demo i against the final reference, and the score threshold it is held to: refine the fusion's
         transform, or search again where fusion failed; with contact cues only registrations that carry the
         seed's contact onto demo i's count. When that finds nothing, a full search. With contact cues no score
-        threshold: the keypoint-level group check decides (holding the fallback to the usual threshold failed the
-        cell's drawer-close seed, and the next seed's keypoints detected worse: 58% within 2 cm against 96%)."""
+        threshold: the keypoint-level group check decides (as it did when this fallback ran inside `match`)."""
         known = reference.transforms[i]
         extra = [] if known is None else [known]
         has_contacts = contacts[0] is not None and contacts[i] is not None
@@ -314,15 +312,6 @@ class Distiller:
         if registration is None and (has_contacts or known is not None):
             registration = matcher.register(demo.frame)
         return registration, threshold
-
-
-def _matches_in(matcher: RegistrationMatcher, groups: KeypointGroups, frame, mode: str, registration,
-                min_score: float | None) -> list[Match]:
-    """phi in a demo under its registration; none (every search failed there) finds nothing."""
-    if registration is None:
-        reason = f"object not found in {frame.name}: no registration to the reference"
-        return [Match(None, None, 0.0, reason) for _ in range(len(groups.positions))]
-    return matcher.match(groups, frame, mode, registration, min_score=min_score)[0]
 
 
 def _most_common(reasons: list[str]) -> str:

@@ -110,23 +110,19 @@ class RegistrationMatcher:
         return register(self.reference, frame, self.registration_config, extra=extra, search=search,
                         support_height=self.support_height, admissible=admissible, region=region)
 
-    def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str = "detect",
-              registration: Registration | None = None, extra: list[np.ndarray] | None = None,
-              min_score: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None
-              ) -> tuple[list[Match], Registration | None]:
-        """phi for every keypoint in one frame; `registration` reuses an earlier one for this frame (else it
-        registers, with `extra` hypotheses and `admissible` as in `register`); `min_score` overrides the
-        registration threshold (e.g. for a registration a contact cue confirmed)."""
+    def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str, registration: Registration | None,
+              min_score: float | None = None) -> list[Match]:
+        """phi for every keypoint in one frame under `registration` (`register`'s answer for this frame; None:
+        the object was not found); `min_score` overrides the registration threshold (e.g. for a registration a
+        contact cue confirmed)."""
         if mode not in ("detect", "verify"):
             raise ValueError(f"mode must be 'detect' or 'verify', got '{mode}'")
-        if registration is None:
-            registration = self.register(frame, extra, admissible=admissible)
         count = len(groups.positions)
         threshold = self.config.min_registration_score if min_score is None else min_score
         if registration is None or registration.score < threshold:
             score = "none" if registration is None else f"{registration.score:.2f}"
             reason = f"object not found in {frame.name}: best registration score {score} < {threshold}"
-            return [Match(None, None, 0.0, reason) for _ in range(count)], registration
+            return [Match(None, None, 0.0, reason) for _ in range(count)]
         T = registration.transform
         seeds = transform_points(T, groups.positions)
         neighbours = transform_points(T, groups.neighbours.reshape(-1, 3)).reshape(groups.neighbours.shape)
@@ -139,7 +135,7 @@ class RegistrationMatcher:
         for k in range(count):
             group = np.concatenate([[seed_labels[k]], neighbour_labels[k][has[k]]])
             matches.append(self._decide(group, seeds[k], uv[k], registration.score, mode))
-        return matches, registration
+        return matches
 
     def _decide(self, group: np.ndarray, position: np.ndarray, uv: np.ndarray, score: float, mode: str) -> Match:
         confirmed = float(np.mean(group == CONFIRMED))

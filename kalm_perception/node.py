@@ -78,9 +78,9 @@ class PerceptionNode(Node):
             config = RegistrationConfig(yaw_margin_deg=float(self.get_parameter("yaw_margin").value))
             self._detector = KeypointDetector(skill_dir, registration_config=config,
                                               locator=make_locator(vlm, self._str("base_url") or None))
-            yaws = self._detector.skill.metadata.get("demo_yaws_deg") or []
-            window = (f"yaws {min(yaws):.0f}..{max(yaws):.0f} deg of the demos +- {config.yaw_margin_deg:.0f}"
-                      if yaws and self._detector.admissible is not None else "any yaw")
+            yaws = self._detector.admissible
+            window = "any yaw" if yaws is None else \
+                f"yaw {np.degrees(yaws.centre):.0f} +- {np.degrees(yaws.half_width):.0f} deg"
             self.get_logger().info(f"loaded skill '{self._detector.skill.name}' "
                                    f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}, "
                                    f"run-time proposals: {vlm}, {window}")

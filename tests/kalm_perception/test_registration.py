@@ -79,14 +79,16 @@ def test_matcher_finds_keypoints_and_explains_what_it_cannot_see():
     groups = make_groups(np.concatenate([front, back]), reference, config, np.random.default_rng(0))
     pose = object_pose(40, (0.03, 0.02))
     frame, _ = render(orbit(-90 + 40, 35), pose, name="scene")       # looks at the front
-    matches, registration = RegistrationMatcher(reference, config, CONFIG).match(groups, frame, "verify")
+    matcher = RegistrationMatcher(reference, config, CONFIG)
+    registration = matcher.register(frame)
     assert registration is not None
+    matches = matcher.match(groups, frame, "verify", registration)
     truth = transform_points(pose, groups.positions)
     for k in range(2):
         assert matches[k].found and np.linalg.norm(matches[k].position - truth[k]) < 0.01
     assert not matches[2].found and matches[2].occluded and "occluded" in matches[2].reason  # the front hides it
     assert not matches[0].occluded
-    detected, _ = RegistrationMatcher(reference, config, CONFIG).match(groups, frame, "detect", registration)
+    detected = matcher.match(groups, frame, "detect", registration)
     assert detected[2].found and np.linalg.norm(detected[2].position - truth[2]) < 0.01  # occluded, predicted
 
 
@@ -95,7 +97,8 @@ def test_no_object_in_view_is_a_named_no_match():
     reference = reference_from([(-90, 40), (-30, 50)], pose_ref)
     groups = make_groups(np.array([[-0.02, -0.05, 0.05]]), reference, MatchConfig(), np.random.default_rng(0))
     empty, _ = render(orbit(-60, 45), object_pose(0, (5.0, 5.0)), name="empty table")
-    matches, _ = RegistrationMatcher(reference, MatchConfig(), CONFIG).match(groups, empty, "detect")
+    matcher = RegistrationMatcher(reference, MatchConfig(), CONFIG)
+    matches = matcher.match(groups, empty, "detect", matcher.register(empty))
     assert not matches[0].found and "object not found in empty table" in matches[0].reason
 
 
