@@ -72,6 +72,7 @@ class RegistrationConfig:
     icp_score_drop: float = 0.1  # an ICP result scoring this much below its start is dropped (`better`)
     free_space_margin: float = 0.015
     free_space_weight: float = 1.0
+    self_occlusion_margin: float = 0.03  # a reference point this far behind its own nearer surface is not scored
     min_score: float = 0.35
     min_coverage: float = 0.15
     # A cluster registered this well ends the search (clusters go largest first). 0.45 against 0.6 before: the same
@@ -374,21 +375,47 @@ class SceneScorer:
         return np.where(inside_count >= 0.2 * len(points), score, -1.0)
 
     def __call__(self, source: ObjectCloud, T: np.ndarray) -> tuple[float, float, float]:
+        """(score, coverage, violation) of one transform, over the reference points the camera would see if the
+        object stood there: a fused reference has faces no single view shows (seen from above, most of it), and
+        counting those as unconfirmed scored a right placement under the thresholds."""
         camera_points = transform_points(self.T_cam_world, transform_points(T, source.points))
         uv = project(camera_points, self.frame.K)
         inside = in_image(self.frame, uv) & (camera_points[:, 2] > 0)
         if inside.sum() < 0.2 * len(source.points):
             return -1.0, 0.0, 1.0
         pixels = np.rint(uv[inside]).astype(int)
-        seen = self.frame.depth[pixels[:, 1], pixels[:, 0]]
         predicted = camera_points[inside, 2]
+        facing = ~self_occluded(pixels, predicted, self.frame, self.config)
+        pixels, predicted, colors = pixels[facing], predicted[facing], source.colors[inside][facing]
+        seen = self.frame.depth[pixels[:, 1], pixels[:, 0]]
         margin = self.config.free_space_margin
         behind = ~np.isfinite(seen) | (seen > predicted + margin)
         at_depth = np.isfinite(seen) & (np.abs(seen - predicted) <= margin)
-        colour = np.linalg.norm(self.rgb[pixels[:, 1], pixels[:, 0]] - source.colors[inside], axis=1)
+        colour = np.linalg.norm(self.rgb[pixels[:, 1], pixels[:, 0]] - colors, axis=1)
         confirmed = at_depth & (colour < self.config.colour_tolerance)
         coverage, violation = float(confirmed.mean()), float(behind.mean())
         return coverage - self.config.free_space_weight * violation, coverage, violation
+
+
+def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, config: RegistrationConfig
+                  ) -> np.ndarray:
+    """Which projected reference points lie behind the reference's own nearer surface (a z-buffer of the
+    points themselves, each pixel taking the nearest depth within the points' projected spacing, so the gaps
+    between a near face's points do not show the far face through them)."""
+    from scipy.ndimage import minimum_filter
+
+    if len(depth) == 0:
+        return np.zeros(0, dtype=bool)
+    low = pixels.min(axis=0)
+    local = pixels - low  # the z-buffer spans the points' bounding box only
+    width, height = local.max(axis=0) + 1
+    flat = local[:, 1] * width + local[:, 0]
+    nearest = np.full(height * width, np.inf)
+    np.minimum.at(nearest, flat, depth)
+    spacing = frame.K[0, 0] * config.voxel / max(float(np.median(depth)), 1e-3)
+    radius = int(np.clip(np.ceil(spacing), 1, 4))
+    nearest = minimum_filter(nearest.reshape(height, width), size=2 * radius + 1, mode="nearest").ravel()
+    return depth > nearest[flat] + config.self_occlusion_margin
 
 
 def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: RegistrationConfig,

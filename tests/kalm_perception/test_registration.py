@@ -1,5 +1,7 @@
 """Object-level registration and the wide-baseline phi on synthetic scenes with known transforms."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -56,8 +58,10 @@ def test_free_space_term_scores_a_180_degree_flip_below_the_truth():
 
 
 def test_the_batched_scorer_agrees_with_the_single_one():
-    """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone."""
+    """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone, when
+    the single scorer counts the reference's hidden faces too (the grid search does)."""
     reference, scorer, centre = scored_view()
+    scorer = SceneScorer(scorer.frame, replace(CONFIG, self_occlusion_margin=np.inf))
     transforms = []
     for yaw, shift in ((0.0, 0.0), (0.3, 0.01), (np.pi, 0.0), (1.0, 0.05), (0.0, 2.0)):  # the last is out of view
         T = np.eye(4)
@@ -68,6 +72,19 @@ def test_the_batched_scorer_agrees_with_the_single_one():
     single = [scorer(reference, T)[0] for T in transforms]
     assert np.allclose(batched, single, atol=0.02)
     assert batched[0] > 0.5 and batched[-1] == -1.0
+
+
+@pytest.mark.parametrize("elevation", [10, 85])
+def test_faces_the_camera_cannot_see_are_not_scored(elevation):
+    """A reference fused from several views has faces a single view cannot show; the right placement keeps a
+    high score from the side and from above only if those are left out (they used to count as unconfirmed)."""
+    pose = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose)
+    frame, _ = render(orbit(-60, elevation), pose, name="scene")
+    with_hidden = SceneScorer(frame, replace(CONFIG, self_occlusion_margin=np.inf))(reference, np.eye(4))[0]
+    visible_only = SceneScorer(frame, CONFIG)(reference, np.eye(4))[0]
+    assert visible_only > with_hidden + 0.15
+    assert visible_only > 0.5
 
 
 def test_matcher_finds_keypoints_and_explains_what_it_cannot_see():
