@@ -19,7 +19,7 @@ import numpy as np
 
 from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame, in_image, invert, project, transform_points
-from kalm_perception.registration import ObjectCloud, Registration, RegistrationConfig, register
+from kalm_perception.registration import ObjectCloud, Registration, RegistrationConfig, register, yaw_symmetry
 
 CONFIRMED, OCCLUDED, SEEN_PAST, OUTSIDE = "confirmed", "occluded", "seen past", "outside the image"
 
@@ -103,12 +103,14 @@ class RegistrationMatcher:
         self.support_height = support_height
         self.config = match_config or MatchConfig()
         self.registration_config = registration_config or RegistrationConfig()
+        self.symmetry = yaw_symmetry(reference)
 
     def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True,
                  admissible: Callable[[np.ndarray], bool] | None = None, region: np.ndarray | None = None
                  ) -> Registration | None:
         return register(self.reference, frame, self.registration_config, extra=extra, search=search,
-                        support_height=self.support_height, admissible=admissible, region=region)
+                        support_height=self.support_height, admissible=admissible, region=region,
+                        symmetry=self.symmetry)
 
     def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str, registration: Registration | None,
               min_score: float | None = None) -> list[Match]:

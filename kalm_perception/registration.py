@@ -199,6 +199,59 @@ class YawWindow:
         return bool(self.allows(np.array([yaw_of(T[:3, :3])]))[0])
 
 
+@dataclass(frozen=True)
+class YawSymmetry:
+    """The reference looks the same turned about the vertical axis through `pivot` (reference frame) by any
+    yaw (`order` 0) or by multiples of 360 / `order` degrees. Its yaw cannot be seen, so registrations are
+    turned, within the symmetry, to the yaw nearest a prior (`canonical`): otherwise each demo and each view
+    places the keypoints at an arbitrary turn, and the policy's keypoint frame turns with them."""
+
+    pivot: np.ndarray
+    order: int
+
+    @property
+    def label(self) -> str:
+        return "any yaw" if self.order == 0 else f"{self.order}-fold"
+
+    def turns(self) -> np.ndarray:
+        step = np.radians(5.0) if self.order == 0 else 2 * np.pi / self.order
+        return np.arange(0.0, 2 * np.pi - 1e-9, step)
+
+
+def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.75, max_far: float = 0.04, near: float = 0.01,
+                 far: float = 0.015, colour: float = 0.3) -> YawSymmetry | None:
+    """The cloud's symmetry under yaw about its centroid, or None. Turned by a symmetry, at least `min_fit` of
+    the points land within `near` of a point of similar colour and at most `max_far` farther than `far` from
+    any point (a fused reference is a few millimetres noisy; a handle turned to the back sticks out into
+    nothing; a feature of fewer than about 1 in 20 points may not break the symmetry). Continuous: every
+    15-degree turn qualifies; else the quarter and half turns (4-fold), the half turn (2-fold)."""
+    pivot = cloud.points.mean(axis=0)
+    tree = cKDTree(cloud.points)
+
+    def qualifies(degrees: int) -> bool:
+        R = rotation_about_z(np.radians(degrees))
+        gap, nearest = tree.query((cloud.points - pivot) @ R.T + pivot)
+        alike = np.linalg.norm(cloud.colors[nearest] - cloud.colors, axis=1) < colour
+        return float(np.mean((gap < near) & alike)) >= min_fit and float(np.mean(gap > far)) <= max_far
+
+    if all(qualifies(degrees) for degrees in range(15, 360, 15)):
+        return YawSymmetry(pivot, 0)
+    for order in (4, 2):
+        if all(qualifies(k * 360 // order) for k in range(1, order)):
+            return YawSymmetry(pivot, order)
+    return None
+
+
+def canonical(T: np.ndarray, symmetry: YawSymmetry, prefer_yaw: float,
+              admissible: Callable[[np.ndarray], bool] = lambda _T: True) -> np.ndarray:
+    """T turned about the symmetry axis by the symmetry's turn that brings its yaw nearest `prefer_yaw`
+    (admissible turns only; T itself when none is)."""
+    options = [T @ rigid(rotation_about_z(turn), symmetry.pivot - rotation_about_z(turn) @ symmetry.pivot)
+               for turn in symmetry.turns()]
+    options = [option for option in options if admissible(option)] or [T]
+    return min(options, key=lambda option: abs(np.angle(np.exp(1j * (yaw_of(option[:3, :3]) - prefer_yaw)))))
+
+
 def yaw_window(yaws_deg: list[float], margin_deg: float, min_yaws: int = 3) -> YawWindow | None:
     """The yaws within `margin_deg` of the range `yaws_deg` spans (circular); None when that leaves every yaw
     open, when margin_deg < 0, or with fewer than `min_yaws` yaws (too few demos registered to bound the turn)."""
@@ -502,7 +555,7 @@ def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start:
 def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig | None = None,
              seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
              support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None,
-             region: np.ndarray | None = None) -> Registration | None:
+             region: np.ndarray | None = None, symmetry: YawSymmetry | None = None) -> Registration | None:
     """Best registration of the reference object into `frame` over all plausible clusters, or None.
 
     extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
@@ -512,7 +565,9 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     at the reference's full resolution. admissible: only transforms it accepts count (e.g. those that
     carry the seed's gripper contact onto this demo's), so a flip that scores higher cannot end the search.
     region: an (H, W) image mask where the task object should be (a VLM's answer at run time): clusters seen
-    inside it are tried first, most inside first.
+    inside it are tried first, most inside first. symmetry: the reference's (`yaw_symmetry`); the answer is
+    turned within it to the yaw nearest the yaw window's centre (a YawWindow `admissible`) or else to no turn
+    (the seed's own yaw).
     """
     admissible = admissible or (lambda _T: True)
     config = config or RegistrationConfig()
@@ -549,6 +604,9 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     score, coverage, violation, T = better(scorer, source, fine if admissible(fine) else start, start)
     if coverage < config.min_coverage:
         return None
+    if symmetry is not None:
+        prefer = admissible.centre if isinstance(admissible, YawWindow) else 0.0
+        T = canonical(T, symmetry, prefer, admissible)
     return Registration(T, score, coverage, violation, number,
                         [(r[0], r[3]) for r in results[1:6] if r[1] >= config.min_coverage])
 

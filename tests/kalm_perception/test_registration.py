@@ -182,3 +182,45 @@ def test_the_yaw_window_spans_the_demos_yaws_plus_the_margin_across_the_wrap():
     assert yaw_window([0.0, 90.0, 180.0], 45.0)(turned(-90.0)) is False  # -45..225 deg
     assert yaw_window([0.0, 90.0, 180.0], 100.0) is None  # every yaw open
     assert yaw_window([0.0, 5.0, 10.0], -1.0) is None and yaw_window([0.0, 5.0], 45.0) is None  # too few
+
+
+def synthetic_cloud(points: np.ndarray, colours: np.ndarray | None = None):
+    colours = np.full((len(points), 3), 200, np.uint8) if colours is None else colours
+    return make_object_cloud(points, colours, CONFIG)
+
+
+def surface_grid(low, high, step=0.004):
+    """Points filling the box [low, high] on its surface (a solid's outside)."""
+    axes = [np.arange(a, b + 1e-9, step) for a, b in zip(low, high, strict=True)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    on_face = np.any(np.isclose(grid, low) | np.isclose(grid, high), axis=1)
+    return grid[on_face]
+
+
+def test_yaw_symmetry_tells_a_disc_a_square_box_and_a_box_with_a_handle_apart():
+    from kalm_perception.registration import yaw_symmetry
+
+    angle, height = np.meshgrid(np.linspace(0, 2 * np.pi, 180, endpoint=False), np.linspace(0.0, 0.03, 8))
+    cylinder = np.stack([0.04 * np.cos(angle).ravel(), 0.04 * np.sin(angle).ravel(), height.ravel()], axis=1)
+    assert yaw_symmetry(synthetic_cloud(cylinder + [0.3, 0.1, 0.0])).order == 0
+    square = surface_grid((-0.05, -0.05, 0.0), (0.05, 0.05, 0.04))
+    assert yaw_symmetry(synthetic_cloud(square)).order == 4
+    oblong = surface_grid((-0.08, -0.04, 0.0), (0.08, 0.04, 0.04))
+    assert yaw_symmetry(synthetic_cloud(oblong)).order == 2
+    # a 10 x 3.5 x 2 cm handle on the oblong's front only (about 1 in 7 of the points): no symmetry left
+    handle = surface_grid((-0.05, -0.075, 0.01), (0.05, -0.04, 0.03))
+    assert yaw_symmetry(synthetic_cloud(np.concatenate([oblong, handle]))) is None
+
+
+def test_canonical_turns_a_symmetric_registration_to_the_preferred_yaw_within_its_symmetry():
+    from kalm_perception.registration import YawSymmetry, canonical, yaw_of
+
+    pivot = np.array([0.1, 0.2, 0.0])
+    T = rigid(rotation_about_z(np.radians(100.0)), [0.5, 0.0, 0.0])
+    for order, prefer, expected in ((4, 0.0, 10.0), (4, 60.0, 100.0), (2, 0.0, -80.0), (0, 30.0, 30.0)):
+        turned = canonical(T, YawSymmetry(pivot, order), np.radians(prefer))
+        assert np.degrees(yaw_of(turned[:3, :3])) == pytest.approx(expected, abs=1e-6)
+        # the symmetry axis stays where the registration put it
+        assert np.allclose(transform_points(turned, pivot[None]), transform_points(T, pivot[None]))
+    # a turn the caller does not admit is not taken: T stays
+    assert canonical(T, YawSymmetry(pivot, 4), 0.0, admissible=lambda candidate: candidate is T) is T
