@@ -16,7 +16,7 @@ from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
-from kalm_perception.registration import Registration, RegistrationConfig, yaw_window
+from kalm_perception.registration import Registration, RegistrationConfig, position_window, yaw_window
 from kalm_perception.skill import Skill, load_skill
 
 
@@ -47,6 +47,9 @@ class KeypointDetector:
         # The yaws the object had across the demos (skills from before they were recorded: any yaw).
         self.admissible = yaw_window(self.skill.metadata.get("demo_yaws_deg", []),
                                      self.matcher.registration_config.yaw_margin_deg)
+        # Where the object stood across the demos (older skills: anywhere).
+        self.near = position_window(self.skill.metadata.get("demo_positions", []),
+                                    self.matcher.registration_config.position_margin)
 
     def detect(self, frame: RGBDFrame) -> Detection:
         """Raises ProposalError when a configured VLM gives no valid answer (the message names every attempt)."""
@@ -54,7 +57,7 @@ class KeypointDetector:
         located = self.locator.locate(frame, self.skill.task) if self.locator is not None else None
         region = self.locator.grid.region(frame.shape, located.cells) if located is not None else None
         asked = time.perf_counter()
-        registration = self.matcher.register(frame, region=region, admissible=self.admissible)
+        registration = self.matcher.register(frame, region=region, admissible=self.admissible, near=self.near)
         registered = time.perf_counter()
         matches = self.matcher.match(self.skill.groups, frame, "detect", registration)
         end = time.perf_counter()

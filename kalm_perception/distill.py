@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kalm_perception.correspondence import Match
-from kalm_perception.geometry import farthest_points
+from kalm_perception.geometry import farthest_points, transform_points
 from kalm_perception.matching import KeypointGroups, MatchConfig, RegistrationMatcher, make_groups
 from kalm_perception.proposal import CellProposal, Demo, MaskChoice, ProposalError
 from kalm_perception.reference import (
@@ -132,6 +132,7 @@ class DistillResult:
     timings: dict[str, float] = field(default_factory=dict)
     message: str = ""
     demo_yaws_deg: list[float] = field(default_factory=list)  # the object's turn from the seed in each matched demo
+    demo_positions: list[list[float]] = field(default_factory=list)  # the reference's centre in each matched demo
     demo_order: list[int] = field(default_factory=list)  # the rows of `matches`: indices into run's demos, seed first
 
 
@@ -285,13 +286,16 @@ class Distiller:
         # from the registrations verification made: the policy trains on what it will be given.
         matches = [seed_matches] + [matcher.match(keypoint_groups, demo.frame, "detect", registration, m)
                                     for demo, (registration, m) in zip(demos[1:], registrations, strict=True)]
-        yaws = [0.0] + [round(float(np.degrees(yaw_of(r.transform[:3, :3]))), 1)
-                        for (r, _), per_demo in zip(registrations, matches[1:], strict=True)
-                        if r is not None and any(m.found for m in per_demo)]
+        placed = [r for (r, _), per_demo in zip(registrations, matches[1:], strict=True)
+                  if r is not None and any(m.found for m in per_demo)]
+        yaws = [0.0] + [round(float(np.degrees(yaw_of(r.transform[:3, :3]))), 1) for r in placed]
+        centre = reference.cloud.points.mean(axis=0)
+        positions = [[round(float(x), 4) for x in transform_points(T, centre[None])[0]]
+                     for T in [np.eye(4)] + [r.transform for r in placed]]
         return DistillResult(task, True, [], record.candidates[pick], record.candidate_pixels[pick], keypoint_groups,
                              reference, matches,
                              message=f"{len(pick)} keypoints from {kept}/{len(rate)} verified candidates in round "
-                                     f"{record.index + 1}", demo_yaws_deg=yaws)
+                                     f"{record.index + 1}", demo_yaws_deg=yaws, demo_positions=positions)
 
     @staticmethod
     def _register_demo(matcher: RegistrationMatcher, reference: FusedReference, demo: Demo, i: int,
@@ -303,14 +307,17 @@ class Distiller:
         known = reference.transforms[i]
         extra = [] if known is None else [known]
         has_contacts = contacts[0] is not None and contacts[i] is not None
-        admissible = None
+        admissible, near = None, None
         if has_contacts:
+            config = matcher.registration_config
             extra += contact_hypotheses(contacts[0], contacts[i])
-            admissible = carries_contact(contacts[0], contacts[i], matcher.registration_config.contact_tolerance)
-        registration = matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible)
+            admissible = carries_contact(contacts[0], contacts[i], config.contact_tolerance)
+            near = (contacts[i], config.contact_radius)
+        registration = matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible,
+                                        near=near)
         threshold = 0.0 if has_contacts else None
         if registration is None and (has_contacts or known is not None):
-            registration = matcher.register(demo.frame)
+            registration = matcher.register(demo.frame, near=near)
         return registration, threshold
 
 

@@ -106,11 +106,11 @@ class RegistrationMatcher:
         self.symmetry = yaw_symmetry(reference)
 
     def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True,
-                 admissible: Callable[[np.ndarray], bool] | None = None, region: np.ndarray | None = None
-                 ) -> Registration | None:
+                 admissible: Callable[[np.ndarray], bool] | None = None, region: np.ndarray | None = None,
+                 near: tuple[np.ndarray, float] | None = None) -> Registration | None:
         return register(self.reference, frame, self.registration_config, extra=extra, search=search,
                         support_height=self.support_height, admissible=admissible, region=region,
-                        symmetry=self.symmetry)
+                        symmetry=self.symmetry, near=near)
 
     def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str, registration: Registration | None,
               min_score: float | None = None) -> list[Match]:

@@ -71,16 +71,22 @@ class PerceptionNode(Node):
                           "the key is read from $OPENAI_API_KEY")
         p("yaw_margin", RegistrationConfig().yaw_margin_deg,
           "deg the object may turn beyond the yaws it had across the demos; negative: any yaw")
+        p("position_margin", RegistrationConfig().position_margin,
+          "m the object may stand beyond where it stood across the demos; negative: anywhere")
         self._detector: KeypointDetector | None = None
         skill_dir = str(self.get_parameter("skill_dir").value)
         if skill_dir:
             vlm = self._str("vlm")
-            config = RegistrationConfig(yaw_margin_deg=float(self.get_parameter("yaw_margin").value))
+            config = RegistrationConfig(yaw_margin_deg=float(self.get_parameter("yaw_margin").value),
+                                        position_margin=float(self.get_parameter("position_margin").value))
             self._detector = KeypointDetector(skill_dir, registration_config=config,
                                               locator=make_locator(vlm, self._str("base_url") or None))
             yaws = self._detector.admissible
             window = "any yaw" if yaws is None else \
                 f"yaw {np.degrees(yaws.centre):.0f} +- {np.degrees(yaws.half_width):.0f} deg"
+            near = self._detector.near
+            window += ", anywhere" if near is None else \
+                f", within {near[1]:.2f} m of ({near[0][0]:.2f}, {near[0][1]:.2f})"
             self.get_logger().info(f"loaded skill '{self._detector.skill.name}' "
                                    f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}, "
                                    f"run-time proposals: {vlm}, {window}")

@@ -121,12 +121,13 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
     scores = [1.0]
     fused = [0]
     for i in range(1, len(frames)):
-        extra, admissible = None, None
+        extra, admissible, near = None, None, None
         if contacts[0] is not None and contacts[i] is not None:
             extra = contact_hypotheses(contacts[0], contacts[i])
             admissible = carries_contact(contacts[0], contacts[i], config.contact_tolerance)
+            near = (contacts[i], config.contact_radius)
         result = register(cloud, frames[i], config, seed=i, extra=extra, support_height=support_height,
-                          admissible=admissible)
+                          admissible=admissible, near=near)
         if progress is not None:
             progress(i)
         if result is None:

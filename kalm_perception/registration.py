@@ -82,6 +82,10 @@ class RegistrationConfig:
     # At run time the object turns at most this much beyond the yaws it had across the demos (negative: any yaw).
     # Box-like objects fit their own quarter and half turns nearly as well as the truth (docs/benchmarks.md).
     yaw_margin_deg: float = 45.0
+    # ... and its reference centre stays within this much (m, on the table) of where the demos had it (negative:
+    # anywhere): a look-alike elsewhere in view (the arm's red links for a red button) is never tried.
+    position_margin: float = 0.15
+    contact_radius: float = 0.08  # with a demo's contact cue, the object has a point this close to it (m)
 
 
 @dataclass
@@ -261,6 +265,17 @@ def yaw_window(yaws_deg: list[float], margin_deg: float, min_yaws: int = 3) -> Y
     centre = float(np.angle(np.exp(1j * yaws).mean()))
     half_width = float(np.abs(np.angle(np.exp(1j * (yaws - centre)))).max()) + np.radians(margin_deg)
     return None if half_width >= np.pi else YawWindow(centre, half_width)
+
+
+def position_window(positions: list[list[float]], margin: float, min_positions: int = 3
+                    ) -> tuple[np.ndarray, float] | None:
+    """`register`'s `near` for run time: the centre of the demos' object positions and the farthest of them
+    from it plus `margin`; None when margin < 0 or with fewer than `min_positions` positions."""
+    if margin < 0 or len(positions) < min_positions:
+        return None
+    xyz = np.asarray(positions, dtype=float)
+    centre = xyz.mean(axis=0)
+    return centre, float(np.linalg.norm(xyz[:, :2] - centre[:2], axis=1).max()) + margin
 
 
 def upright(T: np.ndarray, pivot: np.ndarray) -> np.ndarray:
@@ -555,7 +570,8 @@ def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start:
 def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig | None = None,
              seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
              support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None,
-             region: np.ndarray | None = None, symmetry: YawSymmetry | None = None) -> Registration | None:
+             region: np.ndarray | None = None, symmetry: YawSymmetry | None = None,
+             near: tuple[np.ndarray, float] | None = None) -> Registration | None:
     """Best registration of the reference object into `frame` over all plausible clusters, or None.
 
     extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
@@ -567,7 +583,9 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     region: an (H, W) image mask where the task object should be (a VLM's answer at run time): clusters seen
     inside it are tried first, most inside first. symmetry: the reference's (`yaw_symmetry`); the answer is
     turned within it to the yaw nearest the yaw window's centre (a YawWindow `admissible`) or else to no turn
-    (the seed's own yaw).
+    (the seed's own yaw). near: (point, radius): only clusters with a point within radius of point (on the
+    table plane) are tried: where the object must be (a demo's gripper contact; at run time, where the demos
+    had it), so a look-alike elsewhere (the arm's red links for a red button) is never tried.
     """
     admissible = admissible or (lambda _T: True)
     config = config or RegistrationConfig()
@@ -577,7 +595,7 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     scorer = SceneScorer(frame, config)
     results: list[tuple[float, float, float, np.ndarray, int]] = []
     targets = []
-    candidates = plausible_clusters(points, colors, keep, source, config)
+    candidates = plausible_clusters(points, colors, keep, source, config, near)
     if region is not None:
         candidates = in_region_first(candidates, points, frame, region)
     for number, index in enumerate(candidates):
@@ -653,8 +671,10 @@ def in_region_first(groups: list[np.ndarray], points: np.ndarray, frame: RGBDFra
 
 
 def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray, source: ObjectCloud,
-                       config: RegistrationConfig) -> list[np.ndarray]:
-    """Clusters above the support, of points coloured like the reference, whose size fits the reference.
+                       config: RegistrationConfig, near: tuple[np.ndarray, float] | None = None
+                       ) -> list[np.ndarray]:
+    """Clusters above the support, of points coloured like the reference, whose size fits the reference (and
+    with a point within near's radius of its point, in x and y, when given), largest first.
 
     Colour first: it separates the object from a wall or tray it touches, which geometry alone merges. Where
     too few points match the reference's colours (lighting, a plain object), all points above the support are
@@ -669,6 +689,9 @@ def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray,
     for group in clusters(points[pool], config):
         index = pool[group]
         extent = float(np.linalg.norm(points[index].max(axis=0) - points[index].min(axis=0)))
-        if config.size_range[0] <= extent / max(source.diagonal, 1e-6) <= config.size_range[1]:
-            out.append(index)
+        if not config.size_range[0] <= extent / max(source.diagonal, 1e-6) <= config.size_range[1]:
+            continue
+        if near is not None and np.linalg.norm(points[index, :2] - near[0][:2], axis=1).min() > near[1]:
+            continue
+        out.append(index)
     return out[: config.max_clusters]

@@ -95,7 +95,7 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
                 "demo_names": [frame.name for frame in frames],  # the rows of match_positions, seed first
                 "fused_demos": reference.fused_demos, "registration_scores": reference.scores,
                 "support_height": reference.support_height, "demo_yaws_deg": result.demo_yaws_deg,
-                "yaw_symmetry": symmetry_label(reference.cloud),
+                "yaw_symmetry": symmetry_label(reference.cloud), "demo_positions": result.demo_positions,
                 "descriptor_dim": int(descriptors.shape[1]),
                 "timings_s": {k: round(v, 3) for k, v in result.timings.items()}, "message": result.message}
     (out / "skill.json").write_text(json.dumps(metadata, indent=2))

@@ -171,6 +171,31 @@ def test_a_region_picks_which_of_two_identical_objects_is_registered():
         register(reference, frame, CONFIG, region=np.ones((4, 4), bool))
 
 
+def test_near_keeps_registration_to_where_the_object_must_be():
+    """A look-alike elsewhere (the arm's red links for a red button): only clusters near the given point are
+    tried, so the one at the point is registered whichever scores higher."""
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    pose, copy_xy = object_pose(30, (-0.05, -0.16)), (0.05, 0.16)
+    frame, _ = render(orbit(-20, 50, distance=1.0), pose, clutter=copy_at(copy_xy), name="two objects")
+    handle_on = {"object": transform_points(pose, HANDLE[None])[0],
+                 "copy": HANDLE + np.array([copy_xy[0], copy_xy[1], 0.0])}
+    for name, point in (("object", pose[:3, 3]), ("copy", np.array([*copy_xy, 0.0]))):
+        result = register(reference, frame, CONFIG, near=(point, 0.08))
+        assert result is not None
+        handle = transform_points(result.transform, HANDLE[None])[0]
+        assert np.linalg.norm(handle - handle_on[name]) < 0.01, name
+    assert register(reference, frame, CONFIG, near=(np.array([0.6, 0.6, 0.0]), 0.08)) is None  # nothing there
+
+
+def test_the_position_window_spans_the_demos_positions_plus_the_margin():
+    from kalm_perception.registration import position_window
+
+    centre, radius = position_window([[0.0, 0.0, 0.1], [0.2, 0.0, 0.1], [0.1, 0.1, 0.3]], 0.15)
+    assert np.allclose(centre, [0.1, 1 / 30, 0.5 / 3]) and radius == pytest.approx(np.hypot(0.1, 1 / 30) + 0.15)
+    assert position_window([[0.0, 0.0, 0.0]] * 3, -1.0) is None and position_window([[0.0, 0.0, 0.0]] * 2, 0.1) is None
+
+
 def test_the_yaw_window_spans_the_demos_yaws_plus_the_margin_across_the_wrap():
     from kalm_perception.registration import yaw_window
 
