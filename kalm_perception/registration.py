@@ -246,13 +246,12 @@ def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.75, max_far: float = 0.0
     return None
 
 
-def canonical(T: np.ndarray, symmetry: YawSymmetry, prefer_yaw: float,
-              admissible: Callable[[np.ndarray], bool] = lambda _T: True) -> np.ndarray:
-    """T turned about the symmetry axis by the symmetry's turn that brings its yaw nearest `prefer_yaw`
-    (admissible turns only; T itself when none is)."""
+def canonical(T: np.ndarray, symmetry: YawSymmetry, prefer_yaw: float) -> np.ndarray:
+    """T turned about the symmetry axis by the symmetry's turn that brings its yaw nearest `prefer_yaw`. Every
+    such turn looks the same, so no cue (a contact, a yaw window) can prefer one; a contact cue off the axis
+    moves with the turn and is not held to."""
     options = [T @ rigid(rotation_about_z(turn), symmetry.pivot - rotation_about_z(turn) @ symmetry.pivot)
                for turn in symmetry.turns()]
-    options = [option for option in options if admissible(option)] or [T]
     return min(options, key=lambda option: abs(np.angle(np.exp(1j * (yaw_of(option[:3, :3]) - prefer_yaw)))))
 
 
@@ -624,7 +623,7 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
         return None
     if symmetry is not None:
         prefer = admissible.centre if isinstance(admissible, YawWindow) else 0.0
-        T = canonical(T, symmetry, prefer, admissible)
+        T = canonical(T, symmetry, prefer)
     return Registration(T, score, coverage, violation, number,
                         [(r[0], r[3]) for r in results[1:6] if r[1] >= config.min_coverage])
 

@@ -247,5 +247,3 @@ def test_canonical_turns_a_symmetric_registration_to_the_preferred_yaw_within_it
         assert np.degrees(yaw_of(turned[:3, :3])) == pytest.approx(expected, abs=1e-6)
         # the symmetry axis stays where the registration put it
         assert np.allclose(transform_points(turned, pivot[None]), transform_points(T, pivot[None]))
-    # a turn the caller does not admit is not taken: T stays
-    assert canonical(T, YawSymmetry(pivot, 4), 0.0, admissible=lambda candidate: candidate is T) is T
