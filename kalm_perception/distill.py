@@ -26,6 +26,7 @@ from kalm_perception.reference import (
     carries_contact,
     contact_hypotheses,
     fuse_reference,
+    near_contact,
     object_extent,
     object_points,
 )
@@ -302,8 +303,9 @@ class Distiller:
                        contacts: list[np.ndarray | None]) -> tuple[Registration | None, float | None]:
         """Demo i against the final reference, and the score threshold it is held to: refine the fusion's
         transform, or search again where fusion failed; with contact cues only registrations that carry the
-        seed's contact onto demo i's count. When that finds nothing, a full search. With contact cues no score
-        threshold: the keypoint-level group check decides (as it did when this fallback ran inside `match`)."""
+        seed's contact onto demo i's count. When that finds nothing, any registration near demo i's contact, if
+        it scores at least the registration threshold; else a full search. With contact cues no score threshold:
+        the keypoint-level group check decides (as it did when this fallback ran inside `match`)."""
         known = reference.transforms[i]
         extra = [] if known is None else [known]
         has_contacts = contacts[0] is not None and contacts[i] is not None
@@ -312,12 +314,16 @@ class Distiller:
             config = matcher.registration_config
             extra += contact_hypotheses(contacts[0], contacts[i])
             admissible = carries_contact(contacts[0], contacts[i], config.contact_tolerance)
-            near = (contacts[i], config.contact_radius)
+            near = near_contact(contacts[i], matcher.reference, config)
         registration = matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible,
                                         near=near)
         threshold = 0.0 if has_contacts else None
-        if registration is None and (has_contacts or known is not None):
+        if registration is None and near is not None:
             registration = matcher.register(demo.frame, near=near)
+            if registration is not None and registration.score < matcher.config.min_registration_score:
+                registration = None  # a contact cue off the object (the gripper passed something else nearer)
+        if registration is None and (has_contacts or known is not None):
+            registration = matcher.register(demo.frame)
         return registration, threshold
 
 

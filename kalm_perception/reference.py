@@ -125,7 +125,7 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
         if contacts[0] is not None and contacts[i] is not None:
             extra = contact_hypotheses(contacts[0], contacts[i])
             admissible = carries_contact(contacts[0], contacts[i], config.contact_tolerance)
-            near = (contacts[i], config.contact_radius)
+            near = near_contact(contacts[i], cloud, config)
         result = register(cloud, frames[i], config, seed=i, extra=extra, support_height=support_height,
                           admissible=admissible, near=near)
         if progress is not None:
@@ -147,6 +147,12 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
             cloud = make_object_cloud(np.concatenate(points), np.concatenate(colors), config)
             fused.append(i)
     return FusedReference(cloud, transforms, scores, fused, support_height)
+
+
+def near_contact(contact: np.ndarray, cloud: ObjectCloud, config: RegistrationConfig) -> tuple[np.ndarray, float]:
+    """`register`'s `near` for a demo with a contact cue: the object lies within its own diagonal of the cue, plus
+    `contact_radius` (a cue is where the gripper came nearest, a few centimetres off the surface at most)."""
+    return contact, config.contact_radius + cloud.diagonal
 
 
 def carries_contact(seed_contact: np.ndarray, demo_contact: np.ndarray, tolerance: float

@@ -85,7 +85,8 @@ class RegistrationConfig:
     # ... and its reference centre stays within this much (m, on the table) of where the demos had it (negative:
     # anywhere): a look-alike elsewhere in view (the arm's red links for a red button) is never tried.
     position_margin: float = 0.15
-    contact_radius: float = 0.08  # with a demo's contact cue, the object has a point this close to it (m)
+    # With a demo's contact cue, only clusters with a point within this plus the reference's diagonal of it (m).
+    contact_radius: float = 0.08
 
 
 @dataclass

@@ -13,6 +13,8 @@
     frame_wait: 5.0                   # s a detection waits for the camera's first frames
     vlm: "offline"                    # or openai:<model>: ask the VLM where the task object is in each view
     base_url: ""                      # OpenAI-compatible endpoint (empty: $OPENAI_BASE_URL); key in $OPENAI_API_KEY
+    yaw_margin: 45.0                  # deg the object may turn beyond its yaws in the demos (negative: any yaw)
+    position_margin: 0.15             # m it may stand beyond where it stood in the demos (negative: anywhere)
 /kalm/distill:
   ros__parameters:
     skills_root: "skills"             # output when a goal gives a skill_name but no output_dir
