@@ -8,9 +8,10 @@ scene seeds, same training seed, same 16 candidates): the 10 expert demos' initi
 camera) are distilled with the offline backends through `kalm_perception.pipeline.distill_demos` (what
 `kalm distill` runs); the Diffuser is trained on the distilled keypoints as distillation matched them in each demo;
 each test episode detects the keypoints in its own random view (`KeypointDetector`, what the perception node runs)
-and executes the best-scored sample. An episode whose detection finds fewer than 3 keypoints fails. The oracle
-column is the same seed's Diffuser result from an earlier `kalm bench metaworld` run (`--oracle`: its
-results.json; same scenes, same training seed).
+and executes the best-scored sample; its keypoint error against the simulator's truth is recorded
+(`TrueKeypoints`). An episode whose detection finds fewer than 3 keypoints fails. The oracle column is the same
+seed's Diffuser result from an earlier `kalm bench metaworld` run (`--oracle`: its results.json; same scenes,
+same training seed).
 Writes OUT/results.json and OUT/table.md.
 """
 
@@ -82,7 +83,30 @@ def training_demos(skill_dir: Path, kept: list[tuple]):
     return records
 
 
-def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates: int) -> list[dict]:
+class TrueKeypoints:
+    """Where the skill's keypoints truly are in a scene: they are rigid with the object's root body in the initial
+    state, so they follow the object pose from the seed demo's scene (not meaningful for a yaw-symmetric object,
+    whose keypoints are placed at the seed's yaw whatever the turn)."""
+
+    def __init__(self, skill_dir: Path, kept: list[tuple]) -> None:
+        names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
+        with np.load(skill_dir / "keypoints.npz") as data:
+            positions = data["positions"]
+        pose = kept[int(names[0].removeprefix("demo"))][0].object_pose
+        self.local = (positions - pose.position) @ self._rotation(pose.yaw)
+
+    @staticmethod
+    def _rotation(yaw: float) -> np.ndarray:
+        from kalm_perception.geometry import rotation_about_z
+
+        return rotation_about_z(yaw)
+
+    def __call__(self, scene) -> np.ndarray:
+        return self.local @ self._rotation(scene.object_pose.yaw).T + scene.object_pose.position
+
+
+def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates: int,
+             truth: TrueKeypoints) -> list[dict]:
     from kalm_policy.metaworld.benchmark import TEST_SPLIT, scene_seed
 
     records = []
@@ -93,6 +117,9 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
         detection = detector.detect(frame_of(scene))
         detect_seconds = time.perf_counter() - started
         record = {"scene_seed": seed, "detect_seconds": round(detect_seconds, 3), "found": detection.num_found}
+        if detection.num_found:
+            errors = np.linalg.norm(detector.positions(detection) - truth(scene), axis=1)
+            record["keypoint_error_cm"] = round(100 * float(np.nanmedian(errors)), 2)
         if detection.num_found < MIN_KEYPOINTS:
             records.append(record | {"success": False, "reason": "detection"})
             continue
@@ -101,6 +128,16 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
         outcome = world.execute(sampled.poses[0], sampled.gripper[0])
         records.append(record | {"success": bool(outcome.success), "reason": "" if outcome.success else "execution"})
     return records
+
+
+def error_split(episodes: list[dict]) -> str:
+    """Median keypoint error (cm) of the successful episodes and of those whose execution failed."""
+    def median(success: bool) -> str:
+        errors = [e["keypoint_error_cm"] for e in episodes if e["success"] == success and "keypoint_error_cm" in e
+                  and e["reason"] != "detection"]
+        return f"{np.median(errors):.1f} cm ({len(errors)})" if errors else "-"
+
+    return f"{median(True)} / {median(False)}"
 
 
 def oracle_rates(path: Path | None, bench_seed: int) -> dict[str, float]:
@@ -158,7 +195,7 @@ def main() -> int:
                 print(f"{task}: training failed: {exc}", file=sys.stderr)
                 continue
             episodes = evaluate(world, KeypointDetector(skill_dir), trained.policy, args.seed, args.episodes,
-                                args.candidates)
+                                args.candidates, TrueKeypoints(skill_dir, kept))
             row |= {"train_seconds": round(trained.seconds, 1), "training_demos": len(demos),
                     "success_rate": 100.0 * float(np.mean([e["success"] for e in episodes])),
                     "detection_failures": sum(e["reason"] == "detection" for e in episodes),
@@ -171,14 +208,14 @@ def main() -> int:
             world.close()
         (args.out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
                                                            "results": results}, indent=1))
-    table = ["| task | oracle keypoints | distilled keypoints | difference | detection failures | detection median |",
-             "|---|---|---|---|---|---|"]
+    table = ["| task | oracle keypoints | distilled keypoints | difference | detection failures | detection median | "
+             "keypoint error, median: successes / failed executions |", "|---|---|---|---|---|---|---|"]
     for row in results:
         oracle_rate = row["oracle_success_rate"]
         difference = "" if oracle_rate is None else f"{row['success_rate'] - oracle_rate:+.0f}"
         table.append(f"| {row['task']} | {oracle_rate if oracle_rate is not None else '-'} | "
                      f"{row['success_rate']:.0f} | {difference} | {row.get('detection_failures', '-')} | "
-                     f"{row.get('detect_ms_median', '-')} ms |")
+                     f"{row.get('detect_ms_median', '-')} ms | {error_split(row['episodes'])} |")
     (args.out / "table.md").write_text("\n".join(table) + "\n")
     print("\n".join(table))
     return 0
