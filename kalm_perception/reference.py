@@ -104,7 +104,7 @@ def contact_hypotheses(contact_reference: np.ndarray, contact_demo: np.ndarray, 
 
 def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors: np.ndarray,
                    config: RegistrationConfig, contacts: list[np.ndarray | None] | None = None,
-                   min_score: float = 0.5, progress=None, support_height: float | None = None,
+                   min_score: float | None = None, progress=None, support_height: float | None = None,
                    bound_margin: float = 0.05) -> FusedReference:
     """Register demos 1..N-1 in order to the growing reference and add the well-registered ones.
 
@@ -136,7 +136,7 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
             continue
         transforms.append(result.transform)
         scores.append(result.score)
-        if result.score < min_score:
+        if result.score < (config.fuse_score if min_score is None else min_score):
             continue
         demo_points, demo_colors = _explained_cluster(frames[i], result.transform, cloud, bounds, config,
                                                       support_height)

@@ -78,6 +78,10 @@ class RegistrationConfig:
     # A cluster registered this well ends the search (clusters go largest first). 0.45 against 0.6 before: the same
     # accuracy over 30 cell views of each of the five tasks, drawer-close detection 434 -> 358 ms (docs/benchmarks.md).
     accept_score: float = 0.45
+    # A demo registered at least this well adds its view to the fused reference. 0.8 against 0.5: fusing every demo
+    # (the visible-surface score rates most of them above 0.5) blurs the reference, and the cell keypoints drifted
+    # from 0.2 to 1.0-1.2 cm median (docs/benchmarks.md).
+    fuse_score: float = 0.8
     contact_tolerance: float = 0.04  # a registration must carry the seed's contact cue this close (m)
     # At run time the object turns at most this much beyond the yaws it had across the demos (negative: any yaw).
     # Box-like objects fit their own quarter and half turns nearly as well as the truth (docs/benchmarks.md).
