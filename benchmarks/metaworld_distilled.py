@@ -116,7 +116,8 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
         started = time.perf_counter()
         detection = detector.detect(frame_of(scene))
         detect_seconds = time.perf_counter() - started
-        record = {"scene_seed": seed, "detect_seconds": round(detect_seconds, 3), "found": detection.num_found}
+        record = {"scene_seed": seed, "detect_seconds": round(detect_seconds, 3), "found": detection.num_found,
+                  "elevation_deg": round(float(np.degrees(scene.view.elevation)), 1)}
         if detection.num_found:
             errors = np.linalg.norm(detector.positions(detection) - truth(scene), axis=1)
             record["keypoint_error_cm"] = round(100 * float(np.nanmedian(errors)), 2)
@@ -202,8 +203,9 @@ def main() -> int:
                     "detect_ms_median": round(1000 * float(np.median([e["detect_seconds"] for e in episodes])), 1),
                     "episodes": episodes}
             results.append(row)
+            failed_at = sorted(round(e["elevation_deg"]) for e in episodes if e["reason"] == "detection")
             print(f"{task}: distilled {row['success_rate']:.0f}% (oracle {row['oracle_success_rate']}), "
-                  f"{row['detection_failures']} detection failures", flush=True)
+                  f"{row['detection_failures']} detection failures (camera elevations, deg: {failed_at})", flush=True)
         finally:
             world.close()
         (args.out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},

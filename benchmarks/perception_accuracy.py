@@ -180,7 +180,8 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
                 continue
             bodies, local = truth_local[method]
             truth = ground_truth_world(scene, bodies, local)
-            records.append({"method": method, "angle": angle, "errors": errors_of(found, truth)})
+            records.append({"method": method, "angle": angle, "elevation": scene.params.elevation,
+                            "errors": errors_of(found, truth)})
     scenes.close()
     return {"task": task, "distill_s": distill_s, "distill_message": result.message,
             "seed_demo": demos[result.demo_order[0]].name,
@@ -217,6 +218,9 @@ def main() -> int:
             within = "-" if row["within_2cm_of_found"] is None else f"{row['within_2cm_of_found']:.0%}"
             print(f"{key:22s} {row['keypoint_views']:5d} {row['found']:6.0%} {median:>8s} {within:>10s} "
                   f"{row['within_2cm_of_all']:9.0%}")
+        missed = sorted(round(r["elevation"]) for r in result["records"]
+                        if r["method"] == "distilled" and np.isnan(r["errors"]).all())
+        print(f"camera elevations (deg) of the views where the distilled detection found nothing: {missed}")
     if args.out:
         args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
                                        indent=1))
