@@ -83,6 +83,19 @@ def training_demos(skill_dir: Path, kept: list[tuple]):
     return records
 
 
+def object_local(points: np.ndarray, pose) -> np.ndarray:
+    """World points in the frame of an object pose (position + yaw)."""
+    from kalm_perception.geometry import rotation_about_z
+
+    return (points - pose.position) @ rotation_about_z(pose.yaw)
+
+
+def object_world(local: np.ndarray, pose) -> np.ndarray:
+    from kalm_perception.geometry import rotation_about_z
+
+    return local @ rotation_about_z(pose.yaw).T + pose.position
+
+
 class TrueKeypoints:
     """Where the skill's keypoints truly are in a scene: they are rigid with the object's root body in the initial
     state, so they follow the object pose from the seed demo's scene (not meaningful for a yaw-symmetric object,
@@ -92,17 +105,10 @@ class TrueKeypoints:
         names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
         with np.load(skill_dir / "keypoints.npz") as data:
             positions = data["positions"]
-        pose = kept[int(names[0].removeprefix("demo"))][0].object_pose
-        self.local = (positions - pose.position) @ self._rotation(pose.yaw)
-
-    @staticmethod
-    def _rotation(yaw: float) -> np.ndarray:
-        from kalm_perception.geometry import rotation_about_z
-
-        return rotation_about_z(yaw)
+        self.local = object_local(positions, kept[int(names[0].removeprefix("demo"))][0].object_pose)
 
     def __call__(self, scene) -> np.ndarray:
-        return self.local @ self._rotation(scene.object_pose.yaw).T + scene.object_pose.position
+        return object_world(self.local, scene.object_pose)
 
 
 def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates: int,

@@ -31,21 +31,9 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from cell_detection import registration_config  # noqa: E402
-from metaworld_distilled import demo_scenes, frame_of  # noqa: E402
+from metaworld_distilled import demo_scenes, frame_of, object_local, object_world  # noqa: E402
 
 UNVERIFIED = {"delta": 1.0, "gamma": 0.0, "min_visible": 0.0, "min_keypoints": 1, "max_rounds": 1}
-
-
-def object_local(points: np.ndarray, pose) -> np.ndarray:
-    from kalm_perception.geometry import rotation_about_z
-
-    return (points - pose.position) @ rotation_about_z(pose.yaw)
-
-
-def object_world(local: np.ndarray, pose) -> np.ndarray:
-    from kalm_perception.geometry import rotation_about_z
-
-    return local @ rotation_about_z(pose.yaw).T + pose.position
 
 
 def distilled_skill(demos, contacts, task: str, config, out: Path):

@@ -134,6 +134,7 @@ class DistillResult:
     message: str = ""
     demo_yaws_deg: list[float] = field(default_factory=list)  # the object's turn from the seed in each matched demo
     demo_positions: list[list[float]] = field(default_factory=list)  # the reference's centre in each matched demo
+    yaw_symmetry: str = "none"  # the reference's (`registration.YawSymmetry.label`)
     demo_order: list[int] = field(default_factory=list)  # the rows of `matches`: indices into run's demos, seed first
 
 
@@ -296,7 +297,8 @@ class Distiller:
         return DistillResult(task, True, [], record.candidates[pick], record.candidate_pixels[pick], keypoint_groups,
                              reference, matches,
                              message=f"{len(pick)} keypoints from {kept}/{len(rate)} verified candidates in round "
-                                     f"{record.index + 1}", demo_yaws_deg=yaws, demo_positions=positions)
+                                     f"{record.index + 1}", demo_yaws_deg=yaws, demo_positions=positions,
+                             yaw_symmetry="none" if matcher.symmetry is None else matcher.symmetry.label)
 
     @staticmethod
     def _register_demo(matcher: RegistrationMatcher, reference: FusedReference, demo: Demo, i: int,

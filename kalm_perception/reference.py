@@ -104,9 +104,10 @@ def contact_hypotheses(contact_reference: np.ndarray, contact_demo: np.ndarray, 
 
 def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors: np.ndarray,
                    config: RegistrationConfig, contacts: list[np.ndarray | None] | None = None,
-                   min_score: float | None = None, progress=None, support_height: float | None = None,
+                   progress=None, support_height: float | None = None,
                    bound_margin: float = 0.05) -> FusedReference:
-    """Register demos 1..N-1 in order to the growing reference and add the well-registered ones.
+    """Register demos 1..N-1 in order to the growing reference and add those registered at least
+    `config.fuse_score` well.
 
     With contacts (where each demo's gripper touched the scene: the same part of the object in every demo), a
     registration must carry the seed's contact onto the demo's within `config.contact_tolerance`; this rejects the
@@ -136,7 +137,7 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
             continue
         transforms.append(result.transform)
         scores.append(result.score)
-        if result.score < (config.fuse_score if min_score is None else min_score):
+        if result.score < config.fuse_score:
             continue
         demo_points, demo_colors = _explained_cluster(frames[i], result.transform, cloud, bounds, config,
                                                       support_height)

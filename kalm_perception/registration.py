@@ -22,6 +22,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import open3d as o3d
+from scipy.ndimage import minimum_filter
 from scipy.spatial import cKDTree
 
 from kalm_perception.features import compute_fpfh
@@ -474,8 +475,6 @@ def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, confi
     """Which projected reference points lie behind the reference's own nearer surface (a z-buffer of the
     points themselves, each pixel taking the nearest depth within the points' projected spacing, so the gaps
     between a near face's points do not show the far face through them)."""
-    from scipy.ndimage import minimum_filter
-
     if len(depth) == 0:
         return np.zeros(0, dtype=bool)
     low = pixels.min(axis=0)

@@ -23,7 +23,7 @@ from kalm_perception.distill import DistillResult, RoundRecord, found_rate
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import KeypointGroups
 from kalm_perception.proposal import Grid, draw_grid, draw_masks
-from kalm_perception.registration import ObjectCloud, yaw_symmetry
+from kalm_perception.registration import ObjectCloud
 
 FORMAT_VERSION = 1
 
@@ -95,17 +95,12 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
                 "demo_names": [frame.name for frame in frames],  # the rows of match_positions, seed first
                 "fused_demos": reference.fused_demos, "registration_scores": reference.scores,
                 "support_height": reference.support_height, "demo_yaws_deg": result.demo_yaws_deg,
-                "yaw_symmetry": symmetry_label(reference.cloud), "demo_positions": result.demo_positions,
+                "yaw_symmetry": result.yaw_symmetry, "demo_positions": result.demo_positions,
                 "descriptor_dim": int(descriptors.shape[1]),
                 "timings_s": {k: round(v, 3) for k, v in result.timings.items()}, "message": result.message}
     (out / "skill.json").write_text(json.dumps(metadata, indent=2))
     write_report(out, result, given, grid)
     return out
-
-
-def symmetry_label(cloud: ObjectCloud) -> str:
-    symmetry = yaw_symmetry(cloud)
-    return "none" if symmetry is None else symmetry.label
 
 
 def in_result_order(frames: list, result: DistillResult) -> list:
@@ -127,9 +122,8 @@ def write_report(out: Path, result: DistillResult, frames: list[RGBDFrame], grid
     seed = frames[0]
     if result.success:
         _write_png(out / "keypoints.png", _draw_points(seed.rgb, result.keypoint_pixels, (0, 255, 0)))
-        symmetry = symmetry_label(result.reference.cloud)
-        lines += ["## Keypoints", "", f"Yaw symmetry of the registered object: {symmetry} (a symmetric object is "
-                  "registered at the symmetric turn nearest the seed's yaw).", "",
+        lines += ["## Keypoints", "", f"Yaw symmetry of the registered object: {result.yaw_symmetry} (a symmetric "
+                  "object is registered at the symmetric turn nearest the seed's yaw).", "",
                   "![keypoints](keypoints.png)", "",
                   "| id | x | y | z | found in demos |", "|---|---|---|---|---|"]
         for k, p in enumerate(result.keypoints):
