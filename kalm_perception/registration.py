@@ -65,8 +65,10 @@ class RegistrationConfig:
     ransac_samples: int = 1500
     ransac_keep: int = 6
     refine_top: int = 2
+    final_candidates: int = 4  # the best hypotheses ranked again at full resolution (`register`)
     inlier_distance: float = 0.01
     colour_tolerance: float = 0.3   # RGB distance in [0, 1] units
+    hue_tolerance_deg: float = 12.0  # ... or both saturated and this close in hue (`colours_agree`)
     chroma_tolerance: float = 0.04  # shading-invariant colour distance for the object's points
     icp_distance: float = 0.015
     icp_iterations: int = 10
@@ -322,10 +324,7 @@ def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScore
     dz = 0.0 if support_known else target.points[:, 2].min() - source.points[:, 2].min()
     # The object's centre lies near the cluster's footprint (a cluster merged with a neighbour is larger; seen
     # from the side it lies behind the visible face, which the local search and ICP reach from the grid's edge).
-    low, high = target.points[:, :2].min(axis=0), target.points[:, :2].max(axis=0)
-    gx, gy = np.meshgrid(np.arange(low[0], high[0] + config.grid_step, config.grid_step),
-                         np.arange(low[1], high[1] + config.grid_step, config.grid_step), indexing="ij")
-    centres = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, centre[2] + dz)], axis=1)
+    centres = footprint_centres(target, config.grid_step, 0.0, centre[2] + dz)
     yaws = np.linspace(0.0, 2 * np.pi, config.yaw_steps, endpoint=False)
     if yaw_window is not None:
         yaws = yaws[yaw_window.allows(yaws)]
@@ -336,6 +335,14 @@ def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScore
                              for chunk in np.array_split(transforms, max(1, len(transforms) // 400))])
     coarse = diverse(transforms, scores, centre, config.grid_keep)
     return [local_search(small, T, centre, scorer, config) for T in coarse]
+
+
+def footprint_centres(target: ObjectCloud, step: float, margin: float, height: float) -> np.ndarray:
+    """(N, 3) grid points `step` apart over the cluster's xy bounding box widened by `margin`, at `height`."""
+    low, high = target.points[:, :2].min(axis=0) - margin, target.points[:, :2].max(axis=0) + margin
+    gx, gy = np.meshgrid(np.arange(low[0], high[0] + step, step), np.arange(low[1], high[1] + step, step),
+                         indexing="ij")
+    return np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, height)], axis=1)
 
 
 def local_search(small: ObjectCloud, T: np.ndarray, pivot: np.ndarray, scorer: SceneScorer,
@@ -439,9 +446,9 @@ class SceneScorer:
         at_depth = inside & (np.abs(seen - z) <= margin)  # NaN (no depth) compares False
         # colour is checked only where the depth agrees (the rest cannot be confirmed anyway)
         hits = np.nonzero(at_depth)
-        difference = self._flat_rgb[flat[hits]] - colors.astype(np.float32)[hits[1]]
         confirmed = np.zeros_like(at_depth)
-        confirmed[hits] = np.einsum("nc,nc->n", difference, difference) < self.config.colour_tolerance ** 2
+        confirmed[hits] = colours_agree(self._flat_rgb[flat[hits]], colors.astype(np.float32)[hits[1]],
+                                        self.config.colour_tolerance, self.config.hue_tolerance_deg)
         inside_count = inside.sum(axis=1)
         count = np.maximum(inside_count, 1)
         score = confirmed.sum(axis=1) / count - self.config.free_space_weight * behind.sum(axis=1) / count
@@ -464,10 +471,35 @@ class SceneScorer:
         margin = self.config.free_space_margin
         behind = ~np.isfinite(seen) | (seen > predicted + margin)
         at_depth = np.isfinite(seen) & (np.abs(seen - predicted) <= margin)
-        colour = np.linalg.norm(self.rgb[pixels[:, 1], pixels[:, 0]] - colors, axis=1)
-        confirmed = at_depth & (colour < self.config.colour_tolerance)
+        confirmed = at_depth & colours_agree(self.rgb[pixels[:, 1], pixels[:, 0]], colors,
+                                             self.config.colour_tolerance, self.config.hue_tolerance_deg)
         coverage, violation = float(confirmed.mean()), float(behind.mean())
         return coverage - self.config.free_space_weight * violation, coverage, violation
+
+
+def hue(colors: np.ndarray, min_saturation: float = 0.15, min_value: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Hue angle (rad) of (N, 3) colours ([0, 1]), and whether it means anything (saturated and bright enough):
+    the angle in the opponent-colour plane (r - (g + b) / 2, sqrt(3) / 2 (g - b))."""
+    a = colors[:, 0] - 0.5 * (colors[:, 1] + colors[:, 2])
+    b = 0.8660254 * (colors[:, 1] - colors[:, 2])
+    value = colors.max(axis=1)
+    saturation = np.hypot(a, b) / np.maximum(value, 1e-6)
+    return np.arctan2(b, a), (saturation >= min_saturation) & (value >= min_value)
+
+
+def colours_agree(seen: np.ndarray, expected: np.ndarray, rgb_tolerance: float, hue_tolerance_deg: float
+                  ) -> np.ndarray:
+    """Whether (N, 3) seen colours ([0, 1]) match the expected ones: close in RGB, or both saturated with hues
+    within `hue_tolerance_deg`. Shading, a headlight's highlight and a lit face's clipping change brightness and
+    saturation, not hue: Meta-World's top faces seen from above are about twice as bright as the demos showed
+    them (green 0.42, 0.64, 0.42 -> 0.75, 0.98, 0.75; red 0.76, 0, 0 -> 1.0, 0.2, 0.2), and the RGB rule alone
+    scored every top-down view of them under the detection threshold."""
+    difference = seen - expected
+    agree = np.einsum("nc,nc->n", difference, difference) < rgb_tolerance ** 2
+    seen_hue, seen_coloured = hue(seen)
+    expected_hue, expected_coloured = hue(expected)
+    turn = np.abs(np.angle(np.exp(1j * (seen_hue - expected_hue))))
+    return agree | (seen_coloured & expected_coloured & (turn < np.radians(hue_tolerance_deg)))
 
 
 def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, config: RegistrationConfig
@@ -619,7 +651,11 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     if not results:
         return None
     results.sort(key=lambda item: -item[0])
-    _, _, _, start, number = results[0]
+    # The 1 cm clouds rank hypotheses a few hundredths apart in the wrong order at grazing views (a quarter turn
+    # of the drawer won by 0.58 to 0.48 and lost by 0.45 to 0.60 at full resolution): the best few are ranked
+    # again at the reference's resolution.
+    finalists = results[: config.final_candidates]
+    number, start = max(((r[4], r[3]) for r in finalists), key=lambda item: scorer(source, item[1])[0])
     final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for one hypothesis
     fine = icp_refine(source, targets[number], start, final_icp, keep_height=support_height is not None)
     score, coverage, violation, T = better(scorer, source, fine if admissible(fine) else start, start)
@@ -643,16 +679,24 @@ def shading_invariant(colors: np.ndarray) -> np.ndarray:
 def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, scorer: SceneScorer,
                       config: RegistrationConfig, keep_height: bool = False
                       ) -> list[tuple[float, float, float, np.ndarray]]:
-    """The winner turned by 90, 180 and 270 degrees about its own centre, each searched locally and refined on
-    1 cm clouds: box-like objects fit their own quarter turns well, so the turns are always compared explicitly."""
+    """The winner turned by 90, 180 and 270 degrees, each placed at its best shift over the cluster's footprint
+    widened by the reference's radius, searched locally and refined on 1 cm clouds: box-like objects fit their own
+    quarter turns well, so the turns are always compared explicitly, and a quarter turn of an oblong object moves
+    its centre by the difference of its half-lengths (the drawer's 7-9 cm), beyond the local search."""
     pivot = source.points.mean(axis=0)
     centre = T[:3, :3] @ pivot + T[:3, 3]
     small = coarsened(source, config.grid_voxel)
     small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
+    radius = float(np.linalg.norm(source.points[:, :2] - pivot[:2], axis=1).max())
+    centres = footprint_centres(target, config.grid_step, radius, centre[2])
+    step = 2 * np.pi / config.yaw_steps
     out = []
     for turn in (0.5 * np.pi, np.pi, 1.5 * np.pi):
         R = rotation_about_z(turn) @ T[:3, :3]
-        start = local_search(small, rigid(R, centre - R @ pivot), pivot, scorer, config)
+        placements = np.concatenate([yaw_placements(np.array([-step, 0.0, step]), centres, pivot, base=R),
+                                     [rigid(R, centre - R @ pivot)]])
+        scores = scorer.many(small.points, small.colors, placements, config.grid_margin)
+        start = local_search(small, placements[int(np.argmax(scores))], pivot, scorer, config)
         refined = icp_refine(small_source, small_target, start, config, keep_height=keep_height)
         out.append(better(scorer, small_source, refined, start))
     return out
@@ -679,22 +723,27 @@ def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray,
     """Clusters above the support, of points coloured like the reference, whose size fits the reference (and
     with a point within near's radius of its point, in x and y, when given), largest first.
 
-    Colour first: it separates the object from a wall or tray it touches, which geometry alone merges. Where
-    too few points match the reference's colours (lighting, a plain object), all points above the support are
-    clustered instead.
+    Colour first: it separates the object from a wall or tray it touches, which geometry alone merges, and the
+    button's pure red from the arm's paler red (a hue rule would merge them). Where too few points match the
+    reference's colours (lighting, a plain object), or none of their clusters fits (a red cap lit pink from above),
+    all points above the support are clustered instead.
     """
     kept = np.nonzero(keep)[0]
     distance, _ = cKDTree(shading_invariant(source.colors)).query(shading_invariant(colors[kept]),
                                                                   distance_upper_bound=config.chroma_tolerance)
     coloured = kept[np.isfinite(distance)]
-    pool = coloured if len(coloured) >= 0.3 * len(source.points) else kept
-    out = []
-    for group in clusters(points[pool], config):
-        index = pool[group]
-        extent = float(np.linalg.norm(points[index].max(axis=0) - points[index].min(axis=0)))
-        if not config.size_range[0] <= extent / max(source.diagonal, 1e-6) <= config.size_range[1]:
-            continue
-        if near is not None and np.linalg.norm(points[index, :2] - near[0][:2], axis=1).min() > near[1]:
-            continue
-        out.append(index)
-    return out[: config.max_clusters]
+    pools = [coloured, kept] if len(coloured) >= 0.3 * len(source.points) else [kept]
+    for pool in pools:
+        fitting = [pool[group] for group in clusters(points[pool], config)
+                   if _fits(points[pool[group]], source, config, near)]
+        if fitting:
+            return fitting[: config.max_clusters]
+    return []
+
+
+def _fits(cluster: np.ndarray, source: ObjectCloud, config: RegistrationConfig,
+          near: tuple[np.ndarray, float] | None) -> bool:
+    extent = float(np.linalg.norm(cluster.max(axis=0) - cluster.min(axis=0)))
+    if not config.size_range[0] <= extent / max(source.diagonal, 1e-6) <= config.size_range[1]:
+        return False
+    return near is None or float(np.linalg.norm(cluster[:, :2] - near[0][:2], axis=1).min()) <= near[1]

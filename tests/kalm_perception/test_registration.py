@@ -5,10 +5,19 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from kalm_perception.geometry import rigid, transform_points
+from kalm_perception.geometry import RGBDFrame, rigid, transform_points
 from kalm_perception.matching import MatchConfig, RegistrationMatcher, make_groups
 from kalm_perception.reference import fuse_reference
-from kalm_perception.registration import RegistrationConfig, SceneScorer, make_object_cloud, register, rotation_about_z
+from kalm_perception.registration import (
+    RegistrationConfig,
+    SceneScorer,
+    colours_agree,
+    flip_alternatives,
+    make_object_cloud,
+    plausible_clusters,
+    register,
+    rotation_about_z,
+)
 from tests.kalm_perception.perception_scenes import clutter_mask, copy_at, object_pose, orbit, render
 
 HANDLE = np.array([0.0, -0.06, 0.06])
@@ -57,6 +66,20 @@ def test_free_space_term_scores_a_180_degree_flip_below_the_truth():
     assert flip_violation > truth_violation
 
 
+def test_the_quarter_turns_are_searched_beyond_the_winners_own_centre():
+    """A wrong quarter turn that fits the visible face leaves the true centre 8 cm away, out of the local search's
+    reach; `flip_alternatives` must still bring the truth back among its answers."""
+    reference, scorer, centre = scored_view()
+    wrong = rigid(rotation_about_z(np.pi / 2), np.zeros(3))
+    wrong[:3, 3] = centre + [0.08, 0.0, 0.0] - wrong[:3, :3] @ centre
+    above = scorer.frame.valid & (scorer.frame.points_world()[..., 2] > 0.004)
+    target = make_object_cloud(scorer.frame.points_world()[above], scorer.frame.rgb[above] / 255.0, CONFIG)
+    answers = flip_alternatives(reference, target, wrong, scorer, CONFIG)
+    corners = np.array([[-0.08, -0.05, 0.0], [0.14, 0.05, 0.1], [0.0, -0.07, 0.06]])
+    errors = [np.linalg.norm(transform_points(T, corners) - corners, axis=1).max() for *_, T in answers]
+    assert min(errors) < 0.015
+
+
 def test_the_batched_scorer_agrees_with_the_single_one():
     """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone, when
     the single scorer counts the reference's hidden faces too (the grid search does)."""
@@ -85,6 +108,48 @@ def test_faces_the_camera_cannot_see_are_not_scored(elevation):
     visible_only = SceneScorer(frame, CONFIG)(reference, np.eye(4))[0]
     assert visible_only > with_hidden + 0.15
     assert visible_only > 0.5
+
+
+def test_colours_agree_across_shading_but_not_across_hues():
+    """Meta-World's faces as the demos saw them and as a top-down view shows them."""
+    green, lit_green = np.array([[0.42, 0.64, 0.42]]), np.array([[0.75, 0.98, 0.75]])
+    red, lit_red = np.array([[0.76, 0.0, 0.0]]), np.array([[1.0, 0.2, 0.2]])
+    white, dark = np.array([[0.95, 0.95, 0.95]]), np.array([[0.05, 0.09, 0.05]])
+    assert not colours_agree(lit_green, green, 0.3, 0.0)[0]   # RGB alone: too far
+    assert colours_agree(lit_green, green, 0.3, 12.0)[0]
+    assert colours_agree(lit_red, red, 0.3, 12.0)[0]
+    assert not colours_agree(white, green, 0.3, 12.0)[0]      # a lit grey is not a lit green
+    assert not colours_agree(np.array([[0.42, 0.42, 0.64]]), green, 0.3, 12.0)[0]  # blue at the same brightness
+    assert not colours_agree(np.array([[1.0, 0.6, 0.0]]), red, 0.3, 12.0)[0]      # orange
+    # too dark for a hue to mean anything: only the RGB distance counts
+    assert not colours_agree(dark, np.array([[0.3, 0.3, 0.3]]), 0.3, 12.0)[0]
+
+
+def test_when_no_cluster_of_the_reference_colour_fits_every_cluster_is_tried():
+    """A red wall is the only red thing in view and far too large; the object (lit to another colour) is found
+    among all the points above the table."""
+    rng = np.random.default_rng(0)
+    cap = rng.uniform([0.0, 0.0, 0.1], [0.08, 0.08, 0.14], (400, 3))
+    reference = make_object_cloud(cap, np.tile([0.8, 0.05, 0.05], (len(cap), 1)), CONFIG)
+    wall = rng.uniform([1.0, -1.0, 0.05], [1.01, 1.0, 1.0], (3000, 3))
+    seen = cap + [0.3, 0.2, 0.0]
+    points = np.concatenate([wall, seen])
+    colours = np.concatenate([np.tile([0.8, 0.05, 0.05], (len(wall), 1)), np.tile([0.9, 0.9, 0.9], (len(seen), 1))])
+    found = plausible_clusters(points, colours, np.ones(len(points), dtype=bool), reference, CONFIG)
+    assert len(found) == 1 and set(found[0].tolist()) <= set(range(len(wall), len(points)))
+
+
+def test_a_face_lit_brighter_than_in_the_demos_still_confirms_the_placement():
+    """A top face seen from above is much brighter than the demos showed it; the right placement must still
+    score (the RGB rule alone gave it almost nothing), and another hue must not."""
+    reference, scorer, _ = scored_view()
+    frame = scorer.frame
+    brighter = np.clip(frame.rgb.astype(float) * 1.7, 0, 255).astype(np.uint8)
+    lit = RGBDFrame(brighter, frame.depth, frame.K, frame.T_world_cam, name="lit")
+    assert SceneScorer(lit, replace(CONFIG, hue_tolerance_deg=0.0))(reference, np.eye(4))[0] < 0.3
+    assert SceneScorer(lit, CONFIG)(reference, np.eye(4))[0] > 0.5
+    swapped = RGBDFrame(frame.rgb[..., [2, 0, 1]].copy(), frame.depth, frame.K, frame.T_world_cam, name="hues")
+    assert SceneScorer(swapped, CONFIG)(reference, np.eye(4))[0] < 0.3
 
 
 def test_matcher_finds_keypoints_and_explains_what_it_cannot_see():
