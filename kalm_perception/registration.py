@@ -679,27 +679,39 @@ def shading_invariant(colors: np.ndarray) -> np.ndarray:
 def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, scorer: SceneScorer,
                       config: RegistrationConfig, keep_height: bool = False
                       ) -> list[tuple[float, float, float, np.ndarray]]:
-    """The winner turned by 90, 180 and 270 degrees, each placed at its best shift over the cluster's footprint
-    widened by the reference's radius, searched locally and refined on 1 cm clouds: box-like objects fit their own
-    quarter turns well, so the turns are always compared explicitly, and a quarter turn of an oblong object moves
-    its centre by the difference of its half-lengths (the drawer's 7-9 cm), beyond the local search."""
+    """The winner turned by 90, 180 and 270 degrees about its centre and also shifted along the object's own
+    axes, each searched locally and refined on 1 cm clouds. Box-like objects fit their own quarter turns well, so
+    the turns are always compared explicitly; and a quarter turn that keeps the visible face in place moves an
+    oblong object's centre by the difference of its half-lengths (the drawer's 7-9 cm), beyond the local search."""
     pivot = source.points.mean(axis=0)
     centre = T[:3, :3] @ pivot + T[:3, 3]
     small = coarsened(source, config.grid_voxel)
     small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
-    radius = float(np.linalg.norm(source.points[:, :2] - pivot[:2], axis=1).max())
-    centres = footprint_centres(target, config.grid_step, radius, centre[2])
-    step = 2 * np.pi / config.yaw_steps
+    axes, half_lengths = footprint_axes(source.points)
+    offset = abs(half_lengths[0] - half_lengths[1])
+    steps = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * offset
+    world_axes = T[:3, :3] @ axes  # (3, 2): the object's footprint axes in the scene
+    shifts = np.array([a * world_axes[:, 0] + b * world_axes[:, 1] for a in steps for b in steps])
+    yaw_step = 2 * np.pi / config.yaw_steps
     out = []
     for turn in (0.5 * np.pi, np.pi, 1.5 * np.pi):
         R = rotation_about_z(turn) @ T[:3, :3]
-        placements = np.concatenate([yaw_placements(np.array([-step, 0.0, step]), centres, pivot, base=R),
-                                     [rigid(R, centre - R @ pivot)]])
+        placements = yaw_placements(np.array([-yaw_step, 0.0, yaw_step]), centre + shifts, pivot, base=R)
         scores = scorer.many(small.points, small.colors, placements, config.grid_margin)
         start = local_search(small, placements[int(np.argmax(scores))], pivot, scorer, config)
         refined = icp_refine(small_source, small_target, start, config, keep_height=keep_height)
         out.append(better(scorer, small_source, refined, start))
     return out
+
+
+def footprint_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The principal axes of the points' footprint on the table, (3, 2) with zero z, and the half-lengths along
+    them."""
+    xy = points[:, :2] - points[:, :2].mean(axis=0)
+    _, vectors = np.linalg.eigh(np.cov(xy.T))
+    projected = xy @ vectors
+    half_lengths = (projected.max(axis=0) - projected.min(axis=0)) / 2
+    return np.vstack([vectors, np.zeros((1, 2))]), half_lengths
 
 
 def in_region_first(groups: list[np.ndarray], points: np.ndarray, frame: RGBDFrame, region: np.ndarray
