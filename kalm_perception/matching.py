@@ -23,7 +23,7 @@ from kalm_perception.registration import (
     ObjectCloud,
     Registration,
     RegistrationConfig,
-    colour_matches,
+    colours_agree,
     register,
     yaw_symmetry,
 )
@@ -37,7 +37,7 @@ class MatchConfig:
     neighbour_radius: float = 0.02  # r (m)
     depth_tolerance: float = 0.015  # |observed - predicted depth| for "confirmed" (m)
     colour_tolerance: float = 0.3
-    brightness_gains: tuple[float, ...] = (0.7, 1.0, 1.4)  # registration.colour_matches, any gain
+    hue_tolerance_deg: float = 12.0  # or this close in hue (registration.colours_agree)
     confirm_window: int = 1         # pixels around the predicted one that may confirm it
     group_majority: float = 0.5     # strictly more than this fraction must agree
     min_registration_score: float = 0.2
@@ -93,8 +93,8 @@ def classify(frame: RGBDFrame, points: np.ndarray, colors: np.ndarray, config: M
         u = np.clip(pixels[:, 0] + du, 0, width - 1)
         v = np.clip(pixels[:, 1] + dv, 0, height - 1)
         seen = frame.depth[v, u]
-        colour = colour_matches(frame.rgb[v, u].astype(float) / 255.0, colors[inside], config.colour_tolerance,
-                                config.brightness_gains).any(axis=0)
+        colour = colours_agree(frame.rgb[v, u].astype(float) / 255.0, colors[inside], config.colour_tolerance,
+                               config.hue_tolerance_deg)
         confirmed |= np.isfinite(seen) & (np.abs(seen - predicted) <= config.depth_tolerance) & colour
         all_past &= ~np.isfinite(seen) | (seen > predicted + config.depth_tolerance)
     result = np.full(int(inside.sum()), OCCLUDED, dtype=object)

@@ -68,7 +68,7 @@ class RegistrationConfig:
     final_candidates: int = 4  # the best hypotheses ranked again at full resolution (`register`)
     inlier_distance: float = 0.01
     colour_tolerance: float = 0.3   # RGB distance in [0, 1] units
-    brightness_gains: tuple[float, ...] = (0.7, 1.0, 1.4)  # the light may differ from the demos'
+    hue_tolerance_deg: float = 12.0  # ... or both saturated and this close in hue (`colours_agree`)
     chroma_tolerance: float = 0.04  # shading-invariant colour distance for the object's points
     icp_distance: float = 0.015
     icp_iterations: int = 10
@@ -446,13 +446,12 @@ class SceneScorer:
         at_depth = inside & (np.abs(seen - z) <= margin)  # NaN (no depth) compares False
         # colour is checked only where the depth agrees (the rest cannot be confirmed anyway)
         hits = np.nonzero(at_depth)
-        matches = colour_matches(self._flat_rgb[flat[hits]], colors.astype(np.float32)[hits[1]],
-                                 self.config.colour_tolerance, self.config.brightness_gains)
-        # confirmed points per transform at its best gain
-        confirmed = np.max([np.bincount(hits[0], weights=row, minlength=len(transforms)) for row in matches], axis=0)
+        confirmed = np.zeros_like(at_depth)
+        confirmed[hits] = colours_agree(self._flat_rgb[flat[hits]], colors.astype(np.float32)[hits[1]],
+                                        self.config.colour_tolerance, self.config.hue_tolerance_deg)
         inside_count = inside.sum(axis=1)
         count = np.maximum(inside_count, 1)
-        score = confirmed / count - self.config.free_space_weight * behind.sum(axis=1) / count
+        score = confirmed.sum(axis=1) / count - self.config.free_space_weight * behind.sum(axis=1) / count
         return np.where(inside_count >= 0.2 * len(points), score, -1.0)
 
     def __call__(self, source: ObjectCloud, T: np.ndarray) -> tuple[float, float, float]:
@@ -472,27 +471,35 @@ class SceneScorer:
         margin = self.config.free_space_margin
         behind = ~np.isfinite(seen) | (seen > predicted + margin)
         at_depth = np.isfinite(seen) & (np.abs(seen - predicted) <= margin)
-        matches = colour_matches(self.rgb[pixels[:, 1], pixels[:, 0]], colors, self.config.colour_tolerance,
-                                 self.config.brightness_gains) & at_depth
-        confirmed = matches[int(np.argmax(matches.sum(axis=1)))]  # the placement's best gain
+        confirmed = at_depth & colours_agree(self.rgb[pixels[:, 1], pixels[:, 0]], colors,
+                                             self.config.colour_tolerance, self.config.hue_tolerance_deg)
         coverage, violation = float(confirmed.mean()), float(behind.mean())
         return coverage - self.config.free_space_weight * violation, coverage, violation
 
 
-def colour_matches(seen: np.ndarray, expected: np.ndarray, tolerance: float, gains: tuple[float, ...]
-                   ) -> np.ndarray:
-    """(len(gains), N): whether each of N seen colours ([0, 1]) is within `tolerance` (RGB distance) of the
-    expected one brightened by each gain (clipped at 1). One gain for a whole placement keeps the shading between
-    its faces (which tells them apart under fixed lights) and allows the light to differ from the demos': Meta-World's
-    headlight shows a top face from above about 1.5 times as bright as the demos did (green 0.42, 0.64, 0.42 ->
-    0.75, 0.98, 0.75; the red cap 0.76, 0, 0 -> 1.0, 0.2, 0.2), and at gain 1 alone every top-down view of them
-    scored under the detection threshold. A hue rule instead merged the cell drawer's shades of one green and blurred
-    its fused reference (0.95 -> 1.38 cm, docs/benchmarks.md)."""
-    out = np.empty((len(gains), len(seen)), dtype=bool)
-    for row, gain in enumerate(gains):
-        difference = seen - np.minimum(expected * gain, 1.0)
-        out[row] = np.einsum("nc,nc->n", difference, difference) < tolerance ** 2
-    return out
+def hue(colors: np.ndarray, min_saturation: float = 0.15, min_value: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    """Hue angle (rad) of (N, 3) colours ([0, 1]), and whether it means anything (saturated and bright enough):
+    the angle in the opponent-colour plane (r - (g + b) / 2, sqrt(3) / 2 (g - b))."""
+    a = colors[:, 0] - 0.5 * (colors[:, 1] + colors[:, 2])
+    b = 0.8660254 * (colors[:, 1] - colors[:, 2])
+    value = colors.max(axis=1)
+    saturation = np.hypot(a, b) / np.maximum(value, 1e-6)
+    return np.arctan2(b, a), (saturation >= min_saturation) & (value >= min_value)
+
+
+def colours_agree(seen: np.ndarray, expected: np.ndarray, rgb_tolerance: float, hue_tolerance_deg: float
+                  ) -> np.ndarray:
+    """Whether (N, 3) seen colours ([0, 1]) match the expected ones: close in RGB, or both saturated with hues
+    within `hue_tolerance_deg`. Shading, a headlight's highlight and a lit face's clipping change brightness and
+    saturation, not hue: Meta-World's top faces seen from above are about twice as bright as the demos showed
+    them (green 0.42, 0.64, 0.42 -> 0.75, 0.98, 0.75; red 0.76, 0, 0 -> 1.0, 0.2, 0.2), and the RGB rule alone
+    scored every top-down view of them under the detection threshold."""
+    difference = seen - expected
+    agree = np.einsum("nc,nc->n", difference, difference) < rgb_tolerance ** 2
+    seen_hue, seen_coloured = hue(seen)
+    expected_hue, expected_coloured = hue(expected)
+    turn = np.abs(np.angle(np.exp(1j * (seen_hue - expected_hue))))
+    return agree | (seen_coloured & expected_coloured & (turn < np.radians(hue_tolerance_deg)))
 
 
 def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, config: RegistrationConfig

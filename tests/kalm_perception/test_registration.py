@@ -11,7 +11,7 @@ from kalm_perception.reference import fuse_reference
 from kalm_perception.registration import (
     RegistrationConfig,
     SceneScorer,
-    colour_matches,
+    colours_agree,
     flip_alternatives,
     make_object_cloud,
     plausible_clusters,
@@ -110,17 +110,19 @@ def test_faces_the_camera_cannot_see_are_not_scored(elevation):
     assert visible_only > 0.5
 
 
-def test_colours_match_under_a_brighter_light_but_not_across_hues():
+def test_colours_agree_across_shading_but_not_across_hues():
     """Meta-World's faces as the demos saw them and as a top-down view shows them."""
     green, lit_green = np.array([[0.42, 0.64, 0.42]]), np.array([[0.75, 0.98, 0.75]])
     red, lit_red = np.array([[0.76, 0.0, 0.0]]), np.array([[1.0, 0.2, 0.2]])
-    gains = RegistrationConfig().brightness_gains
-    assert not colour_matches(lit_green, green, 0.3, (1.0,)).any()   # the demos' light only: too far
-    assert colour_matches(lit_green, green, 0.3, gains).any()
-    assert colour_matches(lit_red, red, 0.3, gains).any()
-    assert not colour_matches(np.array([[0.95, 0.95, 0.95]]), green, 0.3, gains).any()   # white
-    assert not colour_matches(np.array([[0.42, 0.42, 0.64]]), green, 0.3, gains).any()   # blue
-    assert not colour_matches(np.array([[1.0, 0.6, 0.0]]), red, 0.3, gains).any()        # orange
+    white, dark = np.array([[0.95, 0.95, 0.95]]), np.array([[0.05, 0.09, 0.05]])
+    assert not colours_agree(lit_green, green, 0.3, 0.0)[0]   # RGB alone: too far
+    assert colours_agree(lit_green, green, 0.3, 12.0)[0]
+    assert colours_agree(lit_red, red, 0.3, 12.0)[0]
+    assert not colours_agree(white, green, 0.3, 12.0)[0]      # a lit grey is not a lit green
+    assert not colours_agree(np.array([[0.42, 0.42, 0.64]]), green, 0.3, 12.0)[0]  # blue at the same brightness
+    assert not colours_agree(np.array([[1.0, 0.6, 0.0]]), red, 0.3, 12.0)[0]      # orange
+    # too dark for a hue to mean anything: only the RGB distance counts
+    assert not colours_agree(dark, np.array([[0.3, 0.3, 0.3]]), 0.3, 12.0)[0]
 
 
 def test_when_no_cluster_of_the_reference_colour_fits_every_cluster_is_tried():
@@ -144,7 +146,7 @@ def test_a_face_lit_brighter_than_in_the_demos_still_confirms_the_placement():
     frame = scorer.frame
     brighter = np.clip(frame.rgb.astype(float) * 1.7, 0, 255).astype(np.uint8)
     lit = RGBDFrame(brighter, frame.depth, frame.K, frame.T_world_cam, name="lit")
-    assert SceneScorer(lit, replace(CONFIG, brightness_gains=(1.0,)))(reference, np.eye(4))[0] < 0.3
+    assert SceneScorer(lit, replace(CONFIG, hue_tolerance_deg=0.0))(reference, np.eye(4))[0] < 0.3
     assert SceneScorer(lit, CONFIG)(reference, np.eye(4))[0] > 0.5
     swapped = RGBDFrame(frame.rgb[..., [2, 0, 1]].copy(), frame.depth, frame.K, frame.T_world_cam, name="hues")
     assert SceneScorer(swapped, CONFIG)(reference, np.eye(4))[0] < 0.3
