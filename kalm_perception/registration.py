@@ -192,6 +192,11 @@ def clusters(points: np.ndarray, config: RegistrationConfig) -> list[np.ndarray]
     return sorted(groups, key=len, reverse=True)
 
 
+def angle_between(a: float | np.ndarray, b: float | np.ndarray) -> np.ndarray:
+    """|a - b| wrapped to [0, pi] (rad; scalars or arrays)."""
+    return np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b)))))
+
+
 def yaw_of(R: np.ndarray) -> float:
     return float(np.arctan2(R[1, 0], R[0, 0]))
 
@@ -205,7 +210,7 @@ class YawWindow:
     half_width: float
 
     def allows(self, yaws: np.ndarray) -> np.ndarray:
-        return np.abs(np.angle(np.exp(1j * (np.asarray(yaws) - self.centre)))) <= self.half_width
+        return angle_between(yaws, self.centre) <= self.half_width
 
     def __call__(self, T: np.ndarray) -> bool:
         return bool(self.allows(np.array([yaw_of(T[:3, :3])]))[0])
@@ -260,7 +265,7 @@ def canonical(T: np.ndarray, symmetry: YawSymmetry, prefer_yaw: float) -> np.nda
     moves with the turn and is not held to."""
     options = [T @ rigid(rotation_about_z(turn), symmetry.pivot - rotation_about_z(turn) @ symmetry.pivot)
                for turn in symmetry.turns()]
-    return min(options, key=lambda option: abs(np.angle(np.exp(1j * (yaw_of(option[:3, :3]) - prefer_yaw)))))
+    return min(options, key=lambda option: float(angle_between(yaw_of(option[:3, :3]), prefer_yaw)))
 
 
 def yaw_window(yaws_deg: list[float], margin_deg: float, min_yaws: int = 3) -> YawWindow | None:
@@ -270,7 +275,7 @@ def yaw_window(yaws_deg: list[float], margin_deg: float, min_yaws: int = 3) -> Y
         return None
     yaws = np.radians(np.asarray(yaws_deg, dtype=float))
     centre = float(np.angle(np.exp(1j * yaws).mean()))
-    half_width = float(np.abs(np.angle(np.exp(1j * (yaws - centre)))).max()) + np.radians(margin_deg)
+    half_width = float(angle_between(yaws, centre).max()) + np.radians(margin_deg)
     return None if half_width >= np.pi else YawWindow(centre, half_width)
 
 
@@ -324,7 +329,10 @@ def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScore
     dz = 0.0 if support_known else target.points[:, 2].min() - source.points[:, 2].min()
     # The object's centre lies near the cluster's footprint (a cluster merged with a neighbour is larger; seen
     # from the side it lies behind the visible face, which the local search and ICP reach from the grid's edge).
-    centres = footprint_centres(target, config.grid_step, 0.0, centre[2] + dz)
+    low, high = target.points[:, :2].min(axis=0), target.points[:, :2].max(axis=0)
+    gx, gy = np.meshgrid(np.arange(low[0], high[0] + config.grid_step, config.grid_step),
+                         np.arange(low[1], high[1] + config.grid_step, config.grid_step), indexing="ij")
+    centres = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, centre[2] + dz)], axis=1)
     yaws = np.linspace(0.0, 2 * np.pi, config.yaw_steps, endpoint=False)
     if yaw_window is not None:
         yaws = yaws[yaw_window.allows(yaws)]
@@ -335,14 +343,6 @@ def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScore
                              for chunk in np.array_split(transforms, max(1, len(transforms) // 400))])
     coarse = diverse(transforms, scores, centre, config.grid_keep)
     return [local_search(small, T, centre, scorer, config) for T in coarse]
-
-
-def footprint_centres(target: ObjectCloud, step: float, margin: float, height: float) -> np.ndarray:
-    """(N, 3) grid points `step` apart over the cluster's xy bounding box widened by `margin`, at `height`."""
-    low, high = target.points[:, :2].min(axis=0) - margin, target.points[:, :2].max(axis=0) + margin
-    gx, gy = np.meshgrid(np.arange(low[0], high[0] + step, step), np.arange(low[1], high[1] + step, step),
-                         indexing="ij")
-    return np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, height)], axis=1)
 
 
 def local_search(small: ObjectCloud, T: np.ndarray, pivot: np.ndarray, scorer: SceneScorer,
@@ -374,7 +374,7 @@ def diverse(transforms: np.ndarray, scores: np.ndarray, pivot: np.ndarray, count
         centre = T[:3, :3] @ pivot + T[:3, 3]
         distinct = True
         for other in kept:
-            yaw = abs(np.degrees(np.angle(np.exp(1j * (yaw_of(T[:3, :3]) - yaw_of(other[:3, :3]))))))
+            yaw = np.degrees(angle_between(yaw_of(T[:3, :3]), yaw_of(other[:3, :3])))
             if yaw < min_yaw_deg and np.linalg.norm(centre - (other[:3, :3] @ pivot + other[:3, 3])) < min_shift:
                 distinct = False
                 break
@@ -491,15 +491,15 @@ def colours_agree(seen: np.ndarray, expected: np.ndarray, rgb_tolerance: float, 
                   ) -> np.ndarray:
     """Whether (N, 3) seen colours ([0, 1]) match the expected ones: close in RGB, or both saturated with hues
     within `hue_tolerance_deg`. Shading, a headlight's highlight and a lit face's clipping change brightness and
-    saturation, not hue: Meta-World's top faces seen from above are about twice as bright as the demos showed
+    saturation, not hue: Meta-World's top faces seen from above are about 1.5 times as bright as the demos showed
     them (green 0.42, 0.64, 0.42 -> 0.75, 0.98, 0.75; red 0.76, 0, 0 -> 1.0, 0.2, 0.2), and the RGB rule alone
     scored every top-down view of them under the detection threshold."""
     difference = seen - expected
     agree = np.einsum("nc,nc->n", difference, difference) < rgb_tolerance ** 2
     seen_hue, seen_coloured = hue(seen)
     expected_hue, expected_coloured = hue(expected)
-    turn = np.abs(np.angle(np.exp(1j * (seen_hue - expected_hue))))
-    return agree | (seen_coloured & expected_coloured & (turn < np.radians(hue_tolerance_deg)))
+    return agree | (seen_coloured & expected_coloured &
+                    (angle_between(seen_hue, expected_hue) < np.radians(hue_tolerance_deg)))
 
 
 def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, config: RegistrationConfig
