@@ -26,7 +26,8 @@ def declare(node: Any, name: str, default: Any, description: str) -> Any:
     """Declare a parameter with its description and return its value.
 
     A float parameter also takes an integer (`camera_rate:=10`; rclpy alone refuses it with a traceback), and
-    any other wrong type is a ValueError naming the parameter (`run_node` prints it on one line).
+    any other wrong type is a ValueError naming the parameter (`run_node` prints it on one line). A default that
+    is a `rclpy.parameter.Parameter.Type` declares a parameter with no value: it returns None until one is set.
     """
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.exceptions import InvalidParameterTypeException
@@ -38,6 +39,8 @@ def declare(node: Any, name: str, default: Any, description: str) -> Any:
         value = node.declare_parameter(name, default, descriptor).value
     except InvalidParameterTypeException as exc:
         raise ValueError(f"parameter {name}: {exc}") from None
+    if isinstance(default, Parameter.Type):
+        return value
     if number:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ValueError(f"parameter {name}: expected a number, got {value!r}")

@@ -18,6 +18,7 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import Marker, MarkerArray
@@ -55,14 +56,15 @@ class PerceptionNode(Node):
         p("depth_topic", "/camera/camera/aligned_depth_to_color/image_raw",
           "depth aligned to colour (16UC1 mm or 32FC1 m)")
         p("camera_info_topic", "/camera/camera/color/camera_info", "intrinsics")
-        p("camera_pose", [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
-          "camera optical frame in world_frame, x y z qx qy qz qw (use_latest)")
+        fixed_pose = p("camera_pose", Parameter.Type.DOUBLE_ARRAY,
+                       "camera optical frame in world_frame, x y z qx qy qz qw (use_latest), for a camera whose "
+                       "pose nobody publishes on camera_pose_topic; unset: wait for that topic")
         p("camera_pose_topic", graph_names.CAMERA_POSE,
           "PoseStamped of the optical frame in world_frame (latched; bridges "
           "publish it); overrides camera_pose once received")
         p("world_frame", "world", "frame of the keypoint positions")
         p("sync_slop", 0.05, "max colour/depth stamp difference (s)")
-        p("frame_wait", 5.0, "s a detection waits for the camera's first frames")
+        p("frame_wait", 10.0, "s a detection waits for the camera's first frames and its pose")
         p("image_reliability", "reliable",
           "camera topics' QoS: reliable (realsense2_camera's default) or best_effort")
         p("vlm", "offline", "offline (search every cluster) or openai:<model>: "
@@ -94,6 +96,7 @@ class PerceptionNode(Node):
         self._colors: deque = deque(maxlen=5)
         self._depths: deque = deque(maxlen=5)
         self._info = None
+        self._fixed_camera_pose = None if fixed_pose is None else static_camera_pose(fixed_pose)
         self._camera_pose: np.ndarray | None = None
         self._camera_pose_stamp = -np.inf
         self._waited_for_pose = False
@@ -146,12 +149,14 @@ class PerceptionNode(Node):
 
     def _wait_for_frames(self):
         """The latest synchronised colour + depth, waiting up to `frame_wait` s for the first frames and the
-        camera pose (a detection asked for right after start-up, before the camera's first frames)."""
+        camera pose (a detection asked for right after start-up, before the camera's first frames or the
+        bridge's latched pose have arrived)."""
         deadline = time.monotonic() + float(self.get_parameter("frame_wait").value)
         while True:
             pair = self._latest_pair()
-            # Without a pose publisher the camera_pose parameter serves: wait for the topic only once.
-            pose_ready = self._camera_pose is not None or self._waited_for_pose
+            # With a fixed camera_pose the topic still wins when it is published: wait for it once only.
+            pose_ready = self._camera_pose is not None or (self._fixed_camera_pose is not None
+                                                            and self._waited_for_pose)
             if (pair is not None and self._info is not None and pose_ready) or time.monotonic() >= deadline:
                 self._waited_for_pose = True
                 return pair
@@ -201,10 +206,14 @@ class PerceptionNode(Node):
             if pair is None or self._info is None:
                 raise LookupError("no synchronised colour + depth + camera_info received yet on "
                                   f"{self._str('color_topic')}, {self._str('depth_topic')}, "
-                                  f"{self._str('camera_info_topic')}")
+                                  f"{self._str('camera_info_topic')} ({self._frames_received()})")
             color, depth, pose = pair
             info = self._info
-            pose = pose if pose is not None else self._static_camera_pose()
+            pose = pose if pose is not None else self._fixed_camera_pose
+            if pose is None:
+                raise LookupError(f"no camera pose: nothing received on {self._str('camera_pose_topic')} (a "
+                                  "bridge publishes it, from the hand-eye calibration) and the camera_pose "
+                                  "parameter is not set")
         else:
             color, depth, info = request.color, request.depth, request.camera_info
             pose = pose_to_matrix(request.camera_pose, "camera_pose")
@@ -212,14 +221,11 @@ class PerceptionNode(Node):
         frame = RGBDFrame(color_to_rgb(color), depth_to_metres(depth), intrinsics.matrix, pose, name="request")
         return frame, color, depth, info
 
-    def _static_camera_pose(self) -> np.ndarray:
-        from scipy.spatial.transform import Rotation
-
-        x, y, z, qx, qy, qz, qw = [float(v) for v in self.get_parameter("camera_pose").value]
-        pose = np.eye(4)
-        pose[:3, :3] = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
-        pose[:3, 3] = [x, y, z]
-        return pose
+    def _frames_received(self) -> str:
+        with self._lock:
+            received = {"colour": bool(self._colors), "depth": bool(self._depths),
+                        "camera_info": self._info is not None}
+        return ", ".join(f"{name} {'received' if got else 'none'}" for name, got in received.items())
 
     def _keypoints(self, detection: Detection, color_msg: Image) -> KeypointSet:
         skill = self._detector.skill
@@ -251,6 +257,20 @@ class PerceptionNode(Node):
                 cv2.putText(image, str(keypoint.id), (keypoint.pixel[0] + 6, keypoint.pixel[1] - 4),
                             cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 255, 0), 1)
         self._annotated.publish(array_to_image(image, "rgb8", color_msg.header.frame_id, color_msg.header.stamp))
+
+
+def static_camera_pose(values) -> np.ndarray:
+    """The camera_pose parameter (x y z qx qy qz qw) as a 4x4 pose."""
+    from scipy.spatial.transform import Rotation
+
+    values = [float(v) for v in values]
+    if len(values) != 7 or not np.all(np.isfinite(values)) or np.linalg.norm(values[3:]) < 1e-6:
+        raise ValueError(f"parameter camera_pose: expected x y z qx qy qz qw (7 finite numbers, a non-zero "
+                         f"quaternion), got {values}")
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_quat(values[3:]).as_matrix()
+    pose[:3, 3] = values[:3]
+    return pose
 
 
 def main() -> int:

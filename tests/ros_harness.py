@@ -70,14 +70,39 @@ def ros() -> Iterator[RosHarness]:
 _next_domain = [0]
 
 
+def domain_is_quiet(domain: int, listen: float = 1.0) -> bool:
+    """Whether no other ROS node shows up in `domain` within `listen` s (another test run on this host, whose
+    camera or skill servers would answer ours)."""
+    import time
+
+    probe = RosHarness("kalm_domain_probe", domain_id=domain)
+    try:
+        time.sleep(listen)
+        return not [name for name, _ in probe.node.get_node_names_and_namespaces() if name != "kalm_domain_probe"]
+    finally:
+        probe.close()
+
+
+def quiet_domain(start: int, tries: int = 20) -> int:
+    """The first domain from `start` on (1..100, wrapping) with no other node in it."""
+    for offset in range(tries):
+        domain = (start - 1 + offset) % 100 + 1
+        if domain_is_quiet(domain):
+            return domain
+    raise RuntimeError(f"ROS domains {start}..{start + tries - 1} (mod 100) all hold other nodes")
+
+
 @pytest.fixture(scope="module")
 def graph_domain() -> int:
-    """A DDS domain of the module's own: its server processes never meet another module's (or their lingering
-    discovery entries after shutdown). Pass it to `start_process(..., domain_id=graph_domain)`."""
+    """A quiet DDS domain of the module's own: its server processes never meet another module's (or their
+    lingering discovery entries after shutdown), nor another test run's. Pass it to
+    `start_process(..., domain_id=graph_domain)`."""
     import os
 
     _next_domain[0] += 1
-    return (int(os.environ["ROS_DOMAIN_ID"]) + _next_domain[0]) % 100 + 1
+    domain = quiet_domain((int(os.environ["ROS_DOMAIN_ID"]) + _next_domain[0]) % 100 + 1)
+    _next_domain[0] = (domain - int(os.environ["ROS_DOMAIN_ID"]) - 1) % 100
+    return domain
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ verified, which is the perception benchmark's business, not this plumbing test's
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,15 +17,18 @@ ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.graph
 
 
-def test_one_task_runs_through_the_graph_and_writes_the_tables(tmp_path):
+def test_one_task_runs_through_the_graph_and_writes_the_tables(tmp_path, graph_domain):
     out = tmp_path / "bench"
     process = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "bench", "cell", "--tasks", "drawer-open",
                               "--demos", "10", "--trials", "2", "--steps", "40", "--out", str(out)],
-                             cwd=ROOT, capture_output=True, text=True, timeout=900)
-    assert process.returncode == 0, (process.stdout + process.stderr)[-4000:]
+                             cwd=ROOT, capture_output=True, text=True, timeout=900,
+                             env={**os.environ, "ROS_DOMAIN_ID": str(graph_domain)})
+    printed = (process.stdout + process.stderr)[-4000:]
+    assert process.returncode == 0, printed
     results = json.loads((out / "results.json").read_text())
     task = results["tasks"]["drawer-open"]
-    assert task["trials"] == 2 and 0.0 <= task["success_rate"] <= 1.0
+    assert task["trials"] == 2, f"{task.get('error')}\n{printed}"
+    assert 0.0 <= task["success_rate"] <= 1.0
     assert results["mean_success_rate"] == task["success_rate"]
     run = json.loads((out / "drawer-open" / "run" / "results.json").read_text())
     assert [t["seed"] for t in run["trials"]] == [1000, 1001]  # every trial went through /kalm/run_skill

@@ -73,7 +73,7 @@ def request_for(pose, camera, clutter=()):
 
 def test_detection_service_markers_and_errors(ros, skill_dir):
     directory, keypoints = skill_dir
-    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}")
+    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=2.0")
     try:
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -100,51 +100,115 @@ def test_detection_service_markers_and_errors(ros, skill_dir):
         stop(process)
 
 
-def test_latest_frame_must_be_newer_than_the_camera_pose(ros, skill_dir):
-    """A camera that moved (the simulator's after a reset) makes older frames useless: they are not detected in."""
-    from geometry_msgs.msg import PoseStamped
-    from sensor_msgs.msg import CameraInfo, Image
+def assert_found_near(response, truth: np.ndarray) -> None:
+    """At least 3 keypoints found, each within 1.5 cm of the truth."""
+    found = [k for k in response.keypoints.keypoints if k.found]
+    assert len(found) >= 3
+    for k in found:
+        assert np.linalg.norm([k.position.x, k.position.y, k.position.z] - truth[k.id]) < 0.015
 
-    from kalm_cell.qos import camera_qos
-    from kalm_msgs_py.stamps import make_header
 
-    directory, keypoints = skill_dir
-    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=1.0")
-    try:
+class CameraPublishers:
+    """The camera's colour, depth and camera_info publishers and the bridge's latched camera pose, in `ros`."""
+
+    def __init__(self, ros, frame):
+        from geometry_msgs.msg import PoseStamped
+        from sensor_msgs.msg import CameraInfo, Image
+
+        from kalm_cell.qos import camera_qos
+
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        images = {name: ros.node.create_publisher(kind, topic, camera_qos()) for name, kind, topic in (
+        self.frame = frame
+        self.images = {name: ros.node.create_publisher(kind, topic, camera_qos()) for name, kind, topic in (
             ("color", Image, "/camera/camera/color/image_raw"),
             ("depth", Image, "/camera/camera/aligned_depth_to_color/image_raw"),
             ("info", CameraInfo, "/camera/camera/color/camera_info"))}
-        pose_publisher = ros.node.create_publisher(PoseStamped, "/camera/camera/pose", latched)
+        self.pose = ros.node.create_publisher(PoseStamped, "/camera/camera/pose", latched)
+
+    def subscribed(self, with_pose: bool = True) -> bool:
+        publishers = [*self.images.values(), *([self.pose] if with_pose else [])]
+        return all(p.get_subscription_count() for p in publishers)
+
+    def publish_frame(self, stamp: float) -> None:
+        from kalm_msgs_py.stamps import make_header
+
+        for name, msg in (("color", self.frame.color), ("depth", self.frame.depth), ("info", self.frame.camera_info)):
+            msg.header = make_header("camera", stamp)
+            self.images[name].publish(msg)
+
+    def publish_pose(self, stamp: float) -> None:
+        from geometry_msgs.msg import PoseStamped
+
+        from kalm_msgs_py.stamps import make_header
+
+        self.pose.publish(PoseStamped(header=make_header("world", stamp), pose=self.frame.camera_pose))
+
+
+def test_latest_frame_must_be_newer_than_the_camera_pose(ros, skill_dir):
+    """A camera that moved (the simulator's after a reset) makes older frames useless: they are not detected in."""
+    directory, keypoints = skill_dir
+    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=1.0")
+    try:
         pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
-        frame = request_for(pose, camera)
-
-        def publish_frame(stamp: float) -> None:
-            for name, msg in (("color", frame.color), ("depth", frame.depth), ("info", frame.camera_info)):
-                msg.header = make_header("camera", stamp)
-                images[name].publish(msg)
-
-        assert wait_for(lambda: all(p.get_subscription_count() for p in (*images.values(), pose_publisher)), 30)
-        publish_frame(1.0)
-        pose_publisher.publish(PoseStamped(header=make_header("world", 2.0), pose=frame.camera_pose))
+        publishers = CameraPublishers(ros, request_for(pose, camera))
+        assert wait_for(publishers.subscribed, 30)
+        publishers.publish_frame(1.0)
+        publishers.publish_pose(2.0)
         latest = DetectKeypoints.Request(skill="drawer", use_latest=True)
         stale = ros.call(DetectKeypoints, "/kalm/detect_keypoints", latest, 60, appear_timeout=30)
         assert not stale.success and "no colour + depth frame taken since the camera pose" in stale.message
-        publish_frame(3.0)
+        publishers.publish_frame(3.0)
         response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", latest, 60)
         assert response.success, response.message
-        truth = transform_points(pose, keypoints)
-        found = [k for k in response.keypoints.keypoints if k.found]
-        assert len(found) >= 3 and all(np.linalg.norm([k.position.x - truth[k.id][0], k.position.y - truth[k.id][1],
-                                                       k.position.z - truth[k.id][2]]) < 0.015 for k in found)
+        assert_found_near(response, transform_points(pose, keypoints))
         # The answer carries the frame it was found in (the executive's collision scene): the one stamped 3.0 s.
-        assert response.depth.header.stamp.sec == 3 and bytes(response.depth.data) == bytes(frame.depth.data)
-        assert response.camera_info.k[0] == frame.camera_info.k[0]
+        assert response.depth.header.stamp.sec == 3
+        assert bytes(response.depth.data) == bytes(publishers.frame.depth.data)
+        assert response.camera_info.k[0] == publishers.frame.camera_info.k[0]
         assert np.allclose(pose_to_matrix(response.camera_pose), camera, atol=1e-6)
     finally:
         stop(process)
+
+
+def test_latest_frame_takes_its_pose_from_the_topic_or_the_camera_pose_parameter(ros, skill_dir):
+    """Frames with no pose on the topic and no camera_pose parameter are an error naming both, never a detection
+    in a made-up camera pose; with the parameter set they are detected in."""
+    from scipy.spatial.transform import Rotation
+
+    directory, keypoints = skill_dir
+    pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
+    publishers = CameraPublishers(ros, request_for(pose, camera))
+    latest = DetectKeypoints.Request(skill="drawer", use_latest=True)
+    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=1.0")
+    try:
+        assert wait_for(lambda: publishers.subscribed(with_pose=False), 30)
+        publishers.publish_frame(1.0)
+        unposed = ros.call(DetectKeypoints, "/kalm/detect_keypoints", latest, 60, appear_timeout=30)
+        assert not unposed.success
+        assert "no camera pose" in unposed.message and "/camera/camera/pose" in unposed.message
+        assert "camera_pose parameter is not set" in unposed.message
+    finally:
+        stop(process)
+    fixed = [*camera[:3, 3], *Rotation.from_matrix(camera[:3, :3]).as_quat()]
+    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=1.0",
+                    f"camera_pose:=[{', '.join(f'{v:.9f}' for v in fixed)}]")
+    try:
+        assert wait_for(lambda: publishers.subscribed(with_pose=False), 30)
+        publishers.publish_frame(2.0)
+        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", latest, 60, appear_timeout=30)
+        assert response.success, response.message
+        assert_found_near(response, transform_points(pose, keypoints))
+    finally:
+        stop(process)
+
+
+def test_a_malformed_camera_pose_parameter_stops_the_node_naming_it(skill_dir):
+    directory, _ = skill_dir
+    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "camera_pose:=[1.0, 2.0]")
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode != 0
+    assert "camera_pose" in output and "7 finite numbers" in output and "Traceback" not in output
 
 
 def test_detection_asks_the_configured_vlm_and_names_it_when_it_fails(ros, skill_dir, stub, monkeypatch):

@@ -20,11 +20,14 @@ import yaml
 pytest.importorskip("control_msgs.action", reason="run via scripts/run_tests.sh (builds the test-only "
                     "control_msgs / franka_msgs workspace)")
 
+from geometry_msgs.msg import PoseStamped  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import Image  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from kalm_cell.cli import main  # noqa: E402
 from kalm_cell.graph_names import CAMERA_POSE  # noqa: E402
+from kalm_cell.qos import camera_qos  # noqa: E402
 from kalm_msgs.action import RunSkill  # noqa: E402
 from kalm_msgs_py.bags import first_message  # noqa: E402
 from kalm_msgs_py.poses import pose_to_matrix  # noqa: E402
@@ -62,6 +65,34 @@ def robot_cell(tmp_path_factory) -> dict[str, Path]:
     return {"skill": skill, "scene_bag": scene_bag, "calibration": calibration, "root": root}
 
 
+def _run_skill_once(domain: int, processes: dict, ros, planned: list):
+    """Wait for the graph, the camera stream and the bridge's latched hand-eye pose (on a loaded machine either
+    may start later than the executive), then run drawer-open once through /kalm/run_skill."""
+    wait_for_graph(domain, processes, ["/kalm/run_skill/_action/send_goal",
+                                       "/kalm/execute_trajectory/_action/send_goal",
+                                       "/fr3_arm_controller/follow_joint_trajectory/_action/send_goal"])
+    ros.node.create_subscription(JointTrajectory, "/franka_bridge/planned", planned.append, PLANNED)
+    seen = {"color": 0, "pose": 0}
+    subscriptions = [
+        ros.node.create_subscription(Image, CAMERA_TOPICS[0], lambda _m: seen.update(color=seen["color"] + 1),
+                                     camera_qos()),
+        ros.node.create_subscription(PoseStamped, CAMERA_POSE, lambda _m: seen.update(pose=seen["pose"] + 1),
+                                     PLANNED)]
+    assert wait_for(lambda: seen["color"] and seen["pose"], 60), f"camera / bridge pose not publishing: {seen}"
+    for subscription in subscriptions:
+        ros.node.destroy_subscription(subscription)
+    client = ros.action_client(RunSkill, "/kalm/run_skill")
+    assert client.wait_for_server(timeout_sec=60), "executive not up"
+    future = client.send_goal_async(RunSkill.Goal(skill="drawer-open", trials=1))
+    assert wait_for(future.done, 30) and future.result().accepted
+    result_future = future.result().get_result_async()
+    assert wait_for(result_future.done, 240), "run_skill gave no result"
+    result = result_future.result().result
+    if result.success:
+        wait_for(lambda: len(planned) >= 2, 10)
+    return result
+
+
 def _run_cell(cell: dict[str, Path], armed: bool, domain: int, ros) -> tuple[object, list, list[dict]]:
     """Start fake franka + camera replay + robot_cell.launch.yaml, run the skill once, stop everything."""
     record = cell["root"] / f"franka_{'armed' if armed else 'dry'}.jsonl"
@@ -76,23 +107,17 @@ def _run_cell(cell: dict[str, Path], armed: bool, domain: int, ros) -> tuple[obj
                                      f"camera_calibration_file:={cell['calibration']}"], domain),
     }
     planned: list = []
+    result, failure = None, None
     try:
-        wait_for_graph(domain, processes, ["/kalm/run_skill/_action/send_goal",
-                                           "/kalm/execute_trajectory/_action/send_goal",
-                                           "/fr3_arm_controller/follow_joint_trajectory/_action/send_goal"])
-        ros.node.create_subscription(JointTrajectory, "/franka_bridge/planned", planned.append, PLANNED)
-        client = ros.action_client(RunSkill, "/kalm/run_skill")
-        assert client.wait_for_server(timeout_sec=60), "executive not up"
-        future = client.send_goal_async(RunSkill.Goal(skill="drawer-open", trials=1))
-        assert wait_for(future.done, 30) and future.result().accepted
-        result_future = future.result().get_result_async()
-        assert wait_for(result_future.done, 240), "run_skill gave no result"
-        result = result_future.result().result
-        if result.success:
-            wait_for(lambda: len(planned) >= 2, 10)
+        result = _run_skill_once(domain, processes, ros, planned)
+    except AssertionError as exc:
+        failure = exc
     finally:
         outputs = {name: stop_process(p, timeout=20) for name, p in processes.items()}
-    assert result.success, f"{result.reason}\n{outputs['robot_cell'][-6000:]}"
+    logs = (f"\n{outputs['robot_cell'][-6000:]}\ncamera replay:\n{outputs['camera'][-1500:]}\nfake franka:\n"
+            f"{outputs['fake_franka'][-1500:]}")
+    assert failure is None, f"{failure}{logs}"
+    assert result.success, f"{result.reason}{logs}"
     assert len(planned) >= 2, f"the bridge published {len(planned)} planned trajectories"
     return result, planned, read_records(record)
 

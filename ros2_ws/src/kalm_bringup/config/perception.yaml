@@ -7,10 +7,11 @@
     color_topic: "/camera/camera/color/image_raw"
     depth_topic: "/camera/camera/aligned_depth_to_color/image_raw"
     camera_info_topic: "/camera/camera/color/camera_info"
-    camera_pose: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # optical frame in world_frame (x y z qx qy qz qw)
+    # camera_pose: [x, y, z, qx, qy, qz, qw]  # optical frame in world_frame, for a fixed camera whose pose no
+    #                                        # bridge publishes on camera_pose_topic (unset: wait for the topic)
     world_frame: "world"
     sync_slop: 0.05                   # s between colour and depth stamps
-    frame_wait: 5.0                   # s a detection waits for the camera's first frames
+    frame_wait: 10.0                  # s a detection waits for the camera's first frames and its pose
     vlm: "offline"                    # or openai:<model>: ask the VLM where the task object is in each view
     base_url: ""                      # OpenAI-compatible endpoint (empty: $OPENAI_BASE_URL); key in $OPENAI_API_KEY
     yaw_margin: 45.0                  # deg the object may turn beyond its yaws in the demos (negative: any yaw)
