@@ -603,10 +603,25 @@ def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start:
 
 
 def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig | None = None,
-             seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
-             support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None,
-             region: np.ndarray | None = None, symmetry: YawSymmetry | None = None,
-             near: tuple[np.ndarray, float] | None = None) -> Registration | None:
+             **options) -> Registration | None:
+    """Best registration of the reference object into `frame` (`register_with`'s options), colours matched in
+    RGB; only when that scores under `accept_score` (or finds nothing), matched in RGB or hue as well
+    (`colours_agree`). Hue first would cost the cell's drawer, one green in three shades that tell its faces
+    apart (drawer-close 0.95 -> 1.38 cm median); RGB alone misses the faces a headlight lights (Meta-World's
+    top-down views, score -0.03 at the truth)."""
+    config = config or RegistrationConfig()
+    plain = register_with(source, frame, replace(config, hue_tolerance_deg=0.0), **options)
+    if config.hue_tolerance_deg <= 0 or (plain is not None and plain.score >= config.accept_score):
+        return plain
+    lit = register_with(source, frame, config, **options)
+    return lit if lit is not None and (plain is None or lit.score > plain.score) else plain
+
+
+def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig,
+                  seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
+                  support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None,
+                  region: np.ndarray | None = None, symmetry: YawSymmetry | None = None,
+                  near: tuple[np.ndarray, float] | None = None) -> Registration | None:
     """Best registration of the reference object into `frame` over all plausible clusters, or None.
 
     extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
@@ -623,7 +638,6 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     had it), so a look-alike elsewhere (the arm's red links for a red button) is never tried.
     """
     admissible = admissible or (lambda _T: True)
-    config = config or RegistrationConfig()
     rng = np.random.default_rng(seed)
     points, colors = scene_cloud(frame, config)
     keep, _ = remove_support_planes(points, config, support_height)

@@ -152,6 +152,28 @@ def test_a_face_lit_brighter_than_in_the_demos_still_confirms_the_placement():
     assert SceneScorer(swapped, CONFIG)(reference, np.eye(4))[0] < 0.3
 
 
+def test_hue_is_tried_only_when_rgb_does_not_register(monkeypatch):
+    """In the demos' light RGB alone registers (one pass, no hue); a frame lit brighter than the demos, which RGB
+    scores under accept_score, is registered by the second, hue-tolerant pass."""
+    import kalm_perception.registration as registration
+
+    reference, scorer, _ = scored_view()
+    frame = scorer.frame
+    passes = []
+    real = registration.register_with
+    monkeypatch.setattr(registration, "register_with",
+                        lambda *a, **k: passes.append(a[2].hue_tolerance_deg) or real(*a, **k))
+    plain = register(reference, frame, CONFIG)
+    assert plain is not None and plain.score >= CONFIG.accept_score and passes == [0.0]
+    passes.clear()
+    brighter = np.clip(frame.rgb.astype(float) * 1.7, 0, 255).astype(np.uint8)
+    lit = register(reference, RGBDFrame(brighter, frame.depth, frame.K, frame.T_world_cam, name="lit"), CONFIG)
+    assert passes == [0.0, CONFIG.hue_tolerance_deg]
+    assert lit is not None and lit.score >= CONFIG.accept_score
+    assert np.linalg.norm(lit.transform[:3, 3]) < 0.01 and abs(np.degrees(np.arctan2(lit.transform[1, 0],
+                                                                                     lit.transform[0, 0]))) < 3
+
+
 def test_matcher_finds_keypoints_and_explains_what_it_cannot_see():
     pose_ref = object_pose(0)
     reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
