@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 from kalm_perception.features import compute_fpfh
 from kalm_perception.geometry import (
     RGBDFrame,
+    backproject,
     estimate_normals,
     in_image,
     invert,
@@ -131,12 +132,26 @@ def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: Registrati
 
 
 def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsampled world points and colours ([0, 1]) of a frame."""
+    """Voxel-downsampled world points and colours ([0, 1]) of a frame, from every `pixel_stride`-th pixel."""
     valid = frame.valid & (frame.depth < config.max_depth)
-    points = frame.points_world()[valid]
-    colors = frame.rgb[valid].astype(np.float64) / 255.0
+    stride = pixel_stride(frame, config.voxel, valid)
+    v, u = np.nonzero(valid[::stride, ::stride])
+    v, u = v * stride, u * stride
+    points = transform_points(frame.T_world_cam, backproject(frame.depth, frame.K, np.stack([u, v], axis=1)))
+    colors = frame.rgb[v, u].astype(np.float64) / 255.0
     cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
     return np.asarray(cloud.points), np.asarray(cloud.colors)
+
+
+def pixel_stride(frame: RGBDFrame, voxel: float, valid: np.ndarray) -> int:
+    """How many pixels apart to sample a frame so that neighbouring samples still lie under 0.8 voxel apart at
+    its nearer depths (10th percentile): a 640 x 480 view of the cell at 0.9-1.3 m has 2-3 pixels per 5 mm voxel,
+    and back-projecting and voxelising all of them was a sixth of a detection."""
+    depths = frame.depth[::8, ::8][valid[::8, ::8]]
+    if len(depths) == 0:
+        return 1
+    footprint = float(np.percentile(depths, 10)) / frame.K[0, 0]  # m per pixel
+    return max(1, int(0.8 * voxel / max(footprint, 1e-6)))
 
 
 def remove_support_planes(points: np.ndarray, config: RegistrationConfig,
@@ -194,7 +209,7 @@ def clusters(points: np.ndarray, config: RegistrationConfig) -> list[np.ndarray]
 
 def angle_between(a: float | np.ndarray, b: float | np.ndarray) -> np.ndarray:
     """|a - b| wrapped to [0, pi] (rad; scalars or arrays)."""
-    return np.abs(np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b)))))
+    return np.abs((np.asarray(a) - np.asarray(b) + np.pi) % (2 * np.pi) - np.pi)
 
 
 def yaw_of(R: np.ndarray) -> float:
@@ -506,10 +521,14 @@ def colours_agree(seen: np.ndarray, expected: np.ndarray, rgb_tolerance: float, 
     scored every top-down view of them under the detection threshold."""
     difference = seen - expected
     agree = np.einsum("nc,nc->n", difference, difference) < rgb_tolerance ** 2
-    seen_hue, seen_coloured = hue(seen)
-    expected_hue, expected_coloured = hue(expected)
-    return agree | (seen_coloured & expected_coloured &
-                    (angle_between(seen_hue, expected_hue) < np.radians(hue_tolerance_deg)))
+    if hue_tolerance_deg <= 0:
+        return agree
+    rest = np.flatnonzero(~agree)  # the hue only where RGB disagrees
+    seen_hue, seen_coloured = hue(seen[rest])
+    expected_hue, expected_coloured = hue(expected[rest])
+    agree[rest] = seen_coloured & expected_coloured & (angle_between(seen_hue, expected_hue)
+                                                        < np.radians(hue_tolerance_deg))
+    return agree
 
 
 def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, config: RegistrationConfig
@@ -671,7 +690,8 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     if search and results:
         best = max(results, key=lambda item: item[0])
         results += [(*r, best[4]) for r in flip_alternatives(source, targets[best[4]], best[3], scorer, config,
-                                                                  support_height is not None) if admissible(r[3])]
+                                                                  support_height is not None, symmetry)
+                    if admissible(r[3])]
     if not results:
         return None
     results.sort(key=lambda item: -item[0])
@@ -701,12 +721,17 @@ def shading_invariant(colors: np.ndarray) -> np.ndarray:
 
 
 def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, scorer: SceneScorer,
-                      config: RegistrationConfig, keep_height: bool = False
+                      config: RegistrationConfig, keep_height: bool = False, symmetry: YawSymmetry | None = None
                       ) -> list[tuple[float, float, float, np.ndarray]]:
     """The winner turned by 90, 180 and 270 degrees about its centre and also shifted along the object's own
     axes, each searched locally and refined on 1 cm clouds. Box-like objects fit their own quarter turns well, so
     the turns are always compared explicitly; and a quarter turn that keeps the visible face in place moves an
-    oblong object's centre by the difference of its half-lengths (the drawer's 7-9 cm), beyond the local search."""
+    oblong object's centre by the difference of its half-lengths (the drawer's 7-9 cm), beyond the local search.
+    Turns of the reference's own `symmetry` look the same and are not tried."""
+    turns = [turn for turn in (0.5 * np.pi, np.pi, 1.5 * np.pi) if symmetry is None or not (
+        symmetry.order == 0 or np.any(angle_between(symmetry.turns(), turn) < 1e-6))]
+    if not turns:
+        return []
     pivot = source.points.mean(axis=0)
     centre = T[:3, :3] @ pivot + T[:3, 3]
     small = coarsened(source, config.grid_voxel)
@@ -718,7 +743,7 @@ def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, s
     shifts = np.array([a * world_axes[:, 0] + b * world_axes[:, 1] for a in steps for b in steps])
     yaw_step = 2 * np.pi / config.yaw_steps
     out = []
-    for turn in (0.5 * np.pi, np.pi, 1.5 * np.pi):
+    for turn in turns:
         R = rotation_about_z(turn) @ T[:3, :3]
         placements = yaw_placements(np.array([-yaw_step, 0.0, yaw_step]), centre + shifts, pivot, base=R)
         scores = scorer.many(small.points, small.colors, placements, config.grid_margin)
