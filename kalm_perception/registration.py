@@ -132,26 +132,25 @@ def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: Registrati
 
 
 def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsampled world points and colours ([0, 1]) of a frame, from every `pixel_stride`-th pixel."""
+    """Voxel-downsampled world points and colours ([0, 1]) of a frame, from the pixels `sampled_pixels` keeps."""
     valid = frame.valid & (frame.depth < config.max_depth)
-    stride = pixel_stride(frame, config.voxel, valid)
-    v, u = np.nonzero(valid[::stride, ::stride])
-    v, u = v * stride, u * stride
+    v, u = sampled_pixels(frame, config.voxel, valid)
     points = transform_points(frame.T_world_cam, backproject(frame.depth, frame.K, np.stack([u, v], axis=1)))
     colors = frame.rgb[v, u].astype(np.float64) / 255.0
     cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
     return np.asarray(cloud.points), np.asarray(cloud.colors)
 
 
-def pixel_stride(frame: RGBDFrame, voxel: float, valid: np.ndarray) -> int:
-    """How many pixels apart to sample a frame so that neighbouring samples still lie under 0.8 voxel apart at
-    its nearer depths (10th percentile): a 640 x 480 view of the cell at 0.9-1.3 m has 2-3 pixels per 5 mm voxel,
-    and back-projecting and voxelising all of them was a sixth of a detection."""
-    depths = frame.depth[::8, ::8][valid[::8, ::8]]
-    if len(depths) == 0:
-        return 1
-    footprint = float(np.percentile(depths, 10)) / frame.K[0, 0]  # m per pixel
-    return max(1, int(0.8 * voxel / max(footprint, 1e-6)))
+def sampled_pixels(frame: RGBDFrame, voxel: float, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(v, u) of the valid pixels, every 2nd or 4th in each direction where that many pixels still span under 0.8
+    voxel at the pixel's depth: a 640 x 480 view of the cell has 2-3 pixels per 5 mm voxel at 1 m, and
+    back-projecting and voxelising all of them was a sixth of a detection. The step follows each pixel's own
+    depth: the arm or the table right in front of the camera must not thin out the object behind them."""
+    v, u = np.nonzero(valid)
+    per_voxel = 0.8 * voxel * frame.K[0, 0] / frame.depth[v, u]  # pixels spanning 0.8 voxel at that depth
+    step = np.where(per_voxel >= 4, 4, np.where(per_voxel >= 2, 2, 1))
+    keep = (u % step == 0) & (v % step == 0)
+    return v[keep], u[keep]
 
 
 def remove_support_planes(points: np.ndarray, config: RegistrationConfig,
