@@ -28,7 +28,6 @@ from scipy.spatial import cKDTree
 from kalm_perception.features import compute_fpfh
 from kalm_perception.geometry import (
     RGBDFrame,
-    backproject,
     estimate_normals,
     in_image,
     invert,
@@ -132,25 +131,14 @@ def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: Registrati
 
 
 def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsampled world points and colours ([0, 1]) of a frame, from the pixels `sampled_pixels` keeps."""
+    """Voxel-downsampled world points and colours ([0, 1]) of a frame. Every valid pixel: sampling every 2nd where
+    pixels lie denser than the voxel (the cell's 2-3 per 5 mm at 1 m) thinned slanted faces enough that the cell's
+    drawer-close no longer distilled."""
     valid = frame.valid & (frame.depth < config.max_depth)
-    v, u = sampled_pixels(frame, config.voxel, valid)
-    points = transform_points(frame.T_world_cam, backproject(frame.depth, frame.K, np.stack([u, v], axis=1)))
-    colors = frame.rgb[v, u].astype(np.float64) / 255.0
+    points = frame.points_world()[valid]
+    colors = frame.rgb[valid].astype(np.float64) / 255.0
     cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
     return np.asarray(cloud.points), np.asarray(cloud.colors)
-
-
-def sampled_pixels(frame: RGBDFrame, voxel: float, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(v, u) of the valid pixels, every 2nd or 4th in each direction where that many pixels still span under 0.8
-    voxel at the pixel's depth: a 640 x 480 view of the cell has 2-3 pixels per 5 mm voxel at 1 m, and
-    back-projecting and voxelising all of them was a sixth of a detection. The step follows each pixel's own
-    depth: the arm or the table right in front of the camera must not thin out the object behind them."""
-    v, u = np.nonzero(valid)
-    per_voxel = 0.8 * voxel * frame.K[0, 0] / frame.depth[v, u]  # pixels spanning 0.8 voxel at that depth
-    step = np.where(per_voxel >= 4, 4, np.where(per_voxel >= 2, 2, 1))
-    keep = (u % step == 0) & (v % step == 0)
-    return v[keep], u[keep]
 
 
 def remove_support_planes(points: np.ndarray, config: RegistrationConfig,
