@@ -324,6 +324,35 @@ def test_yaw_symmetry_tells_a_disc_a_square_box_and_a_box_with_a_handle_apart():
     assert yaw_symmetry(synthetic_cloud(np.concatenate([oblong, handle]))) is None
 
 
+def test_a_square_box_seen_on_some_sides_only_is_still_four_fold():
+    """The demos saw the box's -x and -y sides and its top; the +x and +y sides are missing from the reference,
+    which moves its centroid 1-2 cm off the axis. The turns about the footprint's middle land on seen faces or
+    on the unseen ones, never on another colour or outside the box: 4-fold. A red cap off the top's centre
+    breaks it."""
+    from kalm_perception.registration import yaw_symmetry
+
+    box = surface_grid((-0.06, -0.06, 0.0), (0.06, 0.06, 0.08))
+    seen = box[(box[:, 0] < 0.059) & (box[:, 1] < 0.059)]
+    assert np.linalg.norm(seen[:, :2].mean(axis=0)) > 0.01
+    symmetry = yaw_symmetry(synthetic_cloud(seen))
+    assert symmetry is not None and symmetry.order == 4 and np.allclose(symmetry.pivot[:2], 0.0, atol=0.005)
+    cap = surface_grid((0.01, 0.01, 0.08), (0.05, 0.05, 0.1))
+    colours = np.vstack([np.full((len(seen), 3), 200, np.uint8), np.tile(np.uint8([200, 0, 0]), (len(cap), 1))])
+    assert yaw_symmetry(synthetic_cloud(np.vstack([seen, cap]), colours)) is None
+
+
+def test_quarter_turns_within_the_references_symmetry_are_not_tried():
+    from kalm_perception.registration import YawSymmetry
+
+    reference, scorer, centre = scored_view()
+    target = reference  # the object in place
+    for order, expected in ((4, 0), (2, 2), (0, 0)):
+        found = flip_alternatives(reference, target, np.eye(4), scorer, CONFIG,
+                                  symmetry=YawSymmetry(centre, order))
+        assert len(found) == expected
+    assert len(flip_alternatives(reference, target, np.eye(4), scorer, CONFIG)) == 3
+
+
 def test_canonical_turns_a_symmetric_registration_to_the_preferred_yaw_within_its_symmetry():
     from kalm_perception.registration import YawSymmetry, canonical, yaw_of
 
