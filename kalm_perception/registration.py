@@ -619,13 +619,18 @@ def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start:
 
 
 def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig | None = None,
-             **options) -> Registration | None:
+             seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
+             support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None,
+             region: np.ndarray | None = None, symmetry: YawSymmetry | None = None,
+             near: tuple[np.ndarray, float] | None = None) -> Registration | None:
     """Best registration of the reference object into `frame` (`register_with`'s options), colours matched in
     RGB; only when that scores under `accept_score` (or finds nothing), matched in RGB or hue as well
     (`colours_agree`). Hue first would cost the cell's drawer, one green in three shades that tell its faces
     apart (drawer-close 0.95 -> 1.38 cm median); RGB alone misses the faces a headlight lights (Meta-World's
     top-down views, score -0.03 at the truth)."""
     config = config or RegistrationConfig()
+    options = {"seed": seed, "extra": extra, "search": search, "support_height": support_height,
+               "admissible": admissible, "region": region, "symmetry": symmetry, "near": near}
     plain = register_with(source, frame, replace(config, hue_tolerance_deg=0.0), **options)
     if config.hue_tolerance_deg <= 0 or (plain is not None and plain.score >= config.accept_score):
         return plain
