@@ -237,19 +237,18 @@ class YawSymmetry:
         return np.arange(0.0, 2 * np.pi - 1e-9, step)
 
 
-def yaw_symmetry(cloud: ObjectCloud, min_landed: float = 0.6, min_consistent: float = 0.9,
-                 max_outside: float = 0.04, near: float = 0.01, far: float = 0.015, colour: float = 0.3
-                 ) -> YawSymmetry | None:
+def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.7, max_outside: float = 0.04, near: float = 0.01,
+                 far: float = 0.015, colour: float = 0.3) -> YawSymmetry | None:
     """The cloud's symmetry under yaw about the vertical axis through its footprint's middle, or None.
 
     The middle of the xy extent, not the centroid: the demos see some sides of an object more than others, which
     moves a fused reference's centroid off the axis (3 cm in the cell's square button box, whose quarter turns
     then failed; its extent's middle is within 1 mm of the button's axis). Turned by a symmetry, at least
-    `min_landed` of the points land within `far` of the cloud, at least `min_consistent` of those within `near`
-    of a point of similar colour, and at most `max_outside` beyond the footprint (plus `far`): a turned part
-    that lands on a side the demos saw little of is no evidence either way, one that lands on another part or
-    colour (a handle turned onto the body) or sticks out is. Continuous: every 15-degree turn qualifies; else
-    the quarter and half turns (4-fold), the half turn (2-fold)."""
+    `min_fit` of the points land within `near` of a point of similar colour and at most `max_outside` beyond the
+    footprint (plus `far`). A turned point may land on nothing, on a side the demos saw little of; one that sticks
+    out of the footprint does not (a handle turned to the back). Measured: the symmetric button boxes (cell, Meta-
+    World) fit their turns 0.75-0.93, the drawers and levers 0.44 at most. Continuous: every 15-degree turn
+    qualifies; else the quarter and half turns (4-fold), the half turn (2-fold)."""
     low, high = cloud.points[:, :2].min(axis=0), cloud.points[:, :2].max(axis=0)
     pivot = np.r_[(low + high) / 2, cloud.points[:, 2].mean()]
     tree = cKDTree(cloud.points)
@@ -257,11 +256,9 @@ def yaw_symmetry(cloud: ObjectCloud, min_landed: float = 0.6, min_consistent: fl
     def qualifies(degrees: int) -> bool:
         turned = (cloud.points - pivot) @ rotation_about_z(np.radians(degrees)).T + pivot
         gap, nearest = tree.query(turned)
-        landed = gap < far
         alike = np.linalg.norm(cloud.colors[nearest] - cloud.colors, axis=1) < colour
         outside = np.any((turned[:, :2] < low - far) | (turned[:, :2] > high + far), axis=1)
-        return (float(landed.mean()) >= min_landed and float(outside.mean()) <= max_outside
-                and float(np.mean(((gap < near) & alike)[landed])) >= min_consistent)
+        return float(np.mean((gap < near) & alike)) >= min_fit and float(outside.mean()) <= max_outside
 
     if all(qualifies(degrees) for degrees in range(15, 360, 15)):
         return YawSymmetry(pivot, 0)
