@@ -60,9 +60,6 @@ class RegistrationConfig:
     yaw_steps: int = 24
     grid_step: float = 0.03
     grid_voxel: float = 0.025
-    # ... or finer for a small reference: at most its diagonal over these (`scaled_grid`).
-    grid_step_diagonals: float = 10.0
-    grid_voxel_diagonals: float = 12.0
     grid_keep: int = 3
     grid_margin: float = 0.035
     ransac_samples: int = 1500
@@ -659,7 +656,6 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     had it), so a look-alike elsewhere (the arm's red links for a red button) is never tried.
     """
     admissible = admissible or (lambda _T: True)
-    config = scaled_grid(source, config)
     rng = np.random.default_rng(seed)
     points, colors = scene_cloud(frame, config)
     keep, _ = remove_support_planes(points, config, support_height)
@@ -703,16 +699,6 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
         T = canonical(T, symmetry, prefer)
     return Registration(T, score, coverage, violation, number,
                         [(r[0], r[3]) for r in results[1:6] if r[1] >= config.min_coverage])
-
-
-def scaled_grid(source: ObjectCloud, config: RegistrationConfig) -> RegistrationConfig:
-    """The coarse search's grid step and voxel, made finer for a reference under about 0.3 m across: Meta-World's
-    button boxes (0.14-0.15 m) are a few 2.5 cm voxels each, and from above the side button's coarse search
-    found its half turn (the true placement scored 0.57-0.72 and was never reached); with a 1.2 cm voxel and a
-    1.5 cm step half of those views registered. Larger objects (the cell's, the drawers and levers) keep the
-    defaults."""
-    return replace(config, grid_step=min(config.grid_step, source.diagonal / config.grid_step_diagonals),
-                   grid_voxel=min(config.grid_voxel, source.diagonal / config.grid_voxel_diagonals))
 
 
 def shading_invariant(colors: np.ndarray) -> np.ndarray:
