@@ -16,7 +16,13 @@ from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
-from kalm_perception.registration import Registration, RegistrationConfig, position_window, yaw_window
+from kalm_perception.registration import (
+    Registration,
+    RegistrationConfig,
+    position_window,
+    scaled_grid,
+    yaw_window,
+)
 from kalm_perception.skill import Skill, load_skill
 
 
@@ -57,7 +63,7 @@ class KeypointDetector:
         located = self.locator.locate(frame, self.skill.task) if self.locator is not None else None
         region = self.locator.grid.region(frame.shape, located.cells) if located is not None else None
         asked = time.perf_counter()
-        registration = self.matcher.register(frame, region=region, admissible=self.admissible, near=self.near)
+        registration = self.register(frame, region)
         registered = time.perf_counter()
         matches = self.matcher.match(self.skill.groups, frame, "detect", registration)
         end = time.perf_counter()
@@ -66,6 +72,22 @@ class KeypointDetector:
         if located is not None:
             timings["locate"] = asked - start
         return Detection(matches, score, end - start, timings, registration, located)
+
+    def register(self, frame: RGBDFrame, region: np.ndarray | None) -> Registration | None:
+        """The skill's registration in `frame`; for a small object that registers under accept_score, the better of
+        that and a search on a finer grid (`scaled_grid`). Meta-World's side button (0.15 m) seen from above found
+        its half turn on the 2.5 cm grid while the truth scored 0.57-0.72; the finer grid halved its detection
+        failures (8 -> 4). Only at run time: distilling on it lost the button's views from above (28 failures)."""
+        config = self.matcher.registration_config
+        registration = self.matcher.register(frame, region=region, admissible=self.admissible, near=self.near)
+        if registration is not None and registration.score >= config.accept_score:
+            return registration
+        fine = scaled_grid(self.matcher.reference, config)
+        if fine == config:
+            return registration
+        again = self.matcher.register(frame, region=region, admissible=self.admissible, near=self.near, config=fine)
+        better = again is not None and (registration is None or again.score > registration.score)
+        return again if better else registration
 
     def positions(self, detection: Detection) -> np.ndarray:
         """(K, 3) positions, NaN for keypoints not found."""

@@ -115,8 +115,10 @@ class RegistrationMatcher:
 
     def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True,
                  admissible: Callable[[np.ndarray], bool] | None = None, region: np.ndarray | None = None,
-                 near: tuple[np.ndarray, float] | None = None) -> Registration | None:
-        return register(self.reference, frame, self.registration_config, extra=extra, search=search,
+                 near: tuple[np.ndarray, float] | None = None, config: RegistrationConfig | None = None
+                 ) -> Registration | None:
+        """`register` of the reference in `frame`, with the matcher's config unless `config` is given."""
+        return register(self.reference, frame, config or self.registration_config, extra=extra, search=search,
                         support_height=self.support_height, admissible=admissible, region=region,
                         symmetry=self.symmetry, near=near)
 

@@ -60,6 +60,10 @@ class RegistrationConfig:
     yaw_steps: int = 24
     grid_step: float = 0.03
     grid_voxel: float = 0.025
+    # At run time a small reference that registers under accept_score is searched again on a grid of at most its
+    # diagonal over these (`scaled_grid`, `KeypointDetector.detect`).
+    grid_step_diagonals: float = 10.0
+    grid_voxel_diagonals: float = 12.0
     grid_keep: int = 3
     grid_margin: float = 0.035
     ransac_samples: int = 1500
@@ -699,6 +703,13 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
         T = canonical(T, symmetry, prefer)
     return Registration(T, score, coverage, violation, number,
                         [(r[0], r[3]) for r in results[1:6] if r[1] >= config.min_coverage])
+
+
+def scaled_grid(source: ObjectCloud, config: RegistrationConfig) -> RegistrationConfig:
+    """`config` with the coarse search's grid step and voxel made finer for a reference under about 0.3 m across
+    (at most its diagonal over `grid_step_diagonals` and `grid_voxel_diagonals`); the same config for larger ones."""
+    return replace(config, grid_step=min(config.grid_step, source.diagonal / config.grid_step_diagonals),
+                   grid_voxel=min(config.grid_voxel, source.diagonal / config.grid_voxel_diagonals))
 
 
 def shading_invariant(colors: np.ndarray) -> np.ndarray:
