@@ -116,6 +116,34 @@ def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
     assert len(errors) >= 3 and max(errors) < 0.015
 
 
+def test_a_small_object_registered_weakly_is_searched_again_on_a_finer_grid(distilled, tmp_path):
+    """Detection of a reference under about 0.3 m across: a registration under accept_score is tried again on
+    the finer grid and the better one kept; a good one is kept as it is (one search)."""
+    from kalm_perception.registration import Registration, scaled_grid
+
+    skill = load_skill(written(distilled, tmp_path))
+    detector = KeypointDetector(skill, registration_config=REGISTRATION)
+    fine = scaled_grid(skill.reference, REGISTRATION)
+    assert skill.reference.diagonal < 0.3 and fine.grid_voxel < REGISTRATION.grid_voxel
+    frame, _ = render(orbit(-130, 50), object_pose(0), name="view")
+    asked = []
+
+    def scores(weak: float, strong: float):
+        def register(frame, config=None, **_options):
+            asked.append(config)
+            return Registration(np.eye(4), strong if config is not None else weak, 0.5, 0.0, 0)
+        return register
+
+    detector.matcher.register = scores(0.1, 0.6)
+    assert detector.register(frame, None).score == 0.6 and asked == [None, fine]
+    asked.clear()
+    detector.matcher.register = scores(0.1, 0.05)
+    assert detector.register(frame, None).score == 0.1 and asked == [None, fine]  # the better of the two
+    asked.clear()
+    detector.matcher.register = scores(REGISTRATION.accept_score, 0.9)
+    assert detector.register(frame, None).score == REGISTRATION.accept_score and asked == [None]
+
+
 def test_run_time_vlm_says_which_object_to_detect(distilled, tmp_path, stub):
     """Two identical objects in view: the keypoints land on the one whose cells the VLM names."""
     _, _, result, _ = distilled

@@ -353,6 +353,17 @@ def test_quarter_turns_within_the_references_symmetry_are_not_tried():
     assert len(flip_alternatives(reference, target, np.eye(4), scorer, CONFIG)) == 3
 
 
+def test_the_finer_grid_is_finer_for_a_small_reference_only():
+    from kalm_perception.registration import scaled_grid
+
+    small = synthetic_cloud(surface_grid((-0.05, -0.04, 0.0), (0.05, 0.04, 0.06)))   # 0.14 m across
+    large = synthetic_cloud(surface_grid((-0.2, -0.15, 0.0), (0.2, 0.15, 0.2)))     # 0.54 m across
+    fine = scaled_grid(small, CONFIG)
+    assert fine.grid_step == pytest.approx(small.diagonal / 10)
+    assert fine.grid_voxel == pytest.approx(small.diagonal / 12)
+    assert scaled_grid(large, CONFIG) == CONFIG
+
+
 def test_canonical_turns_a_symmetric_registration_to_the_preferred_yaw_within_its_symmetry():
     from kalm_perception.registration import YawSymmetry, canonical, yaw_of
 
