@@ -30,8 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _camera_pose(text: str | None):
     if text is None:
         return None
-    import numpy as np
-    from scipy.spatial.transform import Rotation
+    from kalm_msgs_py.errors import MessageFormatError
+    from kalm_msgs_py.poses import xyz_quaternion_to_matrix
 
     try:
         values = [float(v) for v in text.replace(",", " ").split()]
@@ -39,10 +39,10 @@ def _camera_pose(text: str | None):
         raise CliError(f"--camera-pose: '{text}' is not 7 numbers 'x y z qx qy qz qw'") from None
     if len(values) != 7:
         raise CliError(f"--camera-pose: expected 7 numbers 'x y z qx qy qz qw', got {len(values)}")
-    pose = np.eye(4)
-    pose[:3, :3] = Rotation.from_quat(values[3:]).as_matrix()
-    pose[:3, 3] = values[:3]
-    return pose
+    try:
+        return xyz_quaternion_to_matrix(values, "--camera-pose")
+    except MessageFormatError as exc:
+        raise CliError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:

@@ -28,6 +28,18 @@ def pose_to_matrix(pose: Any, field: str = "pose") -> np.ndarray:
     return matrix
 
 
+def xyz_quaternion_to_matrix(values: Any, field: str = "pose") -> np.ndarray:
+    """4x4 pose of `x y z qx qy qz qw` (a parameter or a command-line option; the quaternion is normalised)."""
+    values = np.asarray(values, dtype=float).ravel()
+    if values.shape != (7,) or not np.all(np.isfinite(values)) or np.linalg.norm(values[3:]) < 1e-6:
+        raise MessageFormatError(field, f"expected x y z qx qy qz qw (7 finite numbers, a non-zero quaternion), "
+                                        f"got {values.tolist()}")
+    matrix = np.eye(4)
+    matrix[:3, :3] = Rotation.from_quat(values[3:] / np.linalg.norm(values[3:])).as_matrix()
+    matrix[:3, 3] = values[:3]
+    return matrix
+
+
 def check_rigid(matrix: np.ndarray, field: str = "matrix") -> np.ndarray:
     matrix = np.asarray(matrix, dtype=float)
     if matrix.shape != (4, 4):

@@ -20,6 +20,7 @@ from kalm_perception.registration import (
     Registration,
     RegistrationConfig,
     position_window,
+    retried,
     scaled_grid,
     yaw_window,
 )
@@ -56,6 +57,8 @@ class KeypointDetector:
         # Where the object stood across the demos (older skills: anywhere).
         self.near = position_window(self.skill.metadata.get("demo_positions", []),
                                     self.matcher.registration_config.position_margin)
+        fine = scaled_grid(self.skill.reference, self.matcher.registration_config)
+        self.fine_grid = None if fine == self.matcher.registration_config else fine  # small objects only
 
     def detect(self, frame: RGBDFrame) -> Detection:
         """Raises ProposalError when a configured VLM gives no valid answer (the message names every attempt)."""
@@ -78,16 +81,12 @@ class KeypointDetector:
         that and a search on a finer grid (`scaled_grid`). Meta-World's side button (0.15 m) seen from above found
         its half turn on the 2.5 cm grid while the truth scored 0.57-0.72; the finer grid halved its detection
         failures (8 -> 4). Only at run time: distilling on it lost the button's views from above (28 failures)."""
-        config = self.matcher.registration_config
         registration = self.matcher.register(frame, region=region, admissible=self.admissible, near=self.near)
-        if registration is not None and registration.score >= config.accept_score:
+        if self.fine_grid is None:
             return registration
-        fine = scaled_grid(self.matcher.reference, config)
-        if fine == config:
-            return registration
-        again = self.matcher.register(frame, region=region, admissible=self.admissible, near=self.near, config=fine)
-        better = again is not None and (registration is None or again.score > registration.score)
-        return again if better else registration
+        return retried(registration, lambda: self.matcher.register(frame, region=region, admissible=self.admissible,
+                                                                   near=self.near, config=self.fine_grid),
+                       self.fine_grid.accept_score)
 
     def positions(self, detection: Detection) -> np.ndarray:
         """(K, 3) positions, NaN for keypoints not found."""

@@ -31,7 +31,7 @@ from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError
 from kalm_msgs_py.image import array_to_image, color_to_rgb, depth_to_metres
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg
-from kalm_msgs_py.poses import matrix_to_pose, pose_to_matrix
+from kalm_msgs_py.poses import matrix_to_pose, pose_to_matrix, xyz_quaternion_to_matrix
 from kalm_msgs_py.stamps import time_to_seconds
 from kalm_perception.detect import Detection, KeypointDetector
 from kalm_perception.geometry import FrameError, RGBDFrame
@@ -96,7 +96,8 @@ class PerceptionNode(Node):
         self._colors: deque = deque(maxlen=5)
         self._depths: deque = deque(maxlen=5)
         self._info = None
-        self._fixed_camera_pose = None if fixed_pose is None else static_camera_pose(fixed_pose)
+        self._fixed_camera_pose = (None if fixed_pose is None
+                                   else xyz_quaternion_to_matrix(fixed_pose, "parameter camera_pose"))
         self._camera_pose: np.ndarray | None = None
         self._camera_pose_stamp = -np.inf
         self._waited_for_pose = False
@@ -257,20 +258,6 @@ class PerceptionNode(Node):
                 cv2.putText(image, str(keypoint.id), (keypoint.pixel[0] + 6, keypoint.pixel[1] - 4),
                             cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 255, 0), 1)
         self._annotated.publish(array_to_image(image, "rgb8", color_msg.header.frame_id, color_msg.header.stamp))
-
-
-def static_camera_pose(values) -> np.ndarray:
-    """The camera_pose parameter (x y z qx qy qz qw) as a 4x4 pose."""
-    from scipy.spatial.transform import Rotation
-
-    values = [float(v) for v in values]
-    if len(values) != 7 or not np.all(np.isfinite(values)) or np.linalg.norm(values[3:]) < 1e-6:
-        raise ValueError(f"parameter camera_pose: expected x y z qx qy qz qw (7 finite numbers, a non-zero "
-                         f"quaternion), got {values}")
-    pose = np.eye(4)
-    pose[:3, :3] = Rotation.from_quat(values[3:]).as_matrix()
-    pose[:3, 3] = values[:3]
-    return pose
 
 
 def main() -> int:

@@ -135,9 +135,8 @@ def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: Registrati
 
 
 def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Voxel-downsampled world points and colours ([0, 1]) of a frame. Every valid pixel: sampling every 2nd where
-    pixels lie denser than the voxel (the cell's 2-3 per 5 mm at 1 m) thinned slanted faces enough that the cell's
-    drawer-close no longer distilled."""
+    """Voxel-downsampled world points and colours ([0, 1]) of a frame, from every valid pixel (sampling fewer
+    thinned slanted faces until the cell's drawer-close no longer distilled; docs/benchmarks.md)."""
     valid = frame.valid & (frame.depth < config.max_depth)
     points = frame.points_world()[valid]
     colors = frame.rgb[valid].astype(np.float64) / 255.0
@@ -633,10 +632,19 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     options = {"seed": seed, "extra": extra, "search": search, "support_height": support_height,
                "admissible": admissible, "region": region, "symmetry": symmetry, "near": near}
     plain = register_with(source, frame, replace(config, hue_tolerance_deg=0.0), **options)
-    if config.hue_tolerance_deg <= 0 or (plain is not None and plain.score >= config.accept_score):
+    if config.hue_tolerance_deg <= 0:
         return plain
-    lit = register_with(source, frame, config, **options)
-    return lit if lit is not None and (plain is None or lit.score > plain.score) else plain
+    return retried(plain, lambda: register_with(source, frame, config, **options), config.accept_score)
+
+
+def retried(first: Registration | None, again: Callable[[], Registration | None], accept_score: float
+            ) -> Registration | None:
+    """`first` when it scored at least `accept_score`; else the better of it and `again()` (the same search under
+    other settings)."""
+    if first is not None and first.score >= accept_score:
+        return first
+    second = again()
+    return second if second is not None and (first is None or second.score > first.score) else first
 
 
 def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig,

@@ -15,6 +15,7 @@ from kalm_msgs_py.poses import (
     path_to_matrices,
     pose_array_to_matrices,
     pose_to_matrix,
+    xyz_quaternion_to_matrix,
 )
 from kalm_msgs_py.trajectory import (
     JointTrajectoryData,
@@ -54,6 +55,16 @@ def test_pose_rejects_non_rigid_and_nan():
     pose.orientation.w = 3.0
     with pytest.raises(MessageFormatError, match="pose.orientation"):
         pose_to_matrix(pose)
+
+
+def test_xyz_quaternion_values_to_a_pose_and_their_errors():
+    rotation = Rotation.from_euler("xyz", [0.3, -0.2, 1.1])
+    values = [0.1, -0.2, 0.9, *(2.0 * rotation.as_quat())]  # an unnormalised quaternion is normalised
+    matrix = xyz_quaternion_to_matrix(values, "camera_pose")
+    assert np.allclose(matrix[:3, :3], rotation.as_matrix()) and np.allclose(matrix[:3, 3], values[:3])
+    for bad in ([1.0, 2.0], [0.0] * 7, [0.0, 0.0, float("nan"), 0.0, 0.0, 0.0, 1.0]):
+        with pytest.raises(MessageFormatError, match="camera_pose: expected x y z qx qy qz qw"):
+            xyz_quaternion_to_matrix(bad, "camera_pose")
 
 
 def test_a_bad_pose_in_a_stack_is_named_by_its_index():

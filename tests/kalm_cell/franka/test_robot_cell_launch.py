@@ -72,13 +72,11 @@ def _run_skill_once(domain: int, processes: dict, ros, planned: list):
                                        "/kalm/execute_trajectory/_action/send_goal",
                                        "/fr3_arm_controller/follow_joint_trajectory/_action/send_goal"])
     ros.node.create_subscription(JointTrajectory, "/franka_bridge/planned", planned.append, PLANNED)
-    seen = {"color": 0, "pose": 0}
+    seen: set[str] = set()
     subscriptions = [
-        ros.node.create_subscription(Image, CAMERA_TOPICS[0], lambda _m: seen.update(color=seen["color"] + 1),
-                                     camera_qos()),
-        ros.node.create_subscription(PoseStamped, CAMERA_POSE, lambda _m: seen.update(pose=seen["pose"] + 1),
-                                     PLANNED)]
-    assert wait_for(lambda: seen["color"] and seen["pose"], 60), f"camera / bridge pose not publishing: {seen}"
+        ros.node.create_subscription(Image, CAMERA_TOPICS[0], lambda _m: seen.add("colour"), camera_qos()),
+        ros.node.create_subscription(PoseStamped, CAMERA_POSE, lambda _m: seen.add("pose"), PLANNED)]
+    assert wait_for(lambda: seen == {"colour", "pose"}, 60), f"camera / bridge pose not publishing (seen: {seen})"
     for subscription in subscriptions:
         ros.node.destroy_subscription(subscription)
     client = ros.action_client(RunSkill, "/kalm/run_skill")
