@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.errors import CliError
+from kalm_cell.service_call import call_with_resend
 
 POLL = 0.02
 
@@ -113,8 +114,10 @@ class CellClient:
     def reset(self, task: str, seed: int, settle: float = 1.0) -> None:
         from kalm_msgs.srv import ResetCell
 
-        response = self._wait(self.reset_client.call_async(ResetCell.Request(task=task, seed=seed)), 60.0,
-                              graph_names.SIM_RESET)
+        response = call_with_resend(self.reset_client, ResetCell.Request(task=task, seed=seed), 60.0,
+                                    resend_after=20.0)
+        if response is None:
+            raise CliError(f"{graph_names.SIM_RESET}: no answer within 60 s")
         if not response.success:
             raise CliError(f"{graph_names.SIM_RESET}: {response.message}")
         self._task_state = None

@@ -40,16 +40,19 @@ class RosHarness:
         return clients[name]
 
     def call(self, service_type, name: str, request, timeout: float = 30.0, appear_timeout: float | None = None):
-        """Call a service and wait for its answer (fails the test if none comes); the service may take
-        `appear_timeout` s (default `timeout`) to appear, e.g. a node process still starting."""
+        """Call an idempotent service and wait for its answer (fails the test if none comes); the service may
+        take `appear_timeout` s (default `timeout`) to appear, e.g. a node process still starting. Like the
+        executive, a request is sent again after a third of `timeout` without an answer (kalm_cell.service_call)."""
+        from kalm_cell.service_call import call_with_resend
+
         clients = self.__dict__.setdefault("_service_clients", {})
         if name not in clients:
             clients[name] = self.node.create_client(service_type, name)
         appear = timeout if appear_timeout is None else appear_timeout
         assert clients[name].wait_for_service(timeout_sec=appear), f"service {name} did not appear"
-        future = clients[name].call_async(request)
-        assert wait_for(future.done, timeout), f"service {name} did not answer"
-        return future.result()
+        response = call_with_resend(clients[name], request, timeout, resend_after=timeout / 3)
+        assert response is not None, f"service {name} did not answer within {timeout} s"
+        return response
 
     def close(self) -> None:
         import rclpy

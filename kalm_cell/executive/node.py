@@ -25,6 +25,7 @@ from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
 from kalm_cell.ros_runtime import declare, run_node, sensor_node
+from kalm_cell.service_call import call_with_resend
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
 from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
 from kalm_msgs_py.kalm_types import (
@@ -38,6 +39,8 @@ from kalm_msgs_py.kalm_types import (
 from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory, joint_trajectory_to_data
 
 POLL = 0.01
+# An unanswered service request is sent again after this fraction of its stage's time limit (kalm_cell.service_call).
+RESEND_FRACTION = 0.5
 # s to wait for the bridge's action server; 2 s was too short for a graph just started on 2 loaded cores (the
 # executive then failed a trial that the bridge would have run). Nothing moves while waiting.
 BRIDGE_WAIT = 10.0
@@ -56,20 +59,22 @@ class RosBackends:
         return bool(self.goal_handle.is_cancel_requested)
 
     def _call(self, stage: Stage, owner: str, client, request, timeout: float):
+        """The answer of an idempotent service that must report success."""
+        response = self._answer(stage, owner, client, request, timeout)
+        if not response.success:
+            raise StageFailed(stage, f"{owner}: {response.message}")
+        return response
+
+    def _answer(self, stage: Stage, owner: str, client, request, timeout: float):
         name = client.srv_name
         if not client.wait_for_service(timeout_sec=timeout):
             raise StageFailed(stage, f"{owner} service {name} is not available (is the {owner} node running?)")
-        future = client.call_async(request)
-        deadline = time.monotonic() + timeout
-        while not future.done():
-            if self.cancelled():
-                raise StageFailed(stage, "cancelled")
-            if time.monotonic() > deadline:
-                raise StageFailed(stage, f"{owner} service {name} did not answer within {timeout:.1f} s")
-            time.sleep(POLL)
-        response = future.result()
-        if not response.success:
-            raise StageFailed(stage, f"{owner}: {response.message}")
+        response = call_with_resend(client, request, timeout, resend_after=timeout * RESEND_FRACTION,
+                                    stop=self.cancelled)
+        if self.cancelled():
+            raise StageFailed(stage, "cancelled")
+        if response is None:
+            raise StageFailed(stage, f"{owner} service {name} did not answer within {timeout:.1f} s")
         return response
 
     def detect(self, skill: str, timeout: float) -> KeypointSet:
@@ -98,10 +103,7 @@ class RosBackends:
                                                      f"{self.node.joint_state_wait:.1f} s (is the arm bridge up?)")
             time.sleep(POLL)
             request = self.node.feasibility_request(candidates, keypoints, self.detection)
-        client = self.node.feasibility_client
-        if not client.wait_for_service(timeout_sec=timeout):
-            raise StageFailed(Stage.FEASIBILITY, f"planner service {client.srv_name} is not available")
-        response = self._wait(Stage.FEASIBILITY, "planner", client.call_async(request), timeout)
+        response = self._answer(Stage.FEASIBILITY, "planner", self.node.feasibility_client, request, timeout)
         if response.chosen_index < 0:
             reasons = "; ".join(f"#{i}: {r}" for i, r in enumerate(response.rejection_reasons) if r)
             raise StageFailed(Stage.FEASIBILITY, f"no feasible candidate ({response.message}) {reasons}"[:600])

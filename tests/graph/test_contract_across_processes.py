@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from kalm_cell.action_client import ActionClient
+from kalm_cell.service_call import call_with_resend
 from kalm_msgs.action import Distill
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg, msg_to_candidates
@@ -35,7 +36,8 @@ def test_sample_trajectories_service(server_process, ros):
     assert client.wait_for_service(timeout_sec=30.0), "service did not appear"
     keypoints = KeypointSet("drawer-open", [Keypoint(i, np.array([0.5, 0.1 * i, 0.2])) for i in range(3)])
     request = SampleTrajectories.Request(keypoints=keypoint_set_to_msg(keypoints), num_samples=5, seed=1)
-    response = _wait_result(client.call_async(request))
+    response = call_with_resend(client, request, timeout=30.0, resend_after=10.0)
+    assert response is not None, "no answer from the server process"
     assert response.success, response.message
     candidates = msg_to_candidates(response.candidates)
     assert len(candidates) == 5

@@ -14,6 +14,7 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 
 from kalm_cell.action_client import ActionClient
 from kalm_cell.qos import camera_qos
+from kalm_cell.service_call import call_with_resend
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs.msg import TaskState
 from kalm_msgs.srv import ResetCell
@@ -139,9 +140,8 @@ def test_reset_service_changes_task_and_seed(ros, latest: Latest) -> None:
     assert client.wait_for_service(timeout_sec=30)
     assert abs(_table_height_seen(latest)) < 0.03
     before, clock_before = latest.messages["pose"], latest.messages["clock"].clock
-    answer = client.call_async(ResetCell.Request(task="button-top", seed=3))
-    assert wait_for(answer.done, timeout=60)
-    assert answer.result().success, answer.result().message
+    answer = call_with_resend(client, ResetCell.Request(task="button-top", seed=3), timeout=60.0, resend_after=20.0)
+    assert answer is not None and answer.success, answer
     assert wait_for(lambda: latest.messages["task"].task == "button-top" and latest.messages["task"].seed == 3,
                     timeout=30)
     # The camera moved: its new pose is published with (and stamped like) the first frame rendered from it.
@@ -152,6 +152,5 @@ def test_reset_service_changes_task_and_seed(ros, latest: Latest) -> None:
     assert (clock_after.sec, clock_after.nanosec) >= (clock_before.sec, clock_before.nanosec)  # never backwards
     # frames carry the same clock (the cell's own restarts at a reset): a frame is at most a camera period old
     assert abs(_stamp(latest.messages["depth"]) - (clock_after.sec + 1e-9 * clock_after.nanosec)) < 1.0
-    bad = client.call_async(ResetCell.Request(task="juggle", seed=0))
-    assert wait_for(bad.done, timeout=30)
-    assert not bad.result().success and "unknown task 'juggle'" in bad.result().message
+    bad = call_with_resend(client, ResetCell.Request(task="juggle", seed=0), timeout=30.0, resend_after=10.0)
+    assert bad is not None and not bad.success and "unknown task 'juggle'" in bad.message
