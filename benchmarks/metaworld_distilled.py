@@ -66,23 +66,6 @@ def distill(task: str, kept: list[tuple], out_dir: Path):
     return outcome.skill_dir if outcome.success else None, time.perf_counter() - started, outcome.message
 
 
-def training_demos(skill_dir: Path, kept: list[tuple]):
-    """DemoRecords with the keypoints distillation matched in each demo (rows follow skill.json's demo_names,
-    the demos' frame names)."""
-    from kalm_policy.dataset import DemoRecord
-
-    names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
-    with np.load(skill_dir / "keypoints.npz") as data:
-        positions, found = data["match_positions"], data["match_found"].astype(bool)
-    records = []
-    for row, name in enumerate(names):
-        _, demo = kept[int(name.removeprefix("demo"))]
-        if found[row].any():
-            records.append(DemoRecord(demo.ee_poses, demo.gripper, np.where(found[row][:, None], positions[row], 0.0),
-                                      None, found[row], name=name))
-    return records
-
-
 def object_local(points: np.ndarray, pose) -> np.ndarray:
     """World points in the frame of an object pose (position + yaw)."""
     from kalm_perception.geometry import rotation_about_z
@@ -109,6 +92,38 @@ class TrueKeypoints:
 
     def __call__(self, scene) -> np.ndarray:
         return object_world(self.local, scene.object_pose)
+
+
+def training_demos(skill_dir: Path, kept: list[tuple], truth: TrueKeypoints | None = None):
+    """DemoRecords with the keypoints distillation matched in each demo (rows follow skill.json's demo_names,
+    the demos' frame names), or, with `truth` (a diagnostic), where those keypoints truly are in each demo."""
+    from kalm_policy.dataset import DemoRecord
+
+    names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
+    with np.load(skill_dir / "keypoints.npz") as data:
+        positions, found = data["match_positions"], data["match_found"].astype(bool)
+    records = []
+    for row, name in enumerate(names):
+        scene, demo = kept[int(name.removeprefix("demo"))]
+        keypoints = positions[row] if truth is None else truth(scene)
+        if found[row].any():
+            records.append(DemoRecord(demo.ee_poses, demo.gripper, np.where(found[row][:, None], keypoints, 0.0),
+                                      None, found[row], name=name))
+    return records
+
+
+def training_errors(skill_dir: Path, kept: list[tuple], truth: TrueKeypoints) -> dict[str, float]:
+    """Median error (cm) of the keypoints distillation matched in each demo, against the simulator's truth."""
+    names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
+    with np.load(skill_dir / "keypoints.npz") as data:
+        positions, found = data["match_positions"], data["match_found"].astype(bool)
+    errors = {}
+    for row, name in enumerate(names):
+        if found[row].any():
+            scene = kept[int(name.removeprefix("demo"))][0]
+            distances = np.linalg.norm(positions[row][found[row]] - truth(scene)[found[row]], axis=1)
+            errors[name] = round(100 * float(np.median(distances)), 2)
+    return errors
 
 
 def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates: int,
@@ -166,6 +181,10 @@ def main() -> int:
     parser.add_argument("--image-size", default="320x240", help="render size WIDTHxHEIGHT (the policy benchmark's "
                                                                  "default is 320x240)")
     parser.add_argument("--oracle", type=Path, help="an earlier `kalm bench metaworld` --out (its results.json)")
+    parser.add_argument("--train-on-truth", action="store_true",
+                        help="diagnostic: train on where the distilled keypoints truly are in each demo (the "
+                             "simulator's truth) instead of where distillation matched them; detection at test "
+                             "time is unchanged. What the training keypoints' error costs.")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
 
@@ -194,7 +213,10 @@ def main() -> int:
                 results.append(row | {"success_rate": 0.0, "episodes": []})
                 print(f"{task}: distillation failed: {message}", file=sys.stderr)
                 continue
-            demos = training_demos(skill_dir, kept)
+            truth = TrueKeypoints(skill_dir, kept)
+            row["training_keypoint_error_cm"] = training_errors(skill_dir, kept, truth)
+            row["trained_on"] = "truth" if args.train_on_truth else "distilled matches"
+            demos = training_demos(skill_dir, kept, truth if args.train_on_truth else None)
             try:
                 trained = train_policy(demos, config, seed=args.seed)
             except PolicyError as exc:  # e.g. keypoints so wrong that no demo's path comes near them
@@ -202,7 +224,7 @@ def main() -> int:
                 print(f"{task}: training failed: {exc}", file=sys.stderr)
                 continue
             episodes = evaluate(world, KeypointDetector(skill_dir), trained.policy, args.seed, args.episodes,
-                                args.candidates, TrueKeypoints(skill_dir, kept))
+                                args.candidates, truth)
             row |= {"train_seconds": round(trained.seconds, 1), "training_demos": len(demos),
                     "success_rate": 100.0 * float(np.mean([e["success"] for e in episodes])),
                     "detection_failures": sum(e["reason"] == "detection" for e in episodes),

@@ -160,6 +160,10 @@ def remove_support_planes(points: np.ndarray, config: RegistrationConfig,
     cos_tol = np.cos(np.radians(config.up_tolerance_deg))
     planes: list[tuple[int, float, np.ndarray]] = []
     rng = np.random.default_rng(0)
+    # Open3D's RANSAC draws from its own global generator: seeded, the same frame gives the same planes, so a
+    # distillation or a detection is repeatable (unseeded, the lever's verified count and training keypoints
+    # changed from run to run).
+    o3d.utility.random.seed(0)
     for _ in range(config.max_planes + 4):
         remaining = np.nonzero(search)[0]
         if len(remaining) < config.plane_min_points:
@@ -701,8 +705,10 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     # again at the reference's resolution.
     finalists = results[: config.final_candidates]
     number, start = max(((r[4], r[3]) for r in finalists), key=lambda item: scorer(source, item[1])[0])
+    target = around_placement(source, start, points[keep], frame, 2 * config.icp_distance, config) \
+        or targets[number]
     final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for one hypothesis
-    fine = icp_refine(source, targets[number], start, final_icp, keep_height=support_height is not None)
+    fine = icp_refine(source, target, start, final_icp, keep_height=support_height is not None)
     score, coverage, violation, T = better(scorer, source, fine if admissible(fine) else start, start)
     if coverage < config.min_coverage:
         return None
@@ -711,6 +717,22 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
         T = canonical(T, symmetry, prefer)
     return Registration(T, score, coverage, violation, number,
                         [(r[0], r[3]) for r in results[1:6] if r[1] >= config.min_coverage])
+
+
+def around_placement(source: ObjectCloud, T: np.ndarray, points: np.ndarray, frame: RGBDFrame, margin: float,
+                     config: RegistrationConfig) -> ObjectCloud | None:
+    """The scene points (above the support) within `margin` of the reference placed by T, with normals: the
+    final ICP's target, or None when too few. Not the winner's cluster: the caller's hypotheses are tried on
+    every cluster and scored against the image, which does not depend on the cluster, so a winner can carry
+    a cluster far from where it puts the object, and colour clusters can split an object into parts (Meta-World
+    lever: most final ICPs found no correspondence there and left the hypothesis' 3.75 degree yaw step)."""
+    placed = transform_points(T, source.points)
+    distance, _ = cKDTree(placed).query(points, distance_upper_bound=margin)
+    near = points[np.isfinite(distance)]
+    if len(near) < config.min_cluster_points:
+        return None
+    normals = estimate_normals(near, radius=3 * config.voxel, toward=frame.camera_position)
+    return ObjectCloud(near, np.zeros_like(near), normals, np.zeros((len(near), 0), np.float32))
 
 
 def scaled_grid(source: ObjectCloud, config: RegistrationConfig) -> RegistrationConfig:
