@@ -258,6 +258,30 @@ def test_a_region_picks_which_of_two_identical_objects_is_registered():
         register(reference, frame, CONFIG, region=np.ones((4, 4), bool))
 
 
+def test_the_final_fit_refines_a_placement_off_every_cluster_tried():
+    """A caller's hypothesis scored on another cluster (here the only one `near` allows: a copy 33 cm away) still
+    gets the final ICP on the scene points where it puts the object: 2 deg and 6 mm off come back to the truth."""
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    pose, copy_xy = object_pose(30, (-0.05, -0.16)), (0.05, 0.16)
+    frame, _ = render(orbit(-20, 50, distance=1.0), pose, clutter=copy_at(copy_xy), name="two objects")
+    truth = pose @ np.linalg.inv(pose_ref)
+    centre = transform_points(truth, reference.points.mean(axis=0)[None])[0]
+    nudge = rigid(rotation_about_z(np.radians(2.0)), centre - rotation_about_z(np.radians(2.0)) @ centre)
+    start = nudge @ truth
+    start[:3, 3] += [0.004, -0.0045, 0.0]
+    copy_only = (np.array([copy_xy[0], copy_xy[1], 0.0]), 0.05)
+    result = register(reference, frame, CONFIG, extra=[start], search=False, near=copy_only)
+    assert result is not None
+    corners = np.array([[-0.08, -0.05, 0.0], [0.14, 0.05, 0.1], [0.0, -0.07, 0.06]])
+
+    def worst(T):
+        return np.linalg.norm(transform_points(T, corners) - transform_points(truth, corners), axis=1).max()
+
+    assert worst(start) > 0.008
+    assert worst(result.transform) < 0.003
+
+
 def test_near_keeps_registration_to_where_the_object_must_be():
     """A look-alike elsewhere (the arm's red links for a red button): only clusters near the given point are
     tried, so the one at the point is registered whichever scores higher."""
@@ -374,3 +398,22 @@ def test_canonical_turns_a_symmetric_registration_to_the_preferred_yaw_within_it
         assert np.degrees(yaw_of(turned[:3, :3])) == pytest.approx(expected, abs=1e-6)
         # the symmetry axis stays where the registration put it
         assert np.allclose(transform_points(turned, pivot[None]), transform_points(T, pivot[None]))
+
+
+def test_the_support_plane_search_is_repeatable():
+    """Open3D's RANSAC draws from a global generator: the same points give the same planes whatever ran before."""
+    import open3d as o3d
+
+    from kalm_perception.registration import remove_support_planes
+
+    rng = np.random.default_rng(3)
+    table = np.c_[rng.uniform(-0.5, 0.5, (4000, 2)), rng.normal(0.0, 0.003, 4000)]
+    shelf = np.c_[rng.uniform(-0.2, 0.2, (1500, 2)), 0.3 + rng.normal(0.0, 0.003, 1500)]
+    points = np.vstack([table, shelf])
+    config = replace(CONFIG, plane_min_points=200)
+    answers = []
+    for state in (1, 2, 3):
+        o3d.utility.random.seed(state)
+        keep, height = remove_support_planes(points, config)
+        answers.append((keep.tobytes(), height))
+    assert answers[0] == answers[1] == answers[2]
