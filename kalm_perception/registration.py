@@ -705,8 +705,7 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     # again at the reference's resolution.
     finalists = results[: config.final_candidates]
     number, start = max(((r[4], r[3]) for r in finalists), key=lambda item: scorer(source, item[1])[0])
-    target = around_placement(source, start, points[keep], frame, 2 * config.icp_distance, config) \
-        or targets[number]
+    target = around_placement(source, start, points[keep], frame, config) or targets[number]
     final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for one hypothesis
     fine = icp_refine(source, target, start, final_icp, keep_height=support_height is not None)
     score, coverage, violation, T = better(scorer, source, fine if admissible(fine) else start, start)
@@ -719,16 +718,21 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
                         [(r[0], r[3]) for r in results[1:6] if r[1] >= config.min_coverage])
 
 
-def around_placement(source: ObjectCloud, T: np.ndarray, points: np.ndarray, frame: RGBDFrame, margin: float,
+def around_placement(source: ObjectCloud, T: np.ndarray, points: np.ndarray, frame: RGBDFrame,
                      config: RegistrationConfig) -> ObjectCloud | None:
-    """The scene points (above the support) within `margin` of the reference placed by T, with normals: the
-    final ICP's target, or None when too few. Not the winner's cluster: the caller's hypotheses are tried on
-    every cluster and scored against the image, which does not depend on the cluster, so a winner can carry
-    a cluster far from where it puts the object, and colour clusters can split an object into parts (Meta-World
-    lever: most final ICPs found no correspondence there and left the hypothesis' 3.75 degree yaw step)."""
+    """The final ICP's target: the scene points (above the support) within 2 `icp_distance` of the reference
+    placed by T, with normals; None when too few. Not the winner's cluster: the caller's hypotheses are tried on
+    every cluster and scored against the image, which does not depend on the cluster, so a winner can carry a
+    cluster far from where it puts the object, and colour clusters can split an object into parts (Meta-World
+    lever: most final ICPs found no correspondence there and kept the hypothesis' 3.75 degree yaw step). Keeping
+    only points coloured like the reference was tried: no better over the cell's five tasks and the Meta-World
+    drawer and lever (docs/benchmarks.md)."""
+    margin = 2 * config.icp_distance
     placed = transform_points(T, source.points)
-    distance, _ = cKDTree(placed).query(points, distance_upper_bound=margin)
-    near = points[np.isfinite(distance)]
+    box = np.all((points >= placed.min(axis=0) - margin) & (points <= placed.max(axis=0) + margin), axis=1)
+    candidates = points[box]
+    distance, _ = cKDTree(placed).query(candidates, distance_upper_bound=margin)
+    near = candidates[np.isfinite(distance)]
     if len(near) < config.min_cluster_points:
         return None
     normals = estimate_normals(near, radius=3 * config.voxel, toward=frame.camera_position)
