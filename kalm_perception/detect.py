@@ -16,14 +16,7 @@ from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
-from kalm_perception.registration import (
-    Registration,
-    RegistrationConfig,
-    position_window,
-    retried,
-    scaled_grid,
-    yaw_window,
-)
+from kalm_perception.registration import Registration, RegistrationConfig, position_window, yaw_window
 from kalm_perception.skill import Skill, load_skill
 
 
@@ -57,8 +50,6 @@ class KeypointDetector:
         # Where the object stood across the demos (older skills: anywhere).
         self.near = position_window(self.skill.metadata.get("demo_positions", []),
                                     self.matcher.registration_config.position_margin)
-        fine = scaled_grid(self.skill.reference, self.matcher.registration_config)
-        self.fine_grid = None if fine == self.matcher.registration_config else fine  # small objects only
 
     def detect(self, frame: RGBDFrame) -> Detection:
         """Raises ProposalError when a configured VLM gives no valid answer (the message names every attempt)."""
@@ -77,16 +68,8 @@ class KeypointDetector:
         return Detection(matches, score, end - start, timings, registration, located)
 
     def register(self, frame: RGBDFrame, region: np.ndarray | None) -> Registration | None:
-        """The skill's registration in `frame`; for a small object that registers under accept_score, the better of
-        that and a search on a finer grid (`scaled_grid`). Meta-World's side button (0.15 m) seen from above found
-        its half turn on the 2.5 cm grid while the truth scored 0.57-0.72; the finer grid halved its detection
-        failures (8 -> 4). Only at run time: distilling on it lost the button's views from above (28 failures)."""
-        registration = self.matcher.register(frame, region=region, admissible=self.admissible, near=self.near)
-        if self.fine_grid is None:
-            return registration
-        return retried(registration, lambda: self.matcher.register(frame, region=region, admissible=self.admissible,
-                                                                   near=self.near, config=self.fine_grid),
-                       self.fine_grid.accept_score)
+        """The skill's registration in `frame` (`RegistrationMatcher.search` within the demos' windows)."""
+        return self.matcher.search(frame, self.admissible, self.near, region)
 
     def positions(self, detection: Detection) -> np.ndarray:
         """(K, 3) positions, NaN for keypoints not found."""

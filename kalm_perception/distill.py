@@ -30,7 +30,7 @@ from kalm_perception.reference import (
     object_extent,
     object_points,
 )
-from kalm_perception.registration import Registration, RegistrationConfig, yaw_of
+from kalm_perception.registration import Registration, RegistrationConfig, position_window, yaw_of, yaw_window
 from kalm_perception.segmentation import ScoredMask, filter_masks
 
 Progress = Callable[[str, float, str], None]  # (stage, overall progress in [0, 1], detail)
@@ -101,6 +101,10 @@ class DistillConfig:
     prompts_per_cell: int = 4
     seed_demos: int = 3           # seed demos tried, round-robin, when `run` is given several
     seed: int = 0
+    # Verify as run time will detect: in each demo, a candidate also counts as not found where the run-time search
+    # (no contact cue; the demos' yaw and position windows) places it this far (m) from the contact-checked
+    # registration (`runtime_disagreements`). 0 turns the check off.
+    runtime_tolerance: float = 0.02
 
 
 @dataclass
@@ -266,6 +270,10 @@ class Distiller:
             occluded.append([m.occluded for m in matches])
             reasons.append([m.reason for m in matches])
             registrations.append((registration, min_score))
+        if self.config.runtime_tolerance > 0:
+            self._stage("verify", base + 0.95 * span, "searching every demo as run-time detection will")
+            self._timed("verify", runtime_disagreements, matcher, reference, demos, registrations, record.candidates,
+                        self.config.runtime_tolerance, found, reasons)
         record.found, record.reasons = np.array(found, dtype=bool), reasons
         record.visible = ~np.array(occluded, dtype=bool)
         rate = found_rate(record.found, record.visible)
@@ -290,10 +298,7 @@ class Distiller:
                                     for demo, (registration, m) in zip(demos[1:], registrations, strict=True)]
         placed = [r for (r, _), per_demo in zip(registrations, matches[1:], strict=True)
                   if r is not None and any(m.found for m in per_demo)]
-        yaws = [0.0] + [round(float(np.degrees(yaw_of(r.transform[:3, :3]))), 1) for r in placed]
-        centre = reference.cloud.points.mean(axis=0)
-        positions = [[round(float(x), 4) for x in transform_points(T, centre[None])[0]]
-                     for T in [np.eye(4)] + [r.transform for r in placed]]
+        yaws, positions = demo_poses(reference, placed)
         return DistillResult(task, True, [], record.candidates[pick], record.candidate_pixels[pick], keypoint_groups,
                              reference, matches,
                              message=f"{len(pick)} keypoints from {kept}/{len(rate)} verified candidates in round "
@@ -327,6 +332,48 @@ class Distiller:
         if registration is None and (has_contacts or known is not None):
             registration = matcher.register(demo.frame)
         return registration, threshold
+
+
+def demo_poses(reference: FusedReference, placed: list[Registration]) -> tuple[list[float], list[list[float]]]:
+    """The object's yaw (deg, from the seed) and reference centre in the seed and in each registered demo: what
+    a skill records for run-time detection's yaw and position windows."""
+    yaws = [0.0] + [round(float(np.degrees(yaw_of(r.transform[:3, :3]))), 1) for r in placed]
+    centre = reference.cloud.points.mean(axis=0)
+    positions = [[round(float(x), 4) for x in transform_points(T, centre[None])[0]]
+                 for T in [np.eye(4)] + [r.transform for r in placed]]
+    return yaws, positions
+
+
+def runtime_disagreements(matcher: RegistrationMatcher, reference: FusedReference, demos: list[Demo],
+                          registrations: list[tuple[Registration | None, float | None]], candidates: np.ndarray,
+                          tolerance: float, found: list[list[bool]], reasons: list[list[str]]) -> None:
+    """Marks, in `found` and `reasons` (per verifying demo, per candidate), the candidates that run-time
+    detection would place elsewhere: each demo is searched again as `KeypointDetector` searches a new view (no
+    contact cue, within the yaw and position windows the demos give) and a candidate found under the demo's
+    contact-checked registration counts as not found where the two put it more than `tolerance` apart, or where
+    the search finds nothing. Verification then measures what the keypoints are for: being found again without a
+    demonstration. Without it, a reference the contact cues register in every demo but the search flips in new
+    views passed (Meta-World drawer seeded from demo3: 50/50 verified, 40% of its test keypoints within 2 cm). A
+    yaw-symmetric reference is not checked (its turns are equally right)."""
+    placed = [r for r, _ in registrations if r is not None]
+    if matcher.symmetry is not None or len(placed) < 2:
+        return
+    yaws, positions = demo_poses(reference, placed)
+    config = matcher.registration_config
+    admissible, near = yaw_window(yaws, config.yaw_margin_deg), position_window(positions, config.position_margin)
+    for j, (demo, (registration, _)) in enumerate(zip(demos[1:], registrations, strict=True)):
+        if registration is None or not any(found[j]):
+            continue
+        searched = matcher.search(demo.frame, admissible, near)
+        if searched is None:
+            apart = np.full(len(candidates), np.inf)
+        else:
+            apart = np.linalg.norm(transform_points(searched.transform, candidates)
+                                   - transform_points(registration.transform, candidates), axis=1)
+        for k in np.flatnonzero(np.array(found[j]) & (apart > tolerance)):
+            found[j][k] = False
+            reasons[j][k] = ("the run-time search does not find the object" if searched is None else
+                             f"the run-time search places it {100 * apart[k]:.1f} cm away")
 
 
 def _most_common(reasons: list[str]) -> str:

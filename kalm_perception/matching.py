@@ -25,6 +25,8 @@ from kalm_perception.registration import (
     RegistrationConfig,
     colours_agree,
     register,
+    retried,
+    scaled_grid,
     yaw_symmetry,
 )
 
@@ -112,6 +114,23 @@ class RegistrationMatcher:
         self.config = match_config or MatchConfig()
         self.registration_config = registration_config or RegistrationConfig()
         self.symmetry = yaw_symmetry(reference)
+        fine = scaled_grid(reference, self.registration_config)
+        self.fine_grid = None if fine == self.registration_config else fine  # small objects only
+
+    def search(self, frame: RGBDFrame, admissible: Callable[[np.ndarray], bool] | None = None,
+               near: tuple[np.ndarray, float] | None = None, region: np.ndarray | None = None
+               ) -> Registration | None:
+        """The run-time search (no contact cue): `register` within the yaw and position windows; for a small
+        object that registers under accept_score, the better of that and a search on a finer grid (`scaled_grid`).
+        Meta-World's side button (0.15 m) seen from above found its half turn on the 2.5 cm grid while the truth
+        scored 0.57-0.72; the finer grid halved its detection failures (8 -> 4). Distilling on it lost the
+        button's views from above (28 failures), so demos register on the plain grid."""
+        registration = self.register(frame, region=region, admissible=admissible, near=near)
+        if self.fine_grid is None:
+            return registration
+        return retried(registration, lambda: self.register(frame, region=region, admissible=admissible, near=near,
+                                                           config=self.fine_grid),
+                       self.fine_grid.accept_score)
 
     def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True,
                  admissible: Callable[[np.ndarray], bool] | None = None, region: np.ndarray | None = None,
