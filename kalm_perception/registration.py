@@ -36,7 +36,6 @@ from kalm_perception.geometry import (
     rigid,
     rotation_about_z,
     to_cloud,
-    to_tensor_cloud,
     transform_points,
     world_to_pixels,
 )
@@ -144,6 +143,25 @@ def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarra
     return np.asarray(cloud.points), np.asarray(cloud.colors)
 
 
+def ransac_plane(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator) -> np.ndarray:
+    """Plane (a, b, c, d), unit normal, with the most points within `threshold`, refitted to them by least squares.
+    Hand-written instead of Open3D's `segment_plane`: that one draws from a global generator across threads, so
+    the same frame gave different planes from run to run even seeded (0.2999 / 0.2998 m on a test shelf), and a
+    distillation (the lever's verified count, its training keypoints) was not repeatable."""
+    triples = points[rng.integers(0, len(points), (iterations, 3))]
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    length = np.linalg.norm(normals, axis=1)
+    ok = length > 1e-9
+    normals, triples = normals[ok] / length[ok, None], triples[ok]
+    offsets = -np.einsum("hc,hc->h", normals, triples[:, 0])
+    counts = (np.abs(points @ normals.T + offsets) <= threshold).sum(axis=0)
+    best = int(np.argmax(counts))
+    inliers = points[np.abs(points @ normals[best] + offsets[best]) <= threshold]
+    centre = inliers.mean(axis=0)
+    normal = np.linalg.svd(inliers - centre, full_matrices=False)[2][-1]
+    return np.append(normal, -normal @ centre)
+
+
 def remove_support_planes(points: np.ndarray, config: RegistrationConfig,
                           support_height: float | None = None) -> tuple[np.ndarray, float | None]:
     """Mask of points above the support plane (table), and its height.
@@ -160,19 +178,13 @@ def remove_support_planes(points: np.ndarray, config: RegistrationConfig,
     cos_tol = np.cos(np.radians(config.up_tolerance_deg))
     planes: list[tuple[int, float, np.ndarray]] = []
     rng = np.random.default_rng(0)
-    # Open3D's RANSAC draws from its own global generator: seeded, the same frame gives the same planes, so a
-    # distillation or a detection is repeatable (unseeded, the lever's verified count and training keypoints
-    # changed from run to run).
-    o3d.utility.random.seed(0)
     for _ in range(config.max_planes + 4):
         remaining = np.nonzero(search)[0]
         if len(remaining) < config.plane_min_points:
             break
         # RANSAC on a subsample (the plane is large), inliers counted on every remaining point.
         sample = remaining if len(remaining) <= 6000 else rng.choice(remaining, 6000, replace=False)
-        model, _ = to_tensor_cloud(points[sample]).segment_plane(
-            distance_threshold=config.plane_distance, ransac_n=3, num_iterations=150)
-        model = model.numpy()
+        model = ransac_plane(points[sample], config.plane_distance, 150, rng)
         normal = model[:3] / np.linalg.norm(model[:3])
         distance = np.abs(points[remaining] @ model[:3] + model[3]) / np.linalg.norm(model[:3])
         inliers = remaining[distance <= config.plane_distance]

@@ -235,3 +235,42 @@ def test_the_seed_is_a_demo_where_the_object_is_seen_alone_and_whole():
     assert extents[0] is None and extents[1] < 0.1 < 0.15 < extents[2] < 0.3, extents
     assert seed_order(demos, contacts, config=REGISTRATION) == [2, 3, 0, 1]  # whole (75 before 10 deg) first
     assert seed_order(demos[:1] * 2, contacts[:1] * 2, config=REGISTRATION) == [0, 1]  # none alone: by view
+
+
+def test_verification_counts_a_candidate_the_run_time_search_places_elsewhere_as_not_found():
+    """Per demo: under the contact-checked registration a candidate is found; where the search run-time detection
+    makes (no contact cue) puts it over the tolerance away, or finds nothing, it is not found, with the reason."""
+    from types import SimpleNamespace
+
+    from kalm_perception.distill import runtime_disagreements
+    from kalm_perception.geometry import rigid
+    from kalm_perception.registration import Registration
+
+    candidates = np.array([[0.0, 0.0, 0.1], [0.1, 0.0, 0.1], [0.0, 0.1, 0.1]])
+    shifted = rigid(np.eye(3), np.array([0.05, 0.0, 0.0]))
+    searched = {"same": Registration(np.eye(4), 0.9, 0.5, 0.0, 0), "shifted": Registration(shifted, 0.9, 0.5, 0.0, 0),
+                "none": None}
+    demos = [SimpleNamespace(frame="seed")] + [SimpleNamespace(frame=name) for name in searched]
+    asked = []
+
+    def search(frame, admissible, near):
+        asked.append((frame, admissible is not None, near is not None))
+        return searched[frame]
+
+    matcher = SimpleNamespace(symmetry=None, registration_config=REGISTRATION, search=search)
+    reference = SimpleNamespace(cloud=SimpleNamespace(points=candidates))
+    registrations = [(Registration(np.eye(4), 0.8, 0.5, 0.0, 0), 0.0)] * 3
+    found = [[True, True, False]] * 3
+    found, reasons = [list(f) for f in found], [["", "", "occluded"] for _ in found]
+    runtime_disagreements(matcher, reference, demos, registrations, candidates, 0.02, found, reasons)
+    assert [frame for frame, _, _ in asked] == ["same", "shifted", "none"]
+    assert all(window and place for _, window, place in asked)  # searched within the demos' windows
+    assert found == [[True, True, False], [False, False, False], [False, False, False]]
+    assert reasons[1][:2] == ["the run-time search places it 5.0 cm away"] * 2 and reasons[1][2] == "occluded"
+    assert reasons[2][0] == "the run-time search does not find the object"
+
+    symmetric = SimpleNamespace(symmetry=object(), registration_config=REGISTRATION, search=search)
+    untouched = [[True, True, False]] * 3
+    runtime_disagreements(symmetric, reference, demos, registrations, candidates, 0.02,
+                          [list(f) for f in untouched], [[""] * 3 for _ in untouched])
+    assert len(asked) == 3  # a yaw-symmetric reference is not searched again

@@ -401,7 +401,7 @@ def test_canonical_turns_a_symmetric_registration_to_the_preferred_yaw_within_it
 
 
 def test_the_support_plane_search_is_repeatable():
-    """Open3D's RANSAC draws from a global generator: the same points give the same planes whatever ran before."""
+    """The same points give the same planes whatever ran before (Open3D's own RANSAC did not, across threads)."""
     import open3d as o3d
 
     from kalm_perception.registration import remove_support_planes
