@@ -5,7 +5,9 @@ segmenter; after NMS and confidence filtering the proposer picks one mask; farth
 the mask gives N_c candidates; phi is run in every other demo; a candidate is kept if it is found in at least
 (1 - delta) of the demos in which it is not occluded, and unoccluded in at least `min_visible` of them (the
 paper counts every demo; with its camera range a point is often hidden by the object itself, see `found_rate`);
-the round succeeds if kept / N_c >= gamma and at least `min_keypoints` are kept.
+the round succeeds if kept / N_c >= gamma and at least `min_keypoints` are kept. "Found" in a demo means found
+under the demo's registration (checked against its gripper contact) and put within `runtime_tolerance` of
+there by the search run-time detection makes (no contact cue; `runtime_disagreements`).
 Otherwise the proposer is asked again with the failure as feedback, up to `max_rounds`.
 """
 
