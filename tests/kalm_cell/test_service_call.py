@@ -63,21 +63,19 @@ def test_a_non_positive_resend_interval_is_refused():
 
 
 def test_over_rclpy_a_slow_answer_is_used_and_the_copies_answers_are_dropped(ros):
-    """A real service whose first answer is slower than the resend interval: the caller gets that answer, and
-    its next call gets its own answer, not one to a copy of the first request."""
+    """A real service whose first answer comes only after the request was sent again: the caller gets that
+    answer, and its next call gets its own answer, not one to a copy of the first request."""
     import rclpy
     from std_srvs.srv import Trigger
 
     served: list[int] = []
-    lock = threading.Lock()
+    resent = threading.Event()
 
     def serve(_request, response):
-        with lock:
-            served.append(len(served) + 1)
-            number = served[-1]
-        if number == 1:
-            time.sleep(0.6)
-        response.success, response.message = True, f"answer {number}"
+        served.append(len(served) + 1)
+        if served[-1] == 1:
+            assert resent.wait(timeout=20.0), "the request was not sent again"
+        response.success, response.message = True, f"answer {served[-1]}"
         return response
 
     server = rclpy.create_node("resend_test_server", context=ros.context)
@@ -86,11 +84,20 @@ def test_over_rclpy_a_slow_answer_is_used_and_the_copies_answers_are_dropped(ros
         ros.executor.add_node(server)
         client = ros.node.create_client(Trigger, "/resend_test/trigger")
         assert client.wait_for_service(timeout_sec=10.0)
-        first = call_with_resend(client, Trigger.Request(), timeout=10.0, resend_after=0.2)
-        assert first is not None and first.message == "answer 1"
-        second = call_with_resend(client, Trigger.Request(), timeout=10.0, resend_after=10.0)
-        assert second is not None and second.message == f"answer {len(served)}"
-        assert len(served) >= 3  # the first request was sent again while its answer was slow
+        sends = []
+        send = client.call_async
+
+        def counted(request):
+            sends.append(request)
+            if len(sends) >= 2:
+                resent.set()
+            return send(request)
+
+        client.call_async = counted
+        first = call_with_resend(client, Trigger.Request(), timeout=30.0, resend_after=0.2)
+        assert first is not None and first.message == "answer 1" and len(sends) >= 2
+        second = call_with_resend(client, Trigger.Request(), timeout=30.0, resend_after=30.0)
+        assert second is not None and second.message == f"answer {len(sends)}"  # the copies were answered first
     finally:
         ros.executor.remove_node(server)
         server.destroy_node()
