@@ -94,14 +94,19 @@ class TrueKeypoints:
         return object_world(self.local, scene.object_pose)
 
 
+def distilled_matches(skill_dir: Path) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """skill.json's demo names and, per demo in that order, the keypoints distillation matched (K, 3) and found."""
+    names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
+    with np.load(skill_dir / "keypoints.npz") as data:
+        return names, data["match_positions"], data["match_found"].astype(bool)
+
+
 def training_demos(skill_dir: Path, kept: list[tuple], truth: TrueKeypoints | None = None):
     """DemoRecords with the keypoints distillation matched in each demo (rows follow skill.json's demo_names,
     the demos' frame names), or, with `truth` (a diagnostic), where those keypoints truly are in each demo."""
     from kalm_policy.dataset import DemoRecord
 
-    names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
-    with np.load(skill_dir / "keypoints.npz") as data:
-        positions, found = data["match_positions"], data["match_found"].astype(bool)
+    names, positions, found = distilled_matches(skill_dir)
     records = []
     for row, name in enumerate(names):
         scene, demo = kept[int(name.removeprefix("demo"))]
@@ -114,9 +119,7 @@ def training_demos(skill_dir: Path, kept: list[tuple], truth: TrueKeypoints | No
 
 def training_errors(skill_dir: Path, kept: list[tuple], truth: TrueKeypoints) -> dict[str, float]:
     """Median error (cm) of the keypoints distillation matched in each demo, against the simulator's truth."""
-    names = json.loads((skill_dir / "skill.json").read_text())["demo_names"]
-    with np.load(skill_dir / "keypoints.npz") as data:
-        positions, found = data["match_positions"], data["match_found"].astype(bool)
+    names, positions, found = distilled_matches(skill_dir)
     errors = {}
     for row, name in enumerate(names):
         if found[row].any():

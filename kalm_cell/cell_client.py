@@ -18,6 +18,7 @@ from kalm_cell.errors import CliError
 from kalm_cell.service_call import call_with_resend
 
 POLL = 0.02
+RESET_TIMEOUT = 60.0  # s for the sim reset (sent again after a third of it without an answer)
 
 
 @dataclass
@@ -114,10 +115,10 @@ class CellClient:
     def reset(self, task: str, seed: int, settle: float = 1.0) -> None:
         from kalm_msgs.srv import ResetCell
 
-        response = call_with_resend(self.reset_client, ResetCell.Request(task=task, seed=seed), 60.0,
-                                    resend_after=20.0)
+        response = call_with_resend(self.reset_client, ResetCell.Request(task=task, seed=seed), RESET_TIMEOUT,
+                                    resend_after=RESET_TIMEOUT / 3)
         if response is None:
-            raise CliError(f"{graph_names.SIM_RESET}: no answer within 60 s")
+            raise CliError(f"{graph_names.SIM_RESET}: no answer within {RESET_TIMEOUT:.0f} s")
         if not response.success:
             raise CliError(f"{graph_names.SIM_RESET}: {response.message}")
         self._task_state = None

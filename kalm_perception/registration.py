@@ -146,8 +146,8 @@ def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarra
 def ransac_plane(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator) -> np.ndarray:
     """Plane (a, b, c, d), unit normal, with the most points within `threshold`, refitted to them by least squares.
     Hand-written instead of Open3D's `segment_plane`: that one draws from a global generator across threads, so
-    the same frame gave different planes from run to run even seeded (0.2999 / 0.2998 m on a test shelf), and a
-    distillation (the lever's verified count, its training keypoints) was not repeatable."""
+    the same frame gave different planes from run to run even seeded, and a distillation (the lever's verified
+    count) was not repeatable."""
     triples = points[rng.integers(0, len(points), (iterations, 3))]
     normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
     length = np.linalg.norm(normals, axis=1)
@@ -185,8 +185,8 @@ def remove_support_planes(points: np.ndarray, config: RegistrationConfig,
         # RANSAC on a subsample (the plane is large), inliers counted on every remaining point.
         sample = remaining if len(remaining) <= 6000 else rng.choice(remaining, 6000, replace=False)
         model = ransac_plane(points[sample], config.plane_distance, 150, rng)
-        normal = model[:3] / np.linalg.norm(model[:3])
-        distance = np.abs(points[remaining] @ model[:3] + model[3]) / np.linalg.norm(model[:3])
+        normal = model[:3]
+        distance = np.abs(points[remaining] @ normal + model[3])
         inliers = remaining[distance <= config.plane_distance]
         if len(inliers) < config.plane_min_points:
             break
@@ -738,7 +738,7 @@ def around_placement(source: ObjectCloud, T: np.ndarray, points: np.ndarray, fra
     cluster far from where it puts the object, and colour clusters can split an object into parts (Meta-World
     lever: most final ICPs found no correspondence there and kept the hypothesis' 3.75 degree yaw step). Keeping
     only points coloured like the reference was tried: no better over the cell's five tasks and the Meta-World
-    drawer and lever (docs/benchmarks.md)."""
+    drawer and lever."""
     margin = 2 * config.icp_distance
     placed = transform_points(T, source.points)
     box = np.all((points >= placed.min(axis=0) - margin) & (points <= placed.max(axis=0) + margin), axis=1)

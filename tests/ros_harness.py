@@ -41,8 +41,9 @@ class RosHarness:
 
     def call(self, service_type, name: str, request, timeout: float = 30.0, appear_timeout: float | None = None):
         """Call an idempotent service and wait for its answer (fails the test if none comes); the service may
-        take `appear_timeout` s (default `timeout`) to appear, e.g. a node process still starting. Like the
-        executive, a request is sent again after a third of `timeout` without an answer (kalm_cell.service_call)."""
+        take `appear_timeout` s (default `timeout`) to appear, e.g. a node process still starting. A request
+        is sent again after a third of `timeout` without an answer (kalm_cell.service_call: Fast DDS can drop the
+        answer to a client it has just discovered)."""
         from kalm_cell.service_call import call_with_resend
 
         clients = self.__dict__.setdefault("_service_clients", {})
