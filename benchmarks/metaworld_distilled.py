@@ -188,6 +188,9 @@ def main() -> int:
                         help="diagnostic: train on where the distilled keypoints truly are in each demo (the "
                              "simulator's truth) instead of where distillation matched them; detection at test "
                              "time is unchanged. What the training keypoints' error costs.")
+    parser.add_argument("--distill-only", action="store_true",
+                        help="diagnostic: stop after distillation and the training keypoints' error (no training, "
+                             "no episodes)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
 
@@ -218,6 +221,10 @@ def main() -> int:
                 continue
             truth = TrueKeypoints(skill_dir, kept)
             row["training_keypoint_error_cm"] = training_errors(skill_dir, kept, truth)
+            print(f"{task}: training keypoint error (cm) {row['training_keypoint_error_cm']}", flush=True)
+            if args.distill_only:
+                results.append(row | {"success_rate": None, "episodes": []})
+                continue
             row["trained_on"] = "truth" if args.train_on_truth else "distilled matches"
             demos = training_demos(skill_dir, kept, truth if args.train_on_truth else None)
             try:
@@ -244,6 +251,8 @@ def main() -> int:
     table = ["| task | oracle keypoints | distilled keypoints | difference | detection failures | detection median | "
              "keypoint error, median: successes / failed executions |", "|---|---|---|---|---|---|---|"]
     for row in results:
+        if row["success_rate"] is None:  # --distill-only
+            continue
         oracle_rate = row["oracle_success_rate"]
         difference = "" if oracle_rate is None else f"{row['success_rate'] - oracle_rate:+.0f}"
         table.append(f"| {row['task']} | {oracle_rate if oracle_rate is not None else '-'} | "

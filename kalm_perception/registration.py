@@ -611,6 +611,8 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
         window = admissible if isinstance(admissible, YawWindow) else None
         hypotheses += grid_hypotheses(source, target, scorer, config, support_known, window)
         hypotheses += ransac_hypotheses(source, target, config, rng)
+    if support_known:  # reference and scene stand on the same table: no vertical offset (the contact cues' and
+        hypotheses = [on_support(T) for T in hypotheses]  # FPFH's hypotheses carry one, which ICP then kept)
     hypotheses = [T for T in hypotheses if admissible(T)]  # before ranking: refinement is spent on these only
     if not hypotheses:
         return []
@@ -623,6 +625,13 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
             T = icp_refine(small_source, small_target, start, config, keep_height=support_known)
             refined.append(better(scorer, small_source, T, start))
     return sorted(refined, key=lambda item: -item[0])
+
+
+def on_support(T: np.ndarray) -> np.ndarray:
+    """T without its vertical offset."""
+    level = np.array(T, dtype=float)
+    level[2, 3] = 0.0
+    return level
 
 
 def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start: np.ndarray

@@ -101,7 +101,11 @@ class SceneRenderer:
         world_from_camera[:3, :3] = np.stack([right, -up, forward], axis=1)
         world_from_camera[:3, 3] = position
         focal = 0.5 * self.height / np.tan(np.radians(self.model.vis.global_.fovy) / 2)
-        intrinsics = np.array([[focal, 0.0, self.width / 2], [0.0, focal, self.height / 2], [0.0, 0.0, 1.0]])
+        # Pixel (u, v) is centred on its integer index, so the principal point is at (W - 1) / 2, (H - 1) / 2
+        # (MuJoCo's rays through the pixel centres agree with the depth render there; W / 2 put every
+        # back-projected point half a pixel off, 3-4 mm at 2 m, and cost the lever's demos 0.4-0.9 cm).
+        intrinsics = np.array([[focal, 0.0, (self.width - 1) / 2], [0.0, focal, (self.height - 1) / 2],
+                               [0.0, 0.0, 1.0]])
         return CameraModel(intrinsics, world_from_camera, self.width, self.height)
 
     def rgb(self, data: mujoco.MjData, camera: mujoco.MjvCamera) -> np.ndarray:

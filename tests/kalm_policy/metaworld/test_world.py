@@ -106,6 +106,31 @@ def test_depth_intrinsics_and_extrinsics_agree_with_the_keypoints(world):
         assert np.linalg.norm(point - keypoint) < 0.015 + 2 * footprint
 
 
+@pytest.mark.parametrize("world", ["lever-pull"], indirect=True)  # one renderer alive at a time (osmesa)
+def test_each_pixel_sees_along_the_ray_through_its_centre(world):
+    """The rendered depth at pixel (u, v) is where MuJoCo's ray through that pixel's centre, as the camera model
+    back-projects it, hits the scene: a principal point half a pixel off (W / 2 instead of (W - 1) / 2) is
+    1.7 mm off at the median here and put the lever's demo keypoints 0.4-0.9 cm off."""
+    import mujoco
+
+    scene = world.reset(3)
+    rng = np.random.default_rng(0)
+    u, v = rng.integers(0, scene.camera.width, 600), rng.integers(0, scene.camera.height, 600)
+    depth = scene.depth[v, u]
+    keep = np.isfinite(depth) & (depth > 0) & (depth < 5)
+    origin = scene.camera.world_from_camera[:3, 3]
+    forward = scene.camera.world_from_camera[:3, 2]
+    ends = scene.camera.backproject(u[keep], v[keep], np.ones(int(keep.sum())))
+    differences, geom = [], np.zeros(1, np.int32)
+    for end, seen in zip(ends, depth[keep], strict=True):
+        ray = (end - origin) / np.linalg.norm(end - origin)
+        distance = mujoco.mj_ray(world.model, world.data, origin, ray, None, 1, -1, geom)
+        if distance >= 0:
+            differences.append(distance * (ray @ forward) - seen)
+    assert len(differences) > 100
+    assert np.median(np.abs(differences)) < 5e-4
+
+
 @pytest.mark.parametrize("world", ["drawer-open"], indirect=True)  # one renderer alive at a time (osmesa)
 def test_views_where_the_arm_hides_the_object_are_rejected(world):
     from kalm_policy.metaworld.camera import ViewSample
