@@ -20,6 +20,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import mujoco  # noqa: E402
 
+from kalm_cell.sim.camera import intrinsics_from_fovy  # noqa: E402
 from kalm_perception.geometry import RGBDFrame, rigid  # noqa: E402
 
 # task -> root body of the object (its subtree is "the object")
@@ -159,9 +160,7 @@ class MetaWorldScenes:
         return body
 
     def intrinsics(self) -> np.ndarray:
-        fovy = np.radians(self.model.vis.global_.fovy)
-        f = 0.5 * self.height / np.tan(fovy / 2)
-        return np.array([[f, 0, (self.width - 1) / 2], [0, f, (self.height - 1) / 2], [0, 0, 1.0]])
+        return intrinsics_from_fovy(self.model.vis.global_.fovy, self.width, self.height).matrix
 
     def camera_pose(self, camera: mujoco.MjvCamera) -> np.ndarray:
         """Optical-frame pose (x right, y down, z forward) of the free camera as rendered."""

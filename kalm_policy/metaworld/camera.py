@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from kalm_cell.sim.camera import intrinsics_from_fovy
+
 ELEVATION_RANGE = (0.0, np.pi / 2)
 AZIMUTH_RANGE = (-np.pi / 2, np.pi / 2)
 DISTANCE_RANGE = (1.5, 2.0)
@@ -100,12 +102,10 @@ class SceneRenderer:
         world_from_camera = np.eye(4)
         world_from_camera[:3, :3] = np.stack([right, -up, forward], axis=1)
         world_from_camera[:3, 3] = position
-        focal = 0.5 * self.height / np.tan(np.radians(self.model.vis.global_.fovy) / 2)
-        # Pixel (u, v) is centred on its integer index, so the principal point is at (W - 1) / 2, (H - 1) / 2
-        # (MuJoCo's rays through the pixel centres agree with the depth render there; W / 2 put every
-        # back-projected point half a pixel off, 3-4 mm at 2 m, and cost the lever's demos 0.4-0.9 cm).
-        intrinsics = np.array([[focal, 0.0, (self.width - 1) / 2], [0.0, focal, (self.height - 1) / 2],
-                               [0.0, 0.0, 1.0]])
+        # The sim cell's intrinsics (principal point at (W - 1) / 2, (H - 1) / 2: pixel centres on integer
+        # indices). W / 2 here put every back-projected point half a pixel off, 3-4 mm at 2 m, and cost the
+        # distilled lever 26 points of policy success (docs/benchmarks.md).
+        intrinsics = intrinsics_from_fovy(self.model.vis.global_.fovy, self.width, self.height).matrix
         return CameraModel(intrinsics, world_from_camera, self.width, self.height)
 
     def rgb(self, data: mujoco.MjData, camera: mujoco.MjvCamera) -> np.ndarray:
