@@ -282,6 +282,23 @@ def test_the_final_fit_refines_a_placement_off_every_cluster_tried():
     assert worst(result.transform) < 0.003
 
 
+def test_on_a_known_table_a_hypothesis_loses_its_vertical_offset():
+    """Contact cues and FPFH matches give hypotheses a few millimetres up or down; on a table of known height
+    the object stands where the seed's did, and ICP (which keeps the height there) must not keep that offset
+    (Meta-World lever: 0.2-0.8 cm of its demos' keypoint error)."""
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    pose = object_pose(30, (0.05, -0.03))
+    frame, _ = render(orbit(-40, 45), pose, name="scene")
+    truth = pose @ np.linalg.inv(pose_ref)
+    raised = truth.copy()
+    raised[2, 3] += 0.008
+    result = register(reference, frame, CONFIG, extra=[raised], search=False, support_height=0.0)
+    assert result is not None
+    assert abs(result.transform[2, 3] - truth[2, 3]) < 1e-9
+    assert np.linalg.norm(result.transform[:2, 3] - truth[:2, 3]) < 0.005
+
+
 def test_near_keeps_registration_to_where_the_object_must_be():
     """A look-alike elsewhere (the arm's red links for a red button): only clusters near the given point are
     tried, so the one at the point is registered whichever scores higher."""
