@@ -75,6 +75,9 @@ class RegistrationConfig:
     chroma_tolerance: float = 0.04  # shading-invariant colour distance for the object's points
     icp_distance: float = 0.015
     icp_iterations: int = 10
+    # ICP stops once an iteration changes fitness and RMSE by less than this (relative). 1e-4 against Open3D's
+    # 1e-6: the same cell detections to 0.2 mm, 20-40 ms less per view (docs/benchmarks.md).
+    icp_convergence: float = 1e-4
     icp_score_drop: float = 0.1  # an ICP result scoring this much below its start is dropped (`better`)
     free_space_margin: float = 0.015
     free_space_weight: float = 1.0
@@ -567,9 +570,10 @@ def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: 
               (0.02, registration.TransformationEstimationPointToPoint())] if coarse else \
         [(config.icp_distance, registration.TransformationEstimationPointToPlane())]
     source_cloud, target_cloud = to_cloud(source.points), _with_normals(target)
+    criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
+                                                   config.icp_iterations)
     for distance, estimation in stages:
-        result = registration.registration_icp(source_cloud, target_cloud, distance, T, estimation,
-                                               registration.ICPConvergenceCriteria(max_iteration=config.icp_iterations))
+        result = registration.registration_icp(source_cloud, target_cloud, distance, T, estimation, criteria)
         moved = upright(np.asarray(result.transformation), pivot)
         if keep_height:
             moved[2, 3] = T[2, 3]
@@ -602,28 +606,35 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
                         ) -> list[tuple[float, float, float, np.ndarray]]:
     """Refined hypotheses for one cluster as (score, coverage, violation, T), best first, all on 1 cm clouds.
 
-    Every hypothesis (yaw grid, FPFH RANSAC, caller's extras) is scored; the best `refine_top` get an ICP from
-    the hypothesis itself and after a coarse ICP, and a new score. `register` refines only the final winner at
-    full resolution.
+    The caller's extras and the yaw grid are scored first; the best `refine_top` get an ICP from the hypothesis
+    itself and after a coarse ICP, and a new score. Only when none reaches `accept_score` are FPFH RANSAC's
+    hypotheses (the target's FPFH computed here) refined the same way: over the cell's five tasks they changed no
+    detection, and the target's FPFH cost 60-70 ms per view (docs/benchmarks.md). `register` refines only the
+    final winner at full resolution.
     """
+    small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
+
+    def refine(hypotheses: list[np.ndarray]) -> list[tuple[float, float, float, np.ndarray]]:
+        if support_known:  # reference and scene stand on the same table: no vertical offset (the contact cues'
+            hypotheses = [on_support(T) for T in hypotheses]  # and FPFH's hypotheses carry one, ICP kept it)
+        hypotheses = [T for T in hypotheses if admissible(T)]  # before ranking: refinement is spent on these only
+        coarse = sorted(((scorer(small_source, T)[0], k) for k, T in enumerate(hypotheses)), reverse=True)
+        refined = []
+        for _, k in coarse[: config.refine_top]:
+            pulled_in = icp_refine(small_source, small_target, hypotheses[k], config, True, support_known)
+            for start in (hypotheses[k], pulled_in):
+                T = icp_refine(small_source, small_target, start, config, keep_height=support_known)
+                refined.append(better(scorer, small_source, T, start))
+        return refined
+
     hypotheses = list(extra or [])
     if search:
         window = admissible if isinstance(admissible, YawWindow) else None
         hypotheses += grid_hypotheses(source, target, scorer, config, support_known, window)
-        hypotheses += ransac_hypotheses(source, target, config, rng)
-    if support_known:  # reference and scene stand on the same table: no vertical offset (the contact cues' and
-        hypotheses = [on_support(T) for T in hypotheses]  # FPFH's hypotheses carry one, which ICP then kept)
-    hypotheses = [T for T in hypotheses if admissible(T)]  # before ranking: refinement is spent on these only
-    if not hypotheses:
-        return []
-    small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
-    coarse = sorted(((scorer(small_source, T)[0], k) for k, T in enumerate(hypotheses)), reverse=True)
-    refined = []
-    for _, k in coarse[: config.refine_top]:
-        pulled_in = icp_refine(small_source, small_target, hypotheses[k], config, True, support_known)
-        for start in (hypotheses[k], pulled_in):
-            T = icp_refine(small_source, small_target, start, config, keep_height=support_known)
-            refined.append(better(scorer, small_source, T, start))
+    refined = refine(hypotheses)
+    if search and max((r[0] for r in refined), default=-np.inf) < config.accept_score:
+        target = replace(target, fpfh=compute_fpfh(target.points, target.normals, config.fpfh_radius))
+        refined += refine(ransac_hypotheses(source, target, config, rng))
     return sorted(refined, key=lambda item: -item[0])
 
 
@@ -704,8 +715,8 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
         candidates = in_region_first(candidates, points, frame, region)
     for number, index in enumerate(candidates):
         normals = estimate_normals(points[index], radius=3 * config.voxel, toward=frame.camera_position)
-        fpfh = compute_fpfh(points[index], normals, config.fpfh_radius) if search else np.zeros((len(index), 33))
-        target = ObjectCloud(points[index], colors[index], normals, fpfh)
+        # FPFH only when RANSAC runs (`register_to_cluster`)
+        target = ObjectCloud(points[index], colors[index], normals, np.zeros((len(index), 0), np.float32))
         targets.append(target)
         for score, coverage, violation, T in register_to_cluster(source, target, scorer, config, rng, extra,
                                                                   search, support_height is not None, admissible):
@@ -715,8 +726,9 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
             break
     if search and results:
         best = max(results, key=lambda item: item[0])
+        window = admissible if isinstance(admissible, YawWindow) else None
         results += [(*r, best[4]) for r in flip_alternatives(source, targets[best[4]], best[3], scorer, config,
-                                                                  support_height is not None, symmetry)
+                                                                  support_height is not None, symmetry, window)
                     if admissible(r[3])]
     if not results:
         return None
@@ -776,15 +788,21 @@ def shading_invariant(colors: np.ndarray) -> np.ndarray:
 
 
 def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, scorer: SceneScorer,
-                      config: RegistrationConfig, keep_height: bool = False, symmetry: YawSymmetry | None = None
-                      ) -> list[tuple[float, float, float, np.ndarray]]:
+                      config: RegistrationConfig, keep_height: bool = False, symmetry: YawSymmetry | None = None,
+                      window: YawWindow | None = None) -> list[tuple[float, float, float, np.ndarray]]:
     """The winner turned by 90, 180 and 270 degrees about its centre and also shifted along the object's own
     axes, each searched locally and refined on 1 cm clouds. Box-like objects fit their own quarter turns well, so
     the turns are always compared explicitly; and a quarter turn that keeps the visible face in place moves an
     oblong object's centre by the difference of its half-lengths (the drawer's 7-9 cm), beyond the local search.
-    Turns of the reference's own `symmetry` look the same and are not tried."""
+    Turns of the reference's own `symmetry` look the same and are not tried, nor turns that leave the yaw
+    `window` by more than the local search and ICP can bring back (two coarse yaw steps): the caller drops what
+    ends outside it, and at run time the demos' window rules most turns out (3-4 of the 10-13 ICPs per view)."""
     turns = [turn for turn in (0.5 * np.pi, np.pi, 1.5 * np.pi) if symmetry is None or not (
         symmetry.order == 0 or np.any(angle_between(symmetry.turns(), turn) < 1e-6))]
+    if window is not None:
+        reach = 2 * (2 * np.pi / config.yaw_steps)
+        wider = YawWindow(window.centre, window.half_width + reach)
+        turns = [turn for turn in turns if wider.allows(np.array([yaw_of(T[:3, :3]) + turn]))[0]]
     if not turns:
         return []
     pivot = source.points.mean(axis=0)

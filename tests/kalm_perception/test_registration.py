@@ -80,6 +80,40 @@ def test_the_quarter_turns_are_searched_beyond_the_winners_own_centre():
     assert min(errors) < 0.015
 
 
+def test_only_turns_the_yaw_window_can_admit_are_tried():
+    """At run time the demos' yaw window rules most quarter turns out: they are not searched and refined only
+    for the caller to drop them."""
+    from kalm_perception.registration import YawWindow, yaw_of
+
+    reference, scorer, centre = scored_view()
+    above = scorer.frame.valid & (scorer.frame.points_world()[..., 2] > 0.004)
+    target = make_object_cloud(scorer.frame.points_world()[above], scorer.frame.rgb[above] / 255.0, CONFIG)
+    assert len(flip_alternatives(reference, target, np.eye(4), scorer, CONFIG)) == 3
+    narrow = YawWindow(0.0, np.radians(30.0))
+    assert flip_alternatives(reference, target, np.eye(4), scorer, CONFIG, window=narrow) == []
+    half_turn = YawWindow(np.pi, np.radians(30.0))
+    answers = flip_alternatives(reference, target, np.eye(4), scorer, CONFIG, window=half_turn)
+    assert len(answers) == 1 and abs(abs(yaw_of(answers[0][3][:3, :3])) - np.pi) < np.radians(30.0)
+
+
+def test_fpfh_ransac_runs_only_when_the_grid_does_not_register(monkeypatch):
+    """The target's FPFH and RANSAC cost 60-90 ms a view at run time and changed no cell detection: they are
+    computed only when the grid's and the caller's hypotheses refine under accept_score."""
+    import kalm_perception.registration as registration
+
+    calls = []
+    original = registration.ransac_hypotheses
+    monkeypatch.setattr(registration, "ransac_hypotheses", lambda *a, **k: calls.append(1) or original(*a, **k))
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    frame, _ = render(orbit(-40, 45), object_pose(30, (0.05, -0.03)), name="scene")
+    assert register(reference, frame, replace(CONFIG, hue_tolerance_deg=0.0)) is not None
+    assert calls == []
+    unreachable = replace(CONFIG, hue_tolerance_deg=0.0, accept_score=1.01)
+    assert register(reference, frame, unreachable) is not None
+    assert len(calls) >= 1
+
+
 def test_the_batched_scorer_agrees_with_the_single_one():
     """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone, when
     the single scorer counts the reference's hidden faces too (the grid search does)."""
