@@ -858,21 +858,25 @@ def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray,
     with a point within near's radius of its point, in x and y, when given), largest first.
 
     Colour first: it separates the object from a wall or tray it touches, which geometry alone merges, and the
-    button's pure red from the arm's paler red (a hue rule would merge them). Where too few points match the
-    reference's colours (lighting, a plain object), or none of their clusters fits (a red cap lit pink from above),
-    all points above the support are clustered instead.
+    button's pure red from the arm's paler red (a hue rule would merge them). Then the clusters of all points
+    above the support (up to `max_clusters` more; those mostly made of an earlier cluster are skipped): the
+    object's own colour may not match the reference's (a red cap lit pink from above, a button seen in shade while
+    the arm's red links match; Meta-World's side button, 16 of 100 views not found). `register` stops at the first
+    cluster registered well, so the extra clusters cost time only where the coloured ones failed.
     """
     kept = np.nonzero(keep)[0]
     distance, _ = cKDTree(shading_invariant(source.colors)).query(shading_invariant(colors[kept]),
                                                                   distance_upper_bound=config.chroma_tolerance)
     coloured = kept[np.isfinite(distance)]
     pools = [coloured, kept] if len(coloured) >= 0.3 * len(source.points) else [kept]
+    chosen: list[np.ndarray] = []
     for pool in pools:
+        listed = np.concatenate(chosen) if chosen else np.zeros(0, dtype=int)
         fitting = [pool[group] for group in clusters(points[pool], config)
-                   if _fits(points[pool[group]], source, config, near)]
-        if fitting:
-            return fitting[: config.max_clusters]
-    return []
+                   if _fits(points[pool[group]], source, config, near)
+                   and np.isin(pool[group], listed).mean() <= 0.5]
+        chosen += fitting[: config.max_clusters]
+    return chosen
 
 
 def _fits(cluster: np.ndarray, source: ObjectCloud, config: RegistrationConfig,

@@ -173,6 +173,23 @@ def test_when_no_cluster_of_the_reference_colour_fits_every_cluster_is_tried():
     assert len(found) == 1 and set(found[0].tolist()) <= set(range(len(wall), len(points)))
 
 
+def test_a_look_alike_of_the_reference_colour_does_not_hide_the_object_in_shade():
+    """A red arm link of the object's size matches the reference's colour and the object, seen in shade, does
+    not: the link's cluster comes first, and the object's cluster (from all points above the table) after it, so
+    registration can still reach it (Meta-World's side button: 16 of 100 views had only the link tried)."""
+    rng = np.random.default_rng(0)
+    cap = rng.uniform([0.0, 0.0, 0.1], [0.08, 0.08, 0.14], (400, 3))
+    reference = make_object_cloud(cap, np.tile([0.8, 0.05, 0.05], (len(cap), 1)), CONFIG)
+    link = cap + [-0.4, 0.3, 0.2]
+    seen = cap + [0.3, 0.2, 0.0]
+    points = np.concatenate([link, seen])
+    colours = np.concatenate([np.tile([0.8, 0.05, 0.05], (len(link), 1)), np.tile([0.3, 0.2, 0.2], (len(seen), 1))])
+    found = plausible_clusters(points, colours, np.ones(len(points), dtype=bool), reference, CONFIG)
+    assert len(found) == 2
+    assert set(found[0].tolist()) <= set(range(len(link)))
+    assert set(found[1].tolist()) <= set(range(len(link), len(points)))
+
+
 def test_a_face_lit_brighter_than_in_the_demos_still_confirms_the_placement():
     """A top face seen from above is much brighter than the demos showed it; the right placement must still
     score (the RGB rule alone gave it almost nothing), and another hue must not."""
