@@ -17,7 +17,7 @@ estimates 6-DoF transforms and cannot take the upright constraint, so the 4-DoF 
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -744,7 +744,7 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     targets = []
     candidates = plausible_clusters(points, colors, keep, source, config, near)
     if region is not None:
-        candidates = in_region_first(candidates, points, frame, region)
+        candidates = iter(in_region_first(list(candidates), points, frame, region))
     for number, index in enumerate(candidates):
         normals = estimate_normals(points[index], radius=3 * config.voxel, toward=frame.camera_position)
         # FPFH only when RANSAC runs (`register_to_cluster`)
@@ -887,7 +887,7 @@ def in_region_first(groups: list[np.ndarray], points: np.ndarray, frame: RGBDFra
 
 def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray, source: ObjectCloud,
                        config: RegistrationConfig, near: tuple[np.ndarray, float] | None = None
-                       ) -> list[np.ndarray]:
+                       ) -> Iterator[np.ndarray]:
     """Clusters above the support, of points coloured like the reference, whose size fits the reference (and
     with a point within near's radius of its point, in x and y, when given), largest first.
 
@@ -895,8 +895,9 @@ def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray,
     button's pure red from the arm's paler red (a hue rule would merge them). Then the clusters of all points
     above the support (up to `max_clusters` more; those mostly made of an earlier cluster are skipped): the
     object's own colour may not match the reference's (a red cap lit pink from above, a button seen in shade while
-    the arm's red links match; Meta-World's side button, 16 of 100 views not found). `register` stops at the first
-    cluster registered well, so the extra clusters cost time only where the coloured ones failed.
+    the arm's red links match; Meta-World's side button, 16 of 100 views not found). A generator: `register`
+    stops at the first cluster registered well, so the second clustering (40-50 ms a view in the cell) runs only
+    where the coloured clusters failed.
     """
     kept = np.nonzero(keep)[0]
     distance, _ = cKDTree(shading_invariant(source.colors)).query(shading_invariant(colors[kept]),
@@ -909,8 +910,9 @@ def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray,
         fitting = [pool[group] for group in clusters(points[pool], config)
                    if _fits(points[pool[group]], source, config, near)
                    and np.isin(pool[group], listed).mean() <= 0.5]
-        chosen += fitting[: config.max_clusters]
-    return chosen
+        for cluster in fitting[: config.max_clusters]:
+            chosen.append(cluster)
+            yield cluster
 
 
 def _fits(cluster: np.ndarray, source: ObjectCloud, config: RegistrationConfig,

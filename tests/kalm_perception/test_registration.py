@@ -207,7 +207,7 @@ def test_when_no_cluster_of_the_reference_colour_fits_every_cluster_is_tried():
     seen = cap + [0.3, 0.2, 0.0]
     points = np.concatenate([wall, seen])
     colours = np.concatenate([np.tile([0.8, 0.05, 0.05], (len(wall), 1)), np.tile([0.9, 0.9, 0.9], (len(seen), 1))])
-    found = plausible_clusters(points, colours, np.ones(len(points), dtype=bool), reference, CONFIG)
+    found = list(plausible_clusters(points, colours, np.ones(len(points), dtype=bool), reference, CONFIG))
     assert len(found) == 1 and set(found[0].tolist()) <= set(range(len(wall), len(points)))
 
 
@@ -222,7 +222,7 @@ def test_a_look_alike_of_the_reference_colour_does_not_hide_the_object_in_shade(
     seen = cap + [0.3, 0.2, 0.0]
     points = np.concatenate([link, seen])
     colours = np.concatenate([np.tile([0.8, 0.05, 0.05], (len(link), 1)), np.tile([0.3, 0.2, 0.2], (len(seen), 1))])
-    found = plausible_clusters(points, colours, np.ones(len(points), dtype=bool), reference, CONFIG)
+    found = list(plausible_clusters(points, colours, np.ones(len(points), dtype=bool), reference, CONFIG))
     assert len(found) == 2
     assert set(found[0].tolist()) <= set(range(len(link)))
     assert set(found[1].tolist()) <= set(range(len(link), len(points)))
