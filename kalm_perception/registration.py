@@ -75,9 +75,10 @@ class RegistrationConfig:
     chroma_tolerance: float = 0.04  # shading-invariant colour distance for the object's points
     icp_distance: float = 0.015
     icp_iterations: int = 10
-    # ICP stops once an iteration changes fitness and RMSE by less than this (relative). 1e-4 against Open3D's
-    # 1e-6: the same cell detections to 0.2 mm, 20-40 ms less per view (docs/benchmarks.md).
-    icp_convergence: float = 1e-4
+    # ICP stops once an iteration changes fitness and RMSE by less than this (relative; Open3D's default). 1e-4
+    # saved 20-40 ms a cell detection at the same accuracy, but moved a Meta-World drawer demo's fusion score
+    # under fuse_score (0.82 -> 0.77), and that skill missed 2 grazing views (docs/benchmarks.md).
+    icp_convergence: float = 1e-6
     icp_score_drop: float = 0.1  # an ICP result scoring this much below its start is dropped (`better`)
     free_space_margin: float = 0.015
     free_space_weight: float = 1.0
