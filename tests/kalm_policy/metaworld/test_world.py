@@ -128,7 +128,8 @@ def test_each_pixel_sees_along_the_ray_through_its_centre(world):
         if distance >= 0:
             differences.append(distance * (ray @ forward) - seen)
     assert len(differences) > 100
-    assert np.median(np.abs(differences)) < 5e-4
+    median = float(np.median(np.abs(differences)))
+    assert median < 5e-4, f"rendered depth and ray depth differ by {1000 * median:.2f} mm at the median"
 
 
 @pytest.mark.parametrize("world", ["drawer-open"], indirect=True)  # one renderer alive at a time (osmesa)
