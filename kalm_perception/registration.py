@@ -2,11 +2,12 @@
 
 The scene is reduced to object clusters: points above the support plane (the cell's fixed table height when
 known, else the highest large horizontal RANSAC plane), coloured like the reference (shading-invariant
-chromaticity), clustered with DBSCAN (Open3D). Rotations are yaw-only (objects rest on the table). For each
-plausible cluster the reference is placed on a yaw x translation grid over the cluster's footprint, all cells
-scored against the image at once (vectorised), the best distinct cells searched locally on a finer grid, then
-refined with point-to-plane ICP (Open3D) re-projected to yaw-only; FPFH RANSAC (4-DoF) adds hypotheses and the
-winner's quarter turns are always compared. The score is image-based:
+chromaticity), then all of them, clustered with DBSCAN (Open3D). Rotations are yaw-only (objects rest on the
+table; on a known table, without a vertical offset). For each plausible cluster the reference is placed on a yaw
+x translation grid over the cluster's footprint, all cells scored against the image at once (vectorised), the best
+distinct cells searched locally on a finer grid, then refined with point-to-plane ICP (Open3D) re-projected to
+yaw-only; where that does not reach `accept_score`, FPFH RANSAC (4-DoF) adds hypotheses; the winner's quarter
+turns (those the yaw window can admit) are always compared. The score is image-based:
 
     confirmed fraction (predicted points the camera sees at their depth, in their colour)
     - free-space violation (predicted points where the camera sees something farther away).
