@@ -12,7 +12,8 @@ and executes the best-scored sample; its keypoint error against the simulator's 
 (`TrueKeypoints`). An episode whose detection finds fewer than 3 keypoints fails. The oracle column is the same
 seed's Diffuser result from an earlier `kalm bench metaworld` run (`--oracle`: its results.json; same scenes,
 same training seed).
-Writes OUT/results.json and OUT/table.md.
+Writes OUT/results.json and OUT/table.md. `--distill-only` stops after distillation and prints each demo's
+training keypoint error against the truth (a diagnostic: 15-25 s a task).
 """
 
 from __future__ import annotations
