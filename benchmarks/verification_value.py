@@ -84,6 +84,8 @@ def main() -> int:
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="override a RegistrationConfig field for detection, e.g. yaw_margin_deg=-1 (repeatable)")
     parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--keep-skills", type=Path, default=None, metavar="DIR",
+                        help="write the skills (report.md, overlays) under DIR instead of a temporary directory")
     args = parser.parse_args()
 
     from kalm_cell.compute import configure_torch
@@ -103,7 +105,8 @@ def main() -> int:
              for k, (scene, demo) in enumerate(kept)]
     contacts = [contact_cue(d) for d in demos]
     rows = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = args.keep_skills or scratch
         seeds = range(len(demos)) if args.seed_demos == "all" else [int(s) for s in args.seed_demos.split(",")]
         for seed in tqdm(seeds, desc=f"{args.task} seeds", unit="seed"):
             order = [seed] + [i for i in range(len(demos)) if i != seed]

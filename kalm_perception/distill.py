@@ -31,8 +31,17 @@ from kalm_perception.reference import (
     near_contact,
     object_extent,
     object_points,
+    on_support,
 )
-from kalm_perception.registration import Registration, RegistrationConfig, position_window, yaw_of, yaw_window
+from kalm_perception.registration import (
+    Registration,
+    RegistrationConfig,
+    YawSymmetry,
+    position_window,
+    symmetric_poses,
+    yaw_of,
+    yaw_window,
+)
 from kalm_perception.segmentation import ScoredMask, filter_masks
 
 Progress = Callable[[str, float, str], None]  # (stage, overall progress in [0, 1], detail)
@@ -123,6 +132,7 @@ class RoundRecord:
     reasons: list[list[str]] = field(default_factory=list)  # per demo, per candidate
     kept: np.ndarray | None = None               # (N_c,) bool
     registration_scores: list[float] = field(default_factory=list)  # per demo (seed = 1)
+    masks_on_support: int = 0                    # masks dropped before the choice: they lie on the table
     failure: str = ""
 
 
@@ -232,9 +242,12 @@ class Distiller:
             record.failure = f"no valid-depth pixel in cells {record.proposal.cells}"
             return None
         raw = self._timed("segment", self.segmenter.segment, seed.frame, prompts)
-        record.masks = filter_masks(raw)
+        masks = filter_masks(raw)
+        flat = on_support(seed.frame, [m.mask for m in masks], self.registration_config)
+        record.masks, record.masks_on_support = [m for m, f in zip(masks, flat, strict=True) if not f], sum(flat)
         if not record.masks:
-            record.failure = f"no mask passed filtering ({len(raw)} raw masks from {len(prompts)} prompts)"
+            record.failure = (f"no mask passed filtering ({len(raw)} raw masks from {len(prompts)} prompts, "
+                              f"{record.masks_on_support} of those left lie on the table)")
             return None
         try:
             record.choice = self._timed("propose", self.proposer.choose_mask, seed.frame,
@@ -356,9 +369,10 @@ def runtime_disagreements(matcher: RegistrationMatcher, reference: FusedReferenc
     the search finds nothing. Verification then measures what the keypoints are for: being found again without a
     demonstration. Without it, a reference the contact cues register in every demo but the search flips in new
     views passed (Meta-World drawer seeded from demo3: 50/50 verified, 40% of its test keypoints within 2 cm). A
-    yaw-symmetric reference is not checked (its turns are equally right)."""
+    yaw-symmetric reference's turns are equally right: the search's pose is compared at the turn nearest the
+    registration's."""
     placed = [r for r, _ in registrations if r is not None]
-    if matcher.symmetry is not None or len(placed) < 2:
+    if len(placed) < 2:
         return
     yaws, positions = demo_poses(reference, placed)
     config = matcher.registration_config
@@ -367,15 +381,22 @@ def runtime_disagreements(matcher: RegistrationMatcher, reference: FusedReferenc
         if registration is None or not any(found[j]):
             continue
         searched = matcher.search(demo.frame, admissible, near)
-        if searched is None:
-            apart = np.full(len(candidates), np.inf)
-        else:
-            apart = np.linalg.norm(transform_points(searched.transform, candidates)
-                                   - transform_points(registration.transform, candidates), axis=1)
+        apart = np.full(len(candidates), np.inf) if searched is None else \
+            pose_disagreement(searched.transform, registration.transform, candidates, matcher.symmetry)
         for k in np.flatnonzero(np.array(found[j]) & (apart > tolerance)):
             found[j][k] = False
             reasons[j][k] = ("the run-time search does not find the object" if searched is None else
                              f"the run-time search places it {100 * apart[k]:.1f} cm away")
+
+
+def pose_disagreement(searched: np.ndarray, registered: np.ndarray, points: np.ndarray,
+                      symmetry: YawSymmetry | None) -> np.ndarray:
+    """Per point, how far apart the two poses put it; with a symmetry, at the search's symmetric pose whose
+    median distance is least."""
+    placed = transform_points(registered, points)
+    options = [searched] if symmetry is None else symmetric_poses(searched, symmetry)
+    distances = [np.linalg.norm(transform_points(T, points) - placed, axis=1) for T in options]
+    return min(distances, key=lambda d: float(np.median(d)))
 
 
 def _most_common(reasons: list[str]) -> str:

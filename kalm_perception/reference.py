@@ -42,6 +42,22 @@ def _diagonal(points: np.ndarray) -> float:
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
+def on_support(frame: RGBDFrame, masks: list[np.ndarray], config: RegistrationConfig, fraction: float = 0.5
+               ) -> list[bool]:
+    """Per mask: whether at least `fraction` of its valid-depth pixels lie on the support plane (the table), so
+    that it is not an object (keypoints there are table keypoints, and the table, a rectangle, looks the same
+    half-turned). All False when no support plane is found."""
+    _, support = remove_support_planes(scene_cloud(frame, config)[0], config)
+    if support is None:
+        return [False] * len(masks)
+    heights = frame.points_world()[..., 2]
+    flags = []
+    for mask in masks:
+        z = heights[mask & frame.valid]
+        flags.append(bool(len(z)) and float(np.mean(z <= support + config.plane_distance)) >= fraction)
+    return flags
+
+
 def object_extent(frame: RGBDFrame, point: np.ndarray, config: RegistrationConfig, radius: float = 0.03,
                   max_diagonal: float = 0.8) -> float | None:
     """Diagonal (m) of the object at `point` (a demo's contact) as `object_points` cuts it from `frame`, or None

@@ -296,9 +296,14 @@ def canonical(T: np.ndarray, symmetry: YawSymmetry, prefer_yaw: float) -> np.nda
     """T turned about the symmetry axis by the symmetry's turn that brings its yaw nearest `prefer_yaw`. Every
     such turn looks the same, so no cue (a contact, a yaw window) can prefer one; a contact cue off the axis
     moves with the turn and is not held to."""
-    options = [T @ rigid(rotation_about_z(turn), symmetry.pivot - rotation_about_z(turn) @ symmetry.pivot)
-               for turn in symmetry.turns()]
-    return min(options, key=lambda option: float(angle_between(yaw_of(option[:3, :3]), prefer_yaw)))
+    return min(symmetric_poses(T, symmetry), key=lambda option: float(angle_between(yaw_of(option[:3, :3]),
+                                                                                 prefer_yaw)))
+
+
+def symmetric_poses(T: np.ndarray, symmetry: YawSymmetry) -> list[np.ndarray]:
+    """T composed with each of the symmetry's turns (T itself first): the poses that look the same as T."""
+    return [T @ rigid(rotation_about_z(turn), symmetry.pivot - rotation_about_z(turn) @ symmetry.pivot)
+            for turn in symmetry.turns()]
 
 
 def yaw_window(yaws_deg: list[float], margin_deg: float, min_yaws: int = 3) -> YawWindow | None:

@@ -153,7 +153,9 @@ def _round_lines(out: Path, record: RoundRecord, seed: RGBDFrame, grid: Grid) ->
     if record.masks:
         _write_png(out / f"round{n}_masks.png", draw_masks(seed.rgb, [m.mask for m in record.masks]))
         scores = ", ".join(f"{i + 1}: {m.score:.2f}" for i, m in enumerate(record.masks))
-        lines += [f"Masks after NMS (score): {scores}", "", f"![masks](round{n}_masks.png)", ""]
+        dropped = (f"; {record.masks_on_support} more lie on the table and were dropped"
+                   if record.masks_on_support else "")
+        lines += [f"Masks after NMS (score): {scores}{dropped}", "", f"![masks](round{n}_masks.png)", ""]
     if record.choice is not None:
         lines += [f"Chosen mask: {record.choice.index + 1}: {record.choice.rationale}", ""]
     if record.kept is not None and record.candidate_pixels is not None:

@@ -269,8 +269,69 @@ def test_verification_counts_a_candidate_the_run_time_search_places_elsewhere_as
     assert reasons[1][:2] == ["the run-time search places it 5.0 cm away"] * 2 and reasons[1][2] == "occluded"
     assert reasons[2][0] == "the run-time search does not find the object"
 
-    symmetric = SimpleNamespace(symmetry=object(), registration_config=REGISTRATION, search=search)
-    untouched = [[True, True, False]] * 3
-    runtime_disagreements(symmetric, reference, demos, registrations, candidates, 0.02,
-                          [list(f) for f in untouched], [[""] * 3 for _ in untouched])
-    assert len(asked) == 3  # a yaw-symmetric reference is not searched again
+
+
+def test_a_yaw_symmetric_reference_is_checked_at_the_turn_nearest_its_registration():
+    """A 2-fold symmetric reference: the search's half-turned pose looks the same as the registration and
+    agrees; a pose shifted beyond the tolerance (at every turn) does not."""
+    from types import SimpleNamespace
+
+    from kalm_perception.distill import runtime_disagreements
+    from kalm_perception.geometry import rigid, rotation_about_z
+    from kalm_perception.registration import Registration, YawSymmetry
+
+    candidates = np.array([[0.1, 0.0, 0.1], [-0.1, 0.0, 0.1], [0.0, 0.05, 0.1]])
+    half_turn = rigid(rotation_about_z(np.pi), np.zeros(3))
+    shifted = rigid(np.eye(3), np.array([0.0, 0.08, 0.0]))
+    searched = {"turned": Registration(half_turn, 0.9, 0.5, 0.0, 0), "shifted": Registration(shifted, 0.9, 0.5, 0.0, 0)}
+    demos = [SimpleNamespace(frame="seed")] + [SimpleNamespace(frame=name) for name in searched]
+    matcher = SimpleNamespace(symmetry=YawSymmetry(np.zeros(3), 2), registration_config=REGISTRATION,
+                              search=lambda frame, admissible, near: searched[frame])
+    reference = SimpleNamespace(cloud=SimpleNamespace(points=candidates))
+    registrations = [(Registration(np.eye(4), 0.8, 0.5, 0.0, 0), 0.0)] * 2
+    found, reasons = [[True] * 3 for _ in range(2)], [[""] * 3 for _ in range(2)]
+    runtime_disagreements(matcher, reference, demos, registrations, candidates, 0.02, found, reasons)
+    assert found == [[True] * 3, [False] * 3]
+    assert reasons[1] == ["the run-time search places it 8.0 cm away"] * 3
+
+    matcher.symmetry = None  # without the symmetry, the half turn puts the two side candidates 20 cm away
+    found, reasons = [[True] * 3 for _ in range(2)], [[""] * 3 for _ in range(2)]
+    runtime_disagreements(matcher, reference, demos, registrations, candidates, 0.02, found, reasons)
+    assert found[0] == [False, False, False] and reasons[0][0] == "the run-time search places it 20.0 cm away"
+
+
+def test_a_mask_on_the_table_is_dropped_before_the_choice():
+    """The table is no object (its keypoints would be table keypoints, and a rectangle looks the same half-turned):
+    a mask lying on it is dropped before the proposer chooses, counted in the round's record, and a round
+    whose masks all lie on it fails saying so."""
+    from kalm_perception.reference import on_support
+    from kalm_perception.segmentation import ScoredMask
+
+    demos = make_demos()
+    frame = demos[0].frame
+    height = np.where(frame.valid, np.nan_to_num(frame.points_world()[..., 2], nan=-1.0), -1.0)
+    columns = np.arange(frame.shape[1])[None, :] < frame.shape[1] // 3
+    table = frame.valid & (np.abs(height) < 0.002) & columns
+    body = frame.valid & (height > 0.02)
+    assert table.sum() > 500 and body.sum() > 500
+    assert on_support(frame, [table, body], REGISTRATION) == [True, False]
+
+    class Segmenter:
+        def __init__(self, masks):
+            self.masks = masks
+
+        def segment(self, frame, prompts):
+            return [ScoredMask(m, 0.9, (0, 0)) for m in self.masks]
+
+    class Proposer(ScriptedProposer):
+        def choose_mask(self, frame, masks, task):
+            self.offered = [m.sum() for m in masks]
+            raise ProposalError("stop here")
+
+    proposer = Proposer()
+    config = DistillConfig(num_candidates=16, num_keypoints=4, min_keypoints=4, max_rounds=1)
+    with pytest.raises(DistillationError) as error:
+        Distiller(proposer, Segmenter([table, body]), config, registration_config=REGISTRATION).run(demos, "open")
+    assert proposer.offered == [body.sum()] and error.value.result.rounds[0].masks_on_support == 1
+    with pytest.raises(DistillationError, match="1 of those left lie on the table"):
+        Distiller(ScriptedProposer(), Segmenter([table]), config, registration_config=REGISTRATION).run(demos, "open")
