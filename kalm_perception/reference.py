@@ -14,7 +14,16 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.spatial import cKDTree
 
-from kalm_perception.geometry import RGBDFrame, in_image, invert, project, rigid, rotation_about_z, transform_points
+from kalm_perception.geometry import (
+    RGBDFrame,
+    estimate_normals,
+    in_image,
+    invert,
+    project,
+    rigid,
+    rotation_about_z,
+    transform_points,
+)
 from kalm_perception.registration import (
     ObjectCloud,
     RegistrationConfig,
@@ -130,8 +139,10 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
     90/180-degree flips that fit the geometry equally well.
     """
     contacts = contacts or [None] * len(frames)
+    # Each view's normals point toward its own camera, so the fused cloud is oriented (`registration.faces_camera`).
     points, colors = [seed_points], [seed_colors]
-    cloud = make_object_cloud(seed_points, seed_colors, config, frames[0].camera_position)
+    normals = [estimate_normals(seed_points, 3 * config.voxel, toward=frames[0].camera_position)]
+    cloud = make_object_cloud(seed_points, seed_colors, config, normals=normals[0])
     # New views may complete the seed's object, not grow it: a box around the seed object bounds what is added.
     bounds = (seed_points.min(axis=0) - bound_margin, seed_points.max(axis=0) + bound_margin)
     transforms: list[np.ndarray | None] = [np.eye(4)]
@@ -159,9 +170,13 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
                                                       support_height)
         demo_points, demo_colors = _drop_static(demo_points, demo_colors, result.transform, frames[0], config)
         if len(demo_points):
-            points.append(transform_points(invert(result.transform), demo_points))
+            back = invert(result.transform)
+            points.append(transform_points(back, demo_points))
             colors.append(demo_colors)
-            cloud = make_object_cloud(np.concatenate(points), np.concatenate(colors), config)
+            demo_normals = estimate_normals(demo_points, 3 * config.voxel, toward=frames[i].camera_position)
+            normals.append(demo_normals @ back[:3, :3].T)
+            cloud = make_object_cloud(np.concatenate(points), np.concatenate(colors), config,
+                                      normals=np.concatenate(normals))
             fused.append(i)
     return FusedReference(cloud, transforms, scores, fused, support_height)
 

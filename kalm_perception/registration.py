@@ -112,6 +112,9 @@ class ObjectCloud:
     colors: np.ndarray   # (N, 3) in [0, 1]
     normals: np.ndarray  # (N, 3)
     fpfh: np.ndarray     # (N, 33)
+    # normals point out of the surface (toward the cameras that saw it): faces turned away from a camera can be
+    # left out of ICP (`faces_camera`)
+    oriented: bool = False
 
     @property
     def diagonal(self) -> float:
@@ -129,13 +132,38 @@ class Registration:
 
 
 def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: RegistrationConfig,
-                      viewpoint: np.ndarray | None = None) -> ObjectCloud:
-    """Downsample to the registration voxel and compute normals and FPFH."""
-    cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
+                      viewpoint: np.ndarray | None = None, normals: np.ndarray | None = None) -> ObjectCloud:
+    """Downsample to the registration voxel and compute normals and FPFH. The normals are oriented toward
+    `viewpoint` (one camera saw every point), or agree in sign with `normals` ((N, 3), each point's normal
+    oriented toward the camera that saw it: views fused from several cameras), and the cloud is `oriented`."""
+    cloud = to_cloud(points, colors)
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    cloud = cloud.voxel_down_sample(config.voxel)  # averages the given normals per voxel
     down = np.asarray(cloud.points)
     down_colors = np.asarray(cloud.colors) if cloud.has_colors() else np.full_like(down, 0.5)
-    normals = estimate_normals(down, radius=3 * config.voxel, toward=viewpoint)
-    return ObjectCloud(down, down_colors, normals, compute_fpfh(down, normals, config.fpfh_radius))
+    estimated = estimate_normals(down, radius=3 * config.voxel, toward=viewpoint)
+    if normals is not None:
+        estimated *= np.where(np.einsum("nc,nc->n", estimated, np.asarray(cloud.normals)) < 0, -1.0, 1.0)[:, None]
+    oriented = viewpoint is not None or normals is not None
+    return ObjectCloud(down, down_colors, estimated, compute_fpfh(down, estimated, config.fpfh_radius), oriented)
+
+
+def faces_camera(source: ObjectCloud, T: np.ndarray, camera: np.ndarray, tolerance: float = 0.1) -> np.ndarray:
+    """Which points of an `oriented` cloud placed by T face `camera` (cosine to the camera above -`tolerance`,
+    so faces seen edge-on stay); every point when the cloud is not oriented. ICP fits only these: the inside of
+    a drawer's wall, seen by the seed from the other side, lies a wall's thickness behind the outside this camera
+    sees, and pulled ICP onto it (the cell's drawer-close, 1.6 cm off in the views from that side). Only
+    `register_with`'s final fit culls: culling in the coarse ICP of every hypothesis as well changed which
+    hypothesis won and cost Meta-World's drawer (95 -> 77% within 2 cm; docs/benchmarks.md). Leaving them out of
+    the image score was no better and cost the lever's distillation."""
+    if not source.oriented:
+        return np.ones(len(source.points), dtype=bool)
+    placed = transform_points(T, source.points)
+    to_camera = camera - placed
+    cosine = np.einsum("nc,nc->n", source.normals @ T[:3, :3].T, to_camera) / np.maximum(
+        np.linalg.norm(to_camera, axis=1), 1e-9)
+    return cosine > -tolerance
 
 
 def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -564,19 +592,23 @@ def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, confi
 
 
 def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: RegistrationConfig,
-               coarse: bool = False, keep_height: bool = False) -> np.ndarray:
+               coarse: bool = False, keep_height: bool = False, camera: np.ndarray | None = None) -> np.ndarray:
     """Open3D ICP from T, re-projected to yaw-only after each stage.
 
     coarse: point-to-point at 4 cm then 2 cm correspondence distance (pulls in hypotheses a few cm off);
     otherwise one point-to-plane stage at `icp_distance`. keep_height: the object stands on a table of known
     height, so only x, y and yaw move (seen from the side, a vertical face leaves ICP free to slide it up or down).
+    camera: only the source's points that face it at T take part (`faces_camera`; an oriented source).
     """
     registration = o3d.pipelines.registration
     pivot = source.points.mean(axis=0)
     stages = [(0.04, registration.TransformationEstimationPointToPoint()),
               (0.02, registration.TransformationEstimationPointToPoint())] if coarse else \
         [(config.icp_distance, registration.TransformationEstimationPointToPlane())]
-    source_cloud, target_cloud = to_cloud(source.points), _with_normals(target)
+    seen = faces_camera(source, T, camera) if camera is not None else np.ones(len(source.points), dtype=bool)
+    if seen.sum() < config.min_cluster_points:
+        seen[:] = True
+    source_cloud, target_cloud = to_cloud(source.points[seen]), _with_normals(target)
     criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
                                                    config.icp_iterations)
     for distance, estimation in stages:
@@ -603,7 +635,7 @@ def coarsened(cloud: ObjectCloud, voxel: float) -> ObjectCloud:
     legacy.normals = o3d.utility.Vector3dVector(cloud.normals)
     down = legacy.voxel_down_sample(voxel)
     return ObjectCloud(np.asarray(down.points), np.asarray(down.colors), np.asarray(down.normals),
-                       np.zeros((len(down.points), 0), np.float32))
+                       np.zeros((len(down.points), 0), np.float32), cloud.oriented)
 
 
 def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer,
@@ -747,7 +779,9 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     number, start = max(((r[4], r[3]) for r in finalists), key=lambda item: scorer(source, item[1])[0])
     target = around_placement(source, start, points[keep], frame, config) or targets[number]
     final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for one hypothesis
-    fine = icp_refine(source, target, start, final_icp, keep_height=support_height is not None)
+    # Only this fit leaves out the faces turned away from the camera (`faces_camera`).
+    fine = icp_refine(source, target, start, final_icp, keep_height=support_height is not None,
+                      camera=frame.camera_position)
     score, coverage, violation, T = better(scorer, source, fine if admissible(fine) else start, start)
     if coverage < config.min_coverage:
         return None

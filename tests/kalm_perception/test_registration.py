@@ -114,6 +114,44 @@ def test_fpfh_ransac_runs_only_when_the_grid_does_not_register(monkeypatch):
     assert len(calls) >= 1
 
 
+def wall_clouds(thickness: float = 0.012):
+    """A wall's two faces (x = 0 facing -x, x = thickness facing +x) standing on a floor in front of it, as an
+    oriented reference, and what a camera at x = -1 sees of it (the outer face and the floor)."""
+    from kalm_perception.registration import ObjectCloud
+
+    y, z = np.mgrid[-0.1:0.1:0.005, 0.005:0.15:0.005].reshape(2, -1)
+    outer = np.c_[np.zeros(len(y)), y, z]
+    inner = outer + [thickness, 0.0, 0.0]
+    x, y = np.mgrid[-0.15:0.0:0.005, -0.1:0.1:0.005].reshape(2, -1)
+    floor = np.c_[x, y, np.zeros(len(x))]
+    up, towards, away = np.tile([0.0, 0, 1], (len(floor), 1)), np.tile([-1.0, 0, 0], (len(outer), 1)), \
+        np.tile([1.0, 0, 0], (len(inner), 1))
+    points = np.concatenate([outer, inner, floor])
+    reference = ObjectCloud(points, np.full_like(points, 0.5), np.concatenate([towards, away, up]),
+                            np.zeros((len(points), 0)), oriented=True)
+    seen = np.concatenate([outer, floor])
+    scene = ObjectCloud(seen, np.full_like(seen, 0.5), np.concatenate([towards, up]), np.zeros((len(seen), 0)))
+    return reference, scene
+
+
+def test_icp_fits_only_the_faces_turned_toward_the_camera():
+    """The inside of a wall, in the reference from a demo on the other side, lies the wall's thickness behind the
+    outside this camera sees: ICP must not pull the one onto the other (the cell's drawer-close, 1.6 cm off)."""
+    from kalm_perception.registration import faces_camera, icp_refine
+
+    reference, scene = wall_clouds()
+    camera = np.array([-1.0, 0.0, 0.1])
+    facing = faces_camera(reference, np.eye(4), camera)
+    inner = reference.points[:, 0] > 0.006
+    assert not facing[inner].any() and facing[~inner].all()
+    config = replace(CONFIG, icp_iterations=30)
+    culled = icp_refine(reference, scene, np.eye(4), config, keep_height=True, camera=camera)
+    every = icp_refine(reference, scene, np.eye(4), config, keep_height=True)
+    assert abs(culled[0, 3]) < 1e-3
+    assert every[0, 3] < -0.002  # without the camera, the inner face drags the wall toward the camera
+    assert faces_camera(replace(reference, oriented=False), np.eye(4), camera).all()
+
+
 def test_the_batched_scorer_agrees_with_the_single_one():
     """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone, when
     the single scorer counts the reference's hidden faces too (the grid search does)."""
@@ -270,6 +308,12 @@ def test_fusion_adds_the_other_demos_views():
     single = make_object_cloud(frame_a.points_world()[on], frame_a.rgb[on], CONFIG)
     side_face = lambda cloud: int(np.sum((cloud.points[:, 0] > 0.133) & (cloud.points[:, 2] < 0.07)))  # noqa: E731
     assert side_face(fused.cloud) > side_face(single) + 50  # the +x face is seen only from b
+    # each view's normals point toward its own camera: the +x face (from b) faces +x, the -y face (from a) -y
+    assert fused.cloud.oriented and not single.oriented
+    plus_x = (fused.cloud.points[:, 0] > 0.133) & (fused.cloud.points[:, 2] < 0.07)
+    minus_y = fused.cloud.points[:, 1] < -0.045
+    assert np.mean(fused.cloud.normals[plus_x, 0] > 0.5) > 0.9
+    assert np.mean(fused.cloud.normals[minus_y, 1] < -0.5) > 0.9
 
 
 def test_registration_keeps_only_transforms_that_carry_the_contact():
