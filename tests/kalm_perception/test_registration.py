@@ -152,6 +152,26 @@ def test_icp_fits_only_the_faces_turned_toward_the_camera():
     assert faces_camera(replace(reference, oriented=False), np.eye(4), camera).all()
 
 
+def test_only_the_final_fit_leaves_out_faces_turned_away(monkeypatch):
+    """Culling in every hypothesis' coarse ICP changed which hypothesis won (Meta-World's drawer, 95 -> 77% within
+    2 cm): register passes the camera to the final fit alone."""
+    import kalm_perception.registration as registration
+
+    cameras = []
+    original = registration.icp_refine
+
+    def recording(*args, camera=None, **kwargs):
+        cameras.append(camera)
+        return original(*args, camera=camera, **kwargs)
+
+    monkeypatch.setattr(registration, "icp_refine", recording)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], object_pose(0))
+    frame, _ = render(orbit(-40, 45), object_pose(30, (0.05, -0.03)), name="scene")
+    assert register(reference, frame, replace(CONFIG, hue_tolerance_deg=0.0)) is not None
+    assert len(cameras) > 2 and all(c is None for c in cameras[:-1])
+    np.testing.assert_allclose(cameras[-1], frame.camera_position)
+
+
 def test_the_batched_scorer_agrees_with_the_single_one():
     """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone, when
     the single scorer counts the reference's hidden faces too (the grid search does)."""
