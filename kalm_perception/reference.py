@@ -139,10 +139,10 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
     90/180-degree flips that fit the geometry equally well.
     """
     contacts = contacts or [None] * len(frames)
-    # Each view's normals point toward its own camera, so the fused cloud is oriented (`registration.faces_camera`).
+    # Each view's normals toward its own camera make the fused cloud's `outward` normals (`faces_camera`).
     points, colors = [seed_points], [seed_colors]
     normals = [estimate_normals(seed_points, 3 * config.voxel, toward=frames[0].camera_position)]
-    cloud = make_object_cloud(seed_points, seed_colors, config, normals=normals[0])
+    cloud = make_object_cloud(seed_points, seed_colors, config, frames[0].camera_position)
     # New views may complete the seed's object, not grow it: a box around the seed object bounds what is added.
     bounds = (seed_points.min(axis=0) - bound_margin, seed_points.max(axis=0) + bound_margin)
     transforms: list[np.ndarray | None] = [np.eye(4)]
@@ -176,7 +176,7 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
             demo_normals = estimate_normals(demo_points, 3 * config.voxel, toward=frames[i].camera_position)
             normals.append(demo_normals @ back[:3, :3].T)
             cloud = make_object_cloud(np.concatenate(points), np.concatenate(colors), config,
-                                      normals=np.concatenate(normals))
+                                      outward=np.concatenate(normals))
             fused.append(i)
     return FusedReference(cloud, transforms, scores, fused, support_height)
 

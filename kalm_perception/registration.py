@@ -113,9 +113,10 @@ class ObjectCloud:
     colors: np.ndarray   # (N, 3) in [0, 1]
     normals: np.ndarray  # (N, 3)
     fpfh: np.ndarray     # (N, 33)
-    # normals point out of the surface (toward the cameras that saw it): faces turned away from a camera can be
-    # left out of ICP (`faces_camera`)
-    oriented: bool = False
+    # (N, 3) or None: normals that point out of the surface, toward the cameras that saw each point, so that faces
+    # turned away from a camera can be left out of a fit (`faces_camera`). Kept apart from `normals`, which FPFH
+    # and the coarse fits use as they were: orienting those changed a Meta-World drawer's fused reference.
+    outward: np.ndarray | None = None
 
     @property
     def diagonal(self) -> float:
@@ -133,36 +134,39 @@ class Registration:
 
 
 def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: RegistrationConfig,
-                      viewpoint: np.ndarray | None = None, normals: np.ndarray | None = None) -> ObjectCloud:
-    """Downsample to the registration voxel and compute normals and FPFH. The normals are oriented toward
-    `viewpoint` (one camera saw every point), or agree in sign with `normals` ((N, 3), each point's normal
-    oriented toward the camera that saw it: views fused from several cameras), and the cloud is `oriented`."""
+                      viewpoint: np.ndarray | None = None, outward: np.ndarray | None = None) -> ObjectCloud:
+    """Downsample to the registration voxel and compute normals (oriented toward `viewpoint` if given) and FPFH.
+    `outward`: (N, 3) each point's normal toward the camera that saw it (views fused from several cameras); the
+    cloud's `outward` normals are the estimated ones turned to agree with them, or toward `viewpoint`."""
     cloud = to_cloud(points, colors)
-    if normals is not None:
-        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
-    cloud = cloud.voxel_down_sample(config.voxel)  # averages the given normals per voxel
+    if outward is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(outward, dtype=np.float64))
+    cloud = cloud.voxel_down_sample(config.voxel)  # averages the given normals per voxel (points as without)
     down = np.asarray(cloud.points)
     down_colors = np.asarray(cloud.colors) if cloud.has_colors() else np.full_like(down, 0.5)
     estimated = estimate_normals(down, radius=3 * config.voxel, toward=viewpoint)
-    if normals is not None:
-        estimated *= np.where(np.einsum("nc,nc->n", estimated, np.asarray(cloud.normals)) < 0, -1.0, 1.0)[:, None]
-    oriented = viewpoint is not None or normals is not None
-    return ObjectCloud(down, down_colors, estimated, compute_fpfh(down, estimated, config.fpfh_radius), oriented)
+    turned = None
+    if outward is not None:
+        turned = estimated * np.where(np.einsum("nc,nc->n", estimated, np.asarray(cloud.normals)) < 0, -1.0,
+                                      1.0)[:, None]
+    elif viewpoint is not None:
+        turned = estimated
+    return ObjectCloud(down, down_colors, estimated, compute_fpfh(down, estimated, config.fpfh_radius), turned)
 
 
 def faces_camera(source: ObjectCloud, T: np.ndarray, camera: np.ndarray, tolerance: float = 0.1) -> np.ndarray:
-    """Which points of an `oriented` cloud placed by T face `camera` (cosine to the camera above -`tolerance`,
-    so faces seen edge-on stay); every point when the cloud is not oriented. ICP fits only these: the inside of
+    """Which points of a cloud placed by T face `camera` by its `outward` normals (cosine to the camera above
+    -`tolerance`, so faces seen edge-on stay); every point when it has none. ICP fits only these: the inside of
     a drawer's wall, seen by the seed from the other side, lies a wall's thickness behind the outside this camera
     sees, and pulled ICP onto it (the cell's drawer-close, 1.6 cm off in the views from that side). Only
     `register_with`'s final fit culls: culling in the coarse ICP of every hypothesis as well changed which
     hypothesis won and cost Meta-World's drawer (95 -> 77% within 2 cm; docs/benchmarks.md). Leaving them out of
     the image score was no better and cost the lever's distillation."""
-    if not source.oriented:
+    if source.outward is None:
         return np.ones(len(source.points), dtype=bool)
     placed = transform_points(T, source.points)
     to_camera = camera - placed
-    cosine = np.einsum("nc,nc->n", source.normals @ T[:3, :3].T, to_camera) / np.maximum(
+    cosine = np.einsum("nc,nc->n", source.outward @ T[:3, :3].T, to_camera) / np.maximum(
         np.linalg.norm(to_camera, axis=1), 1e-9)
     return cosine > -tolerance
 
@@ -597,7 +601,7 @@ def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: 
     coarse: point-to-point at 4 cm then 2 cm correspondence distance (pulls in hypotheses a few cm off);
     otherwise one point-to-plane stage at `icp_distance`. keep_height: the object stands on a table of known
     height, so only x, y and yaw move (seen from the side, a vertical face leaves ICP free to slide it up or down).
-    camera: only the source's points that face it at T take part (`faces_camera`; an oriented source).
+    camera: only the source's points that face it at T take part (`faces_camera`; a source with `outward`).
     """
     registration = o3d.pipelines.registration
     pivot = source.points.mean(axis=0)
@@ -634,7 +638,7 @@ def coarsened(cloud: ObjectCloud, voxel: float) -> ObjectCloud:
     legacy.normals = o3d.utility.Vector3dVector(cloud.normals)
     down = legacy.voxel_down_sample(voxel)
     return ObjectCloud(np.asarray(down.points), np.asarray(down.colors), np.asarray(down.normals),
-                       np.zeros((len(down.points), 0), np.float32), cloud.oriented)
+                       np.zeros((len(down.points), 0), np.float32))
 
 
 def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer,

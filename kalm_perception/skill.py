@@ -83,7 +83,8 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
         neighbours=groups.neighbours, neighbour_colors=groups.neighbour_colors, descriptors=descriptors, fpfh=fpfh,
         match_positions=positions, match_found=found, reference_points=reference.cloud.points,
         reference_colors=reference.cloud.colors, reference_normals=reference.cloud.normals,
-        reference_fpfh=reference.cloud.fpfh, reference_oriented=reference.cloud.oriented)
+        reference_fpfh=reference.cloud.fpfh,
+        **({} if reference.cloud.outward is None else {"reference_outward": reference.cloud.outward}))
     np.savez_compressed(out / "reference.npz", rgb=seed.rgb, depth=seed.depth, K=seed.K, T_world_cam=seed.T_world_cam)
     keypoints = [{"id": k, "position": [round(float(x), 5) for x in result.keypoints[k]],
                   "pixel": [int(x) for x in result.keypoint_pixels[k]],
@@ -198,9 +199,8 @@ def load_skill(skill_dir: str | Path) -> Skill:
     with np.load(root / "reference.npz") as data:
         frame = RGBDFrame(data["rgb"], data["depth"], data["K"], data["T_world_cam"], name=f"{root} reference")
     groups = KeypointGroups(arrays["positions"], arrays["colors"], arrays["neighbours"], arrays["neighbour_colors"])
-    # skills written before the flag have unoriented normals
-    oriented = bool(arrays["reference_oriented"]) if "reference_oriented" in arrays else False
+    outward = arrays.get("reference_outward")  # older skills have none
     reference = ObjectCloud(arrays["reference_points"], arrays["reference_colors"], arrays["reference_normals"],
-                            arrays["reference_fpfh"], oriented)
+                            arrays["reference_fpfh"], outward)
     return Skill(metadata.get("name", root.name), metadata.get("task", ""), groups, arrays["pixels"], reference,
                  frame, arrays["descriptors"], arrays["fpfh"], metadata)

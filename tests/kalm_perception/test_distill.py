@@ -108,7 +108,7 @@ def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
     assert len(positions) == len(skill.metadata["demo_yaws_deg"])
     assert np.allclose(positions[0], skill.reference.points.mean(axis=0), atol=1e-3)  # the seed's own
     assert skill.metadata["yaw_symmetry"] == "none"
-    assert skill.reference.oriented  # the fused reference's normals face the cameras that saw it
+    assert skill.reference.outward is not None  # normals toward the cameras that saw each point, for culling
     pose = object_pose(-60, (0.03, 0.0))  # 30 deg beyond the demos' yaws (-30..60)
     frame, _ = render(orbit(-130, 50), pose, name="new view")
     detection = KeypointDetector(skill, registration_config=REGISTRATION).detect(frame)

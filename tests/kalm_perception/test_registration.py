@@ -116,7 +116,7 @@ def test_fpfh_ransac_runs_only_when_the_grid_does_not_register(monkeypatch):
 
 def wall_clouds(thickness: float = 0.012):
     """A wall's two faces (x = 0 facing -x, x = thickness facing +x) standing on a floor in front of it, as an
-    oriented reference, and what a camera at x = -1 sees of it (the outer face and the floor)."""
+    reference with outward normals, and what a camera at x = -1 sees of it (the outer face and the floor)."""
     from kalm_perception.registration import ObjectCloud
 
     y, z = np.mgrid[-0.1:0.1:0.005, 0.005:0.15:0.005].reshape(2, -1)
@@ -127,8 +127,8 @@ def wall_clouds(thickness: float = 0.012):
     up, towards, away = np.tile([0.0, 0, 1], (len(floor), 1)), np.tile([-1.0, 0, 0], (len(outer), 1)), \
         np.tile([1.0, 0, 0], (len(inner), 1))
     points = np.concatenate([outer, inner, floor])
-    reference = ObjectCloud(points, np.full_like(points, 0.5), np.concatenate([towards, away, up]),
-                            np.zeros((len(points), 0)), oriented=True)
+    normals = np.concatenate([towards, away, up])
+    reference = ObjectCloud(points, np.full_like(points, 0.5), normals, np.zeros((len(points), 0)), normals)
     seen = np.concatenate([outer, floor])
     scene = ObjectCloud(seen, np.full_like(seen, 0.5), np.concatenate([towards, up]), np.zeros((len(seen), 0)))
     return reference, scene
@@ -149,7 +149,7 @@ def test_icp_fits_only_the_faces_turned_toward_the_camera():
     every = icp_refine(reference, scene, np.eye(4), config, keep_height=True)
     assert abs(culled[0, 3]) < 1e-3
     assert every[0, 3] < -0.002  # without the camera, the inner face drags the wall toward the camera
-    assert faces_camera(replace(reference, oriented=False), np.eye(4), camera).all()
+    assert faces_camera(replace(reference, outward=None), np.eye(4), camera).all()
 
 
 def test_only_the_final_fit_leaves_out_faces_turned_away(monkeypatch):
@@ -329,11 +329,11 @@ def test_fusion_adds_the_other_demos_views():
     side_face = lambda cloud: int(np.sum((cloud.points[:, 0] > 0.133) & (cloud.points[:, 2] < 0.07)))  # noqa: E731
     assert side_face(fused.cloud) > side_face(single) + 50  # the +x face is seen only from b
     # each view's normals point toward its own camera: the +x face (from b) faces +x, the -y face (from a) -y
-    assert fused.cloud.oriented and not single.oriented
+    assert fused.cloud.outward is not None and single.outward is None
     plus_x = (fused.cloud.points[:, 0] > 0.133) & (fused.cloud.points[:, 2] < 0.07)
     minus_y = fused.cloud.points[:, 1] < -0.045
-    assert np.mean(fused.cloud.normals[plus_x, 0] > 0.5) > 0.9
-    assert np.mean(fused.cloud.normals[minus_y, 1] < -0.5) > 0.9
+    assert np.mean(fused.cloud.outward[plus_x, 0] > 0.5) > 0.9
+    assert np.mean(fused.cloud.outward[minus_y, 1] < -0.5) > 0.9
 
 
 def test_registration_keeps_only_transforms_that_carry_the_contact():
