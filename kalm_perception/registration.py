@@ -154,14 +154,18 @@ def make_object_cloud(points: np.ndarray, colors: np.ndarray, config: Registrati
     return ObjectCloud(down, down_colors, estimated, compute_fpfh(down, estimated, config.fpfh_radius), turned)
 
 
-def faces_camera(source: ObjectCloud, T: np.ndarray, camera: np.ndarray, tolerance: float = 0.1) -> np.ndarray:
-    """Which points of a cloud placed by T face `camera` by its `outward` normals (cosine to the camera above
-    -`tolerance`, so faces seen edge-on stay); every point when it has none. ICP fits only these: the inside of
-    a drawer's wall, seen by the seed from the other side, lies a wall's thickness behind the outside this camera
-    sees, and pulled ICP onto it (the cell's drawer-close, 1.6 cm off in the views from that side). Only
-    `register_with`'s final fit culls: culling in the coarse ICP of every hypothesis as well changed which
-    hypothesis won and cost Meta-World's drawer (95 -> 77% within 2 cm; docs/benchmarks.md). Leaving them out of
-    the image score was no better and cost the lever's distillation."""
+def faces_camera(source: ObjectCloud, T: np.ndarray, camera: np.ndarray, tolerance: float = 0.3) -> np.ndarray:
+    """Which points of a cloud placed by T face `camera` by its `outward` normals: cosine to the camera above
+    -`tolerance` (faces clearly turned away go, faces seen edge-on stay); every point when it has none.
+
+    ICP fits only these. The inside of a drawer's wall, seen by the seed from the other side, lies a wall's
+    thickness behind the outside this camera sees, and pulled ICP onto it (the cell's drawer-close, 1.6 cm off in
+    the views from that side). Only `register_with`'s final fit culls: culling in the coarse ICP of every
+    hypothesis as well changed which hypothesis won and cost Meta-World's drawer (95 -> 77% within 2 cm;
+    docs/benchmarks.md). So did a tolerance of 0.1: the demos' culled registrations fused a Meta-World drawer
+    reference that then flipped in 20 of 100 new views. At 0.3 it does not (92% within 2 cm; 0.5: 93%), and the
+    cell's drawer-close is 0.95 cm (0.5: 1.01 cm). Leaving them out of the image score was no better and cost
+    the lever's distillation."""
     if source.outward is None:
         return np.ones(len(source.points), dtype=bool)
     placed = transform_points(T, source.points)

@@ -152,6 +152,15 @@ def test_icp_fits_only_the_faces_turned_toward_the_camera():
     assert faces_camera(replace(reference, outward=None), np.eye(4), camera).all()
 
 
+def test_faces_seen_edge_on_stay_and_faces_clearly_turned_away_go():
+    from kalm_perception.registration import ObjectCloud, faces_camera
+
+    angles = np.radians([0.0, 80.0, 100.0, 110.0, 160.0])  # between each outward normal and the way to the camera
+    outward = np.c_[np.cos(angles), np.sin(angles), np.zeros(len(angles))]
+    cloud = ObjectCloud(np.zeros((5, 3)), np.zeros((5, 3)), outward, np.zeros((5, 0)), outward)
+    assert faces_camera(cloud, np.eye(4), np.array([10.0, 0.0, 0.0])).tolist() == [True, True, True, False, False]
+
+
 def test_only_the_final_fit_leaves_out_faces_turned_away(monkeypatch):
     """Culling in every hypothesis' coarse ICP changed which hypothesis won (Meta-World's drawer, 95 -> 77% within
     2 cm): register passes the camera to the final fit alone."""
