@@ -144,8 +144,9 @@ def to_cloud(points: np.ndarray, colors: np.ndarray | None = None) -> o3d.geomet
 
 def voxel_means(points: np.ndarray, values: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """Open3D's `voxel_down_sample` (the same voxel grid, each voxel's mean point and mean values), in voxel order.
-    Hand-written for speed: on the cell's 480x640 frames (140k points) Open3D's legacy call took 2.3 times as long
-    with the same points out (tensor API: longer still), and the scene cloud is cut from every frame detected."""
+    Hand-written for speed: the scene cloud is cut from every frame detected, and on a cell frame's 140k points
+    Open3D's legacy call (with the cloud's conversion) takes about twice as long for the same points
+    (`benchmarks/voxel_means.py`, docs/benchmarks.md)."""
     points = np.asarray(points, dtype=np.float64)
     if len(points) == 0:
         return points.reshape(0, 3), np.asarray(values, dtype=np.float64).reshape(0, np.shape(values)[-1])
