@@ -142,24 +142,6 @@ def to_cloud(points: np.ndarray, colors: np.ndarray | None = None) -> o3d.geomet
     return cloud
 
 
-def voxel_means(points: np.ndarray, values: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Open3D's `voxel_down_sample` (the same voxel grid, each voxel's mean point and mean values), in voxel order.
-    Hand-written for speed: the scene cloud is cut from every frame detected, and on a cell frame's 140k points
-    Open3D's legacy call (with the cloud's conversion) takes about twice as long for the same points
-    (`benchmarks/voxel_means.py`, docs/benchmarks.md)."""
-    points = np.asarray(points, dtype=np.float64)
-    if len(points) == 0:
-        return points.reshape(0, 3), np.asarray(values, dtype=np.float64).reshape(0, np.shape(values)[-1])
-    keys = np.floor((points - (points.min(axis=0) - 0.5 * voxel)) / voxel).astype(np.int64)
-    span = keys.max(axis=0) + 1
-    _, inverse, counts = np.unique((keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2],
-                                   return_inverse=True, return_counts=True)
-    columns = np.c_[points, np.asarray(values, dtype=np.float64)]
-    means = np.stack([np.bincount(inverse, weights=c, minlength=len(counts)) for c in columns.T], axis=1)
-    means /= counts[:, None]
-    return means[:, :3], means[:, 3:]
-
-
 def to_tensor_cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.t.geometry.PointCloud:
     cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
     if normals is not None:

@@ -38,7 +38,6 @@ from kalm_perception.geometry import (
     rotation_about_z,
     to_cloud,
     transform_points,
-    voxel_means,
     world_to_pixels,
 )
 
@@ -180,7 +179,9 @@ def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarra
     thinned slanted faces until the cell's drawer-close no longer distilled; docs/benchmarks.md)."""
     valid = frame.valid & (frame.depth < config.max_depth)
     points = frame.points_world()[valid]
-    return voxel_means(points, frame.rgb[valid].astype(np.float64) / 255.0, config.voxel)
+    colors = frame.rgb[valid].astype(np.float64) / 255.0
+    cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
+    return np.asarray(cloud.points), np.asarray(cloud.colors)
 
 
 def ransac_plane(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator) -> np.ndarray:

@@ -53,20 +53,3 @@ def test_farthest_points_returns_input_indices_spread_apart():
     chosen = points[index]
     gaps = np.linalg.norm(chosen[:, None] - chosen[None], axis=2) + np.eye(10) * 9
     assert gaps.min() > 0.2  # random picks of 10 from 500 in a unit cube are almost never this spread
-
-
-def test_voxel_means_are_open3ds_voxel_down_sample():
-    """The same voxels and per-voxel means as Open3D's legacy call, which it replaces for speed."""
-    from kalm_perception.geometry import to_cloud, voxel_means
-
-    rng = np.random.default_rng(0)
-    points = rng.uniform(-0.3, 0.3, (5000, 3)) + [0.5, -0.2, 0.1]
-    colors = rng.uniform(0.0, 1.0, (5000, 3))
-    ours, our_colors = voxel_means(points, colors, 0.02)
-    theirs = to_cloud(points, colors).voxel_down_sample(0.02)
-    order = np.lexsort(ours.T), np.lexsort(np.asarray(theirs.points).T)
-    assert len(ours) == len(theirs.points) < 5000
-    np.testing.assert_allclose(ours[order[0]], np.asarray(theirs.points)[order[1]], atol=1e-12)
-    np.testing.assert_allclose(our_colors[order[0]], np.asarray(theirs.colors)[order[1]], atol=1e-12)
-    empty, empty_colors = voxel_means(np.zeros((0, 3)), np.zeros((0, 3)), 0.02)
-    assert empty.shape == (0, 3) and empty_colors.shape == (0, 3)
