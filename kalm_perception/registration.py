@@ -162,9 +162,9 @@ def faces_camera(source: ObjectCloud, T: np.ndarray, camera: np.ndarray, toleran
     the views from that side). Only `register_with`'s final fit culls: culling in the coarse ICP of every
     hypothesis as well changed which hypothesis won and cost Meta-World's drawer (95 -> 77% within 2 cm;
     docs/benchmarks.md). So did a tolerance of 0.1: the demos' culled registrations fused a Meta-World drawer
-    reference that then flipped in 20 of 100 new views. At 0.3 it does not (92% within 2 cm; 0.5: 93%), and the
-    cell's drawer-close is 0.95 cm (0.5: 1.01 cm). Leaving them out of the image score was no better and cost
-    the lever's distillation."""
+    reference that then flipped in 20 of 100 new views. At 0.3 it does not (93% within 2 cm), and the cell's
+    drawer-close is 0.98 cm. Leaving them out of the image score was no better and cost the lever's
+    distillation."""
     if source.outward is None:
         return np.ones(len(source.points), dtype=bool)
     placed = transform_points(T, source.points)
