@@ -66,9 +66,12 @@ def robot_cell(tmp_path_factory) -> dict[str, Path]:
 
 
 def _run_skill_once(domain: int, processes: dict, ros, planned: list):
-    """Wait for the graph, the camera stream and the bridge's latched hand-eye pose (on a loaded machine either
-    may start later than the executive), then run drawer-open once through /kalm/run_skill."""
+    """Wait for the graph (every node's service: the policy node loads its skill after the executive is up), the
+    camera stream and the bridge's latched hand-eye pose (on a loaded machine either may start later than the
+    executive), then run drawer-open once through /kalm/run_skill."""
     wait_for_graph(domain, processes, ["/kalm/run_skill/_action/send_goal",
+                                       "/kalm/detect_keypoints", "/kalm/sample_trajectories",
+                                       "/kalm/check_feasibility",
                                        "/kalm/execute_trajectory/_action/send_goal",
                                        "/fr3_arm_controller/follow_joint_trajectory/_action/send_goal"])
     ros.node.create_subscription(JointTrajectory, "/franka_bridge/planned", planned.append, PLANNED)
