@@ -32,6 +32,7 @@ from kalm_perception.reference import (
     object_extent,
     object_points,
     on_support,
+    support_height,
 )
 from kalm_perception.registration import (
     Registration,
@@ -243,7 +244,8 @@ class Distiller:
             return None
         raw = self._timed("segment", self.segmenter.segment, seed.frame, prompts)
         masks = filter_masks(raw)
-        flat = on_support(seed.frame, [m.mask for m in masks], self.registration_config)
+        support = support_height(seed.frame, self.registration_config)
+        flat = on_support(seed.frame, [m.mask for m in masks], support, self.registration_config)
         record.masks, record.masks_on_support = [m for m, f in zip(masks, flat, strict=True) if not f], sum(flat)
         if not record.masks:
             record.failure = (f"no mask passed filtering ({len(raw)} raw masks from {len(prompts)} prompts, "
@@ -263,7 +265,7 @@ class Distiller:
         record.candidates, record.candidate_pixels = world[chosen], np.stack([u[chosen], v[chosen]], axis=1)
 
         obj_points, obj_colors, support = self._timed("reference", object_points, seed.frame, mask,
-                                                      self.registration_config)
+                                                      self.registration_config, support_height=support)
 
         def fused(i: int) -> None:
             self._stage("verify", base + (0.25 + 0.35 * i / len(demos)) * span, f"fusing demo {i + 1}/{len(demos)}")
