@@ -45,8 +45,9 @@ def read_records(path: Path) -> list[dict]:
 
 def wait_for_graph(domain: int, processes: dict[str, subprocess.Popen], services: list[str],
                    timeout: float = 60.0) -> None:
-    """Block until every service (actions: their `/_action/send_goal`) is visible in `domain`; fail the test,
-    with the output of any process that died, if that takes longer than `timeout`."""
+    """Block until every service (actions: their `/_action/send_goal`) has a server in `domain`; fail the test,
+    with the output of any process that died, if that takes longer than `timeout`. (A name in the graph's service
+    list is not enough: a client alone puts it there.)"""
     import pytest
 
     from tests.ros_harness import RosHarness, wait_for
@@ -54,8 +55,7 @@ def wait_for_graph(domain: int, processes: dict[str, subprocess.Popen], services
     probe = RosHarness("graph_probe", domain_id=domain)
     try:
         def up() -> bool:
-            names = {name for name, _ in probe.node.get_service_names_and_types()}
-            return all(service in names for service in services)
+            return all(probe.node.count_services(service) > 0 for service in services)
 
         if not wait_for(up, timeout, period=0.2):
             dead = {n: stop_process(p) for n, p in processes.items() if p.poll() is not None}

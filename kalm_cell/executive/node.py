@@ -41,9 +41,6 @@ from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajector
 POLL = 0.01
 # An unanswered service request is sent again after this fraction of its stage's time limit (kalm_cell.service_call).
 RESEND_FRACTION = 0.5
-# s to wait for the bridge's action server; 2 s was too short for a graph just started on 2 loaded cores (the
-# executive then failed a trial that the bridge would have run). Nothing moves while waiting.
-BRIDGE_WAIT = 10.0
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
@@ -67,8 +64,9 @@ class RosBackends:
 
     def _answer(self, stage: Stage, owner: str, client, request, timeout: float):
         name = client.srv_name
-        if not client.wait_for_service(timeout_sec=timeout):
-            raise StageFailed(stage, f"{owner} service {name} is not available (is the {owner} node running?)")
+        if not client.wait_for_service(timeout_sec=self.node.service_wait):
+            raise StageFailed(stage, f"{owner} service {name} is not available after {self.node.service_wait:.1f} s "
+                                     f"(is the {owner} node running?)")
         response = call_with_resend(client, request, timeout, resend_after=timeout * RESEND_FRACTION,
                                     stop=self.cancelled)
         if self.cancelled():
@@ -125,8 +123,9 @@ class RosBackends:
 
     def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float) -> None:
         client = self.node.execute_client
-        if not client.wait_for_server(timeout_sec=BRIDGE_WAIT):
-            raise StageFailed(stage, f"bridge action {self.node.execute_action} is not available")
+        if not client.wait_for_server(timeout_sec=self.node.service_wait):
+            raise StageFailed(stage, f"bridge action {self.node.execute_action} is not available after "
+                                     f"{self.node.service_wait:.1f} s (is the bridge node running?)")
         goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory),
                                       gripper=[float(g) for g in gripper])
         handle = self._wait(stage, "bridge", client.send_goal_async(goal), 5.0)
@@ -159,6 +158,11 @@ class ExecutiveNode(Node):
         self.planning_time_limit = float(p("planning_time_limit", 0.0, "s per candidate; 0 = planner default"))
         self.joint_topic = str(p("joint_states_topic", graph_names.JOINT_STATES, "joint states"))
         self.joint_state_wait = float(p("joint_state_wait", 5.0, "s to wait for the first joint state"))
+        # Separate from the stage limits, which bound the work: a graph just started on 2 loaded cores took over 5 s
+        # before this node saw a service that was already up (the trial then failed although every node was
+        # running). Nothing moves while waiting.
+        self.service_wait = float(p("service_wait", 15.0, "s to wait for a service or the bridge's action to "
+                                                           "appear"))
         self.execute_action = str(p("execute_action", graph_names.EXECUTE_TRAJECTORY, "the bridge's action"))
         group = ReentrantCallbackGroup()
         self.detect_client = self.create_client(DetectKeypoints, str(p(

@@ -40,9 +40,8 @@ def graph(tmp_path_factory, graph_domain):
         "policy": POLICY,
         "planner": node_command("kalm_planner", "-p", "velocity_scale:=0.3", "-p", "request_time_limit:=5.0"),
         "bridge": node_command("kalm_franka_bridge", "-p", "armed:=true"),
-        # sample_timeout bounds the wait for the policy's service too: 2 s was too short for the executive to see
-        # it on 2 cores shared with other work (a fresh-clone make test beside three benchmarks)
-        "executive": node_command("kalm_executive", "-p", "sample_timeout:=8.0", "-p", "candidates:=4"),
+        # service_wait is short enough that the killed policy is reported within the test's 15 s
+        "executive": node_command("kalm_executive", "-p", "service_wait:=8.0", "-p", "candidates:=4"),
     }
     graph = Graph(record, {name: start_process(cmd, graph_domain) for name, cmd in commands.items()}, graph_domain)
     wait_for_graph(graph_domain, graph.processes, services=[

@@ -23,7 +23,7 @@ def graph(graph_domain):
     commands = {
         "perception": [*STANDINS, "perception"],
         "policy": [*STANDINS, "policy"],
-        "executive": node_command("kalm_executive", "-p", "joint_state_wait:=3.0", "-p", "feasibility_timeout:=1.0",
+        "executive": node_command("kalm_executive", "-p", "joint_state_wait:=3.0", "-p", "service_wait:=2.0",
                                   "-p", "candidates:=2"),
     }
     processes = {name: start_process(cmd, graph_domain) for name, cmd in commands.items()}
@@ -60,4 +60,5 @@ def test_a_joint_state_arriving_during_the_wait_is_used(graph, ros_module):
     publisher.publish(JointState(name=list(FR3_JOINT_NAMES), position=list(READY_POSE)))
     assert wait_for(result.done, 30)
     # past the joint-state wait: the planner (not running here) is what it now fails on
-    assert result.result().result.reason.startswith("feasibility: planner service /kalm/check_feasibility")
+    assert result.result().result.reason.startswith(
+        "feasibility: planner service /kalm/check_feasibility is not available after 2.0 s")

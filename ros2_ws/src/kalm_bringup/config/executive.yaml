@@ -8,3 +8,4 @@
     feasibility_timeout: 10.0
     motion_margin: 10.0            # s beyond a trajectory's own duration before motion is stopped
     planning_time_limit: 0.0       # s per candidate; 0 = the planner's default
+    service_wait: 15.0             # s to wait for the other nodes' services to appear (apart from the stage limits)
