@@ -2,7 +2,7 @@
 
     python benchmarks/cell_detection.py SKILL_DIR DEMOS_DIR [--task drawer-open] [--views 40] [--first-seed 1000]
                                         [--camera-distance 0.9 1.3] [--fixed-camera] [--json OUT.json]
-                                        [--set accept_score=0.6 ...]
+                                        [--set accept_score=0.6 ...] [--against crop_margin=-1 ...]
 
 SKILL_DIR is a distilled skill (`kalm distill`), DEMOS_DIR the folder of bags it was distilled from (`kalm record`):
 the bag whose camera is the skill's reference camera is the seed demo, and its /kalm/sim/object_pose gives the
@@ -12,6 +12,11 @@ scene is T_object(new) @ inv(T_object(seed)) @ keypoint. New scenes are the cell
 and scene camera by seed, in process, no ROS); detection is `kalm_perception.detect.KeypointDetector`, the core
 the perception node runs; `--set NAME=VALUE` overrides a RegistrationConfig field (to compare settings). Prints a
 markdown table for docs/benchmarks.md.
+
+`--against NAME=VALUE` also runs a second detector, with those overrides on top of `--set`'s, on every view, the
+two in alternating order, and prints both median times, the median of the per-view differences and the views
+where the two place the keypoints differently: a comparison of settings that holds on a machine whose speed drifts
+from minute to minute (runs a few minutes apart differed by 30% here).
 """
 
 from __future__ import annotations
@@ -54,6 +59,12 @@ def registration_config(settings: list[str]):
     return replace(config, **overrides)
 
 
+def timed_detection(detector, frame) -> tuple[object, float]:
+    started = time.perf_counter()
+    detection = detector.detect(frame)
+    return detection, time.perf_counter() - started
+
+
 def _missed(errors: list[float]) -> bool:
     errors = np.asarray(errors)
     found = np.isfinite(errors)
@@ -72,6 +83,8 @@ def main() -> int:
     parser.add_argument("--json", type=Path, help="write every view's figures here")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="override a RegistrationConfig field, e.g. accept_score=0.6 (repeatable)")
+    parser.add_argument("--against", action="append", default=[], metavar="NAME=VALUE",
+                        help="time a second detector with these overrides too, view by view (repeatable)")
     args = parser.parse_args()
 
     from kalm_cell.compute import configure_torch
@@ -82,13 +95,15 @@ def main() -> int:
 
     configure_torch()
     detector = KeypointDetector(args.skill_dir, registration_config=registration_config(args.set))
+    other = KeypointDetector(detector.skill, registration_config=registration_config(args.set + args.against)) \
+        if args.against else None
     seed_pose = seed_object_pose(args.demos_dir, detector.skill.reference_frame.T_world_cam)
     keypoints = detector.skill.groups.positions
     in_object = (np.linalg.inv(seed_pose) @ np.c_[keypoints, np.ones(len(keypoints))].T).T
     randomization = RandomizationConfig(camera_pose=not args.fixed_camera,
                                         distance_range=tuple(args.camera_distance))
     cell = SimCell(args.task, CellConfig(randomization=randomization))
-    rows = []
+    rows, compared = [], []
     for seed in tqdm(range(args.first_seed, args.first_seed + args.views), desc="views", unit="view"):
         sample = cell.reset(seed)
         rendered = cell.render()
@@ -96,10 +111,15 @@ def main() -> int:
         K = np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]])
         frame = RGBDFrame(rendered.rgb, rendered.depth, K, rendered.extrinsics, name=f"seed {seed}")
         truth = (cell.object_pose() @ in_object.T).T[:, :3]
-        started = time.perf_counter()
-        detection = detector.detect(frame)
-        seconds = time.perf_counter() - started
+        detectors = [detector] if other is None else [detector, other][:: 1 if seed % 2 else -1]
+        timed = {id(d): timed_detection(d, frame) for d in detectors}
+        detection, seconds = timed[id(detector)]
         errors = np.linalg.norm(detector.positions(detection) - truth, axis=1)  # NaN where not found
+        if other is not None:
+            against, against_seconds = timed[id(other)]
+            compared.append((seconds, against_seconds, np.allclose(detector.positions(detection),
+                                                                  other.positions(against), atol=1e-4,
+                                                                  equal_nan=True)))
         rows.append({"seed": seed, "seconds": seconds, "found": int(detection.num_found),
                      "score": detection.registration_score, "errors": errors.tolist(),
                      "elevation_deg": float(np.degrees(sample.camera_elevation)),
@@ -118,6 +138,12 @@ def main() -> int:
     misses = [(r["seed"], round(r["elevation_deg"]), round(r["azimuth_deg"])) for r in rows if _missed(r["errors"])]
     print(f"views with under half the keypoints found or their median >= 2 cm off (seed, elevation, azimuth): "
           f"{misses}")
+    if compared:
+        mine, theirs, same = (np.array(column) for column in zip(*compared, strict=True))
+        print(f"against {' '.join(args.against)}: median {np.median(theirs) * 1000:.0f} ms against "
+              f"{np.median(mine) * 1000:.0f} ms; per view, median {np.median(theirs - mine) * 1000:+.0f} ms "
+              f"({np.percentile(theirs - mine, 25) * 1000:+.0f} to {np.percentile(theirs - mine, 75) * 1000:+.0f} "
+              f"ms quartiles); keypoints within 0.1 mm of each other in {same.sum()}/{len(same)} views")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

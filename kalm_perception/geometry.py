@@ -48,6 +48,12 @@ class RGBDFrame:
         """(H, W, 3) points in the world frame (NaN where depth is invalid)."""
         return transform_points(self.T_world_cam, self.points_camera())
 
+    def world_points_at(self, mask: np.ndarray) -> np.ndarray:
+        """(N, 3) world points of the pixels in an (H, W) mask, in raster order: `points_world()[mask]`, computed
+        for those pixels only."""
+        v, u = np.nonzero(mask)
+        return transform_points(self.T_world_cam, backproject(self.depth, self.K, np.stack([u, v], axis=1)))
+
     @property
     def camera_position(self) -> np.ndarray:
         return self.T_world_cam[:3, 3].copy()

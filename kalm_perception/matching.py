@@ -23,10 +23,12 @@ from kalm_perception.registration import (
     ObjectCloud,
     Registration,
     RegistrationConfig,
+    SceneCrop,
     colours_agree,
     register,
     retried,
     scaled_grid,
+    scene_crop,
     yaw_symmetry,
 )
 
@@ -124,22 +126,24 @@ class RegistrationMatcher:
         object that registers under accept_score, the better of that and a search on a finer grid (`scaled_grid`).
         Meta-World's side button (0.15 m) seen from above found its half turn on the 2.5 cm grid while the truth
         scored 0.57-0.72; the finer grid halved its detection failures (8 -> 4). Distilling on it lost the
-        button's views from above (28 failures), so demos register on the plain grid."""
-        registration = self.register(frame, region=region, admissible=admissible, near=near)
+        button's views from above (28 failures), so demos register on the plain grid. Only the part of the view
+        the position window lets the object reach is searched (`scene_crop`)."""
+        crop = scene_crop(near, self.reference, self.registration_config, self.support_height)
+        registration = self.register(frame, region=region, admissible=admissible, near=near, crop=crop)
         if self.fine_grid is None:
             return registration
         return retried(registration, lambda: self.register(frame, region=region, admissible=admissible, near=near,
-                                                           config=self.fine_grid),
+                                                           config=self.fine_grid, crop=crop),
                        self.fine_grid.accept_score)
 
     def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True,
                  admissible: Callable[[np.ndarray], bool] | None = None, region: np.ndarray | None = None,
-                 near: tuple[np.ndarray, float] | None = None, config: RegistrationConfig | None = None
-                 ) -> Registration | None:
+                 near: tuple[np.ndarray, float] | None = None, config: RegistrationConfig | None = None,
+                 crop: SceneCrop | None = None) -> Registration | None:
         """`register` of the reference in `frame`, with the matcher's config unless `config` is given."""
         return register(self.reference, frame, config or self.registration_config, extra=extra, search=search,
                         support_height=self.support_height, admissible=admissible, region=region,
-                        symmetry=self.symmetry, near=near)
+                        symmetry=self.symmetry, near=near, crop=crop)
 
     def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str, registration: Registration | None,
               min_score: float | None = None) -> list[Match]:

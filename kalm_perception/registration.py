@@ -102,6 +102,9 @@ class RegistrationConfig:
     position_margin: float = 0.15
     # With a demo's contact cue, only clusters with a point within this plus the reference's diagonal of it (m).
     contact_radius: float = 0.08
+    # The run-time search voxelises only the scene this far (m) beyond where the position window lets the reference
+    # reach (`scene_crop`; negative: the whole view).
+    crop_margin: float = 0.05
 
 
 @dataclass
@@ -174,14 +177,74 @@ def faces_camera(source: ObjectCloud, T: np.ndarray, camera: np.ndarray, toleran
     return cosine > -tolerance
 
 
-def scene_cloud(frame: RGBDFrame, config: RegistrationConfig) -> tuple[np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class SceneCrop:
+    """The part of a view the run-time search voxelises (`scene_crop`): a vertical cylinder about `centre` (x, y)
+    and, when the table's height is known, nothing under `floor` (m)."""
+    centre: np.ndarray
+    radius: float
+    floor: float = -np.inf
+
+    def holds(self, points: np.ndarray) -> np.ndarray:
+        dx, dy = points[:, 0] - self.centre[0], points[:, 1] - self.centre[1]
+        return (dx * dx + dy * dy <= self.radius ** 2) & (points[:, 2] >= self.floor)
+
+
+def scene_cloud(frame: RGBDFrame, config: RegistrationConfig, crop: SceneCrop | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Voxel-downsampled world points and colours ([0, 1]) of a frame, from every valid pixel (sampling fewer
-    thinned slanted faces until the cell's drawer-close no longer distilled; docs/benchmarks.md)."""
+    thinned slanted faces until the cell's drawer-close no longer distilled; docs/benchmarks.md).
+
+    crop: only its points, on the whole frame's voxel grid (`voxel_means`), so each voxel inside averages the same
+    points as the whole frame's does, to the bit; only voxels cut by the crop's edge differ.
+    """
     valid = frame.valid & (frame.depth < config.max_depth)
-    points = frame.points_world()[valid]
-    colors = frame.rgb[valid].astype(np.float64) / 255.0
-    cloud = to_cloud(points, colors).voxel_down_sample(config.voxel)
-    return np.asarray(cloud.points), np.asarray(cloud.colors)
+    points, rgb = frame.world_points_at(valid), frame.rgb[valid]
+    if crop is None:
+        cloud = to_cloud(points, rgb.astype(np.float64) / 255.0).voxel_down_sample(config.voxel)
+        return np.asarray(cloud.points), np.asarray(cloud.colors)
+    inside = crop.holds(points)
+    # Open3D's grid corner: half a voxel below the cloud's lowest point
+    corner = points.min(axis=0, initial=np.inf) - np.full(3, 0.5 * config.voxel)
+    return voxel_means(points[inside], rgb[inside].astype(np.float64) / 255.0, config.voxel, corner)
+
+
+def voxel_means(points: np.ndarray, colors: np.ndarray, voxel: float, corner: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean point and colour of each voxel of the grid from `corner`, voxels in the order of their first point
+    (for a frame's pixels, raster order). Hand-written: Open3D's voxel_down_sample puts its grid's corner at the
+    cloud's own lowest point (a crop's grid would shift), and voxel_down_sample_and_trace, which takes a corner,
+    also builds every voxel's index list (20-30 ms for a cell view's 9k voxels, against 2-4 ms here). Open3D's
+    arithmetic (sums in point order, then one division), so the means are its means to the bit."""
+    if len(points) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    keys = np.floor((points - corner) / voxel).astype(np.int64)
+    span = keys.max(axis=0) + 1
+    _, first, inverse = np.unique((keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2],
+                                  return_index=True, return_inverse=True)
+    slot = np.argsort(np.argsort(first))[inverse.ravel()]  # each point's voxel, numbered in first-point order
+    count = np.bincount(slot)[:, None]
+
+    def mean(values: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(slot, weights=values[:, c]) for c in range(3)], axis=1) / count
+
+    return mean(points), mean(colors)
+
+
+def scene_crop(near: tuple[np.ndarray, float] | None, source: ObjectCloud, config: RegistrationConfig,
+               support_height: float | None = None) -> SceneCrop | None:
+    """The run-time search's part of the scene: the table-plane disc holding every point of the reference with its
+    centre within `near` (the demos' position window), widened by `crop_margin`; with the table's height known,
+    nothing a voxel or more under the height `remove_support_planes` keeps points above (a voxel's points span
+    less than a voxel, so every voxel it keeps is whole). The rest of a view (floor, walls, the table top, the
+    arm's base: nine in ten of a cell view's voxels) cannot hold the object.
+    None (the whole view) without a window or with `crop_margin` < 0."""
+    if near is None or config.crop_margin < 0:
+        return None
+    centre = source.points.mean(axis=0)
+    reach = float(np.linalg.norm(source.points[:, :2] - centre[:2], axis=1).max(initial=0.0))
+    floor = -np.inf if support_height is None else support_height + config.plane_distance - config.voxel
+    return SceneCrop(np.asarray(near[0], dtype=float), float(near[1]) + reach + config.crop_margin, floor)
 
 
 def ransac_plane(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator) -> np.ndarray:
@@ -705,7 +768,7 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
              seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
              support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None,
              region: np.ndarray | None = None, symmetry: YawSymmetry | None = None,
-             near: tuple[np.ndarray, float] | None = None) -> Registration | None:
+             near: tuple[np.ndarray, float] | None = None, crop: SceneCrop | None = None) -> Registration | None:
     """Best registration of the reference object into `frame` (`register_with`'s options), colours matched in
     RGB; only when that scores under `accept_score` (or finds nothing), matched in RGB or hue as well
     (`colours_agree`). Hue first would cost the cell's drawer, one green in three shades that tell its faces
@@ -713,7 +776,8 @@ def register(source: ObjectCloud, frame: RGBDFrame, config: RegistrationConfig |
     top-down views, score -0.03 at the truth)."""
     config = config or RegistrationConfig()
     options = {"seed": seed, "extra": extra, "search": search, "support_height": support_height,
-               "admissible": admissible, "region": region, "symmetry": symmetry, "near": near}
+               "admissible": admissible, "region": region, "symmetry": symmetry, "near": near,
+               "scene": scene_cloud(frame, config, crop)}  # one scene cloud for both colour passes
     plain = register_with(source, frame, replace(config, hue_tolerance_deg=0.0), **options)
     if config.hue_tolerance_deg <= 0:
         return plain
@@ -734,7 +798,8 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
                   seed: int = 0, extra: list[np.ndarray] | None = None, search: bool = True,
                   support_height: float | None = None, admissible: Callable[[np.ndarray], bool] | None = None,
                   region: np.ndarray | None = None, symmetry: YawSymmetry | None = None,
-                  near: tuple[np.ndarray, float] | None = None) -> Registration | None:
+                  near: tuple[np.ndarray, float] | None = None,
+                  scene: tuple[np.ndarray, np.ndarray] | None = None) -> Registration | None:
     """Best registration of the reference object into `frame` over all plausible clusters, or None.
 
     extra: caller's hypotheses (reference -> scene), tried on every cluster. search=False tries only those
@@ -748,11 +813,12 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     turned within it to the yaw nearest the yaw window's centre (a YawWindow `admissible`) or else to no turn
     (the seed's own yaw). near: (point, radius): only clusters with a point within radius of point (on the
     table plane) are tried: where the object must be (a demo's gripper contact; at run time, where the demos
-    had it), so a look-alike elsewhere (the arm's red links for a red button) is never tried.
+    had it), so a look-alike elsewhere (the arm's red links for a red button) is never tried. scene: the frame's
+    `scene_cloud` (points, colours), when the caller has it (else made here from the whole view).
     """
     admissible = admissible or (lambda _T: True)
     rng = np.random.default_rng(seed)
-    points, colors = scene_cloud(frame, config)
+    points, colors = scene if scene is not None else scene_cloud(frame, config)
     keep, _ = remove_support_planes(points, config, support_height)
     scorer = SceneScorer(frame, config)
     results: list[tuple[float, float, float, np.ndarray, int]] = []

@@ -29,6 +29,13 @@ def test_world_points_project_back_into_the_rendered_frame():
     assert np.allclose(uv, np.stack([u, v], axis=1), atol=1e-3)
 
 
+def test_world_points_of_a_mask_are_the_whole_images_at_those_pixels():
+    frame, _ = render(orbit(30, 40), object_pose())
+    mask = frame.valid & (frame.depth < np.nanmedian(frame.depth[frame.valid]))
+    assert 0 < mask.sum() < frame.valid.sum()
+    assert np.array_equal(frame.world_points_at(mask), frame.points_world()[mask])
+
+
 def test_invert_is_the_inverse():
     T = orbit(10, 60)
     assert np.allclose(invert(T) @ T, np.eye(4))

@@ -17,6 +17,8 @@ from kalm_perception.registration import (
     plausible_clusters,
     register,
     rotation_about_z,
+    scene_cloud,
+    scene_crop,
 )
 from tests.kalm_perception.perception_scenes import clutter_mask, copy_at, object_pose, orbit, render
 
@@ -438,6 +440,67 @@ def test_near_keeps_registration_to_where_the_object_must_be():
         handle = transform_points(result.transform, HANDLE[None])[0]
         assert np.linalg.norm(handle - handle_on[name]) < 0.01, name
     assert register(reference, frame, CONFIG, near=(np.array([0.6, 0.6, 0.0]), 0.08)) is None  # nothing there
+
+
+def test_a_cropped_scene_keeps_the_whole_views_voxels_inside_the_crop_bit_for_bit():
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    frame, _ = render(orbit(-20, 50, distance=1.0), object_pose(30, (-0.05, -0.16)), clutter=copy_at((0.05, 0.16)),
+                      name="two objects")
+    crop = scene_crop((np.array([-0.05, -0.16, 0.05]), 0.02), reference, CONFIG, support_height=0.0)
+    assert crop.radius == pytest.approx(0.02 + np.linalg.norm(reference.points[:, :2] - reference.points.mean(
+        axis=0)[:2], axis=1).max() + CONFIG.crop_margin)
+    assert crop.floor == pytest.approx(CONFIG.plane_distance - CONFIG.voxel)
+    whole, whole_colours = scene_cloud(frame, CONFIG)
+    cropped, cropped_colours = scene_cloud(frame, CONFIG, crop)
+    assert 0 < len(cropped) < len(whole) / 2
+    assert crop.holds(cropped).all()
+    # Away from the crop's edge (a voxel's width), every voxel is the whole view's, mean and colour exactly.
+    interior = (np.linalg.norm(cropped[:, :2] - crop.centre[:2], axis=1) < crop.radius - CONFIG.voxel) & \
+        (cropped[:, 2] > crop.floor + CONFIG.voxel)
+    rows = {tuple(row) for row in np.c_[whole, whole_colours]}
+    assert interior.sum() > 100 and all(tuple(row) in rows for row in np.c_[cropped, cropped_colours][interior])
+    in_whole = (np.linalg.norm(whole[:, :2] - crop.centre[:2], axis=1) < crop.radius - CONFIG.voxel) & \
+        (whole[:, 2] > crop.floor + CONFIG.voxel)
+    assert in_whole.sum() == interior.sum()
+    assert scene_crop(None, reference, CONFIG) is None
+    assert scene_crop((crop.centre, 0.02), reference, replace(CONFIG, crop_margin=-1.0)) is None
+
+
+def test_the_run_time_search_registers_the_object_within_its_crop_as_in_the_whole_view():
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    pose = object_pose(30, (-0.05, -0.16))
+    frame, _ = render(orbit(-20, 50, distance=1.0), pose, clutter=copy_at((0.05, 0.16)), name="two objects")
+    near = (pose[:3, 3], 0.05)
+    crop = scene_crop(near, reference, CONFIG, support_height=0.0)
+    cropped = register(reference, frame, CONFIG, near=near, support_height=0.0, crop=crop)
+    whole = register(reference, frame, CONFIG, near=near, support_height=0.0)
+    assert cropped is not None and whole is not None
+    handle = transform_points(pose, HANDLE[None])[0]
+    for result in (cropped, whole):
+        assert np.linalg.norm(transform_points(result.transform, HANDLE[None])[0] - handle) < 0.01
+
+
+def test_the_matchers_run_time_search_voxelises_only_its_crop(monkeypatch):
+    import kalm_perception.registration as registration
+
+    pose_ref = object_pose(0)
+    reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
+    frame, _ = render(orbit(-20, 50, distance=1.0), pose_ref, name="scene")
+    crops = []
+    whole_view = registration.scene_cloud
+    monkeypatch.setattr(registration, "scene_cloud",
+                        lambda f, c, crop=None: crops.append(crop) or whole_view(f, c, crop))
+    matcher = RegistrationMatcher(reference, registration_config=CONFIG, support_height=0.0)
+    near = (reference.points.mean(axis=0), 0.05)
+    assert matcher.search(frame, near=near) is not None
+    expected = scene_crop(near, reference, CONFIG, 0.0)
+    assert crops and all(crop is not None and np.array_equal(crop.centre, expected.centre) and
+                         (crop.radius, crop.floor) == (expected.radius, expected.floor) for crop in crops)
+    crops.clear()
+    assert matcher.register(frame) is not None  # distillation's registrations: the whole view
+    assert crops == [None]
 
 
 def test_the_position_window_spans_the_demos_positions_plus_the_margin():
