@@ -19,6 +19,7 @@ from kalm_cell.service_call import call_with_resend
 
 POLL = 0.02
 RESET_TIMEOUT = 60.0  # s for the sim reset (sent again after a third of it without an answer)
+GOAL_TIMEOUT = 30.0  # s for an action server to accept a goal
 
 
 @dataclass
@@ -105,6 +106,17 @@ class CellClient:
             time.sleep(POLL)
         return future.result()
 
+    @staticmethod
+    def _accepted(client: ActionClient, goal, what: str, on_feedback: Callable[[object], None] | None):
+        try:
+            handle = client.send_goal_and_wait(goal, GOAL_TIMEOUT,
+                                               (lambda f: on_feedback(f.feedback)) if on_feedback else None)
+        except TimeoutError as exc:
+            raise CliError(str(exc)) from None
+        if handle is None:
+            raise CliError(f"{what} rejected the goal")
+        return handle
+
     def wait_for_graph(self, timeout: float = 120.0, simulator: bool = True) -> None:
         """Until /kalm/run_skill (and the simulator's reset) answer; names what is missing."""
         if not self.run_skill_client.wait_for_server(timeout_sec=timeout):
@@ -134,11 +146,7 @@ class CellClient:
         started = time.monotonic()
         self.tool_path = []
         goal = RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run)
-        handle = self._wait(self.run_skill_client.send_goal_async(
-            goal, feedback_callback=(lambda f: on_feedback(f.feedback)) if on_feedback else None), 30.0,
-            graph_names.RUN_SKILL)
-        if not handle.accepted:
-            raise CliError(f"{graph_names.RUN_SKILL} rejected the goal")
+        handle = self._accepted(self.run_skill_client, goal, graph_names.RUN_SKILL, on_feedback)
         result = self._wait(handle.get_result_async(), timeout, graph_names.RUN_SKILL).result
         state = self._task_state
         simulated = state is not None and state.seed == seed
@@ -149,11 +157,7 @@ class CellClient:
     def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None):
         if not self.distill_client.wait_for_server(timeout_sec=60.0):
             raise CliError(f"action {graph_names.DISTILL} is not available: is the distill node running?")
-        handle = self._wait(self.distill_client.send_goal_async(
-            goal, feedback_callback=(lambda f: on_feedback(f.feedback)) if on_feedback else None), 30.0,
-            graph_names.DISTILL)
-        if not handle.accepted:
-            raise CliError(f"{graph_names.DISTILL} rejected the goal")
+        handle = self._accepted(self.distill_client, goal, graph_names.DISTILL, on_feedback)
         return self._wait(handle.get_result_async(), timeout, graph_names.DISTILL).result
 
 
