@@ -32,13 +32,14 @@ from kalm_perception.reference import (
     object_extent,
     object_points,
     on_support,
-    support_height,
 )
 from kalm_perception.registration import (
     Registration,
     RegistrationConfig,
     YawSymmetry,
     position_window,
+    remove_support_planes,
+    scene_cloud,
     symmetric_poses,
     yaw_of,
     yaw_window,
@@ -244,7 +245,8 @@ class Distiller:
             return None
         raw = self._timed("segment", self.segmenter.segment, seed.frame, prompts)
         masks = filter_masks(raw)
-        support = support_height(seed.frame, self.registration_config)
+        scene = scene_cloud(seed.frame, self.registration_config)  # for the table's height and the object's cut
+        support = remove_support_planes(scene[0], self.registration_config)[1]
         flat = on_support(seed.frame, [m.mask for m in masks], support, self.registration_config)
         record.masks, record.masks_on_support = [m for m, f in zip(masks, flat, strict=True) if not f], sum(flat)
         if not record.masks:
@@ -265,7 +267,7 @@ class Distiller:
         record.candidates, record.candidate_pixels = world[chosen], np.stack([u[chosen], v[chosen]], axis=1)
 
         obj_points, obj_colors, support = self._timed("reference", object_points, seed.frame, mask,
-                                                      self.registration_config, support_height=support)
+                                                      self.registration_config, support_height=support, scene=scene)
 
         def fused(i: int) -> None:
             self._stage("verify", base + (0.25 + 0.35 * i / len(demos)) * span, f"fusing demo {i + 1}/{len(demos)}")

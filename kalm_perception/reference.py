@@ -51,11 +51,6 @@ def _diagonal(points: np.ndarray) -> float:
     return float(np.linalg.norm(points.max(axis=0) - points.min(axis=0)))
 
 
-def support_height(frame: RGBDFrame, config: RegistrationConfig) -> float | None:
-    """The height of the frame's support plane (the table; `remove_support_planes`), or None."""
-    return remove_support_planes(scene_cloud(frame, config)[0], config)[1]
-
-
 def on_support(frame: RGBDFrame, masks: list[np.ndarray], support: float | None, config: RegistrationConfig,
                fraction: float = 0.5) -> list[bool]:
     """Per mask: whether at least `fraction` of its valid-depth pixels lie on the support plane at height
@@ -83,16 +78,16 @@ def object_extent(frame: RGBDFrame, point: np.ndarray, config: RegistrationConfi
 
 
 def object_points(frame: RGBDFrame, mask: np.ndarray, config: RegistrationConfig, merge_distance: float = 0.05,
-                  max_diagonal: float = 0.8, object_eps: float = OBJECT_EPS, support_height: float | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, float | None]:
+                  max_diagonal: float = 0.8, object_eps: float = OBJECT_EPS, support_height: float | None = None,
+                  scene: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, float | None]:
     """World points and colours of the object holding `mask`, and the support height (`support_height` when
-    the caller already found it, else found here).
+    the caller already found it, else found here). scene: the frame's `scene_cloud`, when the caller has it.
 
     The object is the cluster (above the support plane) that holds most of the mask, grown by the clusters
     within `merge_distance` of it while its diagonal stays under `max_diagonal`: a part seen detached from its
     body (a handle in front of a drawer) still brings the body along, which registration needs.
     """
-    points, colors = scene_cloud(frame, config)
+    points, colors = scene if scene is not None else scene_cloud(frame, config)
     keep, support = remove_support_planes(points, config, support_height)
     mask_points = frame.points_world()[mask & frame.valid]
     if len(mask_points) == 0:

@@ -305,7 +305,8 @@ def test_a_mask_on_the_table_is_dropped_before_the_choice():
     """The table is no object (its keypoints would be table keypoints, and a rectangle looks the same half-turned):
     a mask lying on it is dropped before the proposer chooses, counted in the round's record, and a round
     whose masks all lie on it fails saying so."""
-    from kalm_perception.reference import on_support, support_height
+    from kalm_perception.reference import on_support
+    from kalm_perception.registration import remove_support_planes, scene_cloud
     from kalm_perception.segmentation import ScoredMask
 
     demos = make_demos()
@@ -315,7 +316,7 @@ def test_a_mask_on_the_table_is_dropped_before_the_choice():
     table = frame.valid & (np.abs(height) < 0.002) & columns
     body = frame.valid & (height > 0.02)
     assert table.sum() > 500 and body.sum() > 500
-    support = support_height(frame, REGISTRATION)
+    support = remove_support_planes(scene_cloud(frame, REGISTRATION)[0], REGISTRATION)[1]
     assert support is not None and abs(support) < 0.005
     assert on_support(frame, [table, body], support, REGISTRATION) == [True, False]
     assert on_support(frame, [table, body], None, REGISTRATION) == [False, False]  # no table known: no table masks
