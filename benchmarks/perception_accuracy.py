@@ -10,6 +10,8 @@ Methods:
                 (the paper's phi, as first measured in issue 3)
   unverified-pixel : the unverified candidates with the per-pixel matcher
 View angle: between the reference (seeding demo) camera and the test camera, in the object's frame.
+Error: to the true position, at the turn of the object's own yaw symmetry (from its meshes; Meta-World's top-down
+button box is 4-fold) that fits the view's keypoints best; objects without one have a single true position.
 
     MUJOCO_GL=osmesa KALM_TORCH_THREADS=1 python benchmarks/perception_accuracy.py --tasks drawer-open-v3 \
         --demos 10 --views 100 --out /tmp/perception_accuracy.json
@@ -29,7 +31,14 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from perception_metaworld import MetaWorldScenes, Scene, SceneParams, ground_truth_local, ground_truth_world  # noqa: E402
+from perception_metaworld import (  # noqa: E402
+    MetaWorldScenes,
+    Scene,
+    SceneParams,
+    ground_truth_local,
+    ground_truth_world,
+    symmetric_truths,
+)
 
 from kalm_perception.correspondence import PhiConfig, make_queries, phi  # noqa: E402
 from kalm_perception.detect import KeypointDetector  # noqa: E402
@@ -97,25 +106,38 @@ def view_angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
 
 
-def errors_of(matches, truth: np.ndarray) -> list[float]:
-    return [float(np.linalg.norm(m.position - t)) if m.found else float("nan") for m, t in zip(matches, truth,
-                                                                                               strict=True)]
+def errors_of(matches, truths: list[np.ndarray]) -> list[float]:
+    """Per keypoint, the distance to its true position, under the one turn of the object's symmetry (`truths`:
+    one set per turn; nothing in the scene tells the turns apart) that puts the view's keypoints nearest (least
+    median): the whole set is judged at one turn, so keypoints found at different turns still count as wrong."""
+    def errors(truth: np.ndarray) -> list[float]:
+        return [float(np.linalg.norm(m.position - t)) if m.found else float("nan")
+                for m, t in zip(matches, truth, strict=True)]
+
+    options = [errors(truth) for truth in truths]
+    found = [np.asarray(e)[np.isfinite(e)] for e in options]
+    return options[int(np.argmin([np.median(f) if len(f) else 0.0 for f in found]))]
 
 
-def summarise(records: list[dict]) -> dict:
+def summarise(records: list[dict], symmetric: bool = False) -> dict:
+    """Per method and view-angle bin; for a `symmetric` object also "METHOD all, unturned": the errors against
+    the seed's own turn only (what the table showed before the symmetry was counted)."""
+    methods = sorted({r["method"] for r in records})
+    rows = [(method, low, high, label, "errors") for method in methods for low, high, label in
+            BINS + ((0, 181, "all"),)]
+    rows += [(method, 0, 181, "all, unturned", "errors_unturned") for method in methods] if symmetric else []
     out = {}
-    for method in sorted({r["method"] for r in records}):
-        for low, high, label in BINS + ((0, 181, "all"),):
-            errors = np.array([e for r in records if r["method"] == method and low <= r["angle"] < high
-                               for e in r["errors"]])
-            if len(errors) == 0:
-                continue
-            found = errors[np.isfinite(errors)]
-            out[f"{method} {label}"] = {
-                "keypoint_views": len(errors), "found": float(np.mean(np.isfinite(errors))),
-                "median_cm": float(np.median(found) * 100) if len(found) else None,
-                "within_2cm_of_found": float(np.mean(found < 0.02)) if len(found) else None,
-                "within_2cm_of_all": float(np.mean(np.nan_to_num(errors, nan=9.0) < 0.02))}
+    for method, low, high, label, key in rows:
+        errors = np.array([e for r in records if r["method"] == method and low <= r["angle"] < high
+                           for e in r[key]], dtype=float)
+        if len(errors) == 0:
+            continue
+        found = errors[np.isfinite(errors)]
+        out[f"{method} {label}"] = {
+            "keypoint_views": len(errors), "found": float(np.mean(np.isfinite(errors))),
+            "median_cm": float(np.median(found) * 100) if len(found) else None,
+            "within_2cm_of_found": float(np.mean(found < 0.02)) if len(found) else None,
+            "within_2cm_of_all": float(np.mean(np.nan_to_num(errors, nan=9.0) < 0.02))}
     return out
 
 
@@ -161,6 +183,7 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
     queries = make_queries(seed_scene.frame, seed_features, pixels, PhiConfig())
     unverified_queries = make_queries(seed_scene.frame, seed_features, unverified_pixels, PhiConfig())
     root_direction = object_direction(seed_scene, scenes.root)
+    symmetry = scenes.yaw_symmetry()
     records, detect_s = [], []
     for _ in tqdm(range(args.views), desc=f"{task} views", leave=False):
         scene = render_valid(scenes, rng, yaw_range)
@@ -179,15 +202,16 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
             if method not in args.methods:
                 continue
             bodies, local = truth_local[method]
-            truth = ground_truth_world(scene, bodies, local)
+            truths = symmetric_truths(scene, scenes.root, ground_truth_world(scene, bodies, local), *symmetry)
             records.append({"method": method, "angle": angle, "elevation": scene.params.elevation,
-                            "errors": errors_of(found, truth)})
+                            "errors": errors_of(found, truths), "errors_unturned": errors_of(found, truths[:1])})
     scenes.close()
-    return {"task": task, "distill_s": distill_s, "distill_message": result.message,
+    return {"task": task, "distill_s": distill_s, "distill_message": result.message, "true_yaw_symmetry": symmetry[0],
+            "skill_yaw_symmetry": result.yaw_symmetry,
             "seed_demo": demos[result.demo_order[0]].name,
             "found_rate_per_candidate": final.found.mean(axis=0).round(2).tolist(),
             "distill_timings_s": result.timings, "rounds": len(result.rounds),
-            "detect_ms_median": float(np.median(detect_s) * 1000), "summary": summarise(records),
+            "detect_ms_median": float(np.median(detect_s) * 1000), "summary": summarise(records, symmetry[0] > 1),
             "records": records}
 
 
@@ -211,7 +235,9 @@ def main() -> int:
     results = [run_task(task, args) for task in args.tasks]
     for result in results:
         print(f"\n{result['task']}: distilled in {result['distill_s']:.1f} s ({result['rounds']} round(s)): "
-              f"{result['distill_message']}; detection median {result['detect_ms_median']:.0f} ms")
+              f"{result['distill_message']}; detection median {result['detect_ms_median']:.0f} ms; the object's "
+              f"true yaw symmetry: {result.get('true_yaw_symmetry', 1)}-fold, the skill's: "
+              f"{result.get('skill_yaw_symmetry', '-')}")
         print(f"{'method bin':22s} {'n':>5s} {'found':>6s} {'median':>8s} {'<2cm|found':>10s} {'<2cm all':>9s}")
         for key, row in result["summary"].items():
             median = "-" if row["median_cm"] is None else f"{row['median_cm']:.1f} cm"

@@ -21,7 +21,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 import mujoco  # noqa: E402
 
 from kalm_cell.sim.camera import intrinsics_from_fovy  # noqa: E402
-from kalm_perception.geometry import RGBDFrame, rigid  # noqa: E402
+from kalm_perception.geometry import RGBDFrame, rigid, rotation_about_z  # noqa: E402
 
 # task -> root body of the object (its subtree is "the object")
 OBJECT_ROOTS = {
@@ -79,6 +79,40 @@ class MetaWorldScenes:
         self.option = mujoco.MjvOption()
         self.option.sitegroup[:] = 0
         self.base_quat = self.model.body_quat[self.root].copy()
+
+    def object_vertices(self) -> np.ndarray:
+        """World vertices of the object's visible meshes in the current state."""
+        vertices = []
+        for g in range(self.model.ngeom):
+            if self.model.geom_bodyid[g] not in self.object_bodies or self.model.geom_rgba[g, 3] == 0 or \
+                    self.model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH or self.model.geom_group[g] > 2:
+                continue
+            mesh = self.model.geom_dataid[g]
+            start = self.model.mesh_vertadr[mesh]
+            local = self.model.mesh_vert[start: start + self.model.mesh_vertnum[mesh]]
+            vertices.append(local @ self.data.geom_xmat[g].reshape(3, 3).T + self.data.geom_xpos[g])
+        return np.concatenate(vertices) if vertices else np.zeros((0, 3))
+
+    def yaw_symmetry(self, tolerance: float = 0.001) -> tuple[int, np.ndarray]:
+        """The object's true symmetry under yaw, from its meshes: the order (4: quarter turns, 2: the half turn,
+        1: none) about the vertical axis through its footprint's middle, and a point of that axis in the root
+        body's frame. A turn qualifies when every turned vertex lands within `tolerance` of a vertex: Meta-World's
+        top-down button box is 4-fold to 0.3 mm, and no detector can tell its quarter turns apart."""
+        from scipy.spatial import cKDTree
+
+        vertices = self.object_vertices()
+        if len(vertices) == 0:
+            return 1, np.zeros(3)
+        middle = (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+        tree = cKDTree(vertices)
+
+        def fits(degrees: float) -> bool:
+            turned = (vertices - middle) @ rotation_about_z(np.radians(degrees)).T + middle
+            return bool(tree.query(turned)[0].max() <= tolerance)
+
+        order = 4 if fits(90) and fits(270) else 2 if fits(180) else 1
+        root = rigid(self.data.xmat[self.root].reshape(3, 3).copy(), self.data.xpos[self.root].copy())
+        return order, root[:3, :3].T @ (middle - root[:3, 3])
 
     def _in_subtree(self, body: int, root: int) -> bool:
         while body > 0:
@@ -194,3 +228,12 @@ def ground_truth_world(scene: Scene, bodies: np.ndarray, local: np.ndarray) -> n
             T = scene.body_poses[body]
             out[index] = T[:3, :3] @ local[index] + T[:3, 3]
     return out
+
+
+def symmetric_truths(scene: Scene, root: int, truth: np.ndarray, order: int, axis_local: np.ndarray
+                     ) -> list[np.ndarray]:
+    """`truth` and its images under the object's own yaw symmetry (`MetaWorldScenes.yaw_symmetry`): for a
+    symmetric object each is as right as the other, since nothing in the scene tells them apart."""
+    T = scene.body_poses[root]
+    pivot = T[:3, :3] @ axis_local + T[:3, 3]
+    return [(truth - pivot) @ rotation_about_z(2 * np.pi * k / order).T + pivot for k in range(order)]

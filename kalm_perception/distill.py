@@ -78,10 +78,19 @@ def contact_cue(demo: Demo) -> np.ndarray | None:
         return None
 
 
+def typical_extent(extents: list[float], whole: float) -> float:
+    """The object's extent across the demos: the one that most of the others are within a factor `whole` of,
+    the largest such when several are (0 without any). Not the median: an object cut apart (a button seen without
+    its box) or merged (a box with the table's rim) in half the demos puts the median between the two, where no
+    demo is (Meta-World's side button: 0.03-0.15 m cut, 0.43-0.5 m whole, median 0.15)."""
+    support = [sum(whole * e <= other <= e / whole for other in extents) for e in extents]
+    return max((n, e) for n, e in zip(support, extents, strict=True))[1] if extents else 0.0
+
+
 def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_deg: float = 45.0,
                config: RegistrationConfig | None = None, whole: float = 0.75) -> list[int]:
     """All demo indices, the best seed first. Preferred: a demo where the object is seen alone and whole
-    (`reference.object_extent` within a factor `whole` of the demos' median extent: not one piece with the table's
+    (`reference.object_extent` within a factor `whole` of the demos' `typical_extent`: not one piece with the table's
     rim or the arm, whose reference the other demos do not register to, nor a handle seen apart from its
     drawer); among those, the one whose camera sees its contact cue from closest to `elevation_deg` above the
     horizontal (a view from 45 degrees shows the top and the sides an object on a table has). Demos without a
@@ -97,7 +106,7 @@ def seed_order(demos: list[Demo], contacts: list[np.ndarray | None], elevation_d
 
     extents = [None if contacts[i] is None else object_extent(demos[i].frame, contacts[i], config)
                for i in range(len(demos))]
-    typical = float(np.median([e for e in extents if e is not None])) if any(e is not None for e in extents) else 0
+    typical = typical_extent([e for e in extents if e is not None], whole)
     alone_and_whole = [e is not None and whole * typical <= e <= typical / whole for e in extents]
     return sorted(range(len(demos)), key=lambda i: (not alone_and_whole[i], distance_from_ideal(i), i))
 

@@ -139,6 +139,22 @@ def in_image(frame: RGBDFrame, uv: np.ndarray) -> np.ndarray:
         (uv[:, 1] <= height - 1)
 
 
+def seen_at(frame: RGBDFrame, points_world: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per (N, 3) world point, what `frame` sees along its ray: a surface within `margin` of it (`surface`), or
+    past it, so nothing is there (`free`). Neither where the point is out of view, without depth or hidden
+    behind something nearer."""
+    camera = transform_points(invert(frame.T_world_cam), np.atleast_2d(points_world))
+    uv = project(camera, frame.K)
+    inside = in_image(frame, uv) & (camera[:, 2] > 0)
+    seen = np.full(len(camera), np.nan)
+    pixels = np.rint(uv[inside]).astype(int)
+    seen[inside] = frame.depth[pixels[:, 1], pixels[:, 0]]
+    with np.errstate(invalid="ignore"):
+        surface = np.abs(seen - camera[:, 2]) <= margin
+        free = seen > camera[:, 2] + margin
+    return surface, free
+
+
 def to_cloud(points: np.ndarray, colors: np.ndarray | None = None) -> o3d.geometry.PointCloud:
     """Legacy Open3D cloud from (N, 3) points and optional (N, 3) uint8 or [0, 1] colours."""
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))

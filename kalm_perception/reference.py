@@ -17,11 +17,10 @@ from scipy.spatial import cKDTree
 from kalm_perception.geometry import (
     RGBDFrame,
     estimate_normals,
-    in_image,
     invert,
-    project,
     rigid,
     rotation_about_z,
+    seen_at,
     transform_points,
 )
 from kalm_perception.registration import (
@@ -200,14 +199,7 @@ def _drop_static(points: np.ndarray, colors: np.ndarray, T: np.ndarray, seed: RG
     if len(points) == 0:
         return points, colors
     moved = np.linalg.norm(transform_points(invert(T), points) - points, axis=1) > min_motion
-    camera = transform_points(invert(seed.T_world_cam), points)
-    uv = project(camera, seed.K)
-    inside = in_image(seed, uv) & (camera[:, 2] > 0)
-    static = np.zeros(len(points), dtype=bool)
-    pixels = np.rint(uv[inside]).astype(int)
-    seen = seed.depth[pixels[:, 1], pixels[:, 0]]
-    static[inside] = np.isfinite(seen) & (np.abs(seen - camera[inside, 2]) <= config.free_space_margin)
-    static &= moved
+    static = seen_at(seed, points, config.free_space_margin)[0] & moved
     return points[~static], colors[~static]
 
 

@@ -361,34 +361,58 @@ class YawSymmetry:
 
 
 def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.7, max_outside: float = 0.04, near: float = 0.01,
-                 far: float = 0.015, colour: float = 0.3) -> YawSymmetry | None:
-    """The cloud's symmetry under yaw about the vertical axis through its footprint's middle, or None.
+                 far: float = 0.015, colour: float = 0.3, pivot_search: float = 0.03, pivot_step: float = 0.005,
+                 search_points: int = 1500) -> YawSymmetry | None:
+    """The cloud's symmetry under yaw about a vertical axis, or None.
 
-    The middle of the xy extent, not the centroid: the demos see some sides of an object more than others, which
-    moves a fused reference's centroid off the axis (3 cm in the cell's square button box, whose quarter turns
-    then failed; its extent's middle is within 1 mm of the button's axis). Turned by a symmetry, at least
-    `min_fit` of the points land within `near` of a point of similar colour and at most `max_outside` beyond the
-    footprint (plus `far`). A turned point may land on nothing, on a side the demos saw little of; one that sticks
-    out of the footprint does not (a handle turned to the back). Measured: the symmetric button boxes (cell, Meta-
-    World) fit their turns 0.75-0.93, the drawers and levers 0.44 at most. Continuous: every 15-degree turn
-    qualifies; else the quarter and half turns (4-fold), the half turn (2-fold)."""
+    Turned by a symmetry, at least `min_fit` of the points land within `near` of a point of similar colour and at
+    most `max_outside` beyond the footprint (plus `far`). A turned point may land on nothing, on a side the demos
+    saw little of; one that sticks out of the footprint does not (a handle turned to the back). Measured: the
+    symmetric button boxes (cell, Meta-World) fit their turns 0.75-0.93, the drawers and levers 0.44 at most.
+    Continuous: every 15-degree turn qualifies; else the quarter turns (4-fold: the half turn follows, and is not
+    asked of the cloud, whose back the demos rarely see: Meta-World's square button box fits it 0.65), the half
+    turn (2-fold).
+
+    The axis: where, within `pivot_search` of the footprint's middle (to `pivot_step / 2`, coarse to fine), the
+    turns fit `search_points` of the points best. Not the middle itself, nor the centroid: the demos see some
+    sides of an object more than others, which moves the centroid off the axis (3 cm in the cell's square button
+    box), and a scrap of what the object touched (a table's rim) moves the middle (2 cm in Meta-World's button
+    box).
+    """
     low, high = cloud.points[:, :2].min(axis=0), cloud.points[:, :2].max(axis=0)
-    pivot = np.r_[(low + high) / 2, cloud.points[:, 2].mean()]
+    middle = np.r_[(low + high) / 2, cloud.points[:, 2].mean()]
     tree = cKDTree(cloud.points)
+    sample = cloud.points[np.linspace(0, len(cloud.points) - 1, min(search_points, len(cloud.points))).astype(int)]
 
-    def qualifies(degrees: int) -> bool:
-        turned = (cloud.points - pivot) @ rotation_about_z(np.radians(degrees)).T + pivot
-        gap, nearest = tree.query(turned)
+    def turned(points: np.ndarray, pivot: np.ndarray, degrees: int) -> np.ndarray:
+        return (points - pivot) @ rotation_about_z(np.radians(degrees)).T + pivot
+
+    def best_pivot(turns: tuple[int, ...]) -> np.ndarray:
+        def misfit(pivot: np.ndarray) -> float:  # mean gap, capped at `near`: least at the axis itself
+            return max(float(np.mean(np.minimum(tree.query(turned(sample, pivot, t), distance_upper_bound=near)[0],
+                                                near))) for t in turns)
+
+        best = middle
+        for step, reach in ((2 * pivot_step, pivot_search), (pivot_step / 2, pivot_step)):  # coarse, then fine
+            offsets = np.arange(-reach, reach + 1e-9, step)
+            pivots = [best + [dx, dy, 0.0] for dx in offsets for dy in offsets]
+            best = pivots[int(np.argmin([misfit(pivot) for pivot in pivots]))]
+        return best
+
+    def qualifies(degrees: int, pivot: np.ndarray) -> bool:
+        points = turned(cloud.points, pivot, degrees)
+        gap, nearest = tree.query(points)
         alike = np.linalg.norm(cloud.colors[nearest] - cloud.colors, axis=1) < colour
-        outside = np.any((turned[:, :2] < low - far) | (turned[:, :2] > high + far), axis=1)
+        outside = np.any((points[:, :2] < low - far) | (points[:, :2] > high + far), axis=1)
         return float(np.mean((gap < near) & alike)) >= min_fit and float(outside.mean()) <= max_outside
 
-    if all(qualifies(degrees) for degrees in range(15, 360, 15)):
-        return YawSymmetry(pivot, 0)
-    for order in (4, 2):
-        if all(qualifies(k * 360 // order) for k in range(1, order)):
-            return YawSymmetry(pivot, order)
-    return None
+    quarter = best_pivot((90, 270))
+    if all(qualifies(degrees, quarter) for degrees in range(15, 360, 15)):
+        return YawSymmetry(quarter, 0)
+    if qualifies(90, quarter) and qualifies(270, quarter):
+        return YawSymmetry(quarter, 4)
+    half = best_pivot((180,))
+    return YawSymmetry(half, 2) if qualifies(180, half) else None
 
 
 def canonical(T: np.ndarray, symmetry: YawSymmetry, prefer_yaw: float) -> np.ndarray:

@@ -218,7 +218,7 @@ def test_found_rate_counts_only_the_demos_that_can_see_the_candidate():
 def test_the_seed_is_a_demo_where_the_object_is_seen_alone_and_whole():
     """A long rim along the object's back (a table's border) makes object and rim one cluster in that view; a
     view that shows the handle apart from its body gives a handle-sized object. The seed is the demo where the
-    object is alone and whole (near the demos' median extent), though the others are seen nearer 45 degrees."""
+    object is alone and whole (near the demos' typical extent), though the others are seen nearer 45 degrees."""
     from kalm_perception.distill import contact_cue, seed_order
     from kalm_perception.reference import object_extent
 
@@ -236,6 +236,18 @@ def test_the_seed_is_a_demo_where_the_object_is_seen_alone_and_whole():
     assert extents[0] is None and extents[1] < 0.1 < 0.15 < extents[2] < 0.3, extents
     assert seed_order(demos, contacts, config=REGISTRATION) == [2, 3, 0, 1]  # whole (75 before 10 deg) first
     assert seed_order(demos[:1] * 2, contacts[:1] * 2, config=REGISTRATION) == [0, 1]  # none alone: by view
+
+
+def test_the_typical_extent_is_the_one_most_demos_agree_on_not_the_median():
+    """Meta-World's side button (cut from its box in some views, merged with the rim in others): the median,
+    0.15 m, falls on two part-cut views and misses the whole box (0.43-0.5 m) that three views agree on."""
+    from kalm_perception.distill import typical_extent
+
+    extents = [0.042, 0.427, 0.146, 0.125, 0.427, 0.026, 0.504]
+    assert np.median(extents) == 0.146
+    assert typical_extent(extents, 0.75) == 0.504  # 0.427, 0.427 and 0.504 agree; the largest of those
+    assert typical_extent([0.12, 0.13, 0.5], 0.75) == 0.13  # two agree, one apart
+    assert typical_extent([0.1, 0.5], 0.75) == 0.5 and typical_extent([], 0.75) == 0.0
 
 
 def test_verification_counts_a_candidate_the_run_time_search_places_elsewhere_as_not_found():

@@ -569,6 +569,21 @@ def test_a_square_box_seen_on_some_sides_only_is_still_four_fold():
     assert yaw_symmetry(synthetic_cloud(np.vstack([seen, cap]), colours)) is None
 
 
+def test_a_scrap_of_what_the_box_touched_does_not_hide_its_symmetry():
+    """A 4 cm strip of a table's rim fused along with a square box moves the footprint's middle 2 cm off the box's
+    axis (Meta-World's top-down button box); turns about the middle fit the box badly. The axis is searched near
+    the middle, so the box stays 4-fold about its own centre."""
+    from kalm_perception.registration import yaw_symmetry
+
+    box = surface_grid((-0.06, -0.06, 0.0), (0.06, 0.06, 0.08))
+    strip = surface_grid((0.06, -0.005, 0.0), (0.10, 0.005, 0.01))
+    cloud = synthetic_cloud(np.vstack([box, strip]))
+    low, high = cloud.points[:, :2].min(axis=0), cloud.points[:, :2].max(axis=0)
+    assert abs((low + high)[0] / 2 - 0.02) < 0.003
+    symmetry = yaw_symmetry(cloud)
+    assert symmetry is not None and symmetry.order == 4 and np.allclose(symmetry.pivot[:2], 0.0, atol=0.004)
+
+
 def test_quarter_turns_within_the_references_symmetry_are_not_tried():
     from kalm_perception.registration import YawSymmetry
 
