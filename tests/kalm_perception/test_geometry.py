@@ -8,6 +8,7 @@ from kalm_perception.geometry import (
     farthest_points,
     invert,
     project,
+    seen_at,
     transform_points,
     world_to_pixels,
 )
@@ -34,6 +35,20 @@ def test_world_points_of_a_mask_are_the_whole_images_at_those_pixels():
     mask = frame.valid & (frame.depth < np.nanmedian(frame.depth[frame.valid]))
     assert 0 < mask.sum() < frame.valid.sum()
     assert np.array_equal(frame.world_points_at(mask), frame.points_world()[mask])
+
+
+def test_seen_at_tells_a_surface_from_free_space_and_from_what_it_cannot_see():
+    """A wall 2 m in front of the camera: a point on it is a surface, one 1 m in front of it is free space (the
+    camera sees past it), one behind it or out of view is neither."""
+    depth = np.full((48, 64), 2.0, dtype=np.float32)
+    depth[:, :8] = np.nan  # no depth in the left columns
+    frame = RGBDFrame(np.zeros((48, 64, 3), np.uint8), depth, K, np.eye(4))
+    on_wall = backproject(depth, K, np.array([[32, 24]]))[0]
+    points = np.array([on_wall, on_wall / 2, on_wall * 1.5, [0.0, 0.0, -1.0],
+                       backproject(np.full((48, 64), 2.0, np.float32), K, np.array([[2, 24]]))[0]])
+    surface, free = seen_at(frame, points, 0.015)
+    assert surface.tolist() == [True, False, False, False, False]
+    assert free.tolist() == [False, True, False, False, False]
 
 
 def test_invert_is_the_inverse():
