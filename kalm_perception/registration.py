@@ -373,11 +373,13 @@ def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.7, max_outside: float = 
     asked of the cloud, whose back the demos rarely see: Meta-World's square button box fits it 0.65), the half
     turn (2-fold).
 
-    The axis: where, within `pivot_search` of the footprint's middle (to `pivot_step / 2`, coarse to fine), the
-    turns fit `search_points` of the points best. Not the middle itself, nor the centroid: the demos see some
-    sides of an object more than others, which moves the centroid off the axis (3 cm in the cell's square button
-    box), and a scrap of what the object touched (a table's rim) moves the middle (2 cm in Meta-World's button
-    box).
+    The quarter turns' axis: where, within `pivot_search` of the footprint's middle (to `pivot_step / 2`, coarse
+    to fine), they fit `search_points` of the points best. Not the middle itself, nor the centroid: the demos see
+    some sides of an object more than others, which moves the centroid off the axis (3 cm in the cell's square
+    button box), and a scrap of what the object touched (a table's rim) moves the middle (2 cm in Meta-World's
+    button box). The half turn is judged about the middle: searched, its axis made the cell's drawer 2-fold (the
+    top, most of what the demos saw, fits itself half-turned about an axis 2 cm off the middle, and the front
+    lands on the back, which no demo saw).
     """
     low, high = cloud.points[:, :2].min(axis=0), cloud.points[:, :2].max(axis=0)
     middle = np.r_[(low + high) / 2, cloud.points[:, 2].mean()]
@@ -411,8 +413,7 @@ def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.7, max_outside: float = 
         return YawSymmetry(quarter, 0)
     if qualifies(90, quarter) and qualifies(270, quarter):
         return YawSymmetry(quarter, 4)
-    half = best_pivot((180,))
-    return YawSymmetry(half, 2) if qualifies(180, half) else None
+    return YawSymmetry(middle, 2) if qualifies(180, middle) else None
 
 
 def canonical(T: np.ndarray, symmetry: YawSymmetry, prefer_yaw: float) -> np.ndarray:
