@@ -16,7 +16,8 @@ markdown table for docs/benchmarks.md.
 `--against NAME=VALUE` also runs a second detector, with those overrides on top of `--set`'s, on every view, the
 two in alternating order, and prints both median times, the median of the per-view differences and the views
 where the two place the keypoints differently: a comparison of settings that holds on a machine whose speed drifts
-from minute to minute (runs a few minutes apart differed by 30% here).
+from minute to minute (runs a few minutes apart differed by 30% here). `--against blas_threads=N` runs the second
+detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_cell.compute.configure_blas`).
 """
 
 from __future__ import annotations
@@ -59,10 +60,13 @@ def registration_config(settings: list[str]):
     return replace(config, **overrides)
 
 
-def timed_detection(detector, frame) -> tuple[object, float]:
-    started = time.perf_counter()
-    detection = detector.detect(frame)
-    return detection, time.perf_counter() - started
+def timed_detection(detector, frame, blas_threads: int | None = None) -> tuple[object, float]:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=blas_threads, user_api="blas"):  # None: as configured
+        started = time.perf_counter()
+        detection = detector.detect(frame)
+        return detection, time.perf_counter() - started
 
 
 def _missed(errors: list[float]) -> bool:
@@ -94,8 +98,10 @@ def main() -> int:
     from kalm_perception.geometry import RGBDFrame
 
     configure_torch()
+    other_blas = [int(a.partition("=")[2]) for a in args.against if a.startswith("blas_threads=")]
+    against = [a for a in args.against if not a.startswith("blas_threads=")]
     detector = KeypointDetector(args.skill_dir, registration_config=registration_config(args.set))
-    other = KeypointDetector(detector.skill, registration_config=registration_config(args.set + args.against)) \
+    other = KeypointDetector(detector.skill, registration_config=registration_config(args.set + against)) \
         if args.against else None
     seed_pose = seed_object_pose(args.demos_dir, detector.skill.reference_frame.T_world_cam)
     keypoints = detector.skill.groups.positions
@@ -112,7 +118,8 @@ def main() -> int:
         frame = RGBDFrame(rendered.rgb, rendered.depth, K, rendered.extrinsics, name=f"seed {seed}")
         truth = (cell.object_pose() @ in_object.T).T[:, :3]
         detectors = [detector] if other is None else [detector, other][:: 1 if seed % 2 else -1]
-        timed = {id(d): timed_detection(d, frame) for d in detectors}
+        timed = {id(d): timed_detection(d, frame, other_blas[-1] if other_blas and d is other else None)
+                 for d in detectors}
         detection, seconds = timed[id(detector)]
         errors = np.linalg.norm(detector.positions(detection) - truth, axis=1)  # NaN where not found
         if other is not None:

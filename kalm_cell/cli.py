@@ -47,6 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    from kalm_cell.compute import configure_blas
+
+    configure_blas()
     try:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:

@@ -65,6 +65,10 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 
+    from kalm_cell.compute import configure_blas
+
+    configure_blas()
+
     rclpy.init(args=sys.argv if args is None else args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}

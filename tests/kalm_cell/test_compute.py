@@ -1,0 +1,43 @@
+"""Deliberate thread counts: BLAS (numpy, scipy) and torch."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from kalm_cell.compute import blas_threads, configure_blas, torch_threads
+
+
+def test_configure_blas_sets_every_loaded_blas_and_what_loads_later(monkeypatch):
+    """numpy and scipy bring one OpenBLAS each: both run on $KALM_BLAS_THREADS threads, and a process started
+    afterwards (a launched node) inherits the setting through OPENBLAS_NUM_THREADS."""
+    script = ("import numpy, scipy.linalg, threadpoolctl; from kalm_cell.compute import configure_blas; "
+              "configure_blas(); import os; "
+              "print(sorted({i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas'}), "
+              "os.environ['OPENBLAS_NUM_THREADS'])")
+    for threads in ("1", "2"):
+        env = {**os.environ, "KALM_BLAS_THREADS": threads}
+        env.pop("OPENBLAS_NUM_THREADS", None)
+        out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, check=True)
+        assert out.stdout.split() == [f"[{threads}]", threads]
+    child = ("import numpy, threadpoolctl; "
+             "print({i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas'})")
+    monkeypatch.setenv("KALM_BLAS_THREADS", "1")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    configure_blas()  # this test process: already 1 by default; sets the variable children inherit
+    assert subprocess.run([sys.executable, "-c", child], capture_output=True, text=True,
+                          check=True).stdout.strip() == "{1}"
+
+
+@pytest.mark.parametrize(("value", "message"), [("two", "KALM_BLAS_THREADS must be a whole number, got 'two'"),
+                                                ("0", "KALM_BLAS_THREADS must be >= 1, got 0")])
+def test_a_bad_thread_count_is_a_clear_error(monkeypatch, value, message):
+    monkeypatch.setenv("KALM_BLAS_THREADS", value)
+    with pytest.raises(ValueError, match=message):
+        blas_threads()
+    monkeypatch.setenv("KALM_TORCH_THREADS", value)
+    with pytest.raises(ValueError, match=message.replace("BLAS", "TORCH")):
+        torch_threads()
