@@ -360,18 +360,19 @@ class YawSymmetry:
         return np.arange(0.0, 2 * np.pi - 1e-9, step)
 
 
-def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.7, max_outside: float = 0.04, near: float = 0.01,
-                 far: float = 0.015, colour: float = 0.3, pivot_search: float = 0.03, pivot_step: float = 0.005,
-                 search_points: int = 1500) -> YawSymmetry | None:
+def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.7, max_outside: float = 0.04, max_conflict: float = 0.05,
+                 near: float = 0.01, far: float = 0.015, colour: float = 0.3, pivot_search: float = 0.03,
+                 pivot_step: float = 0.005, search_points: int = 1500) -> YawSymmetry | None:
     """The cloud's symmetry under yaw about a vertical axis, or None.
 
-    Turned by a symmetry, at least `min_fit` of the points land within `near` of a point of similar colour and at
-    most `max_outside` beyond the footprint (plus `far`). A turned point may land on nothing, on a side the demos
-    saw little of; one that sticks out of the footprint does not (a handle turned to the back). Measured: the
-    symmetric button boxes (cell, Meta-World) fit their turns 0.75-0.93, the drawers and levers 0.44 at most.
-    Continuous: every 15-degree turn qualifies; else the quarter turns (4-fold: the half turn follows, and is not
-    asked of the cloud, whose back the demos rarely see: Meta-World's square button box fits it 0.65), the half
-    turn (2-fold).
+    Turned by a symmetry, at least `min_fit` of the points land within `near` of a point of similar colour, at
+    most `max_conflict` within `near` of a point of another colour, and at most `max_outside` beyond the footprint
+    (plus `far`). A turned point may land on nothing, on a side the demos saw little of; one that sticks out of the
+    footprint, or lands on another colour, does not (a handle turned to the back, a cap off the top's centre).
+    Measured: the symmetric button boxes (cell, Meta-World) fit their turns 0.75-0.93 with 0.6-2.8% on another
+    colour, the drawers and levers 0.44 at most. Continuous: every 15-degree turn qualifies; else the quarter turns
+    (4-fold; of the half turn, which follows, only the colours are asked: the demos rarely see the back, and
+    Meta-World's square button box fits it 0.59-0.65), the half turn (2-fold).
 
     The quarter turns' axis: where, within `pivot_search` of the footprint's middle (to `pivot_step / 2`, coarse
     to fine), they fit `search_points` of the points best. Not the middle itself, nor the centroid: the demos see
@@ -401,17 +402,18 @@ def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.7, max_outside: float = 
             best = pivots[int(np.argmin([misfit(pivot) for pivot in pivots]))]
         return best
 
-    def qualifies(degrees: int, pivot: np.ndarray) -> bool:
+    def qualifies(degrees: int, pivot: np.ndarray, fit: bool = True) -> bool:
         points = turned(cloud.points, pivot, degrees)
         gap, nearest = tree.query(points)
         alike = np.linalg.norm(cloud.colors[nearest] - cloud.colors, axis=1) < colour
         outside = np.any((points[:, :2] < low - far) | (points[:, :2] > high + far), axis=1)
-        return float(np.mean((gap < near) & alike)) >= min_fit and float(outside.mean()) <= max_outside
+        return (not fit or float(np.mean((gap < near) & alike)) >= min_fit) and \
+            float(np.mean((gap < near) & ~alike)) <= max_conflict and float(outside.mean()) <= max_outside
 
     quarter = best_pivot((90, 270))
     if all(qualifies(degrees, quarter) for degrees in range(15, 360, 15)):
         return YawSymmetry(quarter, 0)
-    if qualifies(90, quarter) and qualifies(270, quarter):
+    if qualifies(90, quarter) and qualifies(270, quarter) and qualifies(180, quarter, fit=False):
         return YawSymmetry(quarter, 4)
     return YawSymmetry(middle, 2) if qualifies(180, middle) else None
 
