@@ -98,8 +98,11 @@ def main() -> int:
     from kalm_perception.geometry import RGBDFrame
 
     configure_torch()
-    other_blas = [int(a.partition("=")[2]) for a in args.against if a.startswith("blas_threads=")]
     against = [a for a in args.against if not a.startswith("blas_threads=")]
+    other_blas = [a.partition("=")[2] for a in args.against if a.startswith("blas_threads=")]
+    if not all(value.isdigit() and int(value) >= 1 for value in other_blas):
+        raise SystemExit(f"--against blas_threads=N: N must be a whole number >= 1, got {other_blas}")
+    other_blas = [int(value) for value in other_blas]
     detector = KeypointDetector(args.skill_dir, registration_config=registration_config(args.set))
     other = KeypointDetector(detector.skill, registration_config=registration_config(args.set + against)) \
         if args.against else None

@@ -49,8 +49,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from kalm_cell.compute import configure_blas
 
-    configure_blas()
     try:
+        try:
+            configure_blas()
+        except ValueError as exc:  # a bad $KALM_BLAS_THREADS
+            raise CliError(str(exc)) from None
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
         return 130

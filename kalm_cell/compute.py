@@ -36,9 +36,9 @@ def configure_blas() -> None:
     OPENBLAS_NUM_THREADS, for those loaded later and for child processes (the nodes `kalm launch` starts).
 
     Our products are small: point clouds by a 3 x 3 rotation, a few hundred placements of a 1 cm cloud. OpenBLAS
-    splits each over both cores, and on shared cores the hand-off costs more than the product: a cell view's 124k
-    points transformed in 2.9 ms on one thread, against 10-29 ms on two while other jobs ran (docs/benchmarks.md).
-    One thread gives the same bits."""
+    splits each over both cores, and on shared cores the hand-off costs more than the product: two threads made a
+    cell detection 118 ms slower beside other jobs, and were no faster on free cores (`cell_detection.py --against
+    blas_threads=2`, docs/benchmarks.md). One thread gives the same bits."""
     from threadpoolctl import threadpool_limits
 
     threads = blas_threads()

@@ -43,6 +43,12 @@ def test_missing_interface_build_is_a_one_line_fix():
     assert "kalm_msgs interfaces are not built" in result.stderr and "make setup" in result.stderr
 
 
+def test_a_bad_blas_thread_count_is_a_one_line_error():
+    result = _kalm("interfaces", env={**os.environ, "KALM_BLAS_THREADS": "many"})
+    assert result.returncode == 2
+    assert result.stderr == "kalm interfaces: error: KALM_BLAS_THREADS must be a whole number, got 'many'\n"
+
+
 def test_interfaces_present_after_setup():
     result = _kalm("interfaces")
     assert result.returncode == 0, result.stderr

@@ -41,3 +41,22 @@ def test_a_bad_thread_count_is_a_clear_error(monkeypatch, value, message):
     monkeypatch.setenv("KALM_TORCH_THREADS", value)
     with pytest.raises(ValueError, match=message.replace("BLAS", "TORCH")):
         torch_threads()
+
+
+def test_one_blas_thread_gives_the_same_bits():
+    """What `configure_blas` changes is speed only: the point transforms and the scorer's batched float32 products
+    come out bit for bit as on two threads."""
+    import numpy as np
+    from threadpoolctl import threadpool_limits
+
+    from kalm_perception.geometry import transform_points
+
+    rng = np.random.default_rng(0)
+    points, T = rng.normal(size=(200_000, 3)), np.eye(4)
+    T[:3, :3], T[:3, 3] = np.linalg.qr(rng.normal(size=(3, 3)))[0], rng.normal(size=3)
+    rotations = rng.normal(size=(64, 3, 3)).astype(np.float32)
+    products = {}
+    for threads in (1, 2):
+        with threadpool_limits(limits=threads, user_api="blas"):
+            products[threads] = (transform_points(T, points), points.astype(np.float32) @ rotations.transpose(0, 2, 1))
+    assert all(np.array_equal(a, b) for a, b in zip(products[1], products[2], strict=True))
