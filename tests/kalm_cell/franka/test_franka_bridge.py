@@ -71,7 +71,7 @@ def _send(ros, trajectory, gripper=(), action="/kalm/execute_trajectory", cancel
 
 def _at_rest_at_start(ros, cell):
     """Bring the fake arm back to the ready pose so every test starts from the same state."""
-    current = _latest_joint_state(ros)
+    current = _settled_joint_state(ros)
     if np.abs(current - READY_POSE).max() < 1e-3:
         return
     back = make_trajectory(FR3_JOINT_NAMES, np.linspace(current, READY_POSE, 11), np.linspace(0, 1.5, 11))
@@ -91,6 +91,23 @@ def _latest_joint_state(ros) -> np.ndarray:
     assert wait_for(lambda: len(received) > count, 30), "no /joint_states from the fake franka"
     index = {n: i for i, n in enumerate(received[-1].name)}
     return np.array([received[-1].position[index[n]] for n in FR3_JOINT_NAMES])
+
+
+def _settled_joint_state(ros, timeout: float = 10.0) -> np.ndarray:
+    """Arm positions once two successive /joint_states agree.
+
+    Messages queued before a cancel can still arrive after it on a loaded machine; the newest one read at once
+    may be a stale, still-moving position. A moving arm never settles before the trajectory ends, which the
+    caller's part-way check catches.
+    """
+    deadline = time.monotonic() + timeout
+    previous = _latest_joint_state(ros)
+    while time.monotonic() < deadline:
+        current = _latest_joint_state(ros)
+        if np.abs(current - previous).max() <= 1e-9:
+            return current
+        previous = current
+    raise AssertionError(f"/joint_states still changing {timeout} s after the cancel")
 
 
 def _set(ros, flag: str, value: bool) -> None:
@@ -114,7 +131,7 @@ def test_armed_execution_sends_exactly_the_checked_segments_and_gripper(cell, ro
     np.testing.assert_allclose(sent[2]["times"], trajectory.times[10:] - trajectory.times[10], atol=1e-9)
     assert sent[1]["force"] == 30.0 and sent[1]["width"] == 0.0
     assert feedback and max(f.progress for f in feedback) > 0.5
-    np.testing.assert_allclose(_latest_joint_state(ros), trajectory.positions[-1], atol=1e-6)
+    np.testing.assert_allclose(_settled_joint_state(ros), trajectory.positions[-1], atol=1e-6)
 
 
 def test_unsafe_trajectory_is_rejected_and_nothing_is_sent(cell, ros_module):
@@ -145,7 +162,7 @@ def test_cancel_stops_the_arm(cell, ros_module):
     outcome, _ = _send(ros, _trajectory(delta=0.3, duration=3.0, points=31), cancel_after=0.7)
     assert outcome.status == 5 and "cancelled" in outcome.result.message  # GoalStatus.CANCELED
     assert [r["kind"] for r in read_records(cell)[before:]] == ["trajectory", "cancel"]
-    stopped = _latest_joint_state(ros)
+    stopped = _settled_joint_state(ros)
     time.sleep(0.3)
     np.testing.assert_allclose(_latest_joint_state(ros), stopped, atol=1e-9)  # not moving any more
     assert np.abs(stopped - READY_POSE).max() < 0.25  # stopped part-way
