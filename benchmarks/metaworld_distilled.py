@@ -142,7 +142,8 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
         detection = detector.detect(frame_of(scene))
         detect_seconds = time.perf_counter() - started
         record = {"scene_seed": seed, "detect_seconds": round(detect_seconds, 3), "found": detection.num_found,
-                  "elevation_deg": round(float(np.degrees(scene.view.elevation)), 1)}
+                  "elevation_deg": round(float(np.degrees(scene.view.elevation)), 1),
+                  "object_yaw_deg": round(float(np.degrees(scene.object_pose.yaw)), 1)}
         if detection.num_found:
             errors = np.linalg.norm(detector.positions(detection) - truth(scene), axis=1)
             record["keypoint_error_cm"] = round(100 * float(np.nanmedian(errors)), 2)
@@ -182,6 +183,8 @@ def main() -> int:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--candidates", type=int, default=16)
     parser.add_argument("--train-steps", type=int)
+    parser.add_argument("--train-seed", type=int, help="the Diffuser's training seed (default: --seed); the demo "
+                                                       "and test scenes stay --seed's")
     parser.add_argument("--image-size", default="320x240", help="render size WIDTHxHEIGHT (the policy benchmark's "
                                                                  "default is 320x240)")
     parser.add_argument("--oracle", type=Path, help="an earlier `kalm bench metaworld` --out (its results.json)")
@@ -206,6 +209,7 @@ def main() -> int:
     tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")
     config = PolicyConfig() if args.train_steps is None else PolicyConfig(train_steps=args.train_steps)
     oracle = oracle_rates(args.oracle, args.seed)
+    train_seed = args.seed if args.train_seed is None else args.train_seed
     args.out.mkdir(parents=True, exist_ok=True)
     results = []
     for task in tasks:
@@ -214,8 +218,9 @@ def main() -> int:
         try:
             kept = demo_scenes(world, args.seed, args.demos)
             skill_dir, distill_seconds, message = distill(task, kept, args.out / "skills" / task)
-            row = {"task": task, "seed": args.seed, "distill_seconds": round(distill_seconds, 1),
-                   "distill_message": message, "oracle_success_rate": oracle.get(task)}
+            row = {"task": task, "seed": args.seed, "train_seed": train_seed,
+                   "distill_seconds": round(distill_seconds, 1), "distill_message": message,
+                   "oracle_success_rate": oracle.get(task)}
             if skill_dir is None:
                 results.append(row | {"success_rate": 0.0, "episodes": []})
                 print(f"{task}: distillation failed: {message}", file=sys.stderr)
@@ -229,7 +234,7 @@ def main() -> int:
             row["trained_on"] = "truth" if args.train_on_truth else "distilled matches"
             demos = training_demos(skill_dir, kept, truth if args.train_on_truth else None)
             try:
-                trained = train_policy(demos, config, seed=args.seed)
+                trained = train_policy(demos, config, seed=train_seed)
             except PolicyError as exc:  # e.g. keypoints so wrong that no demo's path comes near them
                 results.append(row | {"success_rate": 0.0, "training_error": str(exc), "episodes": []})
                 print(f"{task}: training failed: {exc}", file=sys.stderr)

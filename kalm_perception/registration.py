@@ -591,6 +591,7 @@ class SceneScorer:
         # flat copies for `many`: one gather per array instead of 2-D fancy indexing
         self._flat_depth = np.ascontiguousarray(frame.depth, dtype=np.float32).ravel()
         self._flat_rgb = self.rgb.reshape(-1, 3)
+        self._scored: dict[tuple[int, bytes], tuple[ObjectCloud, tuple[float, float, float]]] = {}
 
     def many(self, points: np.ndarray, colors: np.ndarray, transforms: np.ndarray, margin: float) -> np.ndarray:
         """Scores of (H, 4, 4) transforms of (N, 3) points at once (the coarse search), shape (H,); `margin` is
@@ -621,7 +622,14 @@ class SceneScorer:
     def __call__(self, source: ObjectCloud, T: np.ndarray) -> tuple[float, float, float]:
         """(score, coverage, violation) of one transform, over the reference points the camera would see if the
         object stood there: a fused reference has faces no single view shows (seen from above, most of it), and
-        counting those as unconfirmed scored a right placement under the thresholds."""
+        counting those as unconfirmed scored a right placement under the thresholds. Remembered per (cloud,
+        transform): a search scores a fifth of its placements twice (a hypothesis, then as an ICP's start)."""
+        key = (id(source), np.asarray(T, dtype=float).tobytes())
+        if key not in self._scored:  # the entry holds `source`, so its id is not reused while this scorer lives
+            self._scored[key] = (source, self._score(source, T))
+        return self._scored[key][1]
+
+    def _score(self, source: ObjectCloud, T: np.ndarray) -> tuple[float, float, float]:
         camera_points = transform_points(self.T_cam_world, transform_points(T, source.points))
         uv = project(camera_points, self.frame.K)
         inside = in_image(self.frame, uv) & (camera_points[:, 2] > 0)

@@ -200,6 +200,17 @@ def test_the_batched_scorer_agrees_with_the_single_one():
     assert batched[0] > 0.5 and batched[-1] == -1.0
 
 
+def test_the_scorer_remembers_a_placement_per_cloud_not_per_transform_alone():
+    """A remembered score belongs to its cloud: the same transform of another cloud (a coarser copy, or the
+    reference moved off the object) is scored afresh, and asking again gives the first answer."""
+    reference, scorer, _ = scored_view()
+    placed = scorer(reference, np.eye(4))
+    moved = replace(reference, points=reference.points + [0.0, 0.0, 0.08])
+    assert scorer(moved, np.eye(4))[0] < placed[0] - 0.3
+    assert scorer(reference, np.eye(4)) == placed
+    assert SceneScorer(scorer.frame, CONFIG)(reference, np.eye(4)) == placed  # what a fresh scorer says
+
+
 @pytest.mark.parametrize("elevation", [10, 85])
 def test_faces_the_camera_cannot_see_are_not_scored(elevation):
     """A reference fused from several views has faces a single view cannot show; the right placement keeps a
