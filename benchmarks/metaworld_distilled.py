@@ -13,7 +13,10 @@ and executes the best-scored sample; its keypoint error against the simulator's 
 seed's Diffuser result from an earlier `kalm bench metaworld` run (`--oracle`: its results.json; same scenes,
 same training seed).
 Writes OUT/results.json and OUT/table.md. `--distill-only` stops after distillation and prints each demo's
-training keypoint error against the truth (a diagnostic: 15-25 s a task).
+training keypoint error against the truth (a diagnostic: 15-25 s a task). Diagnostics of what keypoint errors cost
+the policy: `--train-on-truth` trains on where the distilled keypoints truly are in each demo, `--act-on-truth`
+gives each episode's policy their true positions instead of the detected ones (both: the distilled keypoints'
+locations without any detection error), `--train-seed` changes the Diffuser's training seed alone.
 """
 
 from __future__ import annotations
@@ -131,7 +134,7 @@ def training_errors(skill_dir: Path, kept: list[tuple], truth: TrueKeypoints) ->
 
 
 def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates: int,
-             truth: TrueKeypoints) -> list[dict]:
+             truth: TrueKeypoints, act_on_truth: bool = False) -> list[dict]:
     from kalm_policy.metaworld.benchmark import TEST_SPLIT, scene_seed
 
     records = []
@@ -151,7 +154,10 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
             records.append(record | {"success": False, "reason": "detection"})
             continue
         found = np.array([m.found for m in detection.matches])
-        sampled = policy.sample(detector.positions(detection), None, found, count=candidates, seed=seed % 2**31)
+        positions = detector.positions(detection)
+        if act_on_truth:  # the diagnostic: the policy gets the keypoints' true positions (found ones only)
+            positions = np.where(found[:, None], truth(scene), np.nan)
+        sampled = policy.sample(positions, None, found, count=candidates, seed=seed % 2**31)
         outcome = world.execute(sampled.poses[0], sampled.gripper[0])
         records.append(record | {"success": bool(outcome.success), "reason": "" if outcome.success else "execution"})
     return records
@@ -192,6 +198,9 @@ def main() -> int:
                         help="diagnostic: train on where the distilled keypoints truly are in each demo (the "
                              "simulator's truth) instead of where distillation matched them; detection at test "
                              "time is unchanged. What the training keypoints' error costs.")
+    parser.add_argument("--act-on-truth", action="store_true",
+                        help="diagnostic: each episode's policy gets where its detected keypoints truly are (the "
+                             "simulator's truth) instead of the detected positions. What the detection error costs.")
     parser.add_argument("--distill-only", action="store_true",
                         help="diagnostic: stop after distillation and the training keypoints' error (no training, "
                              "no episodes)")
@@ -232,6 +241,7 @@ def main() -> int:
                 results.append(row | {"success_rate": None, "episodes": []})
                 continue
             row["trained_on"] = "truth" if args.train_on_truth else "distilled matches"
+            row["acted_on"] = "truth" if args.act_on_truth else "detections"
             demos = training_demos(skill_dir, kept, truth if args.train_on_truth else None)
             try:
                 trained = train_policy(demos, config, seed=train_seed)
@@ -240,7 +250,7 @@ def main() -> int:
                 print(f"{task}: training failed: {exc}", file=sys.stderr)
                 continue
             episodes = evaluate(world, KeypointDetector(skill_dir), trained.policy, args.seed, args.episodes,
-                                args.candidates, truth)
+                                args.candidates, truth, args.act_on_truth)
             row |= {"train_seconds": round(trained.seconds, 1), "training_demos": len(demos),
                     "success_rate": 100.0 * float(np.mean([e["success"] for e in episodes])),
                     "detection_failures": sum(e["reason"] == "detection" for e in episodes),
