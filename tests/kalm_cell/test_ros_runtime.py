@@ -50,3 +50,49 @@ def test_a_wrong_type_is_an_error_naming_the_parameter(node_with, default, given
     node = node_with(setting=given)
     with pytest.raises(ValueError, match="parameter setting"):
         declare(node, "setting", default, "a setting")
+
+
+def test_spin_until_runs_callbacks_and_returns_once_asked_to_stop():
+    """The background spin every harness uses ends on its own when asked, so the executor is shut down only after
+    it has stopped waiting (executor.shutdown under a still-spinning `spin()` killed the thread under load)."""
+    import threading
+    import time
+
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    from kalm_cell.ros_runtime import spin_until
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node("spin_until_test", context=context)
+    executor = MultiThreadedExecutor(num_threads=2, context=context)
+    executor.add_node(node)
+    ticks: list[float] = []
+    node.create_timer(0.01, lambda: ticks.append(time.monotonic()))
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def spin() -> None:
+        try:
+            spin_until(executor, stop)
+        except BaseException as exc:  # reported by the test below
+            errors.append(exc)
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 10.0
+        while len(ticks) < 5 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert len(ticks) >= 5, "the timer never ran under spin_until"
+        stop.set()
+        thread.join(timeout=2.0)
+        assert not thread.is_alive(), "spin_until did not return after stop was set"
+    finally:
+        stop.set()
+        thread.join(timeout=2.0)
+        executor.shutdown(timeout_sec=2.0)
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+    assert errors == []
