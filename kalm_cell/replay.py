@@ -183,13 +183,20 @@ class Player:
             published += 1
         return published
 
-    def wait_for_delivery(self, timeout: float = 2.0) -> None:
-        """Until reliable readers have acknowledged what was sent: the last messages are otherwise lost when the
-        process exits right after publishing them."""
+    def wait_for_delivery(self, timeout: float = 10.0) -> list[str]:
+        """Until reliable readers have acknowledged what was sent (the last messages are otherwise lost when the
+        process exits right after publishing them), at most `timeout` s in all; the topics still unacknowledged.
+        Not 2 s: a sample lost on a loaded machine is sent again on the writer's next heartbeat (Fast DDS: every
+        3 s), and a 2 s wait lost a bag's last joint states in a test run. Returns at once when all are acked."""
         from rclpy.duration import Duration
 
-        for publisher in self.publishers.values():
-            publisher.wait_for_all_acked(Duration(seconds=timeout))
+        deadline = time.monotonic() + timeout
+        pending = []
+        for topic, publisher in self.publishers.items():
+            left = max(0.0, deadline - time.monotonic())
+            if not publisher.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                pending.append(topic)
+        return pending
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -246,7 +253,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{path}: published {count} message(s)")
             if not args.loop:
                 break
-        player.wait_for_delivery()
+        for topic in player.wait_for_delivery():
+            node.get_logger().warning(f"{topic}: a reader had not acknowledged every message when replay ended")
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)
