@@ -6,6 +6,7 @@ bridge runs), /kalm/run_skill, and /kalm/distill. Every wait is bounded; errors 
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from collections.abc import Callable
@@ -14,7 +15,6 @@ from dataclasses import dataclass, field
 from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.errors import CliError
-from kalm_cell.ros_runtime import spin_until
 from kalm_cell.service_call import call_with_resend
 
 POLL = 0.02
@@ -46,7 +46,6 @@ class CellClient:
         self.node = rclpy.create_node(name, context=self._context)
         self._executor = MultiThreadedExecutor(num_threads=2, context=self._context)
         self._executor.add_node(self.node)
-        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
         self.run_skill_client = ActionClient(self.node, RunSkill, graph_names.RUN_SKILL)
@@ -59,14 +58,16 @@ class CellClient:
         self._subscribe_views()
 
     def _spin(self) -> None:
-        spin_until(self._executor, self._stop)
+        from rclpy.executors import ExternalShutdownException
+
+        with contextlib.suppress(ExternalShutdownException):
+            self._executor.spin()
 
     def close(self) -> None:
         import rclpy
 
-        self._stop.set()
-        self._thread.join(timeout=5.0)
         self._executor.shutdown(timeout_sec=2.0)
+        self._thread.join(timeout=5.0)
         self.node.destroy_node()
         rclpy.shutdown(context=self._context)
 

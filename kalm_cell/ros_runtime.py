@@ -1,10 +1,8 @@
 """How every KALM node process starts and stops (the one place that knows rclpy's shutdown traps).
 
 `run_node(MyNode)` inits rclpy, spins the node on a MultiThreadedExecutor in a background thread, waits for
-SIGINT/SIGTERM, then shuts down in the order that does not abort: stop and join the spin thread,
-executor.shutdown(), destroy the node, rclpy.shutdown() (calling rclpy.shutdown() while an executor still spins
-aborts, exit 134). Background spinning goes through `spin_until` (here, in the CLI's CellClient and in the tests'
-harness).
+SIGINT/SIGTERM, then shuts down in the order that does not abort: executor.shutdown(), join the spin thread,
+destroy the node, rclpy.shutdown() (calling rclpy.shutdown() while an executor still spins aborts, exit 134).
 
 High-rate subscriptions (joint states, camera frames) go on a `sensor_node(owner)`: a companion node that
 `run_node` spins on a SingleThreadedExecutor of its own. rclpy 7.1's MultiThreadedExecutor wakes several times
@@ -15,7 +13,6 @@ a core before its subscriptions moved, 0.04 after (`docs/benchmarks.md`, node CP
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import sys
 import threading
@@ -64,24 +61,9 @@ def sensor_node(owner: Any) -> Any:
     return node
 
 
-def spin_until(executor: Any, stop: threading.Event) -> None:
-    """Spin `executor` until `stop` is set or its context shuts down (ExternalShutdownException is the normal end).
-
-    Not `executor.spin()`: `executor.shutdown(timeout_sec=...)` destroys the executor's guard conditions once its
-    timeout passes, even while `spin` still waits on them, and on a loaded machine the spinning thread then died
-    with "'NoneType' object has no attribute 'handle'" (seen in a test run). Callers set `stop`, join the thread,
-    then shut the executor down.
-    """
-    from rclpy.executors import ExternalShutdownException
-
-    with contextlib.suppress(ExternalShutdownException):
-        while not stop.is_set() and executor.context.ok():
-            executor.spin_once(timeout_sec=0.05)
-
-
 def run_node(make_node: Callable[[], Any], args: list[str] | None = None, threads: int = 4) -> int:
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 
     from kalm_cell.compute import configure_blas
 
@@ -97,7 +79,9 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
 
     def spin(executor) -> None:
         try:
-            spin_until(executor, stop)
+            executor.spin()
+        except ExternalShutdownException:
+            pass
         except BaseException as exc:  # surfaced after shutdown
             spin_error.append(exc)
         finally:
@@ -119,10 +103,10 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
             thread.start()
         while not stop.wait(0.1):
             pass
-        for thread in spinners:
-            thread.join(timeout=5.0)
         for each in executors:
             each.shutdown(timeout_sec=2.0)
+        for thread in spinners:
+            thread.join(timeout=5.0)
     finally:
         if node is not None:
             for sensors in getattr(node, SENSOR_NODES, []):

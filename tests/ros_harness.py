@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from collections.abc import Iterator
 
@@ -20,14 +21,14 @@ class RosHarness:
         self.node = rclpy.create_node(name, context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
         self.executor.add_node(self.node)
-        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
 
     def _spin(self) -> None:
-        from kalm_cell.ros_runtime import spin_until
+        from rclpy.executors import ExternalShutdownException
 
-        spin_until(self.executor, self._stop)
+        with contextlib.suppress(ExternalShutdownException):
+            self.executor.spin()
 
     def action_client(self, action_type, name: str):
         """One client per action name: several clients of one action in one node steal each other's answers."""
@@ -57,9 +58,8 @@ class RosHarness:
     def close(self) -> None:
         import rclpy
 
-        self._stop.set()
-        self._thread.join(timeout=5.0)
         self.executor.shutdown(timeout_sec=2.0)
+        self._thread.join(timeout=5.0)
         self.node.destroy_node()
         rclpy.shutdown(context=self.context)
 
