@@ -96,9 +96,9 @@ def _latest_joint_state(ros) -> np.ndarray:
 def _settled_joint_state(ros, timeout: float = 10.0) -> np.ndarray:
     """Arm positions once two successive /joint_states agree.
 
-    Messages queued before a cancel can still arrive after it on a loaded machine; the newest one read at once
-    may be a stale, still-moving position. A moving arm never settles before the trajectory ends, which the
-    caller's part-way check catches.
+    Messages queued before a goal ended (done or cancelled) can still arrive after it on a loaded machine; the
+    newest one read at once may be a stale, still-moving position. A moving arm never settles before its
+    trajectory ends, which the cancel test's part-way check catches.
     """
     deadline = time.monotonic() + timeout
     previous = _latest_joint_state(ros)
@@ -107,7 +107,7 @@ def _settled_joint_state(ros, timeout: float = 10.0) -> np.ndarray:
         if np.abs(current - previous).max() <= 1e-9:
             return current
         previous = current
-    raise AssertionError(f"/joint_states still changing {timeout} s after the cancel")
+    raise AssertionError(f"/joint_states still changing after {timeout} s")
 
 
 def _set(ros, flag: str, value: bool) -> None:
