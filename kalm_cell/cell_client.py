@@ -6,8 +6,6 @@ bridge runs), /kalm/run_skill, and /kalm/distill. Every wait is bounded; errors 
 
 from __future__ import annotations
 
-import contextlib
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -15,6 +13,7 @@ from dataclasses import dataclass, field
 from kalm_cell import graph_names
 from kalm_cell.action_client import ActionClient
 from kalm_cell.errors import CliError
+from kalm_cell.ros_runtime import SpinThread
 from kalm_cell.service_call import call_with_resend
 
 POLL = 0.02
@@ -46,8 +45,7 @@ class CellClient:
         self.node = rclpy.create_node(name, context=self._context)
         self._executor = MultiThreadedExecutor(num_threads=2, context=self._context)
         self._executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
+        self._spinner = SpinThread(self._executor, "kalm-cli-spin").start()
         self.run_skill_client = ActionClient(self.node, RunSkill, graph_names.RUN_SKILL)
         self.distill_client = ActionClient(self.node, Distill, graph_names.DISTILL)
         self.reset_client = self.node.create_client(ResetCell, graph_names.SIM_RESET)
@@ -57,19 +55,14 @@ class CellClient:
         self.tool_path: list[tuple[float, float, float]] = []  # tool positions during the last trial
         self._subscribe_views()
 
-    def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        with contextlib.suppress(ExternalShutdownException):
-            self._executor.spin()
-
     def close(self) -> None:
         import rclpy
 
-        self._executor.shutdown(timeout_sec=2.0)
-        self._thread.join(timeout=5.0)
+        self._spinner.stop()
         self.node.destroy_node()
         rclpy.shutdown(context=self._context)
+        if self._spinner.error is not None:
+            raise self._spinner.error
 
     def __enter__(self) -> CellClient:
         return self

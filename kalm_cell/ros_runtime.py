@@ -61,9 +61,53 @@ def sensor_node(owner: Any) -> Any:
     return node
 
 
+class SpinThread:
+    """`executor.spin()` in a daemon thread, and its orderly stop (`stop`: executor.shutdown(), then join).
+
+    rclpy 7.1's `Executor.shutdown` destroys the executor's guard condition at once (its wait for running
+    callbacks is skipped: it tests the flag it has just set), so a `spin()` that is building its next wait set
+    then raises in its thread ("'NoneType' object has no attribute 'handle'"). An error raised once `stop` began
+    is that teardown, and is dropped; one raised before is kept in `error`. `on_exit` runs when the thread ends.
+    """
+
+    def __init__(self, executor: Any, name: str = "kalm-spin", on_exit: Callable[[], None] | None = None) -> None:
+        self.executor = executor
+        self.error: BaseException | None = None
+        self._on_exit = on_exit
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def start(self) -> SpinThread:
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            self.executor.spin()
+        except ExternalShutdownException:
+            pass
+        except BaseException as exc:
+            if not self._stopping.is_set():
+                self.error = exc
+        finally:
+            if self._on_exit is not None:
+                self._on_exit()
+
+    def stop(self, shutdown_timeout: float = 2.0, join_timeout: float = 5.0) -> None:
+        self._stopping.set()
+        self.executor.shutdown(timeout_sec=shutdown_timeout)
+        self._thread.join(timeout=join_timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+
 def run_node(make_node: Callable[[], Any], args: list[str] | None = None, threads: int = 4) -> int:
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 
     from kalm_cell.compute import configure_blas
 
@@ -75,18 +119,7 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
     node = None
     executor = MultiThreadedExecutor(num_threads=threads)
     executors = [executor]
-    spin_error: list[BaseException] = []
-
-    def spin(executor) -> None:
-        try:
-            executor.spin()
-        except ExternalShutdownException:
-            pass
-        except BaseException as exc:  # surfaced after shutdown
-            spin_error.append(exc)
-        finally:
-            stop.set()
-
+    spinners: list[SpinThread] = []
     try:
         try:
             node = make_node()
@@ -97,16 +130,11 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
         for sensors in getattr(node, SENSOR_NODES, []):
             executors.append(SingleThreadedExecutor())
             executors[-1].add_node(sensors)
-        spinners = [threading.Thread(target=spin, args=(e,), name=f"kalm-spin-{i}", daemon=True)
-                    for i, e in enumerate(executors)]
-        for thread in spinners:
-            thread.start()
+        spinners = [SpinThread(e, f"kalm-spin-{i}", on_exit=stop.set).start() for i, e in enumerate(executors)]
         while not stop.wait(0.1):
             pass
-        for each in executors:
-            each.shutdown(timeout_sec=2.0)
-        for thread in spinners:
-            thread.join(timeout=5.0)
+        for spinner in spinners:
+            spinner.stop()
     finally:
         if node is not None:
             for sensors in getattr(node, SENSOR_NODES, []):
@@ -116,6 +144,7 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
             rclpy.shutdown()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    if spin_error:
-        raise spin_error[0]
+    errors = [spinner.error for spinner in spinners if spinner.error is not None]
+    if errors:  # surfaced after shutdown
+        raise errors[0]
     return 0

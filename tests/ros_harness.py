@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
-import threading
 from collections.abc import Iterator
 
 import pytest
+
+from kalm_cell.ros_runtime import SpinThread
 
 
 class RosHarness:
@@ -21,14 +21,7 @@ class RosHarness:
         self.node = rclpy.create_node(name, context=self.context)
         self.executor = MultiThreadedExecutor(num_threads=2, context=self.context)
         self.executor.add_node(self.node)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        with contextlib.suppress(ExternalShutdownException):
-            self.executor.spin()
+        self._spinner = SpinThread(self.executor, "kalm-test-spin").start()
 
     def action_client(self, action_type, name: str):
         """One client per action name: several clients of one action in one node steal each other's answers."""
@@ -58,10 +51,11 @@ class RosHarness:
     def close(self) -> None:
         import rclpy
 
-        self.executor.shutdown(timeout_sec=2.0)
-        self._thread.join(timeout=5.0)
+        self._spinner.stop()
         self.node.destroy_node()
         rclpy.shutdown(context=self.context)
+        if self._spinner.error is not None:
+            raise self._spinner.error
 
 
 @pytest.fixture

@@ -1,6 +1,9 @@
-"""kalm_cell.ros_runtime.declare: parameters with descriptions, integers for floats, named type errors."""
+"""kalm_cell.ros_runtime: declare (parameters with descriptions, integers for floats, named type errors) and
+SpinThread (an error of the executor's teardown is dropped, one before it kept)."""
 
 from __future__ import annotations
+
+import threading
 
 import pytest
 
@@ -50,3 +53,64 @@ def test_a_wrong_type_is_an_error_naming_the_parameter(node_with, default, given
     node = node_with(setting=given)
     with pytest.raises(ValueError, match="parameter setting"):
         declare(node, "setting", default, "a setting")
+
+
+class TornDownExecutor:
+    """Stands in for an executor whose spin() raises: at once (`early`), or as rclpy 7.1's does when shutdown()
+    destroys its guard condition under a spin() building its next wait set."""
+
+    def __init__(self, early: bool = False) -> None:
+        self.early = early
+        self.shut_down = threading.Event()
+
+    def spin(self) -> None:
+        if not self.early:
+            self.shut_down.wait(5.0)
+        raise AttributeError("'NoneType' object has no attribute 'handle'")
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        self.shut_down.set()
+        return True
+
+
+def test_an_error_of_the_executors_own_teardown_is_dropped():
+    from kalm_cell.ros_runtime import SpinThread
+
+    exits = []
+    spinner = SpinThread(TornDownExecutor(), on_exit=lambda: exits.append(True)).start()
+    spinner.stop()
+    assert not spinner.alive and spinner.error is None and exits == [True]
+
+
+def test_an_error_before_the_stop_is_kept():
+    from kalm_cell.ros_runtime import SpinThread
+
+    stopped = threading.Event()
+    spinner = SpinThread(TornDownExecutor(early=True), on_exit=stopped.set).start()
+    assert stopped.wait(5.0)
+    spinner.stop()
+    assert isinstance(spinner.error, AttributeError)
+
+
+def test_a_real_executor_spins_callbacks_and_stops_cleanly():
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    from kalm_cell.ros_runtime import SpinThread
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        for round_ in range(5):
+            node = rclpy.create_node(f"spin_thread_test_{round_}", context=context)
+            ticked = threading.Event()
+            node.create_timer(0.01, ticked.set)
+            executor = MultiThreadedExecutor(num_threads=2, context=context)
+            executor.add_node(node)
+            spinner = SpinThread(executor).start()
+            assert ticked.wait(5.0), "the spun timer never fired"
+            spinner.stop()
+            assert not spinner.alive and spinner.error is None
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
