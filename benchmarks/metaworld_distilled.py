@@ -16,7 +16,9 @@ Writes OUT/results.json and OUT/table.md. `--distill-only` stops after distillat
 training keypoint error against the truth (a diagnostic: 15-25 s a task). Diagnostics of what keypoint errors cost
 the policy: `--train-on-truth` trains on where the distilled keypoints truly are in each demo, `--act-on-truth`
 gives each episode's policy their true positions instead of the detected ones (both: the distilled keypoints'
-locations without any detection error), `--train-seed` changes the Diffuser's training seed alone.
+locations without any detection error), `--train-seed` changes the Diffuser's training seed alone,
+`--detect-only` skips training and prints the spread of the detections' offset from the truth along the object's
+own axes (a registration that slides the object along one of them shows there; about a minute a task).
 """
 
 from __future__ import annotations
@@ -135,6 +137,7 @@ def training_errors(skill_dir: Path, kept: list[tuple], truth: TrueKeypoints) ->
 
 def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates: int,
              truth: TrueKeypoints, act_on_truth: bool = False) -> list[dict]:
+    """Per episode: detection, its error against the truth, and (with a policy) the executed sample's outcome."""
     from kalm_policy.metaworld.benchmark import TEST_SPLIT, scene_seed
 
     records = []
@@ -150,6 +153,11 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
         if detection.num_found:
             errors = np.linalg.norm(detector.positions(detection) - truth(scene), axis=1)
             record["keypoint_error_cm"] = round(100 * float(np.nanmedian(errors)), 2)
+            offset = object_local(detector.positions(detection), scene.object_pose) - truth.local
+            record["keypoint_offset_object_mm"] = [round(1000 * float(v), 1) for v in np.nanmean(offset, axis=0)]
+        if policy is None:  # --detect-only
+            records.append(record | {"success": None, "reason": "not executed"})
+            continue
         if detection.num_found < MIN_KEYPOINTS:
             records.append(record | {"success": False, "reason": "detection"})
             continue
@@ -161,6 +169,16 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
         outcome = world.execute(sampled.poses[0], sampled.gripper[0])
         records.append(record | {"success": bool(outcome.success), "reason": "" if outcome.success else "execution"})
     return records
+
+
+def offset_spread(episodes: list[dict]) -> str:
+    """Mean and standard deviation (mm) over the episodes of the detected keypoints' mean offset from the truth,
+    along the object's own x, y and z: a registration that slides the object shows as a wide spread on one axis."""
+    offsets = np.array([e["keypoint_offset_object_mm"] for e in episodes if "keypoint_offset_object_mm" in e])
+    if not len(offsets):
+        return "no detection"
+    return ", ".join(f"{axis} {m:+.1f} sd {s:.1f}" for axis, m, s in zip("xyz", offsets.mean(axis=0),
+                                                                         offsets.std(axis=0), strict=True))
 
 
 def error_split(episodes: list[dict]) -> str:
@@ -204,6 +222,9 @@ def main() -> int:
     parser.add_argument("--distill-only", action="store_true",
                         help="diagnostic: stop after distillation and the training keypoints' error (no training, "
                              "no episodes)")
+    parser.add_argument("--detect-only", action="store_true",
+                        help="diagnostic: no training; detect in the test episodes' views and print the detected "
+                             "keypoints' offset from the truth along the object's axes (mean and spread, mm)")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
 
@@ -240,6 +261,16 @@ def main() -> int:
             if args.distill_only:
                 results.append(row | {"success_rate": None, "episodes": []})
                 continue
+            if args.detect_only:
+                episodes = evaluate(world, KeypointDetector(skill_dir), None, args.seed, args.episodes,
+                                    args.candidates, truth)
+                row |= {"success_rate": None, "offset_spread_mm": offset_spread(episodes), "episodes": episodes,
+                        "detect_ms_median": round(1000 * float(np.median([e["detect_seconds"] for e in episodes])), 1)}
+                results.append(row)
+                print(f"{task}: detected keypoints' offset from the truth (mm, object axes): "
+                      f"{row['offset_spread_mm']}; median error "
+                      f"{np.nanmedian([e.get('keypoint_error_cm', np.nan) for e in episodes]):.2f} cm", flush=True)
+                continue
             row["trained_on"] = "truth" if args.train_on_truth else "distilled matches"
             row["acted_on"] = "truth" if args.act_on_truth else "detections"
             demos = training_demos(skill_dir, kept, truth if args.train_on_truth else None)
@@ -260,14 +291,14 @@ def main() -> int:
             failed_at = sorted(round(e["elevation_deg"]) for e in episodes if e["reason"] == "detection")
             print(f"{task}: distilled {row['success_rate']:.0f}% (oracle {row['oracle_success_rate']}), "
                   f"{row['detection_failures']} detection failures (camera elevations, deg: {failed_at})", flush=True)
-        finally:
+        finally:  # also after a `continue` (a failed or diagnostic-only task)
             world.close()
-        (args.out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
-                                                           "results": results}, indent=1))
+            (args.out / "results.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
+                                                               "results": results}, indent=1))
     table = ["| task | oracle keypoints | distilled keypoints | difference | detection failures | detection median | "
              "keypoint error, median: successes / failed executions |", "|---|---|---|---|---|---|---|"]
     for row in results:
-        if row["success_rate"] is None:  # --distill-only
+        if row["success_rate"] is None:  # --distill-only, --detect-only
             continue
         oracle_rate = row["oracle_success_rate"]
         difference = "" if oracle_rate is None else f"{row['success_rate'] - oracle_rate:+.0f}"

@@ -7,7 +7,8 @@ table; on a known table, without a vertical offset). For each plausible cluster 
 x translation grid over the cluster's footprint, all cells scored against the image at once (vectorised), the best
 distinct cells searched locally on a finer grid, then refined with point-to-plane ICP (Open3D) re-projected to
 yaw-only; where that does not reach `accept_score`, FPFH RANSAC (4-DoF) adds hypotheses; the winner's quarter
-turns (those the yaw window can admit) are always compared. The score is image-based:
+turns (those the yaw window can admit) are always compared; the winner gets a final point-to-plane, then
+plane-to-plane (generalized), ICP at full resolution. The score is image-based:
 
     confirmed fraction (predicted points the camera sees at their depth, in their colour)
     - free-space violation (predicted points where the camera sees something farther away).
@@ -80,6 +81,9 @@ class RegistrationConfig:
     # saved 20-40 ms a cell detection at the same accuracy, but moved a Meta-World drawer demo's fusion score
     # under fuse_score (0.82 -> 0.77), and that skill missed 2 grazing views (docs/benchmarks.md).
     icp_convergence: float = 1e-6
+    # The final fit's plane-to-plane (generalized ICP) stage after its point-to-plane one: at most this many
+    # iterations (`icp_refine`; 0: none).
+    generalized_icp_iterations: int = 30
     icp_score_drop: float = 0.1  # an ICP result scoring this much below its start is dropped (`better`)
     free_space_margin: float = 0.015
     free_space_weight: float = 1.0
@@ -698,31 +702,53 @@ def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, confi
 
 
 def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: RegistrationConfig,
-               coarse: bool = False, keep_height: bool = False, camera: np.ndarray | None = None) -> np.ndarray:
+               coarse: bool = False, keep_height: bool = False, camera: np.ndarray | None = None,
+               final: bool = False) -> np.ndarray:
     """Open3D ICP from T, re-projected to yaw-only after each stage.
 
     coarse: point-to-point at 4 cm then 2 cm correspondence distance (pulls in hypotheses a few cm off);
-    otherwise one point-to-plane stage at `icp_distance`. keep_height: the object stands on a table of known
-    height, so only x, y and yaw move (seen from the side, a vertical face leaves ICP free to slide it up or down).
-    camera: only the source's points that face it at T take part (`faces_camera`; a source with `outward`).
+    otherwise one point-to-plane stage at `icp_distance`, and with `final` (the winner's fit at full resolution)
+    then a plane-to-plane (generalized ICP) stage at that distance. Point-to-plane leaves a slide along a face
+    the camera sees flat almost free: Meta-World's lever, whose handle the views see mostly along its length,
+    slid along it (the middle 90% of 100 views spread over 18 mm; 4 mm with the second stage) and its policy lost
+    10 points to the oracle (docs/benchmarks.md). The second stage's covariances come from the points that take
+    part (Open3D's, over 20 nearest): a plane-to-plane fit alone, with covariances computed once on the whole
+    reference, left the lever sliding as before.
+    keep_height: the object stands on a table of known height, so only x, y and yaw move (seen from the side, a
+    vertical face leaves ICP free to slide it up or down). camera: only the source's points that face it at T
+    take part (`faces_camera`; a source with `outward`).
     """
     registration = o3d.pipelines.registration
     pivot = source.points.mean(axis=0)
     stages = [(0.04, registration.TransformationEstimationPointToPoint()),
               (0.02, registration.TransformationEstimationPointToPoint())] if coarse else \
         [(config.icp_distance, registration.TransformationEstimationPointToPlane())]
+    if final and not coarse and config.generalized_icp_iterations > 0:
+        stages.append((config.icp_distance, registration.TransformationEstimationForGeneralizedICP()))
     seen = faces_camera(source, T, camera) if camera is not None else np.ones(len(source.points), dtype=bool)
     if seen.sum() < config.min_cluster_points:
         seen[:] = True
-    source_cloud, target_cloud = to_cloud(source.points[seen]), _with_normals(target)
-    criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
-                                                   config.icp_iterations)
+    source_cloud = to_cloud(source.points[seen])
+
+    def fit(distance: float, start: np.ndarray, estimation) -> np.ndarray:
+        if isinstance(estimation, registration.TransformationEstimationForGeneralizedICP):
+            # the target without normals: Open3D would build its covariances from them instead
+            result = registration.registration_generalized_icp(
+                source_cloud, to_cloud(target.points), distance, start, estimation,
+                registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
+                                                    config.generalized_icp_iterations))
+        else:
+            result = registration.registration_icp(
+                source_cloud, _with_normals(target), distance, start, estimation,
+                registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
+                                                    config.icp_iterations))
+        return np.asarray(result.transformation)
+
     for distance, estimation in stages:
-        result = registration.registration_icp(source_cloud, target_cloud, distance, T, estimation, criteria)
-        moved = upright(np.asarray(result.transformation), pivot)
+        moved = upright(fit(distance, T, estimation), pivot)
         if keep_height:
             moved[2, 3] = T[2, 3]
-        # Point-to-plane ICP can run off on degenerate (flat) overlaps: keep the start if it jumps away.
+        # ICP can run off on degenerate (flat) overlaps: keep the start if it jumps away.
         if np.linalg.norm(transform_points(moved, pivot) - transform_points(T, pivot)) > 2 * distance:
             break
         T = moved
@@ -890,7 +916,7 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for one hypothesis
     # Only this fit leaves out the faces turned away from the camera (`faces_camera`).
     fine = icp_refine(source, target, start, final_icp, keep_height=support_height is not None,
-                      camera=frame.camera_position)
+                      camera=frame.camera_position, final=True)
     score, coverage, violation, T = better(scorer, source, fine if admissible(fine) else start, start)
     if coverage < config.min_coverage:
         return None

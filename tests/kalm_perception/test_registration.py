@@ -154,6 +154,45 @@ def test_icp_fits_only_the_faces_turned_toward_the_camera():
     assert faces_camera(replace(reference, outward=None), np.eye(4), camera).all()
 
 
+def handle_clouds(step: float = 0.004, length: float = 0.15, radius: float = 0.012):
+    """A cylindrical handle along x, whole with both end caps, as the reference, and what a camera in front of
+    its +x end sees of it (the near half and that cap), as the scene."""
+    from kalm_perception.geometry import estimate_normals
+    from kalm_perception.registration import ObjectCloud
+
+    x, angle = np.meshgrid(np.arange(-length / 2, length / 2 + 1e-9, step), np.arange(0, 2 * np.pi, step / radius),
+                           indexing="ij")
+    side = np.c_[x.ravel(), radius * np.cos(angle.ravel()), radius * np.sin(angle.ravel())]
+    r, angle = np.meshgrid(np.arange(0, radius, step), np.arange(0, 2 * np.pi, step / radius), indexing="ij")
+    disc = np.c_[np.zeros(r.size), r.ravel() * np.cos(angle.ravel()), r.ravel() * np.sin(angle.ravel())]
+    whole = np.concatenate([side, disc - [length / 2, 0, 0], disc + [length / 2, 0, 0]]) + [0.0, 0.0, 0.1]
+    camera = np.array([0.6, -1.0, 1.1])
+    seen = np.concatenate([side[side @ np.array([0.0, -1.0, 1.0]) > -0.003], disc + [length / 2, 0, 0]]) + \
+        [0.0, 0.0, 0.1]
+
+    def cloud(points, toward=None):
+        return ObjectCloud(points, np.full_like(points, 0.5), estimate_normals(points, 0.015, toward=toward),
+                           np.zeros((len(points), 0)))
+
+    return cloud(whole), cloud(seen, camera)
+
+
+def test_the_final_fit_holds_a_slide_along_a_handle_that_point_to_plane_leaves_free():
+    """Seen along its length with one end cap, a handle barely resists a slide along itself under point-to-plane
+    ICP (Meta-World's lever slid 8.5 mm, sd over 100 views); the final fit's plane-to-plane stage holds it."""
+    from kalm_perception.registration import icp_refine
+
+    reference, scene = handle_clouds()
+    config = replace(CONFIG, icp_iterations=30)
+    plane, final = [], []
+    for slide in (0.004, 0.008, 0.012):  # starts off along the handle's axis
+        start = rigid(np.eye(3), [slide, 0.0, 0.0])
+        plane.append(icp_refine(reference, scene, start, config, keep_height=True)[0, 3])
+        final.append(icp_refine(reference, scene, start, config, keep_height=True, final=True)[0, 3])
+    assert np.abs(final).max() < 0.0005
+    assert np.abs(plane).max() > 0.002  # why the final fit has the second stage
+
+
 def test_faces_seen_edge_on_stay_and_faces_clearly_turned_away_go():
     from kalm_perception.registration import ObjectCloud, faces_camera
 
