@@ -150,10 +150,11 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
         record = {"scene_seed": seed, "detect_seconds": round(detect_seconds, 3), "found": detection.num_found,
                   "elevation_deg": round(float(np.degrees(scene.view.elevation)), 1),
                   "object_yaw_deg": round(float(np.degrees(scene.object_pose.yaw)), 1)}
+        positions = detector.positions(detection)
         if detection.num_found:
-            errors = np.linalg.norm(detector.positions(detection) - truth(scene), axis=1)
+            errors = np.linalg.norm(positions - truth(scene), axis=1)
             record["keypoint_error_cm"] = round(100 * float(np.nanmedian(errors)), 2)
-            offset = object_local(detector.positions(detection), scene.object_pose) - truth.local
+            offset = object_local(positions, scene.object_pose) - truth.local
             record["keypoint_offset_object_mm"] = [round(1000 * float(v), 1) for v in np.nanmean(offset, axis=0)]
         if policy is None:  # --detect-only
             records.append(record | {"success": None, "reason": "not executed"})
@@ -162,13 +163,16 @@ def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates
             records.append(record | {"success": False, "reason": "detection"})
             continue
         found = np.array([m.found for m in detection.matches])
-        positions = detector.positions(detection)
         if act_on_truth:  # the diagnostic: the policy gets the keypoints' true positions (found ones only)
             positions = np.where(found[:, None], truth(scene), np.nan)
         sampled = policy.sample(positions, None, found, count=candidates, seed=seed % 2**31)
         outcome = world.execute(sampled.poses[0], sampled.gripper[0])
         records.append(record | {"success": bool(outcome.success), "reason": "" if outcome.success else "execution"})
     return records
+
+
+def detect_median_ms(episodes: list[dict]) -> float:
+    return round(1000 * float(np.median([e["detect_seconds"] for e in episodes])), 1)
 
 
 def offset_spread(episodes: list[dict]) -> str:
@@ -265,7 +269,7 @@ def main() -> int:
                 episodes = evaluate(world, KeypointDetector(skill_dir), None, args.seed, args.episodes,
                                     args.candidates, truth)
                 row |= {"success_rate": None, "offset_spread_mm": offset_spread(episodes), "episodes": episodes,
-                        "detect_ms_median": round(1000 * float(np.median([e["detect_seconds"] for e in episodes])), 1)}
+                        "detect_ms_median": detect_median_ms(episodes)}
                 results.append(row)
                 print(f"{task}: detected keypoints' offset from the truth (mm, object axes): "
                       f"{row['offset_spread_mm']}; median error "
@@ -285,7 +289,7 @@ def main() -> int:
             row |= {"train_seconds": round(trained.seconds, 1), "training_demos": len(demos),
                     "success_rate": 100.0 * float(np.mean([e["success"] for e in episodes])),
                     "detection_failures": sum(e["reason"] == "detection" for e in episodes),
-                    "detect_ms_median": round(1000 * float(np.median([e["detect_seconds"] for e in episodes])), 1),
+                    "detect_ms_median": detect_median_ms(episodes),
                     "episodes": episodes}
             results.append(row)
             failed_at = sorted(round(e["elevation_deg"]) for e in episodes if e["reason"] == "detection")

@@ -723,25 +723,25 @@ def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: 
     stages = [(0.04, registration.TransformationEstimationPointToPoint()),
               (0.02, registration.TransformationEstimationPointToPoint())] if coarse else \
         [(config.icp_distance, registration.TransformationEstimationPointToPlane())]
-    if final and not coarse and config.generalized_icp_iterations > 0:
-        stages.append((config.icp_distance, registration.TransformationEstimationForGeneralizedICP()))
     seen = faces_camera(source, T, camera) if camera is not None else np.ones(len(source.points), dtype=bool)
     if seen.sum() < config.min_cluster_points:
         seen[:] = True
-    source_cloud = to_cloud(source.points[seen])
+    source_cloud, target_cloud = to_cloud(source.points[seen]), _with_normals(target)
+    criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
+                                                   config.icp_iterations)
+    if final and not coarse and config.generalized_icp_iterations > 0:
+        plain_target = to_cloud(target.points)  # without normals: Open3D would build its covariances from them
+        plane_criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
+                                                             config.generalized_icp_iterations)
+        stages.append((config.icp_distance, registration.TransformationEstimationForGeneralizedICP()))
 
     def fit(distance: float, start: np.ndarray, estimation) -> np.ndarray:
         if isinstance(estimation, registration.TransformationEstimationForGeneralizedICP):
-            # the target without normals: Open3D would build its covariances from them instead
-            result = registration.registration_generalized_icp(
-                source_cloud, to_cloud(target.points), distance, start, estimation,
-                registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
-                                                    config.generalized_icp_iterations))
+            result = registration.registration_generalized_icp(source_cloud, plain_target, distance, start,
+                                                               estimation, plane_criteria)
         else:
-            result = registration.registration_icp(
-                source_cloud, _with_normals(target), distance, start, estimation,
-                registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
-                                                    config.icp_iterations))
+            result = registration.registration_icp(source_cloud, target_cloud, distance, start, estimation,
+                                                   criteria)
         return np.asarray(result.transformation)
 
     for distance, estimation in stages:
