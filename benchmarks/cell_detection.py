@@ -17,13 +17,16 @@ markdown table for docs/benchmarks.md.
 two in alternating order, and prints both median times, the median of the per-view differences and the views
 where the two place the keypoints differently: a comparison of settings that holds on a machine whose speed drifts
 from minute to minute (runs a few minutes apart differed by 30% here). `--against blas_threads=N` runs the second
-detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_cell.compute.configure_blas`).
+detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_cell.compute.configure_blas`), and
+`--against perception_threads=N` on N perception threads (the first on $KALM_PERCEPTION_THREADS,
+`kalm_cell.compute.parallel_map`).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -60,13 +63,28 @@ def registration_config(settings: list[str]):
     return replace(config, **overrides)
 
 
-def timed_detection(detector, frame, blas_threads: int | None = None) -> tuple[object, float]:
+THREAD_SETTINGS = ("blas_threads", "perception_threads")
+
+
+def timed_detection(detector, frame, threads: dict[str, int] | None = None) -> tuple[object, float]:
+    """The detection and its seconds, on `threads`' BLAS and perception threads where given (else as
+    configured)."""
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=blas_threads, user_api="blas"):  # None: as configured
-        started = time.perf_counter()
-        detection = detector.detect(frame)
-        return detection, time.perf_counter() - started
+    threads = threads or {}
+    configured = os.environ.get("KALM_PERCEPTION_THREADS")
+    if "perception_threads" in threads:  # `parallel_map` reads it on every call
+        os.environ["KALM_PERCEPTION_THREADS"] = str(threads["perception_threads"])
+    try:
+        with threadpool_limits(limits=threads.get("blas_threads"), user_api="blas"):  # None: as configured
+            started = time.perf_counter()
+            detection = detector.detect(frame)
+            return detection, time.perf_counter() - started
+    finally:
+        if configured is None:
+            os.environ.pop("KALM_PERCEPTION_THREADS", None)
+        else:
+            os.environ["KALM_PERCEPTION_THREADS"] = configured
 
 
 def _missed(errors: list[float]) -> bool:
@@ -98,11 +116,13 @@ def main() -> int:
     from kalm_perception.geometry import RGBDFrame
 
     configure_torch()
-    against = [a for a in args.against if not a.startswith("blas_threads=")]
-    other_blas = [a.partition("=")[2] for a in args.against if a.startswith("blas_threads=")]
-    if not all(value.isdigit() and int(value) >= 1 for value in other_blas):
-        raise SystemExit(f"--against blas_threads=N: N must be a whole number >= 1, got {other_blas}")
-    other_blas = [int(value) for value in other_blas]
+    against = [a for a in args.against if a.partition("=")[0] not in THREAD_SETTINGS]
+    other_threads = {}
+    for setting in set(args.against) - set(against):
+        name, _, value = setting.partition("=")
+        if not (value.isdigit() and int(value) >= 1):
+            raise SystemExit(f"--against {setting}: {name} must be a whole number >= 1")
+        other_threads[name] = int(value)
     detector = KeypointDetector(args.skill_dir, registration_config=registration_config(args.set))
     other = KeypointDetector(detector.skill, registration_config=registration_config(args.set + against)) \
         if args.against else None
@@ -121,7 +141,7 @@ def main() -> int:
         frame = RGBDFrame(rendered.rgb, rendered.depth, K, rendered.extrinsics, name=f"seed {seed}")
         truth = (cell.object_pose() @ in_object.T).T[:, :3]
         detectors = [detector] if other is None else [detector, other][:: 1 if seed % 2 else -1]
-        timed = {id(d): timed_detection(d, frame, other_blas[-1] if other_blas and d is other else None)
+        timed = {id(d): timed_detection(d, frame, other_threads if d is other else None)
                  for d in detectors}
         detection, seconds = timed[id(detector)]
         errors = np.linalg.norm(detector.positions(detection) - truth, axis=1)  # NaN where not found

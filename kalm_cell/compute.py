@@ -5,9 +5,17 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
+from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
+from typing import TypeVar
 
 DEFAULT_TORCH_THREADS = 2
 DEFAULT_BLAS_THREADS = 1
+DEFAULT_PERCEPTION_THREADS = 2
+
+Item = TypeVar("Item")
+Result = TypeVar("Result")
 
 
 def _threads(variable: str, default: int) -> int:
@@ -29,6 +37,41 @@ def torch_threads() -> int:
 def blas_threads() -> int:
     """Threads for numpy's and scipy's BLAS (OpenBLAS): $KALM_BLAS_THREADS, default 1."""
     return _threads("KALM_BLAS_THREADS", DEFAULT_BLAS_THREADS)
+
+
+def perception_threads() -> int:
+    """Threads for perception's independent searches (`parallel_map`): $KALM_PERCEPTION_THREADS, default 2."""
+    return _threads("KALM_PERCEPTION_THREADS", DEFAULT_PERCEPTION_THREADS)
+
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+_in_worker = threading.local()
+
+
+def _mark_worker() -> None:
+    _in_worker.active = True
+
+
+def parallel_map(function: Callable[[Item], Result], items: Iterable[Item]) -> list[Result]:
+    """[function(item) for item in items], the items shared among `perception_threads()` threads; the results in
+    the items' order, so the same as the serial list to the bit. numpy's array work and Open3D's ICP release
+    Python's lock, so independent searches (grid chunks, hypotheses, turns) share both cores: a chunk of
+    placements scored in 35 ms on two threads against 76 ms on one. Serial with one thread, for a single item,
+    and inside a worker (a nested call would wait on the workers it runs on). The first error raised is raised
+    here."""
+    items = list(items)
+    threads = perception_threads()
+    if threads == 1 or len(items) < 2 or getattr(_in_worker, "active", False):
+        return [function(item) for item in items]
+    global _pool
+    with _pool_lock:
+        if _pool is None or _pool._max_workers != threads:
+            if _pool is not None:
+                _pool.shutdown(wait=False)
+            _pool = ThreadPoolExecutor(threads, thread_name_prefix="kalm-perception", initializer=_mark_worker)
+        pool = _pool
+    return list(pool.map(function, items))
 
 
 def configure_blas() -> None:

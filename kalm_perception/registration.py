@@ -27,6 +27,7 @@ import open3d as o3d
 from scipy.ndimage import minimum_filter
 from scipy.spatial import cKDTree
 
+from kalm_cell.compute import parallel_map
 from kalm_perception.features import compute_fpfh
 from kalm_perception.geometry import (
     RGBDFrame,
@@ -203,14 +204,17 @@ def scene_cloud(frame: RGBDFrame, config: RegistrationConfig, crop: SceneCrop | 
     points as the whole frame's does, to the bit; only voxels cut by the crop's edge differ.
     """
     valid = frame.valid & (frame.depth < config.max_depth)
-    points, rgb = frame.world_points_at(valid), frame.rgb[valid]
+    points = frame.world_points_at(valid)
     if crop is None:
-        cloud = to_cloud(points, rgb.astype(np.float64) / 255.0).voxel_down_sample(config.voxel)
+        cloud = to_cloud(points, frame.rgb[valid].astype(np.float64) / 255.0).voxel_down_sample(config.voxel)
         return np.asarray(cloud.points), np.asarray(cloud.colors)
     inside = crop.holds(points)
-    # Open3D's grid corner: half a voxel below the cloud's lowest point
-    corner = points.min(axis=0, initial=np.inf) - np.full(3, 0.5 * config.voxel)
-    return voxel_means(points[inside], rgb[inside].astype(np.float64) / 255.0, config.voxel, corner)
+    pixels = valid.copy()
+    pixels[valid] = inside  # the crop's pixels: their colours without gathering every valid pixel's
+    # Open3D's grid corner: half a voxel below the cloud's lowest point (column by column: a reduction over the
+    # rows of an (N, 3) array is several times slower)
+    corner = np.array([points[:, c].min(initial=np.inf) for c in range(3)]) - np.full(3, 0.5 * config.voxel)
+    return voxel_means(points[inside], frame.rgb[pixels].astype(np.float64) / 255.0, config.voxel, corner)
 
 
 def voxel_means(points: np.ndarray, colors: np.ndarray, voxel: float, corner: np.ndarray
@@ -507,10 +511,11 @@ def grid_hypotheses(source: ObjectCloud, target: ObjectCloud, scorer: SceneScore
         if len(yaws) == 0:
             return []
     transforms = yaw_placements(yaws, centres, centre)
-    scores = np.concatenate([scorer.many(small.points, small.colors, chunk, config.grid_margin)
-                             for chunk in np.array_split(transforms, max(1, len(transforms) // 400))])
+    chunks = np.array_split(transforms, max(1, len(transforms) // 400))
+    scores = np.concatenate(parallel_map(lambda chunk: scorer.many(small.points, small.colors, chunk,
+                                                                   config.grid_margin), chunks))
     coarse = diverse(transforms, scores, centre, config.grid_keep)
-    return [local_search(small, T, centre, scorer, config) for T in coarse]
+    return parallel_map(lambda T: local_search(small, T, centre, scorer, config), coarse)
 
 
 def local_search(small: ObjectCloud, T: np.ndarray, pivot: np.ndarray, scorer: SceneScorer,
@@ -790,13 +795,14 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
             hypotheses = [on_support(T) for T in hypotheses]  # and FPFH's hypotheses carry one, ICP kept it)
         hypotheses = [T for T in hypotheses if admissible(T)]  # before ranking: refinement is spent on these only
         coarse = sorted(((scorer(small_source, T)[0], k) for k, T in enumerate(hypotheses)), reverse=True)
-        refined = []
-        for _, k in coarse[: config.refine_top]:
+
+        def from_hypothesis(k: int) -> list[tuple[float, float, float, np.ndarray]]:
             pulled_in = icp_refine(small_source, small_target, hypotheses[k], config, True, support_known)
-            for start in (hypotheses[k], pulled_in):
-                T = icp_refine(small_source, small_target, start, config, keep_height=support_known)
-                refined.append(better(scorer, small_source, T, start))
-        return refined
+            return [better(scorer, small_source, icp_refine(small_source, small_target, start, config,
+                                                            keep_height=support_known), start)
+                    for start in (hypotheses[k], pulled_in)]
+
+        return [r for rs in parallel_map(from_hypothesis, [k for _, k in coarse[: config.refine_top]]) for r in rs]
 
     hypotheses = list(extra or [])
     if search:
@@ -911,7 +917,9 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
     # of the drawer won by 0.58 to 0.48 and lost by 0.45 to 0.60 at full resolution): the best few are ranked
     # again at the reference's resolution.
     finalists = results[: config.final_candidates]
-    number, start = max(((r[4], r[3]) for r in finalists), key=lambda item: scorer(source, item[1])[0])
+    full = parallel_map(lambda r: scorer(source, r[3])[0], finalists)
+    best = finalists[int(np.argmax(full))]  # the first of equals, as max() took
+    number, start = best[4], best[3]
     target = around_placement(source, start, points[keep], frame, config) or targets[number]
     final_icp = replace(config, icp_iterations=3 * config.icp_iterations)  # the finest fit, for one hypothesis
     # Only this fit leaves out the faces turned away from the camera (`faces_camera`).
@@ -991,15 +999,16 @@ def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, s
     world_axes = T[:3, :3] @ axes  # (3, 2): the object's footprint axes in the scene
     shifts = np.array([a * world_axes[:, 0] + b * world_axes[:, 1] for a in steps for b in steps])
     yaw_step = 2 * np.pi / config.yaw_steps
-    out = []
-    for turn in turns:
+
+    def turned(turn: float) -> tuple[float, float, float, np.ndarray]:
         R = rotation_about_z(turn) @ T[:3, :3]
         placements = yaw_placements(np.array([-yaw_step, 0.0, yaw_step]), centre + shifts, pivot, base=R)
         scores = scorer.many(small.points, small.colors, placements, config.grid_margin)
         start = local_search(small, placements[int(np.argmax(scores))], pivot, scorer, config)
         refined = icp_refine(small_source, small_target, start, config, keep_height=keep_height)
-        out.append(better(scorer, small_source, refined, start))
-    return out
+        return better(scorer, small_source, refined, start)
+
+    return parallel_map(turned, turns)
 
 
 def footprint_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -60,3 +60,50 @@ def test_one_blas_thread_gives_the_same_bits():
         with threadpool_limits(limits=threads, user_api="blas"):
             products[threads] = (transform_points(T, points), points.astype(np.float32) @ rotations.transpose(0, 2, 1))
     assert all(np.array_equal(a, b) for a, b in zip(products[1], products[2], strict=True))
+
+
+def test_parallel_map_keeps_the_order_and_runs_on_the_configured_threads(monkeypatch):
+    import threading
+
+    from kalm_cell.compute import parallel_map
+
+    def named(item: int) -> tuple[int, str]:
+        return item * item, threading.current_thread().name
+
+    monkeypatch.setenv("KALM_PERCEPTION_THREADS", "2")
+    results = parallel_map(named, range(8))
+    assert [square for square, _ in results] == [k * k for k in range(8)]
+    assert all(name.startswith("kalm-perception") for _, name in results)
+    monkeypatch.setenv("KALM_PERCEPTION_THREADS", "1")
+    assert {name for _, name in parallel_map(named, range(8))} == {threading.current_thread().name}
+
+
+def test_parallel_map_runs_a_nested_call_in_its_worker_and_raises_the_first_error(monkeypatch):
+    """A call from inside a worker runs there, serially: on the pool it would wait for the workers it occupies."""
+    import threading
+
+    from kalm_cell.compute import parallel_map
+
+    monkeypatch.setenv("KALM_PERCEPTION_THREADS", "2")
+
+    def inner_threads(_item: int) -> set[str]:
+        here = threading.current_thread().name
+        return {name for name in parallel_map(lambda _k: threading.current_thread().name, range(4))} | {here}
+
+    assert all(len(names) == 1 for names in parallel_map(inner_threads, range(4)))
+
+    def fails_on_odd(item: int) -> int:
+        if item % 2:
+            raise ValueError(f"item {item}")
+        return item
+
+    with pytest.raises(ValueError, match="item 1"):
+        parallel_map(fails_on_odd, range(6))
+
+
+def test_a_bad_perception_thread_count_is_a_clear_error(monkeypatch):
+    from kalm_cell.compute import parallel_map
+
+    monkeypatch.setenv("KALM_PERCEPTION_THREADS", "0")
+    with pytest.raises(ValueError, match="KALM_PERCEPTION_THREADS must be >= 1, got 0"):
+        parallel_map(abs, [-1, -2])

@@ -34,7 +34,7 @@ def test_world_points_of_a_mask_are_the_whole_images_at_those_pixels():
     frame, _ = render(orbit(30, 40), object_pose())
     mask = frame.valid & (frame.depth < np.nanmedian(frame.depth[frame.valid]))
     assert 0 < mask.sum() < frame.valid.sum()
-    assert np.array_equal(frame.world_points_at(mask), frame.points_world()[mask])
+    assert np.allclose(frame.world_points_at(mask), frame.points_world()[mask], rtol=0, atol=1e-12)
 
 
 def test_seen_at_tells_a_surface_from_free_space_and_from_what_it_cannot_see():
