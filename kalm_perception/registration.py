@@ -124,6 +124,9 @@ class ObjectCloud:
     # turned away from a camera can be left out of a fit (`faces_camera`). Kept apart from `normals`, which FPFH
     # and the coarse fits use as they were: orienting those changed a Meta-World drawer's fused reference.
     outward: np.ndarray | None = None
+    # `coarsened` copies by voxel: a skill's reference is coarsened to the same two voxels for every cluster,
+    # hypothesis and turn of every view
+    _coarser: dict[float, ObjectCloud] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def diagonal(self) -> float:
@@ -767,12 +770,14 @@ def _with_normals(cloud: ObjectCloud) -> o3d.geometry.PointCloud:
 
 
 def coarsened(cloud: ObjectCloud, voxel: float) -> ObjectCloud:
-    """The same cloud at a coarser voxel (for the many coarse ICP runs)."""
-    legacy = to_cloud(cloud.points, cloud.colors)
-    legacy.normals = o3d.utility.Vector3dVector(cloud.normals)
-    down = legacy.voxel_down_sample(voxel)
-    return ObjectCloud(np.asarray(down.points), np.asarray(down.colors), np.asarray(down.normals),
-                       np.zeros((len(down.points), 0), np.float32))
+    """The same cloud at a coarser voxel (for the many coarse ICP runs), made once per cloud and voxel."""
+    if voxel not in cloud._coarser:
+        legacy = to_cloud(cloud.points, cloud.colors)
+        legacy.normals = o3d.utility.Vector3dVector(cloud.normals)
+        down = legacy.voxel_down_sample(voxel)
+        cloud._coarser[voxel] = ObjectCloud(np.asarray(down.points), np.asarray(down.colors),
+                                            np.asarray(down.normals), np.zeros((len(down.points), 0), np.float32))
+    return cloud._coarser[voxel]
 
 
 def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneScorer,
