@@ -3,6 +3,7 @@
     python benchmarks/cell_detection.py SKILL_DIR DEMOS_DIR [--task drawer-open] [--views 40] [--first-seed 1000]
                                         [--camera-distance 0.9 1.3] [--fixed-camera] [--json OUT.json]
                                         [--set accept_score=0.6 ...] [--against crop_margin=-1 ...]
+                                        [--against-checkout DIR]
 
 SKILL_DIR is a distilled skill (`kalm distill`), DEMOS_DIR the folder of bags it was distilled from (`kalm record`):
 the bag whose camera is the skill's reference camera is the seed demo, and its /kalm/sim/object_pose gives the
@@ -19,7 +20,9 @@ where the two place the keypoints differently: a comparison of settings that hol
 from minute to minute (runs a few minutes apart differed by 30% here). `--against blas_threads=N` runs the second
 detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_cell.compute.configure_blas`), and
 `--against perception_threads=N` on N perception threads (the first on $KALM_PERCEPTION_THREADS,
-`kalm_cell.compute.parallel_map`).
+`kalm_cell.compute.parallel_map`). `--against-checkout DIR` compares with another checkout's detector in the same
+way (a git worktree of an older commit: `git worktree add DIR COMMIT`), run in a child process that imports DIR's
+packages, on the same skill, the same views and `--set`'s settings.
 """
 
 from __future__ import annotations
@@ -87,6 +90,77 @@ def timed_detection(detector, frame, threads: dict[str, int] | None = None) -> t
             os.environ["KALM_PERCEPTION_THREADS"] = configured
 
 
+class CheckoutDetector:
+    """Another checkout's `KeypointDetector` in a child process (`serve`): called on a frame, its keypoint
+    positions and seconds."""
+
+    def __init__(self, checkout: Path, skill_dir: Path, settings: list[str]) -> None:
+        import subprocess
+        import sys
+
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(checkout.resolve()),
+                                                                          os.environ.get("PYTHONPATH")]))}
+        self.child = subprocess.Popen([sys.executable, __file__, "--serve", str(skill_dir), *settings],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        imported = self._receive()
+        if not Path(imported).resolve().is_relative_to(checkout.resolve()):
+            self.close()
+            raise SystemExit(f"--against-checkout {checkout}: the child imported kalm_perception from {imported}, "
+                             "not from the checkout")
+        done = subprocess.run(["git", "-C", str(checkout), "log", "-1", "--format=%h"], capture_output=True,
+                              text=True)
+        self.label = f"checkout {checkout} ({done.stdout.strip() or 'not a git checkout'})"
+
+    def _receive(self):
+        import pickle
+
+        try:
+            return pickle.load(self.child.stdout)
+        except EOFError:
+            raise SystemExit(f"the checkout's detector stopped (exit {self.child.wait()}); its error is above") \
+                from None
+
+    def __call__(self, frame) -> tuple[np.ndarray, float]:
+        import pickle
+
+        pickle.dump((frame.rgb, frame.depth, frame.K, frame.T_world_cam, frame.name), self.child.stdin)
+        self.child.stdin.flush()
+        return self._receive()
+
+    def close(self) -> None:
+        self.child.stdin.close()
+        self.child.wait()
+
+
+def serve(skill_dir: str, settings: list[str]) -> int:
+    """`CheckoutDetector`'s child: pickled frames on stdin, (positions, seconds) pickled to stdout; first, where
+    kalm_perception was imported from. Everything else printed goes to stderr."""
+    import pickle
+
+    protocol = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+
+    import kalm_perception
+    from kalm_cell.compute import configure_torch
+    from kalm_perception.detect import KeypointDetector
+    from kalm_perception.geometry import RGBDFrame
+
+    configure_torch()
+    detector = KeypointDetector(skill_dir, registration_config=registration_config(settings))
+    pickle.dump(kalm_perception.__file__, protocol)
+    protocol.flush()
+    import sys
+
+    while True:
+        try:
+            rgb, depth, K, T_world_cam, name = pickle.load(sys.stdin.buffer)
+        except EOFError:
+            return 0
+        detection, seconds = timed_detection(detector, RGBDFrame(rgb, depth, K, T_world_cam, name=name))
+        pickle.dump((detector.positions(detection), seconds), protocol)
+        protocol.flush()
+
+
 def _missed(errors: list[float]) -> bool:
     errors = np.asarray(errors)
     found = np.isfinite(errors)
@@ -107,7 +181,11 @@ def main() -> int:
                         help="override a RegistrationConfig field, e.g. accept_score=0.6 (repeatable)")
     parser.add_argument("--against", action="append", default=[], metavar="NAME=VALUE",
                         help="time a second detector with these overrides too, view by view (repeatable)")
+    parser.add_argument("--against-checkout", type=Path, metavar="DIR",
+                        help="time another checkout's detector too, view by view (e.g. a worktree of an older commit)")
     args = parser.parse_args()
+    if args.against and args.against_checkout:
+        raise SystemExit("--against and --against-checkout: one comparison at a time")
 
     from kalm_cell.compute import configure_torch
     from kalm_cell.sim.cell import CellConfig, SimCell
@@ -124,8 +202,16 @@ def main() -> int:
             raise SystemExit(f"--against {setting}: {name} must be a whole number >= 1")
         other_threads[name] = int(value)
     detector = KeypointDetector(args.skill_dir, registration_config=registration_config(args.set))
-    other = KeypointDetector(detector.skill, registration_config=registration_config(args.set + against)) \
-        if args.against else None
+    other, label = None, f"against {' '.join(args.against)}"
+    if args.against:
+        local = KeypointDetector(detector.skill, registration_config=registration_config(args.set + against))
+
+        def other(frame) -> tuple[np.ndarray, float]:
+            detection, seconds = timed_detection(local, frame, other_threads)
+            return local.positions(detection), seconds
+    elif args.against_checkout:
+        other = CheckoutDetector(args.against_checkout, args.skill_dir, args.set)
+        label = f"against {other.label}"
     seed_pose = seed_object_pose(args.demos_dir, detector.skill.reference_frame.T_world_cam)
     keypoints = detector.skill.groups.positions
     in_object = (np.linalg.inv(seed_pose) @ np.c_[keypoints, np.ones(len(keypoints))].T).T
@@ -140,22 +226,23 @@ def main() -> int:
         K = np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]])
         frame = RGBDFrame(rendered.rgb, rendered.depth, K, rendered.extrinsics, name=f"seed {seed}")
         truth = (cell.object_pose() @ in_object.T).T[:, :3]
-        detectors = [detector] if other is None else [detector, other][:: 1 if seed % 2 else -1]
-        timed = {id(d): timed_detection(d, frame, other_threads if d is other else None)
-                 for d in detectors}
-        detection, seconds = timed[id(detector)]
+        if other is not None and seed % 2 == 0:  # the two in alternating order
+            against_positions, against_seconds = other(frame)
+        detection, seconds = timed_detection(detector, frame)
+        if other is not None and seed % 2 == 1:
+            against_positions, against_seconds = other(frame)
         errors = np.linalg.norm(detector.positions(detection) - truth, axis=1)  # NaN where not found
         if other is not None:
-            against, against_seconds = timed[id(other)]
             compared.append((seconds, against_seconds, np.allclose(detector.positions(detection),
-                                                                  other.positions(against), atol=1e-4,
-                                                                  equal_nan=True)))
+                                                                  against_positions, atol=1e-4, equal_nan=True)))
         rows.append({"seed": seed, "seconds": seconds, "found": int(detection.num_found),
                      "score": detection.registration_score, "errors": errors.tolist(),
                      "elevation_deg": float(np.degrees(sample.camera_elevation)),
                      "azimuth_deg": float(np.degrees(sample.camera_azimuth)),
                      "distance": float(sample.camera_distance)})
     cell.close()
+    if isinstance(other, CheckoutDetector):
+        other.close()
     errors = np.array([r["errors"] for r in rows])
     found = np.isfinite(errors)
     seconds = np.array([r["seconds"] for r in rows])
@@ -170,7 +257,7 @@ def main() -> int:
           f"{misses}")
     if compared:
         mine, theirs, same = (np.array(column) for column in zip(*compared, strict=True))
-        print(f"against {' '.join(args.against)}: median {np.median(theirs) * 1000:.0f} ms against "
+        print(f"{label}: median {np.median(theirs) * 1000:.0f} ms against "
               f"{np.median(mine) * 1000:.0f} ms; per view, median {np.median(theirs - mine) * 1000:+.0f} ms "
               f"({np.percentile(theirs - mine, 25) * 1000:+.0f} to {np.percentile(theirs - mine, 75) * 1000:+.0f} "
               f"ms quartiles); keypoints within 0.1 mm of each other in {same.sum()}/{len(same)} views")
@@ -180,4 +267,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    import sys
+
+    raise SystemExit(serve(sys.argv[2], sys.argv[3:]) if sys.argv[1:2] == ["--serve"] else main())
