@@ -44,7 +44,7 @@ def perception_threads() -> int:
     return _threads("KALM_PERCEPTION_THREADS", DEFAULT_PERCEPTION_THREADS)
 
 
-_pool: ThreadPoolExecutor | None = None
+_pool: tuple[ThreadPoolExecutor, int] | None = None  # the pool and its thread count
 _pool_lock = threading.Lock()
 _in_worker = threading.local()
 
@@ -54,23 +54,25 @@ def _mark_worker() -> None:
 
 
 def parallel_map(function: Callable[[Item], Result], items: Iterable[Item]) -> list[Result]:
-    """[function(item) for item in items], the items shared among `perception_threads()` threads; the results in
-    the items' order, so the same as the serial list to the bit. numpy's array work and Open3D's ICP release
-    Python's lock, so independent searches (grid chunks, hypotheses, turns) share both cores: a chunk of
-    placements scored in 35 ms on two threads against 76 ms on one. Serial with one thread, for a single item,
-    and inside a worker (a nested call would wait on the workers it runs on). The first error raised is raised
-    here."""
+    """[function(item) for item in items], the items shared among `perception_threads()` threads, the results in
+    the items' order. numpy's array work releases Python's lock, so independent searches (grid chunks,
+    hypotheses, turns) share both cores: a chunk of placements scored in 35 ms on two threads against 76 ms on
+    one. (Open3D's ICP spreads each call over the cores itself, and its parallel sums round differently from run
+    to run in the last bit, on any thread.) Serial with one thread, for a single item, and inside a worker (a
+    nested call would wait on the workers it runs on). The error of the first item (in order) that fails is
+    raised here."""
     items = list(items)
     threads = perception_threads()
     if threads == 1 or len(items) < 2 or getattr(_in_worker, "active", False):
         return [function(item) for item in items]
     global _pool
     with _pool_lock:
-        if _pool is None or _pool._max_workers != threads:
+        if _pool is None or _pool[1] != threads:
             if _pool is not None:
-                _pool.shutdown(wait=False)
-            _pool = ThreadPoolExecutor(threads, thread_name_prefix="kalm-perception", initializer=_mark_worker)
-        pool = _pool
+                _pool[0].shutdown(wait=False)
+            _pool = ThreadPoolExecutor(threads, thread_name_prefix="kalm-perception", initializer=_mark_worker), \
+                threads
+        pool = _pool[0]
     return list(pool.map(function, items))
 
 
