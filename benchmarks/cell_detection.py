@@ -30,6 +30,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import pickle
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -95,9 +98,6 @@ class CheckoutDetector:
     positions and seconds."""
 
     def __init__(self, checkout: Path, skill_dir: Path, settings: list[str]) -> None:
-        import subprocess
-        import sys
-
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(checkout.resolve()),
                                                                           os.environ.get("PYTHONPATH")]))}
         self.child = subprocess.Popen([sys.executable, __file__, "--serve", str(skill_dir), *settings],
@@ -112,8 +112,6 @@ class CheckoutDetector:
         self.label = f"checkout {checkout} ({done.stdout.strip() or 'not a git checkout'})"
 
     def _receive(self):
-        import pickle
-
         try:
             return pickle.load(self.child.stdout)
         except EOFError:
@@ -121,8 +119,6 @@ class CheckoutDetector:
                 from None
 
     def __call__(self, frame) -> tuple[np.ndarray, float]:
-        import pickle
-
         pickle.dump((frame.rgb, frame.depth, frame.K, frame.T_world_cam, frame.name), self.child.stdin)
         self.child.stdin.flush()
         return self._receive()
@@ -135,8 +131,6 @@ class CheckoutDetector:
 def serve(skill_dir: str, settings: list[str]) -> int:
     """`CheckoutDetector`'s child: pickled frames on stdin, (positions, seconds) pickled to stdout; first, where
     kalm_perception was imported from. Everything else printed goes to stderr."""
-    import pickle
-
     protocol = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
 
@@ -149,8 +143,6 @@ def serve(skill_dir: str, settings: list[str]) -> int:
     detector = KeypointDetector(skill_dir, registration_config=registration_config(settings))
     pickle.dump(kalm_perception.__file__, protocol)
     protocol.flush()
-    import sys
-
     while True:
         try:
             rgb, depth, K, T_world_cam, name = pickle.load(sys.stdin.buffer)
@@ -267,6 +259,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    import sys
-
     raise SystemExit(serve(sys.argv[2], sys.argv[3:]) if sys.argv[1:2] == ["--serve"] else main())

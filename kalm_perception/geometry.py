@@ -53,11 +53,9 @@ class RGBDFrame:
         rounding, computed for those pixels only and one coordinate at a time (a whole frame's 300k points in a
         third of the time of `transform_points`' (N, 3) @ (3, 3) product, whose BLAS call is slow for three
         columns)."""
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        z = self.depth[mask].astype(np.float64)
         v, u = np.nonzero(mask)
-        x = (u.astype(np.float32) - cx) / fx * z  # `backproject`'s arithmetic
-        y = (v.astype(np.float32) - cy) / fy * z
+        camera = backproject(self.depth, self.K, np.stack([u, v], axis=1))
+        x, y, z = camera[:, 0], camera[:, 1], camera[:, 2]
         T = self.T_world_cam
         return np.stack([T[row, 0] * x + T[row, 1] * y + T[row, 2] * z + T[row, 3] for row in range(3)], axis=1)
 
