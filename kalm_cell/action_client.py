@@ -6,10 +6,17 @@ rclpy then logs "Ignoring unexpected goal response" and the future never complet
 until its future is registered, and processing a response waits for that lock. Subclassing keeps rclpy's own
 action client; the upstream fix (ros2/rclpy#1308) does the same with a lock.
 
-`send_goal_and_wait` also copes with a goal response that never arrives although the server took the goal: on 2
-loaded cores the server answered before it had matched this client's response reader, ran the goal, and only its
-feedback got here (`kalm bench cell`'s distillation in a fresh-clone `make test`: "no answer within 30 s" while its
-feedback reached 100%). Feedback for this goal's id means the server accepted it.
+`send_goal_and_wait` also copes with a goal response that never arrives: on 2 loaded cores a server can answer
+before it has matched this client's response reader, and the answer is dropped (`kalm bench cell`'s distillation
+in a fresh-clone `make test`: "no answer within 30 s" while its feedback reached 100%; in CI a rejection, which
+brings no feedback at all). Feedback or a status message for the goal's id means the server accepted it. Without
+any answer, the same request (the same goal id) is sent again every RESEND_AFTER s. A server turns down a repeat
+of a goal it already holds, so a rejected repeat is settled by asking for that goal's result: the server answers
+an unknown goal id at once, with STATUS_UNKNOWN. A goal whose first answer was lost and that the server now
+accepts (a bridge that was busy then) runs, as it would have had the caller sent it again. Goal callbacks must
+answer within RESEND_AFTER s (ours check their inputs and a lock). Only for rclpy servers, which turn a repeated
+goal id down: rclcpp_action throws on one ("goal ID already exists"), so the Franka bridge's clients of
+ros2_control and franka_gripper send once (send_goal_async).
 """
 
 from __future__ import annotations
@@ -17,17 +24,24 @@ from __future__ import annotations
 import threading
 import time
 import uuid
+from collections.abc import Callable
+from typing import Any
 
+from action_msgs.msg import GoalStatus
 from rclpy.action import ActionClient as _RclpyActionClient
 from rclpy.action.client import ClientGoalHandle
+from rclpy.task import Future
 from unique_identifier_msgs.msg import UUID
 
-POLL = 0.02
+from kalm_cell.service_call import first_answer
+
+RESEND_AFTER = 2.0  # s without any answer before the same goal (or result) request goes out again
 
 
 class ActionClient(_RclpyActionClient):
     def __init__(self, *args, **kwargs):
         self._registration_lock = threading.Lock()
+        self._awaited: dict[bytes, threading.Event] = {}  # goal ids whose status message means "accepted"
         super().__init__(*args, **kwargs)
 
     def send_goal_async(self, goal, feedback_callback=None, goal_uuid=None):
@@ -45,27 +59,56 @@ class ActionClient(_RclpyActionClient):
     async def execute(self, taken_data):
         with self._registration_lock:  # a send in flight has registered its future once this is acquired
             pass
+        for status in taken_data["status"].status_list if "status" in taken_data else ():
+            heard = self._awaited.get(bytes(status.goal_info.goal_id.uuid))
+            if heard is not None:
+                heard.set()
         return await super().execute(taken_data)
 
     def send_goal_and_wait(self, goal, timeout: float, feedback_callback=None) -> ClientGoalHandle | None:
-        """The goal's handle once the server accepted it, None if it rejected it; TimeoutError when neither its
-        response nor its feedback arrives within `timeout` s. Without a response, the goal's first feedback stands
-        for its acceptance (its result is asked for as usual)."""
+        """The goal's handle once the server accepted it, None if it rejected it; TimeoutError when no answer
+        (response, feedback or status) arrives within `timeout` s."""
         goal_id = UUID(uuid=list(uuid.uuid4().bytes))
-        heard = threading.Event()
+        heard = self._awaited[bytes(goal_id.uuid)] = threading.Event()
 
         def on_feedback(message) -> None:
             heard.set()
             if feedback_callback is not None:
                 feedback_callback(message)
 
-        future = self.send_goal_async(goal, on_feedback, goal_id)
         deadline = time.monotonic() + timeout
-        while not future.done():
-            if heard.is_set():
-                return ClientGoalHandle(self, goal_id, self._action_type.Impl.SendGoalService.Response(accepted=True))
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"{self._action_name}: no answer to the goal within {timeout:.0f} s")
-            time.sleep(POLL)
-        handle = future.result()
-        return handle if handle.accepted else None
+        try:
+            answer = _first_answer(lambda: self.send_goal_async(goal, on_feedback, goal_id), heard, deadline)
+            if answer is None:
+                return self._accepted(goal_id)
+            attempt, handle = answer
+            if handle.accepted:
+                return handle
+            if attempt == 0:  # the first request's own answer
+                return None
+            # A repeat was turned down: the server took the first request (its id is taken) or turned both down.
+            return self._accepted(goal_id) if self._server_holds(goal_id, heard, deadline) else None
+        except TimeoutError:
+            raise TimeoutError(f"{self._action_name}: no answer to the goal within {timeout:.0f} s") from None
+        finally:
+            del self._awaited[bytes(goal_id.uuid)]
+
+    def _accepted(self, goal_id: UUID) -> ClientGoalHandle:
+        return ClientGoalHandle(self, goal_id, self._action_type.Impl.SendGoalService.Response(accepted=True))
+
+    def _server_holds(self, goal_id: UUID, heard: threading.Event, deadline: float) -> bool:
+        """Whether the server holds goal `goal_id`: it answers a result request for an unknown id with
+        STATUS_UNKNOWN at once, for a held one when the goal ends (its status or feedback may come first)."""
+        probe = self._accepted(goal_id)
+        answer = _first_answer(lambda: self._get_result_async(probe), heard, deadline)
+        return answer is None or answer[1].status != GoalStatus.STATUS_UNKNOWN
+
+
+
+def _first_answer(send: Callable[[], Future], heard: threading.Event, deadline: float) -> tuple[int, Any] | None:
+    """first_answer until `deadline` (time.monotonic), stopping once `heard` is set (then None); TimeoutError when
+    neither came."""
+    answer = first_answer(send, deadline - time.monotonic(), RESEND_AFTER, heard.is_set)
+    if answer is None and not heard.is_set():
+        raise TimeoutError
+    return answer

@@ -111,16 +111,6 @@ class RosBackends:
         self.node.show(keypoints=keypoints, candidates=candidates, chosen=plan.chosen_index)
         return plan
 
-    def _wait(self, stage: Stage, owner: str, future, timeout: float):
-        deadline = time.monotonic() + timeout
-        while not future.done():
-            if self.cancelled():
-                raise StageFailed(stage, "cancelled")
-            if time.monotonic() > deadline:
-                raise StageFailed(stage, f"{owner} did not answer within {timeout:.1f} s")
-            time.sleep(POLL)
-        return future.result()
-
     def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float) -> None:
         client = self.node.execute_client
         if not client.wait_for_server(timeout_sec=self.node.service_wait):
@@ -128,8 +118,11 @@ class RosBackends:
                                      f"{self.node.service_wait:.1f} s (is the bridge node running?)")
         goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory),
                                       gripper=[float(g) for g in gripper])
-        handle = self._wait(stage, "bridge", client.send_goal_async(goal), 5.0)
-        if not handle.accepted:
+        try:  # a cancel from here on reaches the bridge's goal through the result wait below
+            handle = client.send_goal_and_wait(goal, 5.0)
+        except TimeoutError:
+            raise StageFailed(stage, "bridge did not answer the trajectory goal within 5.0 s") from None
+        if handle is None:
             raise StageFailed(stage, "the bridge rejected the trajectory goal")
         result_future = handle.get_result_async()
         deadline = time.monotonic() + timeout

@@ -1,4 +1,4 @@
-"""kalm_cell.action_client: a goal whose response is lost still runs to its result once its feedback arrives."""
+"""kalm_cell.action_client: goals whose responses are lost are still settled, by feedback, status or a repeat."""
 
 from __future__ import annotations
 
@@ -14,11 +14,24 @@ from tests.ros_harness import RosHarness
 pytestmark = pytest.mark.graph
 
 
-class _LosesGoalResponses(ActionClient):
-    """Every goal response is dropped on arrival (what a server that answered before it matched us looks like)."""
+class _Lossy(ActionClient):
+    """Drops the answers named in `drop` on arrival ("first goal": only the first goal response): what a server
+    that answered before it had matched this client looks like. Counts the goal requests it sends."""
+
+    def __init__(self, *args, drop: set[str], **kwargs):
+        self.drop, self.goal_requests = set(drop), 0
+        super().__init__(*args, **kwargs)
+
+    def send_goal_async(self, *args, **kwargs):
+        self.goal_requests += 1
+        return super().send_goal_async(*args, **kwargs)
 
     async def execute(self, taken_data):
-        taken_data.pop("goal", None)
+        if "first goal" in self.drop and "goal" in taken_data:
+            self.drop.discard("first goal")
+            taken_data.pop("goal")
+        for key in self.drop & taken_data.keys():
+            taken_data.pop(key)
         return await super().execute(taken_data)
 
 
@@ -54,29 +67,64 @@ def _result(handle, timeout: float = 20.0):
     return future.result().result
 
 
+def _lossy(client: RosHarness, *drop: str) -> _Lossy:
+    lossy = _Lossy(client.node, RunSkill, "/test_lost/run_skill", drop=set(drop))
+    assert lossy.wait_for_server(timeout_sec=20)
+    return lossy
+
+
 def test_a_lost_goal_response_is_taken_as_accepted_once_the_goals_feedback_arrives(harnesses):
     server, client = harnesses
     _serve(server, feedback=True)
-    lossy = _LosesGoalResponses(client.node, RunSkill, "/test_lost/run_skill")
-    assert lossy.wait_for_server(timeout_sec=20)
+    lossy = _lossy(client, "goal", "status")
     heard = []
     handle = lossy.send_goal_and_wait(RunSkill.Goal(skill="s1"), timeout=20.0, feedback_callback=heard.append)
     assert handle is not None and heard and heard[0].feedback.stage == "detect"
     assert _result(handle).reason == "ran s1"
 
 
-def test_without_a_response_or_feedback_the_wait_ends_naming_the_action(harnesses):
+def test_without_feedback_the_goals_status_message_stands_for_its_acceptance(harnesses):
     server, client = harnesses
     _serve(server, feedback=False)
-    lossy = _LosesGoalResponses(client.node, RunSkill, "/test_lost/run_skill")
-    assert lossy.wait_for_server(timeout_sec=20)
-    with pytest.raises(TimeoutError, match="/test_lost/run_skill: no answer to the goal within 2 s"):
-        lossy.send_goal_and_wait(RunSkill.Goal(skill="s2"), timeout=2.0)
+    lossy = _lossy(client, "goal")
+    handle = lossy.send_goal_and_wait(RunSkill.Goal(skill="s2"), timeout=20.0)
+    assert handle is not None and handle.accepted
+    assert _result(handle).reason == "ran s2"
 
 
-def test_answered_goals_are_accepted_or_rejected_as_the_server_says(harnesses):
+def test_an_accepted_goal_whose_answer_is_lost_is_asked_again_and_found_on_the_server(harnesses):
+    server, client = harnesses
+    _serve(server, feedback=False)
+    lossy = _lossy(client, "first goal", "status")
+    handle = lossy.send_goal_and_wait(RunSkill.Goal(skill="s3"), timeout=20.0)
+    assert lossy.goal_requests >= 2  # a repeat is turned down (the id is taken); the result request settles it
+    assert handle is not None and _result(handle).reason == "ran s3"
+
+
+def test_a_rejected_goal_whose_answer_is_lost_is_asked_again_and_reported_rejected(harnesses):
     server, client = harnesses
     _serve(server, feedback=False, accept=False)
+    lossy = _lossy(client, "first goal")
+    assert lossy.send_goal_and_wait(RunSkill.Goal(skill="s4"), timeout=20.0) is None
+    assert lossy.goal_requests >= 2  # repeats may be lost too, on fresh nodes
+
+
+def test_without_any_answer_the_wait_ends_naming_the_action(harnesses):
+    server, client = harnesses
+    _serve(server, feedback=False)
+    lossy = _lossy(client, "goal", "status", "feedback", "result")
+    with pytest.raises(TimeoutError, match="/test_lost/run_skill: no answer to the goal within 3 s"):
+        lossy.send_goal_and_wait(RunSkill.Goal(skill="s5"), timeout=3.0)
+    assert lossy.goal_requests >= 2  # sent again after RESEND_AFTER s
+
+
+@pytest.mark.parametrize("accept", [True, False])
+def test_answered_goals_are_accepted_or_rejected_as_the_server_says(harnesses, accept):
+    server, client = harnesses
+    _serve(server, feedback=False, accept=accept)
     plain = ActionClient(client.node, RunSkill, "/test_lost/run_skill")
     assert plain.wait_for_server(timeout_sec=20)
-    assert plain.send_goal_and_wait(RunSkill.Goal(skill="s3"), timeout=20.0) is None
+    handle = plain.send_goal_and_wait(RunSkill.Goal(skill="s6"), timeout=20.0)
+    assert (handle is not None) == accept
+    if accept:
+        assert _result(handle).reason == "ran s6"
