@@ -23,6 +23,11 @@ detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_
 `kalm_cell.compute.parallel_map`). `--against-checkout DIR` compares with another checkout's detector in the same
 way (a git worktree of an older commit: `git worktree add DIR COMMIT`), run in a child process that imports DIR's
 packages, on the same skill, the same views and `--set`'s settings.
+
+Each view's CPU steal is logged too: the share of the cores' time the hypervisor gave to other guests during its
+detection (/proc/stat). On the 2-core project machine it went from about 0 to 28% within minutes, and the same 20
+views took 219 ms and then 550-607 ms median. The summary gives the median over the views with under 5% steal
+beside the median over all.
 """
 
 from __future__ import annotations
@@ -70,6 +75,24 @@ def registration_config(settings: list[str]):
 
 
 THREAD_SETTINGS = ("blas_threads", "perception_threads")
+LOW_STEAL = 0.05
+
+
+def cpu_ticks() -> np.ndarray | None:
+    """All cores' CPU ticks so far (user, nice, system, idle, iowait, irq, softirq, steal) from /proc/stat; None
+    where there is none (not Linux)."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()
+    except OSError:
+        return None
+    return np.array([int(value) for value in fields[1:9]])
+
+
+def steal_fraction(before: np.ndarray | None, after: np.ndarray | None) -> float:
+    """The share of the ticks between two `cpu_ticks` readings that the hypervisor stole (NaN if unknown)."""
+    if before is None or after is None or (after - before).sum() <= 0:
+        return float("nan")
+    return float((after[7] - before[7]) / (after - before).sum())
 
 
 def timed_detection(detector, frame, threads: dict[str, int] | None = None) -> tuple[object, float]:
@@ -220,14 +243,16 @@ def main() -> int:
         truth = (cell.object_pose() @ in_object.T).T[:, :3]
         if other is not None and seed % 2 == 0:  # the two in alternating order
             against_positions, against_seconds = other(frame)
+        ticks = cpu_ticks()
         detection, seconds = timed_detection(detector, frame)
+        steal = steal_fraction(ticks, cpu_ticks())
         if other is not None and seed % 2 == 1:
             against_positions, against_seconds = other(frame)
         errors = np.linalg.norm(detector.positions(detection) - truth, axis=1)  # NaN where not found
         if other is not None:
             compared.append((seconds, against_seconds, np.allclose(detector.positions(detection),
                                                                   against_positions, atol=1e-4, equal_nan=True)))
-        rows.append({"seed": seed, "seconds": seconds, "found": int(detection.num_found),
+        rows.append({"seed": seed, "seconds": seconds, "steal": steal, "found": int(detection.num_found),
                      "score": detection.registration_score, "errors": errors.tolist(),
                      "elevation_deg": float(np.degrees(sample.camera_elevation)),
                      "azimuth_deg": float(np.degrees(sample.camera_azimuth)),
@@ -244,6 +269,13 @@ def main() -> int:
           f"| {args.task} | {len(rows)} x {errors.shape[1]} | {found.mean():.0%} | "
           f"{np.nanmedian(errors) * 100:.2f} cm | {within.sum() / max(found.sum(), 1):.0%} | {within.mean():.0%} | "
           f"{np.median(seconds) * 1000:.0f} ms | {np.percentile(seconds, 90) * 1000:.0f} ms |")
+    steal = np.array([r["steal"] for r in rows])
+    if np.isfinite(steal).any():
+        calm = seconds[steal < LOW_STEAL]
+        calm_median = f"{np.median(calm) * 1000:.0f} ms" if len(calm) else "none"
+        print(f"CPU steal during a detection: median {np.nanmedian(steal):.0%}, above {LOW_STEAL:.0%} in "
+              f"{int((steal >= LOW_STEAL).sum())}/{len(steal)} views; detection median over the {len(calm)} views "
+              f"under {LOW_STEAL:.0%}: {calm_median}")
     misses = [(r["seed"], round(r["elevation_deg"]), round(r["azimuth_deg"])) for r in rows if _missed(r["errors"])]
     print(f"views with under half the keypoints found or their median >= 2 cm off (seed, elevation, azimuth): "
           f"{misses}")
