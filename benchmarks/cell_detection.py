@@ -18,9 +18,10 @@ markdown table for docs/benchmarks.md.
 two in alternating order, and prints both median times, the median of the per-view differences and the views
 where the two place the keypoints differently: a comparison of settings that holds on a machine whose speed drifts
 from minute to minute (runs a few minutes apart differed by 30% here). `--against blas_threads=N` runs the second
-detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_cell.compute.configure_blas`), and
+detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_cell.compute.configure_blas`),
 `--against perception_threads=N` on N perception threads (the first on $KALM_PERCEPTION_THREADS,
-`kalm_cell.compute.parallel_map`). `--against-checkout DIR` compares with another checkout's detector in the same
+`kalm_cell.compute.parallel_map`), and `--against open3d_threads=N` with Open3D's TBB pool at N threads (the first
+at Open3D's default, one per core). `--against-checkout DIR` compares with another checkout's detector in the same
 way (a git worktree of an older commit: `git worktree add DIR COMMIT`), run in a child process that imports DIR's
 packages, on the same skill, the same views and `--set`'s settings.
 
@@ -74,7 +75,7 @@ def registration_config(settings: list[str]):
     return replace(config, **overrides)
 
 
-THREAD_SETTINGS = ("blas_threads", "perception_threads")
+THREAD_SETTINGS = ("blas_threads", "perception_threads", "open3d_threads")
 LOW_STEAL = 0.05
 
 
@@ -96,20 +97,24 @@ def steal_fraction(before: np.ndarray | None, after: np.ndarray | None) -> float
 
 
 def timed_detection(detector, frame, threads: dict[str, int] | None = None) -> tuple[object, float]:
-    """The detection and its seconds, on `threads`' BLAS and perception threads where given (else as
+    """The detection and its seconds, on `threads`' BLAS, perception and Open3D threads where given (else as
     configured)."""
+    import open3d as o3d
     from threadpoolctl import threadpool_limits
 
     threads = threads or {}
     configured = os.environ.get("KALM_PERCEPTION_THREADS")
     if "perception_threads" in threads:  # `parallel_map` reads it on every call
         os.environ["KALM_PERCEPTION_THREADS"] = str(threads["perception_threads"])
+    open3d_threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(threads.get("open3d_threads", open3d_threads))
     try:
         with threadpool_limits(limits=threads.get("blas_threads"), user_api="blas"):  # None: as configured
             started = time.perf_counter()
             detection = detector.detect(frame)
             return detection, time.perf_counter() - started
     finally:
+        o3d.utility.set_max_threads(open3d_threads)
         if configured is None:
             os.environ.pop("KALM_PERCEPTION_THREADS", None)
         else:
