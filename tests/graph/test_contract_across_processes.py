@@ -50,8 +50,8 @@ def test_distill_action_streams_feedback_and_result(server_process, ros):
     assert client.wait_for_server(timeout_sec=30.0), "action server did not appear"
     feedback: list[Distill.Feedback] = []
     goal = Distill.Goal(task="open the drawer", demo_paths=["a", "b"], skill_name="drawer")
-    handle = _wait_result(client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback)))
-    assert handle.accepted
+    handle = client.send_goal_and_wait(goal, 30.0, feedback_callback=lambda f: feedback.append(f.feedback))
+    assert handle is not None, "the distill goal was rejected"
     result = _wait_result(handle.get_result_async()).result
     assert result.success and result.skill_dir == "skills/drawer" and result.num_keypoints == 8
     assert [f.stage for f in feedback] == ["load_demos", "propose", "verify", "write"]
@@ -62,8 +62,9 @@ def test_distill_action_can_be_cancelled(server_process, ros):
     client = ActionClient(ros.node, Distill, "/kalm/distill")
     assert client.wait_for_server(timeout_sec=30.0)
     feedback: list[Distill.Feedback] = []
-    handle = _wait_result(client.send_goal_async(Distill.Goal(skill_name="x"),
-                                                 feedback_callback=lambda f: feedback.append(f.feedback)))
+    handle = client.send_goal_and_wait(Distill.Goal(skill_name="x"), 30.0,
+                                       feedback_callback=lambda f: feedback.append(f.feedback))
+    assert handle is not None, "the distill goal was rejected"
     assert wait_for(lambda: feedback, timeout=30.0)
     _wait_result(handle.cancel_goal_async())
     outcome = _wait_result(handle.get_result_async())

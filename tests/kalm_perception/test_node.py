@@ -255,9 +255,9 @@ def test_distill_action_feedback_result_and_cancel(ros, tmp_path):
         feedback = []
         goal = Distill.Goal(task="open the drawer", demo_paths=[str(bags)], skill_name="drawer",
                             output_dir=str(tmp_path / "skills" / "drawer"))
-        handle = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
-        assert wait_for(handle.done, 30) and handle.result().accepted
-        result_future = handle.result().get_result_async()
+        handle = client.send_goal_and_wait(goal, 30, feedback_callback=lambda f: feedback.append(f.feedback))
+        assert handle is not None, "the distill goal was rejected"
+        result_future = handle.get_result_async()
         assert wait_for(result_future.done, 180)
         result = result_future.result().result
         assert result.success, result.message
@@ -268,16 +268,15 @@ def test_distill_action_feedback_result_and_cancel(ros, tmp_path):
         assert progress == sorted(progress) and progress[-1] == pytest.approx(1.0)
 
         feedback.clear()
-        handle = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
-        assert wait_for(handle.done, 30)
+        handle = client.send_goal_and_wait(goal, 30, feedback_callback=lambda f: feedback.append(f.feedback))
+        assert handle is not None, "the distill goal was rejected"
         assert wait_for(lambda: any(f.stage == "verify" for f in feedback), 120)
-        handle.result().cancel_goal_async()
-        result_future = handle.result().get_result_async()
+        handle.cancel_goal_async()
+        result_future = handle.get_result_async()
         assert wait_for(result_future.done, 120)
         assert result_future.result().status == GoalStatus.STATUS_CANCELED
         assert "cancelled during" in result_future.result().result.message
 
-        empty = client.send_goal_async(Distill.Goal(task="", demo_paths=[str(bags)], skill_name="x"))
-        assert wait_for(empty.done, 30) and not empty.result().accepted
+        assert client.send_goal_and_wait(Distill.Goal(task="", demo_paths=[str(bags)], skill_name="x"), 30) is None
     finally:
         stop(process)

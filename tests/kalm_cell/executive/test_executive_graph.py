@@ -57,11 +57,9 @@ def _run(ros, skill="test-skill", dry_run=False, cancel_when=None, timeout=90.0)
     client = ros.action_client(RunSkill, "/kalm/run_skill")
     assert client.wait_for_server(timeout_sec=30), "executive not up"
     feedback = []
-    future = client.send_goal_async(RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run),
-                                    feedback_callback=lambda f: feedback.append(f.feedback))
-    assert wait_for(future.done, 30)
-    handle = future.result()
-    assert handle.accepted
+    handle = client.send_goal_and_wait(RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run), 30,
+                                       feedback_callback=lambda f: feedback.append(f.feedback))
+    assert handle is not None, "the executive rejected the goal"
     if cancel_when is not None:
         assert wait_for(lambda: any(f.stage == cancel_when for f in feedback), timeout)
         time.sleep(0.5)

@@ -38,10 +38,10 @@ def graph(graph_domain):
 def _send(ros, feedback: list):
     client = ros.action_client(RunSkill, "/kalm/run_skill")
     assert client.wait_for_server(timeout_sec=30), "executive not up"
-    future = client.send_goal_async(RunSkill.Goal(skill="test-skill", trials=1, dry_run=True),
-                                    feedback_callback=lambda f: feedback.append(f.feedback))
-    assert wait_for(future.done, 30) and future.result().accepted
-    return future.result().get_result_async()
+    handle = client.send_goal_and_wait(RunSkill.Goal(skill="test-skill", trials=1, dry_run=True), 30,
+                                       feedback_callback=lambda f: feedback.append(f.feedback))
+    assert handle is not None, "the executive rejected the goal"
+    return handle.get_result_async()
 
 
 def test_without_a_joint_state_the_trial_fails_naming_the_topic(graph, ros_module):

@@ -54,10 +54,8 @@ def _send(ros, trajectory, gripper=(), action="/kalm/execute_trajectory", cancel
     assert client.wait_for_server(timeout_sec=30), f"{action} not served"
     goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory), gripper=list(gripper))
     feedback = []
-    future = client.send_goal_async(goal, feedback_callback=lambda f: feedback.append(f.feedback))
-    assert wait_for(future.done, 30)
-    handle = future.result()
-    if not handle.accepted:
+    handle = client.send_goal_and_wait(goal, 30, feedback_callback=lambda f: feedback.append(f.feedback))
+    if handle is None:
         return None, feedback
     if during is not None:
         during(feedback)
@@ -179,8 +177,7 @@ def test_preemption_by_another_controller_client_fails_the_goal(cell, ros_module
         assert wait_for(lambda: feedback, 20), "the controller never started the bridge's trajectory"
         hold = make_trajectory(FR3_JOINT_NAMES, [_latest_joint_state(ros)] * 2, [0.0, 0.1])
         goal = control_msgs.FollowJointTrajectory.Goal(trajectory=data_to_joint_trajectory(hold))
-        future = other.send_goal_async(goal)
-        assert wait_for(future.done, 10) and future.result().accepted
+        assert other.send_goal_and_wait(goal, 10) is not None  # the fake controller is an rclpy server
         accepted.append(True)
 
     outcome, _ = _send(ros, _trajectory(delta=0.3, duration=6.0, points=31), during=preempt)

@@ -84,9 +84,9 @@ def _run_skill_once(domain: int, processes: dict, ros, planned: list):
         ros.node.destroy_subscription(subscription)
     client = ros.action_client(RunSkill, "/kalm/run_skill")
     assert client.wait_for_server(timeout_sec=60), "executive not up"
-    future = client.send_goal_async(RunSkill.Goal(skill="drawer-open", trials=1))
-    assert wait_for(future.done, 30) and future.result().accepted
-    result_future = future.result().get_result_async()
+    handle = client.send_goal_and_wait(RunSkill.Goal(skill="drawer-open", trials=1), 30)
+    assert handle is not None, "the executive rejected the goal"
+    result_future = handle.get_result_async()
     assert wait_for(result_future.done, 240), "run_skill gave no result"
     result = result_future.result().result
     if result.success:

@@ -68,10 +68,8 @@ def _goal(ros, trajectory, gripper=()) -> ExecuteTrajectory.Result:
     client = ActionClient(ros.node, ExecuteTrajectory, "/kalm/execute_trajectory")
     assert client.wait_for_server(timeout_sec=30)
     goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory), gripper=list(gripper))
-    sent = client.send_goal_async(goal)
-    assert wait_for(sent.done, timeout=30)
-    handle = sent.result()
-    assert handle.accepted
+    handle = client.send_goal_and_wait(goal, 30)
+    assert handle is not None, "the sim bridge rejected the trajectory"
     result = handle.get_result_async()
     assert wait_for(result.done, timeout=60)
     return result.result().result  # the client goes with the test node (destroying it while spinning races)
