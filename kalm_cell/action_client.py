@@ -104,7 +104,6 @@ class ActionClient(_RclpyActionClient):
         return answer is None or answer[1].status != GoalStatus.STATUS_UNKNOWN
 
 
-
 def _first_answer(send: Callable[[], Future], heard: threading.Event, deadline: float) -> tuple[int, Any] | None:
     """first_answer until `deadline` (time.monotonic), stopping once `heard` is set (then None); TimeoutError when
     neither came."""
