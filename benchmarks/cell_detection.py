@@ -26,9 +26,9 @@ way (a git worktree of an older commit: `git worktree add DIR COMMIT`), run in a
 packages, on the same skill, the same views and `--set`'s settings.
 
 Each view's CPU steal is logged too: the share of the cores' time the hypervisor gave to other guests during its
-detection (/proc/stat). On the 2-core project machine it went from about 0 to 28% within minutes, and the same 20
-views took 219 ms and then 550-607 ms median. The summary gives the median over the views with under 5% steal
-beside the median over all.
+detection (/proc/stat). On the 2-core project machine it changed within minutes: 20 button-side views at a median
+14% steal took 440 ms median, 100 views at 2% a few minutes later 312 ms. The summary gives the median over the
+views with under 5% steal beside the median over all.
 """
 
 from __future__ import annotations

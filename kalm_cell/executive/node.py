@@ -41,6 +41,7 @@ from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajector
 POLL = 0.01
 # An unanswered service request is sent again after this fraction of its stage's time limit (kalm_cell.service_call).
 RESEND_FRACTION = 0.5
+BRIDGE_ANSWER_WAIT = 5.0  # s for the bridge to accept or reject a trajectory goal
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
@@ -119,9 +120,10 @@ class RosBackends:
         goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory),
                                       gripper=[float(g) for g in gripper])
         try:  # a cancel from here on reaches the bridge's goal through the result wait below
-            handle = client.send_goal_and_wait(goal, 5.0)
+            handle = client.send_goal_and_wait(goal, BRIDGE_ANSWER_WAIT)
         except TimeoutError:
-            raise StageFailed(stage, "bridge did not answer the trajectory goal within 5.0 s") from None
+            raise StageFailed(stage, f"bridge did not answer the trajectory goal within {BRIDGE_ANSWER_WAIT:.1f} s") \
+                from None
         if handle is None:
             raise StageFailed(stage, "the bridge rejected the trajectory goal")
         result_future = handle.get_result_async()
