@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 
 import pytest
@@ -35,7 +36,7 @@ class _Lossy(ActionClient):
         return await super().execute(taken_data)
 
 
-def _serve(harness: RosHarness, feedback: bool, accept: bool = True):
+def _serve(harness: RosHarness, action: str, feedback: bool, accept: bool = True):
     from rclpy.action import GoalResponse
 
     def run(goal_handle):
@@ -46,16 +47,27 @@ def _serve(harness: RosHarness, feedback: bool, accept: bool = True):
         goal_handle.succeed()
         return RunSkill.Result(success=True, reason=f"ran {goal_handle.request.skill}")
 
-    return ActionServer(harness.node, RunSkill, "/test_lost/run_skill", execute_callback=run,
+    return ActionServer(harness.node, RunSkill, action, execute_callback=run,
                         goal_callback=lambda _goal: GoalResponse.ACCEPT if accept else GoalResponse.REJECT)
 
 
-@pytest.fixture
-def harnesses(graph_domain):
+@pytest.fixture(scope="module")
+def nodes(graph_domain):
+    """One server and one client node for the module: each test's action is new, the nodes are not (a node pair
+    per test once waited over 20 s for discovery in a fresh-clone `make test`)."""
     server, client = RosHarness("lost_server", graph_domain), RosHarness("lost_client", graph_domain)
     yield server, client
     client.close()
     server.close()
+
+
+_actions = itertools.count()
+
+
+@pytest.fixture
+def harnesses(nodes):
+    """(server, client, a new action name)."""
+    return (*nodes, f"/test_lost/run_skill_{next(_actions)}")
 
 
 def _result(handle, timeout: float = 20.0):
@@ -67,16 +79,16 @@ def _result(handle, timeout: float = 20.0):
     return future.result().result
 
 
-def _lossy(client: RosHarness, *drop: str) -> _Lossy:
-    lossy = _Lossy(client.node, RunSkill, "/test_lost/run_skill", drop=set(drop))
+def _lossy(client: RosHarness, action: str, *drop: str) -> _Lossy:
+    lossy = _Lossy(client.node, RunSkill, action, drop=set(drop))
     assert lossy.wait_for_server(timeout_sec=20)
     return lossy
 
 
 def test_a_lost_goal_response_is_taken_as_accepted_once_the_goals_feedback_arrives(harnesses):
-    server, client = harnesses
-    _serve(server, feedback=True)
-    lossy = _lossy(client, "goal", "status")
+    server, client, action = harnesses
+    _serve(server, action, feedback=True)
+    lossy = _lossy(client, action, "goal", "status")
     heard = []
     handle = lossy.send_goal_and_wait(RunSkill.Goal(skill="s1"), timeout=20.0, feedback_callback=heard.append)
     assert handle is not None and heard and heard[0].feedback.stage == "detect"
@@ -84,45 +96,45 @@ def test_a_lost_goal_response_is_taken_as_accepted_once_the_goals_feedback_arriv
 
 
 def test_without_feedback_the_goals_status_message_stands_for_its_acceptance(harnesses):
-    server, client = harnesses
-    _serve(server, feedback=False)
-    lossy = _lossy(client, "goal")
+    server, client, action = harnesses
+    _serve(server, action, feedback=False)
+    lossy = _lossy(client, action, "goal")
     handle = lossy.send_goal_and_wait(RunSkill.Goal(skill="s2"), timeout=20.0)
     assert handle is not None and handle.accepted
     assert _result(handle).reason == "ran s2"
 
 
 def test_an_accepted_goal_whose_answer_is_lost_is_asked_again_and_found_on_the_server(harnesses):
-    server, client = harnesses
-    _serve(server, feedback=False)
-    lossy = _lossy(client, "first goal", "status")
+    server, client, action = harnesses
+    _serve(server, action, feedback=False)
+    lossy = _lossy(client, action, "first goal", "status")
     handle = lossy.send_goal_and_wait(RunSkill.Goal(skill="s3"), timeout=20.0)
     assert lossy.goal_requests >= 2  # a repeat is turned down (the id is taken); the result request settles it
     assert handle is not None and _result(handle).reason == "ran s3"
 
 
 def test_a_rejected_goal_whose_answer_is_lost_is_asked_again_and_reported_rejected(harnesses):
-    server, client = harnesses
-    _serve(server, feedback=False, accept=False)
-    lossy = _lossy(client, "first goal")
+    server, client, action = harnesses
+    _serve(server, action, feedback=False, accept=False)
+    lossy = _lossy(client, action, "first goal")
     assert lossy.send_goal_and_wait(RunSkill.Goal(skill="s4"), timeout=20.0) is None
     assert lossy.goal_requests >= 2  # repeats may be lost too, on fresh nodes
 
 
 def test_without_any_answer_the_wait_ends_naming_the_action(harnesses):
-    server, client = harnesses
-    _serve(server, feedback=False)
-    lossy = _lossy(client, "goal", "status", "feedback", "result")
-    with pytest.raises(TimeoutError, match="/test_lost/run_skill: no answer to the goal within 3 s"):
+    server, client, action = harnesses
+    _serve(server, action, feedback=False)
+    lossy = _lossy(client, action, "goal", "status", "feedback", "result")
+    with pytest.raises(TimeoutError, match=rf"{action}: no answer to the goal within 3 s"):
         lossy.send_goal_and_wait(RunSkill.Goal(skill="s5"), timeout=3.0)
     assert lossy.goal_requests >= 2  # sent again after RESEND_AFTER s
 
 
 @pytest.mark.parametrize("accept", [True, False])
 def test_answered_goals_are_accepted_or_rejected_as_the_server_says(harnesses, accept):
-    server, client = harnesses
-    _serve(server, feedback=False, accept=accept)
-    plain = ActionClient(client.node, RunSkill, "/test_lost/run_skill")
+    server, client, action = harnesses
+    _serve(server, action, feedback=False, accept=accept)
+    plain = ActionClient(client.node, RunSkill, action)
     assert plain.wait_for_server(timeout_sec=20)
     handle = plain.send_goal_and_wait(RunSkill.Goal(skill="s6"), timeout=20.0)
     assert (handle is not None) == accept
