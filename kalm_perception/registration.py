@@ -83,8 +83,11 @@ class RegistrationConfig:
     # under fuse_score (0.82 -> 0.77), and that skill missed 2 grazing views (docs/benchmarks.md).
     icp_convergence: float = 1e-6
     # The final fit's plane-to-plane (generalized ICP) stage after its point-to-plane one: at most this many
-    # iterations (`icp_refine`; 0: none).
-    generalized_icp_iterations: int = 30
+    # iterations (`icp_refine`; 0: none). Most fits had converged by the 15th of 30 (docs/benchmarks.md).
+    generalized_icp_iterations: int = 15
+    # The coarse pull-in ICPs (`register_to_cluster`) run on the reference at this voxel, or at its diagonal over
+    # `grid_voxel_diagonals` where that is finer (a small object keeps enough points).
+    pull_in_voxel: float = 0.025
     icp_score_drop: float = 0.1  # an ICP result scoring this much below its start is dropped (`better`)
     free_space_margin: float = 0.015
     free_space_weight: float = 1.0
@@ -719,9 +722,10 @@ def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: 
     then a plane-to-plane (generalized ICP) stage at that distance. Point-to-plane leaves a slide along a face
     the camera sees flat almost free: Meta-World's lever, whose handle the views see mostly along its length,
     slid along it (the middle 90% of 100 views spread over 18 mm; 4 mm with the second stage) and its policy lost
-    10 points to the oracle (docs/benchmarks.md). The second stage's covariances come from the points that take
-    part (Open3D's, over 20 nearest): a plane-to-plane fit alone, with covariances computed once on the whole
-    reference, left the lever sliding as before.
+    10 points to the oracle (docs/benchmarks.md). A plane-to-plane fit alone left the lever sliding as before.
+    The second stage's covariances are flat discs about the clouds' own normals (Open3D's construction for a
+    cloud with normals): estimating them over each point's 20 nearest, as Open3D does for a cloud without,
+    took two thirds of the stage's time (docs/benchmarks.md).
     keep_height: the object stands on a table of known height, so only x, y and yaw move (seen from the side, a
     vertical face leaves ICP free to slide it up or down). camera: only the source's points that face it at T
     take part (`faces_camera`; a source with `outward`).
@@ -738,14 +742,15 @@ def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: 
     criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
                                                    config.icp_iterations)
     if final and not coarse and config.generalized_icp_iterations > 0:
-        plain_target = to_cloud(target.points)  # without normals: Open3D would build its covariances from them
+        plane_source = to_cloud(source.points[seen])  # with normals: covariances from them (docstring)
+        plane_source.normals = o3d.utility.Vector3dVector(source.normals[seen])
         plane_criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
                                                              config.generalized_icp_iterations)
         stages.append((config.icp_distance, registration.TransformationEstimationForGeneralizedICP()))
 
     def fit(distance: float, start: np.ndarray, estimation) -> np.ndarray:
         if isinstance(estimation, registration.TransformationEstimationForGeneralizedICP):
-            result = registration.registration_generalized_icp(source_cloud, plain_target, distance, start,
+            result = registration.registration_generalized_icp(plane_source, target_cloud, distance, start,
                                                                estimation, plane_criteria)
         else:
             result = registration.registration_icp(source_cloud, target_cloud, distance, start, estimation,
@@ -791,9 +796,11 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
     itself and after a coarse ICP, and a new score. Only when none reaches `accept_score` are FPFH RANSAC's
     hypotheses (the target's FPFH computed here) refined the same way: over the cell's five tasks they changed no
     detection, and the target's FPFH cost 60-70 ms per view (docs/benchmarks.md). `register` refines only the
-    final winner at full resolution.
+    final winner at full resolution. The pull-in runs on coarser clouds still (`pull_in_voxel`).
     """
     small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
+    pull_voxel = min(config.pull_in_voxel, source.diagonal / config.grid_voxel_diagonals)
+    pull_source, pull_target = coarsened(source, pull_voxel), coarsened(target, pull_voxel)
 
     def refine(hypotheses: list[np.ndarray]) -> list[tuple[float, float, float, np.ndarray]]:
         if support_known:  # reference and scene stand on the same table: no vertical offset (the contact cues'
@@ -802,7 +809,7 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
         coarse = sorted(((scorer(small_source, T)[0], k) for k, T in enumerate(hypotheses)), reverse=True)
 
         def from_hypothesis(k: int) -> list[tuple[float, float, float, np.ndarray]]:
-            pulled_in = icp_refine(small_source, small_target, hypotheses[k], config, True, support_known)
+            pulled_in = icp_refine(pull_source, pull_target, hypotheses[k], config, True, support_known)
             return [better(scorer, small_source, icp_refine(small_source, small_target, start, config,
                                                             keep_height=support_known), start)
                     for start in (hypotheses[k], pulled_in)]
