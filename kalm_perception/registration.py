@@ -85,8 +85,8 @@ class RegistrationConfig:
     # The final fit's plane-to-plane (generalized ICP) stage after its point-to-plane one: at most this many
     # iterations (`icp_refine`; 0: none). Most fits had converged by the 15th of 30 (docs/benchmarks.md).
     generalized_icp_iterations: int = 15
-    # The coarse pull-in ICPs (`register_to_cluster`) run on the reference at this voxel, or at its diagonal over
-    # `grid_voxel_diagonals` where that is finer (a small object keeps enough points).
+    # The coarse pull-in ICPs (`register_to_cluster`) run on the reference at this voxel, or finer for a small
+    # reference (`coarse_voxel`).
     pull_in_voxel: float = 0.025
     icp_score_drop: float = 0.1  # an ICP result scoring this much below its start is dropped (`better`)
     free_space_margin: float = 0.015
@@ -724,8 +724,8 @@ def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: 
     slid along it (the middle 90% of 100 views spread over 18 mm; 4 mm with the second stage) and its policy lost
     10 points to the oracle (docs/benchmarks.md). A plane-to-plane fit alone left the lever sliding as before.
     The second stage's covariances are flat discs about the clouds' own normals (Open3D's construction for a
-    cloud with normals): estimating them over each point's 20 nearest, as Open3D does for a cloud without,
-    took two thirds of the stage's time (docs/benchmarks.md).
+    cloud with normals), not estimated over each point's 20 nearest, as Open3D does for a cloud without: that
+    estimation took about half of the stage's time (`benchmarks/generalized_icp.py`, docs/benchmarks.md).
     keep_height: the object stands on a table of known height, so only x, y and yaw move (seen from the side, a
     vertical face leaves ICP free to slide it up or down). camera: only the source's points that face it at T
     take part (`faces_camera`; a source with `outward`).
@@ -742,15 +742,15 @@ def icp_refine(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, config: 
     criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
                                                    config.icp_iterations)
     if final and not coarse and config.generalized_icp_iterations > 0:
-        plane_source = to_cloud(source.points[seen])  # with normals: covariances from them (docstring)
-        plane_source.normals = o3d.utility.Vector3dVector(source.normals[seen])
+        # With normals, Open3D builds the covariances from them (docstring); point-to-plane reads only the target's.
+        source_cloud.normals = o3d.utility.Vector3dVector(source.normals[seen])
         plane_criteria = registration.ICPConvergenceCriteria(config.icp_convergence, config.icp_convergence,
                                                              config.generalized_icp_iterations)
         stages.append((config.icp_distance, registration.TransformationEstimationForGeneralizedICP()))
 
     def fit(distance: float, start: np.ndarray, estimation) -> np.ndarray:
         if isinstance(estimation, registration.TransformationEstimationForGeneralizedICP):
-            result = registration.registration_generalized_icp(plane_source, target_cloud, distance, start,
+            result = registration.registration_generalized_icp(source_cloud, target_cloud, distance, start,
                                                                estimation, plane_criteria)
         else:
             result = registration.registration_icp(source_cloud, target_cloud, distance, start, estimation,
@@ -799,7 +799,7 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
     final winner at full resolution. The pull-in runs on coarser clouds still (`pull_in_voxel`).
     """
     small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
-    pull_voxel = min(config.pull_in_voxel, source.diagonal / config.grid_voxel_diagonals)
+    pull_voxel = coarse_voxel(source, config.pull_in_voxel, config)
     pull_source, pull_target = coarsened(source, pull_voxel), coarsened(target, pull_voxel)
 
     def refine(hypotheses: list[np.ndarray]) -> list[tuple[float, float, float, np.ndarray]]:
@@ -972,7 +972,13 @@ def scaled_grid(source: ObjectCloud, config: RegistrationConfig) -> Registration
     """`config` with the coarse search's grid step and voxel made finer for a reference under about 0.3 m across
     (at most its diagonal over `grid_step_diagonals` and `grid_voxel_diagonals`); the same config for larger ones."""
     return replace(config, grid_step=min(config.grid_step, source.diagonal / config.grid_step_diagonals),
-                   grid_voxel=min(config.grid_voxel, source.diagonal / config.grid_voxel_diagonals))
+                   grid_voxel=coarse_voxel(source, config.grid_voxel, config))
+
+
+def coarse_voxel(source: ObjectCloud, voxel: float, config: RegistrationConfig) -> float:
+    """`voxel`, or the reference's diagonal over `grid_voxel_diagonals` where that is finer (a small object keeps
+    enough points)."""
+    return min(voxel, source.diagonal / config.grid_voxel_diagonals)
 
 
 def shading_invariant(colors: np.ndarray) -> np.ndarray:
