@@ -23,6 +23,7 @@ RUN python3 -m venv --system-site-packages /kalm/.venv \
         --extra-index-url https://download.pytorch.org/whl/cpu -r /tmp/requirements.txt
 
 COPY pyproject.toml ./
+COPY kalm_runtime kalm_runtime
 COPY kalm_msgs_py kalm_msgs_py
 COPY kalm_perception kalm_perception
 COPY kalm_policy kalm_policy

@@ -18,9 +18,9 @@ markdown table for docs/benchmarks.md.
 two in alternating order, and prints both median times, the median of the per-view differences and the views
 where the two place the keypoints differently: a comparison of settings that holds on a machine whose speed drifts
 from minute to minute (runs a few minutes apart differed by 30% here). `--against blas_threads=N` runs the second
-detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_cell.compute.configure_blas`),
+detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_runtime.compute.configure_blas`),
 `--against perception_threads=N` on N perception threads (the first on $KALM_PERCEPTION_THREADS,
-`kalm_cell.compute.parallel_map`), and `--against open3d_threads=N` with Open3D's TBB pool at N threads (the first
+`kalm_runtime.compute.parallel_map`), and `--against open3d_threads=N` with Open3D's TBB pool at N threads (the first
 at Open3D's default, one per core). `--against-checkout DIR` compares with another checkout's detector in the same
 way (a git worktree of an older commit: `git worktree add DIR COMMIT`), run in a child process that imports DIR's
 packages, on the same skill, the same views and `--set`'s settings.
@@ -163,7 +163,7 @@ def serve(skill_dir: str, settings: list[str]) -> int:
     os.dup2(2, 1)
 
     import kalm_perception
-    from kalm_cell.compute import configure_torch
+    from kalm_runtime.compute import configure_torch
     from kalm_perception.detect import KeypointDetector
     from kalm_perception.geometry import RGBDFrame
 
@@ -207,7 +207,7 @@ def main() -> int:
     if args.against and args.against_checkout:
         raise SystemExit("--against and --against-checkout: one comparison at a time")
 
-    from kalm_cell.compute import configure_torch
+    from kalm_runtime.compute import configure_torch
     from kalm_cell.sim.cell import CellConfig, SimCell
     from kalm_cell.sim.randomization import RandomizationConfig
     from kalm_perception.detect import KeypointDetector

@@ -232,7 +232,7 @@ def main() -> int:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
 
-    from kalm_cell.compute import configure_torch
+    from kalm_runtime.compute import configure_torch
     from kalm_perception.detect import KeypointDetector
     from kalm_policy.config import PolicyConfig, PolicyError
     from kalm_policy.metaworld.tasks import TASKS

@@ -229,7 +229,7 @@ def main() -> int:
     parser.add_argument("--methods", nargs="+", default=["distilled", "unverified", "pixel", "unverified-pixel"])
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
-    from kalm_cell.compute import configure_torch
+    from kalm_runtime.compute import configure_torch
 
     configure_torch()
     results = [run_task(task, args) for task in args.tasks]

@@ -20,7 +20,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import mujoco  # noqa: E402
 
-from kalm_cell.sim.camera import intrinsics_from_fovy  # noqa: E402
+from kalm_msgs_py.camera import intrinsics_from_fovy  # noqa: E402
 from kalm_perception.geometry import RGBDFrame, rigid, rotation_about_z  # noqa: E402
 
 # task -> root body of the object (its subtree is "the object")

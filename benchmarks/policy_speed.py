@@ -29,7 +29,7 @@ def main() -> int:
     parser.add_argument("--checkpoint", help="skip training: time sampling with this checkpoint")
     args = parser.parse_args()
 
-    from kalm_cell.compute import torch_threads
+    from kalm_runtime.compute import torch_threads
     from kalm_policy.config import PolicyConfig
     from kalm_policy.metaworld.benchmark import collect_demos
     from kalm_policy.metaworld.world import MetaWorldWorld
@@ -39,7 +39,7 @@ def main() -> int:
     load_before = os.getloadavg()[0]
     print(f"\n### policy_speed ({time.strftime('%Y-%m-%d')}, task {args.task})\n")
     if args.checkpoint:
-        from kalm_cell.compute import configure_torch
+        from kalm_runtime.compute import configure_torch
         from kalm_policy.policy import DiffusionPolicy
 
         configure_torch()

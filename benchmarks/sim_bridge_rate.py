@@ -42,7 +42,7 @@ def graph(seconds: float, camera_rate: float) -> None:
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image, JointState
 
-    from kalm_cell.qos import camera_qos
+    from kalm_runtime.qos import camera_qos
 
     node_process = subprocess.Popen(
         [sys.executable, "-c", "from kalm_cell.sim.bridge_node import main; main()", "--ros-args",

@@ -88,7 +88,7 @@ def main() -> int:
                         help="write the skills (report.md, overlays) under DIR instead of a temporary directory")
     args = parser.parse_args()
 
-    from kalm_cell.compute import configure_torch
+    from kalm_runtime.compute import configure_torch
     from kalm_perception.distill import DistillConfig, contact_cue
     from kalm_perception.proposal import Demo
     from kalm_policy.metaworld.benchmark import TEST_SPLIT, scene_seed

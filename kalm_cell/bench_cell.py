@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from kalm_cell.demo_cli import CELL_CAMERA_DISTANCE, prepare_skill, step_banner
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 from kalm_cell.run_cli import SIM_TASKS, run_trials
 
 

@@ -14,7 +14,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 
 
 def _int_list(text: str) -> tuple[int, ...]:

@@ -10,11 +10,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from kalm_cell import graph_names
-from kalm_cell.action_client import ActionClient
-from kalm_cell.errors import CliError
-from kalm_cell.ros_runtime import SpinThread
-from kalm_cell.service_call import call_with_resend
+from kalm_runtime import graph_names
+from kalm_runtime.action_client import ActionClient
+from kalm_runtime.errors import CliError
+from kalm_runtime.node_runtime import SpinThread
+from kalm_runtime.service_call import call_with_resend
 
 POLL = 0.02
 RESET_TIMEOUT = 60.0  # s for the sim reset (sent again after a third of it without an answer)

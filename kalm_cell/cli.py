@@ -11,7 +11,7 @@ import argparse
 import importlib
 import sys
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 
 # name -> (module, one-line help)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    from kalm_cell.compute import configure_blas
+    from kalm_runtime.compute import configure_blas
 
     try:
         try:

@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 from kalm_cell.run_cli import SIM_TASKS, run_trials
 
 CELL_CAMERA_DISTANCE = (0.9, 1.3)  # m: a scene camera in a real Franka cell sits about a metre from the object

@@ -13,7 +13,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from std_msgs.msg import String
 
-from kalm_cell.ros_runtime import run_node
+from kalm_runtime.node_runtime import run_node
 
 
 class HeartbeatNode(Node):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

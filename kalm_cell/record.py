@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 
 BASE_FRAME = "base"
 CAMERA_FRAME = "camera_color_optical_frame"
@@ -86,7 +86,7 @@ def _qos(reliable: bool, depth: int, transient_local: bool = False) -> Any:
 
 
 # topic -> (message type, reliable, depth, transient local): the camera topics as realsense2_camera offers them
-# (SYSTEM_DEFAULT: reliable under Fast DDS; kalm_cell.qos), the tool pose best effort as franka_ros2 publishes it.
+# (SYSTEM_DEFAULT: reliable under Fast DDS; kalm_runtime.qos), the tool pose best effort as franka_ros2 publishes it.
 TOPIC_TYPES: dict[str, tuple[str, bool, int, bool]] = {
     COLOR: ("sensor_msgs/msg/Image", True, 2, False),
     COLOR_INFO: ("sensor_msgs/msg/CameraInfo", True, 2, False),

@@ -21,7 +21,7 @@ from itertools import takewhile
 from pathlib import Path
 from typing import Any
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 
 SIM_TASKS = ("drawer-open", "drawer-close", "button-side", "button-top", "lever-pull")
 # Hz of the simulated scene camera during trials. A trial needs one frame per decision; at the bridge's 30 Hz the

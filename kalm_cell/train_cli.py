@@ -13,7 +13,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -27,6 +27,16 @@ class Intrinsics:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 
+def intrinsics_from_fovy(fovy_degrees: float, width: int, height: int) -> Intrinsics:
+    """Square-pixel pinhole intrinsics of a camera with vertical field of view `fovy_degrees` (MuJoCo's model).
+
+    Pixel centres sit at integer coordinates (sensor_msgs/CameraInfo), so the principal point of a symmetric
+    frustum is ((W-1)/2, (H-1)/2).
+    """
+    focal = 0.5 * height / np.tan(np.radians(fovy_degrees) / 2)
+    return Intrinsics(width=width, height=height, fx=focal, fy=focal, cx=(width - 1) / 2, cy=(height - 1) / 2)
+
+
 def camera_info_to_intrinsics(msg: Any, field_name: str = "camera_info") -> Intrinsics:
     k = np.asarray(msg.k, dtype=float)
     if k.size != 9:

@@ -10,7 +10,7 @@ from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
-from kalm_cell.ros_runtime import run_node
+from kalm_runtime.node_runtime import run_node
 from kalm_msgs.action import Distill
 from kalm_perception.demos import DemoError, DemoTopics
 from kalm_perception.distill import Cancelled

@@ -23,9 +23,9 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_cell import graph_names
-from kalm_cell.qos import camera_qos
-from kalm_cell.ros_runtime import declare, run_node, sensor_node
+from kalm_runtime import graph_names
+from kalm_runtime.qos import camera_qos
+from kalm_runtime.node_runtime import declare, run_node, sensor_node
 from kalm_msgs.srv import DetectKeypoints
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError

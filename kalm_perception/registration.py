@@ -27,7 +27,7 @@ import open3d as o3d
 from scipy.ndimage import minimum_filter
 from scipy.spatial import cKDTree
 
-from kalm_cell.compute import parallel_map
+from kalm_runtime.compute import parallel_map
 from kalm_perception.features import compute_fpfh
 from kalm_perception.geometry import (
     RGBDFrame,

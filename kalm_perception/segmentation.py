@@ -199,7 +199,7 @@ class SamSegmenter:
         if self._model is None:
             from transformers import SamModel
 
-            from kalm_cell.compute import configure_torch
+            from kalm_runtime.compute import configure_torch
 
             configure_torch()
             self._model = SamModel.from_pretrained(str(self.checkpoint), local_files_only=True).eval()

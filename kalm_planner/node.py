@@ -18,7 +18,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_cell.ros_runtime import declare, run_node
+from kalm_runtime.node_runtime import declare, run_node
 from kalm_msgs.srv import CheckFeasibility
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError

@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 from rclpy.node import Node
 
-from kalm_cell import graph_names
-from kalm_cell.ros_runtime import declare, run_node
+from kalm_runtime import graph_names
+from kalm_runtime.node_runtime import declare, run_node
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.errors import MessageFormatError
 from kalm_msgs_py.kalm_types import KeypointSet, TrajectoryCandidate, candidates_to_msg, msg_to_keypoint_set

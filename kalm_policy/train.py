@@ -44,7 +44,7 @@ def train_policy(demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 
     import torch
     from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-    from kalm_cell.compute import configure_torch
+    from kalm_runtime.compute import configure_torch
     from kalm_policy.diffusion import Normaliser, diffusion_loss, make_schedulers
     from kalm_policy.model import KeypointUNet
 

@@ -26,7 +26,7 @@ done
 unset _pkg_prefix _ws _kalm_installs
 unset -f _kalm_prepend
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
-# The 2 CI cores are shared: torch code reads this (kalm_cell.runtime.set_torch_threads).
+# The 2 CI cores are shared: torch code reads this (kalm_runtime.compute.configure_torch).
 export KALM_TORCH_THREADS="${KALM_TORCH_THREADS:-2}"
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
 export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-osmesa}"

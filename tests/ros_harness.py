@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from kalm_cell.ros_runtime import SpinThread
+from kalm_runtime.node_runtime import SpinThread
 
 
 class RosHarness:
@@ -25,7 +25,7 @@ class RosHarness:
 
     def action_client(self, action_type, name: str):
         """One client per action name: several clients of one action in one node steal each other's answers."""
-        from kalm_cell.action_client import ActionClient
+        from kalm_runtime.action_client import ActionClient
 
         clients = self.__dict__.setdefault("_action_clients", {})
         if name not in clients:
@@ -35,9 +35,9 @@ class RosHarness:
     def call(self, service_type, name: str, request, timeout: float = 30.0, appear_timeout: float | None = None):
         """Call an idempotent service and wait for its answer (fails the test if none comes); the service may
         take `appear_timeout` s (default `timeout`) to appear, e.g. a node process still starting. A request
-        is sent again after a third of `timeout` without an answer (kalm_cell.service_call: Fast DDS can drop the
+        is sent again after a third of `timeout` without an answer (kalm_runtime.service_call: Fast DDS can drop the
         answer to a client it has just discovered)."""
-        from kalm_cell.service_call import call_with_resend
+        from kalm_runtime.service_call import call_with_resend
 
         clients = self.__dict__.setdefault("_service_clients", {})
         if name not in clients:

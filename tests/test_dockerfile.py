@@ -33,3 +33,11 @@ def test_docker_requirements_drop_only_what_apt_ros_provides():
     assert dropped and all(p.startswith(("ros-", "colcon-", "catkin-pkg", "empy", "lark")) for p in dropped)
     assert any(p.startswith("torch==2.13.0") for p in kept)
     assert not any(p.startswith("torchvision") for p in pins)
+
+
+def test_copies_every_packaged_python_package():
+    from tests.test_layering import packaged_tops
+
+    copied = {line.split()[1] for line in DOCKERFILE.splitlines() if line.startswith("COPY ")}
+    missing = [top for top in packaged_tops() if top not in copied]
+    assert not missing, f"pyproject.toml packages {missing}, which the Dockerfile does not copy"

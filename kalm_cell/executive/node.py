@@ -21,11 +21,11 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_cell import graph_names
-from kalm_cell.action_client import ActionClient
+from kalm_runtime import graph_names
+from kalm_runtime.action_client import ActionClient
 from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
-from kalm_cell.ros_runtime import declare, run_node, sensor_node
-from kalm_cell.service_call import call_with_resend
+from kalm_runtime.node_runtime import declare, run_node, sensor_node
+from kalm_runtime.service_call import call_with_resend
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
 from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
 from kalm_msgs_py.kalm_types import (
@@ -39,7 +39,7 @@ from kalm_msgs_py.kalm_types import (
 from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory, joint_trajectory_to_data
 
 POLL = 0.01
-# An unanswered service request is sent again after this fraction of its stage's time limit (kalm_cell.service_call).
+# An unanswered service request is sent again after this fraction of its stage's time limit (kalm_runtime.service_call).
 RESEND_FRACTION = 0.5
 BRIDGE_ANSWER_WAIT = 5.0  # s for the bridge to accept or reject a trajectory goal
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -28,11 +28,11 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_cell import graph_names
-from kalm_cell.action_client import ActionClient
+from kalm_runtime import graph_names
+from kalm_runtime.action_client import ActionClient
 from kalm_cell.bridge_common import OneTrajectoryAtATime
 from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
-from kalm_cell.ros_runtime import declare, run_node, sensor_node
+from kalm_runtime.node_runtime import declare, run_node, sensor_node
 from kalm_cell.safety import SafetyGuard, SafetySettings
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs_py import MessageFormatError

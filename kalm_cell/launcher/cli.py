@@ -7,7 +7,7 @@ import shlex
 import signal
 from pathlib import Path
 
-from kalm_cell.errors import CliError
+from kalm_runtime.errors import CliError
 from kalm_cell.launcher.description import LaunchFileError, package_share, parse_launch_file
 from kalm_cell.launcher.runner import Supervisor
 

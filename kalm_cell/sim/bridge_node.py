@@ -4,7 +4,7 @@ Publishes (stamps in simulation time, also on /clock):
 - /joint_states (sensor_msgs/JointState): arm joints named as configured + the two finger joints;
 - /camera/camera/color/image_raw (rgb8), /camera/camera/color/camera_info,
   /camera/camera/aligned_depth_to_color/image_raw (16UC1 mm) and .../aligned_depth_to_color/camera_info,
-  as realsense2_camera does with align_depth.enable:=true (reliable, keep last 2: kalm_cell.qos);
+  as realsense2_camera does with align_depth.enable:=true (reliable, keep last 2: kalm_runtime.qos);
 - /camera/camera/pose (geometry_msgs/PoseStamped, latched): the colour optical frame in the robot base frame,
   re-published after every reset (the scene camera only moves on reset);
 - optionally the wrist camera on /wrist_camera/camera/... (its pose changes every frame, sensor-data QoS);
@@ -31,10 +31,10 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
-from kalm_cell import graph_names
+from kalm_runtime import graph_names
 from kalm_cell.bridge_common import OneTrajectoryAtATime
-from kalm_cell.qos import camera_qos
-from kalm_cell.ros_runtime import declare, run_node
+from kalm_runtime.qos import camera_qos
+from kalm_runtime.node_runtime import declare, run_node
 from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
 from kalm_cell.sim.camera import RgbdFrame
 from kalm_cell.sim.cell import CellConfig

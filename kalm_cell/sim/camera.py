@@ -14,6 +14,7 @@ import mujoco
 import numpy as np
 
 from kalm_msgs_py.camera import Intrinsics as PinholeIntrinsics  # one pinhole type for sim, graph and cores
+from kalm_msgs_py.camera import intrinsics_from_fovy
 
 MUJOCO_TO_OPTICAL = np.diag([1.0, -1.0, -1.0])
 MAX_DEPTH = 10.0  # m, RealSense D435 range; farther surfaces read as no depth
@@ -28,13 +29,6 @@ class RgbdFrame:
     intrinsics: PinholeIntrinsics
     extrinsics: np.ndarray  # 4x4 camera optical frame -> world
     stamp: float  # simulation time, seconds
-
-
-def intrinsics_from_fovy(fovy_degrees: float, width: int, height: int) -> PinholeIntrinsics:
-    """Square-pixel pinhole intrinsics of a MuJoCo camera with vertical field of view `fovy_degrees`."""
-    focal = 0.5 * height / np.tan(np.radians(fovy_degrees) / 2)
-    return PinholeIntrinsics(width=width, height=height, fx=focal, fy=focal, cx=(width - 1) / 2,
-                             cy=(height - 1) / 2)
 
 
 def look_at(position: np.ndarray, target: np.ndarray, fallback_up: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from kalm_cell.sim.camera import intrinsics_from_fovy
+from kalm_msgs_py.camera import intrinsics_from_fovy
 
 ELEVATION_RANGE = (0.0, np.pi / 2)
 AZIMUTH_RANGE = (-np.pi / 2, np.pi / 2)

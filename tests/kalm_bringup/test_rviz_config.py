@@ -8,7 +8,7 @@ from pathlib import Path
 
 import yaml
 
-from kalm_cell import graph_names
+from kalm_runtime import graph_names
 from kalm_cell.launcher.description import package_share, parse_launch_file
 
 ROOT = Path(__file__).resolve().parents[2]

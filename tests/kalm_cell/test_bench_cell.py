@@ -40,7 +40,7 @@ def test_one_task_runs_through_the_graph_and_writes_the_tables(tmp_path, graph_d
 def test_a_task_whose_skill_fails_scores_zero_and_the_others_still_run(tmp_path, monkeypatch):
     import kalm_cell.bench_cell as bench
     from kalm_cell.cli import main
-    from kalm_cell.errors import CliError
+    from kalm_runtime.errors import CliError
 
     def prepare(task, demos, out, camera_distance, steps):
         if task == "drawer-close":

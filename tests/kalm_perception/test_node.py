@@ -115,7 +115,7 @@ class CameraPublishers:
         from geometry_msgs.msg import PoseStamped
         from sensor_msgs.msg import CameraInfo, Image
 
-        from kalm_cell.qos import camera_qos
+        from kalm_runtime.qos import camera_qos
 
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)

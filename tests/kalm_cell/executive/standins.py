@@ -15,8 +15,8 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import SetBool
 
-from kalm_cell import graph_names
-from kalm_cell.ros_runtime import run_node
+from kalm_runtime import graph_names
+from kalm_runtime.node_runtime import run_node
 from kalm_msgs.srv import DetectKeypoints, SampleTrajectories
 from kalm_msgs_py.kalm_types import (
     Keypoint,

@@ -26,8 +26,8 @@ from sensor_msgs.msg import Image  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from kalm_cell.cli import main  # noqa: E402
-from kalm_cell.graph_names import CAMERA_POSE  # noqa: E402
-from kalm_cell.qos import camera_qos  # noqa: E402
+from kalm_runtime.graph_names import CAMERA_POSE  # noqa: E402
+from kalm_runtime.qos import camera_qos  # noqa: E402
 from kalm_msgs.action import RunSkill  # noqa: E402
 from kalm_msgs_py.bags import first_message  # noqa: E402
 from kalm_msgs_py.poses import pose_to_matrix  # noqa: E402

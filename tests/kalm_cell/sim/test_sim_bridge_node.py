@@ -12,9 +12,9 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
-from kalm_cell.action_client import ActionClient
-from kalm_cell.qos import camera_qos
-from kalm_cell.service_call import call_with_resend
+from kalm_runtime.action_client import ActionClient
+from kalm_runtime.qos import camera_qos
+from kalm_runtime.service_call import call_with_resend
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs.msg import TaskState
 from kalm_msgs.srv import ResetCell

@@ -1,4 +1,4 @@
-"""kalm_cell.service_call.call_with_resend: a lost answer is asked for again, stale answers never leak."""
+"""kalm_runtime.service_call.call_with_resend: a lost answer is asked for again, stale answers never leak."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from kalm_cell.service_call import call_with_resend
+from kalm_runtime.service_call import call_with_resend
 
 
 class _Future:

@@ -8,13 +8,13 @@ import sys
 
 import pytest
 
-from kalm_cell.compute import blas_threads, configure_blas, torch_threads
+from kalm_runtime.compute import blas_threads, configure_blas, torch_threads
 
 
 def test_configure_blas_sets_every_loaded_blas_and_what_loads_later(monkeypatch):
     """numpy and scipy bring one OpenBLAS each: both run on $KALM_BLAS_THREADS threads, and a process started
     afterwards (a launched node) inherits the setting through OPENBLAS_NUM_THREADS."""
-    script = ("import numpy, scipy.linalg, threadpoolctl; from kalm_cell.compute import configure_blas; "
+    script = ("import numpy, scipy.linalg, threadpoolctl; from kalm_runtime.compute import configure_blas; "
               "configure_blas(); import os; "
               "print(sorted({i['num_threads'] for i in threadpoolctl.threadpool_info() if i['user_api'] == 'blas'}), "
               "os.environ['OPENBLAS_NUM_THREADS'])")
@@ -65,7 +65,7 @@ def test_one_blas_thread_gives_the_same_bits():
 def test_parallel_map_keeps_the_order_and_runs_on_the_configured_threads(monkeypatch):
     import threading
 
-    from kalm_cell.compute import parallel_map
+    from kalm_runtime.compute import parallel_map
 
     def named(item: int) -> tuple[int, str]:
         return item * item, threading.current_thread().name
@@ -82,7 +82,7 @@ def test_parallel_map_runs_a_nested_call_in_its_worker_and_raises_the_first_erro
     """A call from inside a worker runs there, serially: on the pool it would wait for the workers it occupies."""
     import threading
 
-    from kalm_cell.compute import parallel_map
+    from kalm_runtime.compute import parallel_map
 
     monkeypatch.setenv("KALM_PERCEPTION_THREADS", "2")
 
@@ -102,7 +102,7 @@ def test_parallel_map_runs_a_nested_call_in_its_worker_and_raises_the_first_erro
 
 
 def test_a_bad_perception_thread_count_is_a_clear_error(monkeypatch):
-    from kalm_cell.compute import parallel_map
+    from kalm_runtime.compute import parallel_map
 
     monkeypatch.setenv("KALM_PERCEPTION_THREADS", "0")
     with pytest.raises(ValueError, match="KALM_PERCEPTION_THREADS must be >= 1, got 0"):

@@ -1,4 +1,4 @@
-"""kalm_cell.ros_runtime: declare (parameters with descriptions, integers for floats, named type errors) and
+"""kalm_runtime.node_runtime: declare (parameters with descriptions, integers for floats, named type errors) and
 SpinThread (an error of the executor's teardown is dropped, one before it kept)."""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def node_with(ros):
 
 
 def test_a_float_parameter_takes_an_integer(node_with):
-    from kalm_cell.ros_runtime import declare
+    from kalm_runtime.node_runtime import declare
 
     node = node_with(camera_rate=10)
     value = declare(node, "camera_rate", 30.0, "Hz of frames")
@@ -38,7 +38,7 @@ def test_a_float_parameter_takes_an_integer(node_with):
 
 
 def test_defaults_and_other_types_are_kept(node_with):
-    from kalm_cell.ros_runtime import declare
+    from kalm_runtime.node_runtime import declare
 
     node = node_with()
     assert declare(node, "rate", 30.0, "Hz") == 30.0
@@ -48,7 +48,7 @@ def test_defaults_and_other_types_are_kept(node_with):
 
 @pytest.mark.parametrize(("default", "given"), [(30.0, "fast"), (30.0, True), (16, "many"), ("base", 3)])
 def test_a_wrong_type_is_an_error_naming_the_parameter(node_with, default, given):
-    from kalm_cell.ros_runtime import declare
+    from kalm_runtime.node_runtime import declare
 
     node = node_with(setting=given)
     with pytest.raises(ValueError, match="parameter setting"):
@@ -74,7 +74,7 @@ class TornDownExecutor:
 
 
 def test_an_error_of_the_executors_own_teardown_is_dropped():
-    from kalm_cell.ros_runtime import SpinThread
+    from kalm_runtime.node_runtime import SpinThread
 
     exits = []
     spinner = SpinThread(TornDownExecutor(), on_exit=lambda: exits.append(True)).start()
@@ -83,7 +83,7 @@ def test_an_error_of_the_executors_own_teardown_is_dropped():
 
 
 def test_an_error_before_the_stop_is_kept():
-    from kalm_cell.ros_runtime import SpinThread
+    from kalm_runtime.node_runtime import SpinThread
 
     stopped = threading.Event()
     spinner = SpinThread(TornDownExecutor(early=True), on_exit=stopped.set).start()
@@ -96,7 +96,7 @@ def test_a_real_executor_spins_callbacks_and_stops_cleanly():
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
 
-    from kalm_cell.ros_runtime import SpinThread
+    from kalm_runtime.node_runtime import SpinThread
 
     context = rclpy.Context()
     rclpy.init(context=context)

@@ -6,7 +6,7 @@ error and the client waits for ever. A client that has just appeared, on 2 loade
 node answer every call but the first one of a freshly started client. Discovery completes soon after, so sending the
 same request again gets its answer. Only for idempotent requests: every KALM service is one (detect the latest
 frame, sample with a seed, check feasibility, reset to a seed), and so is an action goal sent again with its own goal
-id (kalm_cell.action_client; the server turns the repeat down).
+id (kalm_runtime.action_client; the server turns the repeat down).
 """
 
 from __future__ import annotations

@@ -109,7 +109,7 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
     import rclpy
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 
-    from kalm_cell.compute import configure_blas
+    from kalm_runtime.compute import configure_blas
 
     configure_blas()
 

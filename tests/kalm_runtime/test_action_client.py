@@ -1,4 +1,4 @@
-"""kalm_cell.action_client: goals whose responses are lost are still settled, by feedback, status or a repeat."""
+"""kalm_runtime.action_client: goals whose responses are lost are still settled, by feedback, status or a repeat."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import time
 import pytest
 from rclpy.action import ActionServer
 
-from kalm_cell.action_client import ActionClient
+from kalm_runtime.action_client import ActionClient
 from kalm_msgs.action import RunSkill
 from tests.ros_harness import RosHarness
 

@@ -33,7 +33,7 @@ from rclpy.action.client import ClientGoalHandle
 from rclpy.task import Future
 from unique_identifier_msgs.msg import UUID
 
-from kalm_cell.service_call import first_answer
+from kalm_runtime.service_call import first_answer
 
 RESEND_AFTER = 2.0  # s without any answer before the same goal (or result) request goes out again
 
