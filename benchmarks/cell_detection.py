@@ -1,6 +1,6 @@
 """Keypoint detection in the MuJoCo Franka cell: accuracy against the simulator's ground truth, and time.
 
-    python benchmarks/cell_detection.py SKILL_DIR DEMOS_DIR [--task drawer-open] [--views 40] [--first-seed 1000]
+    python -m benchmarks.cell_detection SKILL_DIR DEMOS_DIR [--task drawer-open] [--views 40] [--first-seed 1000]
                                         [--camera-distance 0.9 1.3] [--fixed-camera] [--json OUT.json]
                                         [--set accept_score=0.6 ...] [--against crop_margin=-1 ...]
                                         [--against-checkout DIR]
@@ -187,7 +187,7 @@ def _missed(errors: list[float]) -> bool:
     return found.sum() < len(errors) / 2 or float(np.median(errors[found])) >= 0.02
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("skill_dir", type=Path)
     parser.add_argument("demos_dir", type=Path)
@@ -203,7 +203,7 @@ def main() -> int:
                         help="time a second detector with these overrides too, view by view (repeatable)")
     parser.add_argument("--against-checkout", type=Path, metavar="DIR",
                         help="time another checkout's detector too, view by view (e.g. a worktree of an older commit)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.against and args.against_checkout:
         raise SystemExit("--against and --against-checkout: one comparison at a time")
 

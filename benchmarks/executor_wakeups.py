@@ -1,6 +1,6 @@
 """rclpy executor wake-ups for a 100 Hz /joint_states subscriber while the sim cell graph runs.
 
-    python benchmarks/executor_wakeups.py SKILL_DIR [--task drawer-open] [--seconds 10]
+    python -m benchmarks.executor_wakeups SKILL_DIR [--task drawer-open] [--seconds 10]
 
 Launches the sim cell graph (`kalm launch kalm_bringup sim_cell.launch.yaml`, real time, camera at 10 Hz), then
 subscribes to /joint_states from a node of its own, once spun by a MultiThreadedExecutor (4 threads, as `run_node`
@@ -64,12 +64,12 @@ def count_wakeups(executor_kind: str, seconds: float) -> tuple[int, int]:
     return counts["wakeups"], counts["messages"]
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("skill_dir", type=Path)
     parser.add_argument("--task", default="drawer-open")
     parser.add_argument("--seconds", type=float, default=10.0)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     graph = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup", "sim_cell.launch.yaml",
                               f"skill_dir:={args.skill_dir.resolve()}", f"task:={args.task}", "real_time:=true",
                               "camera_rate:=10.0"], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)

@@ -1,6 +1,6 @@
 """Open3D's generalized ICP with covariances from the clouds' normals, against estimated over 20 nearest points.
 
-    python benchmarks/generalized_icp.py [--source 7000] [--target 5000] [--repeats 20]
+    python -m benchmarks.generalized_icp [--source 7000] [--target 5000] [--repeats 20]
 
 Two clouds of a curved surface at the cell's final-fit sizes (reference and scene points at 5 mm), the source 4 mm
 off. Times `registration_generalized_icp` at most 15 iterations (`RegistrationConfig.generalized_icp_iterations`)

@@ -1,6 +1,6 @@
 """Policy success with distilled keypoints against oracle keypoints, in the Meta-World benchmark's own scenes.
 
-    MUJOCO_GL=osmesa python benchmarks/metaworld_distilled.py --tasks all --seed 0 --episodes 100 \
+    MUJOCO_GL=osmesa python -m benchmarks.metaworld_distilled --tasks all --seed 0 --episodes 100 \
         --oracle /tmp/mw_main --out /tmp/mw_distilled
 
 Per task, with the Meta-World benchmark's demo and test scenes of `--seed` (kalm_policy.metaworld.benchmark: same
@@ -203,7 +203,7 @@ def oracle_rates(path: Path | None, bench_seed: int) -> dict[str, float]:
             if r["policy"] == "diffuser" and r["seed"] == bench_seed and r["demos"] == 10}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="all")
     parser.add_argument("--seed", type=int, default=0)
@@ -230,7 +230,7 @@ def main() -> int:
                         help="diagnostic: no training; detect in the test episodes' views and print the detected "
                              "keypoints' offset from the truth along the object's axes (mean and spread, mm)")
     parser.add_argument("--out", type=Path, required=True)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     from kalm_runtime.compute import configure_torch
     from kalm_perception.detect import KeypointDetector

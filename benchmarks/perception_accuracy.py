@@ -13,7 +13,7 @@ View angle: between the reference (seeding demo) camera and the test camera, in 
 Error: to the true position, at the turn of the object's own yaw symmetry (from its meshes; Meta-World's top-down
 button box is 4-fold) that fits the view's keypoints best; objects without one have a single true position.
 
-    MUJOCO_GL=osmesa KALM_TORCH_THREADS=1 python benchmarks/perception_accuracy.py --tasks drawer-open-v3 \
+    MUJOCO_GL=osmesa KALM_TORCH_THREADS=1 python -m benchmarks.perception_accuracy --tasks drawer-open-v3 \
         --demos 10 --views 100 --out /tmp/perception_accuracy.json
 """
 
@@ -29,9 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from perception_metaworld import (  # noqa: E402
+from benchmarks.perception_metaworld import (
     MetaWorldScenes,
     Scene,
     SceneParams,
@@ -40,21 +38,21 @@ from perception_metaworld import (  # noqa: E402
     symmetric_truths,
 )
 
-from kalm_perception.correspondence import PhiConfig, make_queries, phi  # noqa: E402
-from kalm_perception.detect import KeypointDetector  # noqa: E402
-from kalm_perception.distill import (  # noqa: E402
+from kalm_perception.correspondence import PhiConfig, make_queries, phi
+from kalm_perception.detect import KeypointDetector
+from kalm_perception.distill import (
     DistillationError,
     DistillConfig,
     Distiller,
     contact_cue,
     seed_order,
 )
-from kalm_perception.features import FeatureCache, XFeatBackend  # noqa: E402
-from kalm_perception.geometry import farthest_points, rotation_about_z  # noqa: E402
-from kalm_perception.matching import make_groups  # noqa: E402
-from kalm_perception.proposal import Demo, OfflineProposer  # noqa: E402
-from kalm_perception.segmentation import OfflineSegmenter  # noqa: E402
-from kalm_perception.skill import load_skill, write_skill  # noqa: E402
+from kalm_perception.features import FeatureCache, XFeatBackend
+from kalm_perception.geometry import farthest_points, rotation_about_z
+from kalm_perception.matching import make_groups
+from kalm_perception.proposal import Demo, OfflineProposer
+from kalm_perception.segmentation import OfflineSegmenter
+from kalm_perception.skill import load_skill, write_skill
 
 BINS = ((0, 30, "<30"), (30, 60, "30-60"), (60, 181, ">60"))
 
@@ -215,7 +213,7 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
             "records": records}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="+", default=["drawer-open-v3", "lever-pull-v3"])
     parser.add_argument("--demos", type=int, default=10)
@@ -228,7 +226,7 @@ def main() -> int:
                         help="seed demo: the one distillation picks (default) or the first rendered")
     parser.add_argument("--methods", nargs="+", default=["distilled", "unverified", "pixel", "unverified-pixel"])
     parser.add_argument("--out", type=Path, default=None)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     from kalm_runtime.compute import configure_torch
 
     configure_torch()
@@ -254,4 +252,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

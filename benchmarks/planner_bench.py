@@ -5,7 +5,7 @@ Scenes: the sim cell's Franka (kalm_cell.sim.franka, the planner's own descripti
 8 random boxes and cylinders, seen by a 640x480 depth camera at a random pose in front of the robot, rendered
 offscreen with MuJoCo (the robot is in the image at its start state, as on a real cell).
 
-    MUJOCO_GL=osmesa python benchmarks/planner_bench.py [--scenes 10] [--problems 200] [--seed 0]
+    MUJOCO_GL=osmesa python -m benchmarks.planner_bench [--scenes 10] [--problems 200] [--seed 0]
 
 Prints one line per figure; `--json PATH` also writes them.
 """
@@ -293,7 +293,7 @@ def bench_recheck(franka, scenes: list[Scene], rng: np.random.Generator, problem
     return stats
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=10)
     parser.add_argument("--problems", type=int, default=200)
@@ -302,7 +302,7 @@ def main() -> int:
     parser.add_argument("--robot-shadow-depth", type=float, default=SceneSettings().robot_shadow_depth,
                         help="metres behind the arm counted as occupied (kalm_planner.scene.SceneSettings)")
     parser.add_argument("--json", help="also write the figures to this file")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     rng = np.random.default_rng(args.seed)
     franka = load_franka()
     scenes = [build_scene(rng) for _ in range(args.scenes)]

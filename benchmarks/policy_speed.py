@@ -1,7 +1,7 @@
 """Policy compute on this machine: training one Meta-World task with the default config, and sampling.
 
-    KALM_TORCH_THREADS=1 python benchmarks/policy_speed.py [--task drawer-open] [--steps N] [--repeats 20]
-    KALM_TORCH_THREADS=1 python benchmarks/policy_speed.py --checkpoint RUN/checkpoints/drawer-open_seed0_demos10.pt
+    KALM_TORCH_THREADS=1 python -m benchmarks.policy_speed [--task drawer-open] [--steps N] [--repeats 20]
+    KALM_TORCH_THREADS=1 python -m benchmarks.policy_speed --checkpoint RUN/checkpoints/drawer-open_seed0_demos10.pt
                                                        (sampling only, with a trained checkpoint)
 
 Prints one markdown block for docs/benchmarks.md (Policy section): torch threads, load average, training seconds
@@ -20,14 +20,14 @@ import time
 import numpy as np
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="drawer-open")
     parser.add_argument("--demos", type=int, default=10)
     parser.add_argument("--steps", type=int, help="training steps (default: PolicyConfig's)")
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--checkpoint", help="skip training: time sampling with this checkpoint")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     from kalm_runtime.compute import torch_threads
     from kalm_policy.config import PolicyConfig

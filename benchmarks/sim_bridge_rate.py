@@ -1,6 +1,6 @@
 """Sim bridge rate: 640x480 RGBD frames per second while physics steps in real time (target 30 Hz on 2 cores).
 
-    python benchmarks/sim_bridge_rate.py [--seconds 20] [--camera-rate 30] [--part core|graph|both]
+    python -m benchmarks.sim_bridge_rate [--seconds 20] [--camera-rate 30] [--part core|graph|both]
 
 core:  SimBridge.tick() + render, no ROS, as fast as possible: the frames per wall second the cell can produce
        at the given camera rate, and the real-time factor (simulation s per wall s).
@@ -89,17 +89,18 @@ def graph(seconds: float, camera_rate: float) -> None:
           f"(camera_rate {camera_rate}, real_time:=true, {seconds:.0f} s)")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seconds", type=float, default=20.0)
     parser.add_argument("--camera-rate", type=float, default=30.0)
     parser.add_argument("--part", choices=("core", "graph", "both"), default="both")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.part in ("core", "both"):
         core(args.seconds, args.camera_rate)
     if args.part in ("graph", "both"):
         graph(args.seconds, args.camera_rate)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,6 +1,6 @@
 """Scripted-expert success per task over randomised scenes (issue target: >= 95% over 100 seeds per task).
 
-    python benchmarks/sim_experts.py --seeds 100 [--tasks drawer-open lever-pull] [--first-seed 0]
+    python -m benchmarks.sim_experts --seeds 100 [--tasks drawer-open lever-pull] [--first-seed 0]
 
 Prints a Markdown table (task, successes, rate, IK failures, mean episode sim time, wall time) for
 docs/benchmarks.md, and the failing seeds.
@@ -38,12 +38,12 @@ def evaluate(task: str, seeds: range) -> dict:
             "failed": failed, "sim_time": sim_time / len(seeds), "wall": time.perf_counter() - started}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--seeds", type=int, default=100)
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     rows = [evaluate(task, seeds) for task in args.tasks]
     print(f"\nseeds {seeds.start}..{seeds.stop - 1}")
@@ -56,7 +56,8 @@ def main() -> None:
     for row in rows:
         if row["failed"]:
             print(f"{row['task']}: failed seeds {row['failed']}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

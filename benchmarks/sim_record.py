@@ -1,6 +1,6 @@
 """Recording time of `kalm record` (issue target: 10 demos of one task <= 2 minutes).
 
-    python benchmarks/sim_record.py [--task drawer-open] [--demos 10] [--rate 10] [--keep DIR]
+    python -m benchmarks.sim_record [--task drawer-open] [--demos 10] [--rate 10] [--keep DIR]
 
 Runs the same code as `kalm record --task TASK --demos N --out DIR` into a temporary folder (deleted afterwards
 unless --keep), and prints wall time, frames, bag sizes and the machine's load average (the 2 CI cores are
@@ -19,13 +19,13 @@ from pathlib import Path
 from kalm_cell.record import RecordSettings, record
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="drawer-open")
     parser.add_argument("--demos", type=int, default=10)
     parser.add_argument("--rate", type=float, default=10.0)
     parser.add_argument("--keep", type=Path, default=None, help="write the bags here and keep them")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     out = args.keep or Path(tempfile.mkdtemp(prefix="kalm_record_bench_"))
     load_before = os.getloadavg()[0]
     started = time.perf_counter()
@@ -43,7 +43,8 @@ def main() -> None:
     finally:
         if args.keep is None:
             shutil.rmtree(out, ignore_errors=True)
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,7 +1,7 @@
 """What verification buys: distillation with and without it, seeded from each demo in turn, in the Meta-World
 policy benchmark's own views, scored against the simulator's ground truth.
 
-    MUJOCO_GL=osmesa KALM_TORCH_THREADS=1 python benchmarks/verification_value.py --task drawer-open --views 40 \
+    MUJOCO_GL=osmesa KALM_TORCH_THREADS=1 python -m benchmarks.verification_value --task drawer-open --views 40 \
         --out /tmp/verification_value.json
 
 The 10 expert demos of `kalm bench metaworld` seed 0 (their initial RGBD views) are distilled with the offline
@@ -28,10 +28,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from cell_detection import registration_config  # noqa: E402
-from metaworld_distilled import demo_scenes, frame_of, object_local, object_world  # noqa: E402
+from benchmarks.cell_detection import registration_config
+from benchmarks.metaworld_distilled import demo_scenes, frame_of, object_local, object_world
 
 UNVERIFIED = {"delta": 1.0, "gamma": 0.0, "min_visible": 0.0, "min_keypoints": 1, "max_rounds": 1}
 
@@ -73,7 +71,7 @@ def score(skill_dir: Path, seed_scene, test_scenes: list, config) -> dict:
             "within_2cm_of_all": float((errors < 0.02).sum() / len(found))}
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--task", default="drawer-open")
     parser.add_argument("--seed", type=int, default=0)
@@ -86,7 +84,7 @@ def main() -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--keep-skills", type=Path, default=None, metavar="DIR",
                         help="write the skills (report.md, overlays) under DIR instead of a temporary directory")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     from kalm_runtime.compute import configure_torch
     from kalm_perception.distill import DistillConfig, contact_cue

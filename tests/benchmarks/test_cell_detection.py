@@ -8,9 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
-
-from cell_detection import cpu_ticks, steal_fraction  # noqa: E402
+from benchmarks.cell_detection import cpu_ticks, steal_fraction
 
 
 def test_steal_is_the_stolen_share_of_all_ticks_between_two_readings():

@@ -5,9 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
-
-from generalized_icp import main  # noqa: E402
+from benchmarks.generalized_icp import main
 
 
 def test_it_times_both_ways_and_prints_one_row(capsys):

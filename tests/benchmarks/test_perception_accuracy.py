@@ -9,12 +9,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from benchmarks.perception_accuracy import errors_of
+from benchmarks.perception_metaworld import MetaWorldScenes, symmetric_truths
 
-from perception_accuracy import errors_of  # noqa: E402
-from perception_metaworld import MetaWorldScenes, symmetric_truths  # noqa: E402
-
-from kalm_perception.geometry import rigid, rotation_about_z  # noqa: E402
+from kalm_perception.geometry import rigid, rotation_about_z
 
 
 @pytest.mark.parametrize(("task", "order"), [("button-press-topdown-v3", 4), ("button-press-v3", 1),

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import sys
@@ -10,23 +9,21 @@ import time
 from pathlib import Path
 
 import pytest
-from std_msgs.msg import String
-
-from tests.ros_harness import wait_for
+from rcl_interfaces.srv import GetParameters
 
 pytestmark = pytest.mark.graph
 
-HEARTBEAT_SET = """
+# The smallest real node set: the planner needs no skill directory.
+PLANNER_SET = """
 launch:
-- arg: {name: label, default: "default-label"}
+- arg: {name: time_limit, default: "0.2"}
 - node:
     pkg: kalm_bringup
-    exec: kalm_heartbeat
-    name: beat
+    exec: kalm_planner
+    name: planner
     namespace: launchtest
     param:
-    - {name: label, value: "$(var label)"}
-    - {name: period, value: 0.2}
+    - {name: planning_time_limit, value: "$(var time_limit)"}
 """
 
 
@@ -36,15 +33,13 @@ def _kalm_launch(path: Path, *arguments: str) -> subprocess.Popen:
 
 
 def test_argument_reaches_node_parameter_and_sigint_stops_cleanly(tmp_path, ros):
-    path = tmp_path / "beat.launch.yaml"
-    path.write_text(HEARTBEAT_SET)
-    beats: list[dict] = []
-    ros.node.create_subscription(String, "/launchtest/beat/heartbeat", lambda m: beats.append(json.loads(m.data)), 10)
-    launch = _kalm_launch(path, "label:=from-the-command-line")
+    path = tmp_path / "planner.launch.yaml"
+    path.write_text(PLANNER_SET)
+    launch = _kalm_launch(path, "time_limit:=0.35")
     try:
-        assert wait_for(lambda: beats, timeout=30), "no heartbeat from the launched node"
-        assert beats[-1]["label"] == "from-the-command-line"
-        assert beats[-1]["node"] == "/launchtest/beat"
+        answer = ros.call(GetParameters, "/launchtest/planner/get_parameters",
+                          GetParameters.Request(names=["planning_time_limit"]), timeout=30, appear_timeout=60)
+        assert [value.double_value for value in answer.values] == [0.35]
         launch.send_signal(signal.SIGINT)
         started = time.monotonic()
         output, _ = launch.communicate(timeout=10)
@@ -54,12 +49,12 @@ def test_argument_reaches_node_parameter_and_sigint_stops_cleanly(tmp_path, ros)
             launch.kill()
     assert launch.returncode == 0, output
     assert "SIGTERM" not in output and "SIGKILL" not in output, output  # stopped at the SIGINT stage
-    assert "[beat]" in output  # prefixed child output
+    assert "[planner]" in output  # prefixed child output
 
 
 def test_required_node_crash_stops_the_set_and_fails_naming_it(tmp_path, test_prefix):
     path = tmp_path / "crash.launch.yaml"
-    path.write_text(HEARTBEAT_SET + """
+    path.write_text(PLANNER_SET + """
 - node: {pkg: kalm_test_nodes, exec: crasher, name: flaky_driver, args: "0.5", on_exit: shutdown}
 """)
     launch = _kalm_launch(path)
@@ -70,7 +65,7 @@ def test_required_node_crash_stops_the_set_and_fails_naming_it(tmp_path, test_pr
             launch.kill()
     assert launch.returncode != 0
     assert "required process 'flaky_driver' exited with code 3" in output
-    assert "beat stopped" in output  # the rest of the set was brought down
+    assert "planner stopped" in output  # the rest of the set was brought down
 
 
 def test_bad_launch_file_is_one_line_error(tmp_path):
@@ -84,11 +79,11 @@ def test_bad_launch_file_is_one_line_error(tmp_path):
 
 
 def test_shipped_launch_file_resolves_from_the_installed_package():
-    result = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup", "heartbeat.launch.yaml",
-                             "label:=x", "--print"], capture_output=True, text=True, timeout=60)
+    result = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup", "distill.launch.yaml",
+                             "skills_root:=x", "--print"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
-    assert "share/kalm_bringup/config/heartbeat.yaml" in result.stdout
-    assert "lib/kalm_bringup/kalm_heartbeat" in result.stdout and "-p label:=x" in result.stdout
+    assert "share/kalm_bringup/config/perception.yaml" in result.stdout
+    assert "lib/kalm_bringup/kalm_distill" in result.stdout and "-p skills_root:=x" in result.stdout
 
 
 def test_process_ignoring_sigint_is_escalated_to_sigterm(tmp_path):

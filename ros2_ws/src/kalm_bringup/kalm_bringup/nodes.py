@@ -5,7 +5,6 @@ setup.py turns this table into console scripts (installed under lib/kalm_bringup
 """
 
 NODES: dict[str, str] = {
-    "kalm_heartbeat": "kalm_cell.heartbeat_node:main",
     "kalm_franka_bridge": "kalm_cell.franka.bridge_node:main",
     "kalm_executive": "kalm_cell.executive.node:main",
     "kalm_sim_bridge": "kalm_cell.sim.bridge_node:main",
