@@ -163,9 +163,9 @@ def serve(skill_dir: str, settings: list[str]) -> int:
     os.dup2(2, 1)
 
     import kalm_perception
-    from kalm_runtime.compute import configure_torch
     from kalm_perception.detect import KeypointDetector
     from kalm_perception.geometry import RGBDFrame
+    from kalm_runtime.compute import configure_torch
 
     configure_torch()
     detector = KeypointDetector(skill_dir, registration_config=registration_config(settings))
@@ -207,11 +207,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.against and args.against_checkout:
         raise SystemExit("--against and --against-checkout: one comparison at a time")
 
-    from kalm_runtime.compute import configure_torch
     from kalm_cell.sim.cell import CellConfig, SimCell
     from kalm_cell.sim.randomization import RandomizationConfig
     from kalm_perception.detect import KeypointDetector
     from kalm_perception.geometry import RGBDFrame
+    from kalm_runtime.compute import configure_torch
 
     configure_torch()
     against = [a for a in args.against if a.partition("=")[0] not in THREAD_SETTINGS]

@@ -232,12 +232,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
 
-    from kalm_runtime.compute import configure_torch
     from kalm_perception.detect import KeypointDetector
     from kalm_policy.config import PolicyConfig, PolicyError
     from kalm_policy.metaworld.tasks import TASKS
     from kalm_policy.metaworld.world import MetaWorldWorld
     from kalm_policy.train import train_policy
+    from kalm_runtime.compute import configure_torch
 
     configure_torch()
     tasks = list(TASKS) if args.tasks == "all" else args.tasks.split(",")

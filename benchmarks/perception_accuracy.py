@@ -37,7 +37,6 @@ from benchmarks.perception_metaworld import (
     ground_truth_world,
     symmetric_truths,
 )
-
 from kalm_perception.correspondence import PhiConfig, make_queries, phi
 from kalm_perception.detect import KeypointDetector
 from kalm_perception.distill import (

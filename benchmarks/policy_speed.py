@@ -29,18 +29,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", help="skip training: time sampling with this checkpoint")
     args = parser.parse_args(argv)
 
-    from kalm_runtime.compute import torch_threads
     from kalm_policy.config import PolicyConfig
     from kalm_policy.metaworld.benchmark import collect_demos
     from kalm_policy.metaworld.world import MetaWorldWorld
     from kalm_policy.train import train_policy
+    from kalm_runtime.compute import torch_threads
 
     world = MetaWorldWorld(args.task, render=False)
     load_before = os.getloadavg()[0]
     print(f"\n### policy_speed ({time.strftime('%Y-%m-%d')}, task {args.task})\n")
     if args.checkpoint:
-        from kalm_runtime.compute import configure_torch
         from kalm_policy.policy import DiffusionPolicy
+        from kalm_runtime.compute import configure_torch
 
         configure_torch()
         policy = DiffusionPolicy.load(args.checkpoint)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -86,11 +85,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="write the skills (report.md, overlays) under DIR instead of a temporary directory")
     args = parser.parse_args(argv)
 
-    from kalm_runtime.compute import configure_torch
     from kalm_perception.distill import DistillConfig, contact_cue
     from kalm_perception.proposal import Demo
     from kalm_policy.metaworld.benchmark import TEST_SPLIT, scene_seed
     from kalm_policy.metaworld.world import MetaWorldWorld
+    from kalm_runtime.compute import configure_torch
 
     configure_torch()
     detection_config = registration_config(args.set)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -11,7 +9,6 @@ import pytest
 
 from benchmarks.perception_accuracy import errors_of
 from benchmarks.perception_metaworld import MetaWorldScenes, symmetric_truths
-
 from kalm_perception.geometry import rigid, rotation_about_z
 
 

@@ -8,8 +8,8 @@ import time
 import pytest
 from rclpy.action import ActionServer
 
-from kalm_runtime.action_client import ActionClient
 from kalm_msgs.action import RunSkill
+from kalm_runtime.action_client import ActionClient
 from tests.ros_harness import RosHarness
 
 pytestmark = pytest.mark.graph
