@@ -16,7 +16,9 @@ from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
-from kalm_perception.registration import Registration, RegistrationConfig, position_window, yaw_window
+from kalm_perception.registration.config import RegistrationConfig
+from kalm_perception.registration.search import Registration
+from kalm_perception.registration.yaw import position_window, yaw_window
 from kalm_perception.skill import Skill, load_skill
 
 
@@ -46,10 +48,10 @@ class KeypointDetector:
         self.locator = locator
         # The yaws the object had across the demos (skills from before they were recorded: any yaw).
         self.admissible = yaw_window(self.skill.metadata.get("demo_yaws_deg", []),
-                                     self.matcher.registration_config.yaw_margin_deg)
+                                     self.matcher.registration_config.windows.yaw_margin_deg)
         # Where the object stood across the demos (older skills: anywhere).
         self.near = position_window(self.skill.metadata.get("demo_positions", []),
-                                    self.matcher.registration_config.position_margin)
+                                    self.matcher.registration_config.windows.position_margin)
 
     def detect(self, frame: RGBDFrame) -> Detection:
         """Raises ProposalError when a configured VLM gives no valid answer (the message names every attempt)."""

@@ -33,17 +33,12 @@ from kalm_perception.reference import (
     object_points,
     on_support,
 )
-from kalm_perception.registration import (
-    Registration,
-    RegistrationConfig,
-    YawSymmetry,
-    position_window,
-    remove_support_planes,
-    scene_cloud,
-    symmetric_poses,
-    yaw_of,
-    yaw_window,
-)
+from kalm_perception.registration.clouds import scene_cloud
+from kalm_perception.registration.config import RegistrationConfig
+from kalm_perception.registration.scene import remove_support_planes
+from kalm_perception.registration.search import Registration
+from kalm_perception.registration.symmetry import YawSymmetry, symmetric_poses
+from kalm_perception.registration.yaw import position_window, yaw_of, yaw_window
 from kalm_perception.segmentation import ScoredMask, filter_masks
 
 Progress = Callable[[str, float, str], None]  # (stage, overall progress in [0, 1], detail)
@@ -161,7 +156,7 @@ class DistillResult:
     message: str = ""
     demo_yaws_deg: list[float] = field(default_factory=list)  # the object's turn from the seed in each matched demo
     demo_positions: list[list[float]] = field(default_factory=list)  # the reference's centre in each matched demo
-    yaw_symmetry: str = "none"  # the reference's (`registration.YawSymmetry.label`)
+    yaw_symmetry: str = "none"  # the reference's (`registration.symmetry.YawSymmetry.label`)
     demo_order: list[int] = field(default_factory=list)  # the rows of `matches`: indices into run's demos, seed first
 
 
@@ -176,6 +171,27 @@ def sample_prompts(demo: Demo, proposal: CellProposal, grid, per_cell: int, rng:
             pick = rng.choice(len(u), size=min(per_cell, len(u)), replace=False)
             prompts += [(int(u[k] + u0), int(v[k] + v0)) for k in pick]
     return np.array(prompts, dtype=int).reshape(-1, 2)
+
+
+@dataclass
+class _Round:
+    """One round's inputs (demos[0] is the seed) and its share of the overall progress, [base, base + span]."""
+
+    demos: list[Demo]
+    contacts: list[np.ndarray | None]
+    task: str
+    record: RoundRecord
+    rng: np.random.Generator
+    base: float
+    span: float
+
+    @property
+    def seed(self) -> Demo:
+        return self.demos[0]
+
+    def at(self, fraction: float) -> float:
+        """The overall progress `fraction` of the way through this round."""
+        return self.base + fraction * self.span
 
 
 class Distiller:
@@ -236,62 +252,106 @@ class Distiller:
 
     def _round(self, demos: list[Demo], contacts: list[np.ndarray | None], task: str, record: RoundRecord,
                feedback: str, rng: np.random.Generator, base: float, proposal_round: int) -> DistillResult | None:
-        """One round with demos[0] as the seed (`proposal_round`: how many rounds this seed had before)."""
-        span = 1.0 / self.config.max_rounds
-        seed = demos[0]
-        self._stage("propose", base, f"round {record.index + 1} (seed {seed.name}): asking {self.proposer.name} "
-                                     "for cells")
-        try:
-            record.proposal = self._timed("propose", self.proposer.propose_cells, seed, task, proposal_round,
-                                          feedback)
-        except ProposalError as exc:
-            record.failure = f"proposal failed: {exc}"
+        """One round with demos[0] as the seed (`proposal_round`: how many rounds this seed had before); None
+        when a stage fails (`record.failure` says why)."""
+        this = _Round(demos, contacts, task, record, rng, base, 1.0 / self.config.max_rounds)
+        if not self._propose_cells(this, feedback, proposal_round):
             return None
-        self._stage("segment", base + 0.1 * span, f"cells {', '.join(record.proposal.cells)}")
-        prompts = sample_prompts(seed, record.proposal, self.proposer.grid, self.config.prompts_per_cell, rng)
+        segmented = self._segment(this)
+        if segmented is None:
+            return None
+        mask = self._choose_mask(this)
+        if mask is None:
+            return None
+        self._sample_candidates(this, mask)
+        reference, matcher = self._fuse_reference(this, mask, *segmented)
+        groups, registrations = self._verify(this, reference, matcher)
+        if not self._enough_verified(record):
+            return None
+        return self._result(this, reference, matcher, groups, registrations)
+
+    def _propose_cells(self, this: _Round, feedback: str, proposal_round: int) -> bool:
+        """The proposer's grid cells on the seed (`record.proposal`)."""
+        self._stage("propose", this.at(0.0), f"round {this.record.index + 1} (seed {this.seed.name}): asking "
+                                             f"{self.proposer.name} for cells")
+        try:
+            this.record.proposal = self._timed("propose", self.proposer.propose_cells, this.seed, this.task,
+                                               proposal_round, feedback)
+        except ProposalError as exc:
+            this.record.failure = f"proposal failed: {exc}"
+            return False
+        return True
+
+    def _segment(self, this: _Round) -> tuple[tuple[np.ndarray, np.ndarray], float | None] | None:
+        """Masks prompted in the proposed cells, filtered, without those on the table (`record.masks`); returns
+        the seed's scene cloud and the table's height, which the object's cut reuses."""
+        record, frame = this.record, this.seed.frame
+        self._stage("segment", this.at(0.1), f"cells {', '.join(record.proposal.cells)}")
+        prompts = sample_prompts(this.seed, record.proposal, self.proposer.grid, self.config.prompts_per_cell,
+                                 this.rng)
         if len(prompts) == 0:
             record.failure = f"no valid-depth pixel in cells {record.proposal.cells}"
             return None
-        raw = self._timed("segment", self.segmenter.segment, seed.frame, prompts)
+        raw = self._timed("segment", self.segmenter.segment, frame, prompts)
         masks = filter_masks(raw)
-        scene = scene_cloud(seed.frame, self.registration_config)  # for the table's height and the object's cut
+        scene = scene_cloud(frame, self.registration_config)
         support = remove_support_planes(scene[0], self.registration_config)[1]
-        flat = on_support(seed.frame, [m.mask for m in masks], support, self.registration_config)
+        flat = on_support(frame, [m.mask for m in masks], support, self.registration_config)
         record.masks, record.masks_on_support = [m for m, f in zip(masks, flat, strict=True) if not f], sum(flat)
         if not record.masks:
             record.failure = (f"no mask passed filtering ({len(raw)} raw masks from {len(prompts)} prompts, "
                               f"{record.masks_on_support} of those left lie on the table)")
             return None
+        return scene, support
+
+    def _choose_mask(self, this: _Round) -> np.ndarray | None:
+        """The proposer's mask (`record.choice`), valid-depth pixels only."""
+        record, frame = this.record, this.seed.frame
         try:
-            record.choice = self._timed("propose", self.proposer.choose_mask, seed.frame,
-                                        [m.mask for m in record.masks], task)
+            record.choice = self._timed("propose", self.proposer.choose_mask, frame, [m.mask for m in record.masks],
+                                        this.task)
         except ProposalError as exc:
             record.failure = f"mask choice failed: {exc}"
             return None
-        mask = record.masks[record.choice.index].mask & seed.frame.valid
-        self._stage("sample", base + 0.2 * span, f"mask {record.choice.index + 1}: {int(mask.sum())} pixels")
+        return record.masks[record.choice.index].mask & frame.valid
+
+    def _sample_candidates(self, this: _Round, mask: np.ndarray) -> None:
+        """N_c candidates in the mask by farthest point sampling (`record.candidates`, `record.candidate_pixels`)."""
+        record = this.record
+        self._stage("sample", this.at(0.2), f"mask {record.choice.index + 1}: {int(mask.sum())} pixels")
         v, u = np.nonzero(mask)
-        world = seed.frame.points_world()[v, u]
+        world = this.seed.frame.points_world()[v, u]
         chosen = self._timed("sample", farthest_points, world, self.config.num_candidates)
         record.candidates, record.candidate_pixels = world[chosen], np.stack([u[chosen], v[chosen]], axis=1)
 
-        obj_points, obj_colors, support = self._timed("reference", object_points, seed.frame, mask,
+    def _fuse_reference(self, this: _Round, mask: np.ndarray, scene: tuple[np.ndarray, np.ndarray],
+                        support: float | None) -> tuple[FusedReference, RegistrationMatcher]:
+        """The object holding the mask, fused with the other demos' views, and a matcher for it."""
+        obj_points, obj_colors, support = self._timed("reference", object_points, this.seed.frame, mask,
                                                       self.registration_config, support_height=support, scene=scene)
+        demos = this.demos
 
         def fused(i: int) -> None:
-            self._stage("verify", base + (0.25 + 0.35 * i / len(demos)) * span, f"fusing demo {i + 1}/{len(demos)}")
+            self._stage("verify", this.at(0.25 + 0.35 * i / len(demos)), f"fusing demo {i + 1}/{len(demos)}")
 
         reference = self._timed("reference", fuse_reference, [d.frame for d in demos], obj_points, obj_colors,
-                                self.registration_config, contacts, progress=fused, support_height=support)
-        matcher = RegistrationMatcher(reference.cloud, self.match_config, self.registration_config, support)
-        groups = make_groups(record.candidates, reference.cloud, self.match_config, rng)
+                                self.registration_config, this.contacts, progress=fused, support_height=support)
+        return reference, RegistrationMatcher(reference.cloud, self.match_config, self.registration_config, support)
+
+    def _verify(self, this: _Round, reference: FusedReference, matcher: RegistrationMatcher
+                ) -> tuple[KeypointGroups, list[tuple[Registration | None, float | None]]]:
+        """phi for every candidate in every other demo (`record.found`, `record.visible`, `record.reasons`,
+        `record.registration_scores`), then the run-time search's disagreements; returns the candidates' groups
+        and each verifying demo's registration with its score threshold."""
+        record, demos = this.record, this.demos
+        groups = make_groups(record.candidates, reference.cloud, self.match_config, this.rng)
         found, occluded, reasons, registrations = [], [], [], []
         record.registration_scores = [1.0]
         for i, demo in enumerate(demos[1:], start=1):
-            self._stage("verify", base + (0.6 + 0.35 * i / len(demos)) * span,
+            self._stage("verify", this.at(0.6 + 0.35 * i / len(demos)),
                         f"matching {len(groups.positions)} candidates in {demo.name}")
             registration, min_score = self._timed("verify", self._register_demo, matcher, reference, demo, i,
-                                                  contacts)
+                                                  this.contacts)
             matches = self._timed("verify", matcher.match, groups, demo.frame, "verify", registration, min_score)
             record.registration_scores.append(0.0 if registration is None else float(registration.score))
             found.append([m.found for m in matches])
@@ -299,21 +359,33 @@ class Distiller:
             reasons.append([m.reason for m in matches])
             registrations.append((registration, min_score))
         if self.config.runtime_tolerance > 0:
-            self._stage("verify", base + 0.95 * span, "searching every demo as run-time detection will")
+            self._stage("verify", this.at(0.95), "searching every demo as run-time detection will")
             self._timed("verify", runtime_disagreements, matcher, reference, demos, registrations, record.candidates,
                         self.config.runtime_tolerance, found, reasons)
         record.found, record.reasons = np.array(found, dtype=bool), reasons
         record.visible = ~np.array(occluded, dtype=bool)
+        return groups, registrations
+
+    def _enough_verified(self, record: RoundRecord) -> bool:
+        """Whether enough candidates passed (`record.kept`): found in at least 1 - delta of the demos that can see
+        them and visible in at least `min_visible`; at least gamma of them and `min_keypoints`."""
         rate = found_rate(record.found, record.visible)
         record.kept = (rate >= 1.0 - self.config.delta) & \
             (record.visible.mean(axis=0) >= self.config.min_visible)
         kept = int(record.kept.sum())
         if kept / len(rate) < self.config.gamma or kept < self.config.min_keypoints:
-            common = _most_common([r for per_demo in reasons for r in per_demo if r])
+            common = _most_common([r for per_demo in record.reasons for r in per_demo if r])
             record.failure = (f"{kept}/{len(rate)} candidates verified (need >= {self.config.gamma:.0%} and >= "
                               f"{self.config.min_keypoints}); most common rejection: {common}")
-            return None
-        self._stage("write", base + span, f"{kept} candidates verified")
+            return False
+        return True
+
+    def _result(self, this: _Round, reference: FusedReference, matcher: RegistrationMatcher, groups: KeypointGroups,
+                registrations: list[tuple[Registration | None, float | None]]) -> DistillResult:
+        """The round's keypoints (farthest points among the kept candidates) and each demo's matches of them."""
+        record, demos = this.record, this.demos
+        kept, total = int(record.kept.sum()), len(record.kept)
+        self._stage("write", this.at(1.0), f"{kept} candidates verified")
         kept_index = np.nonzero(record.kept)[0]
         pick = kept_index[farthest_points(record.candidates[kept_index], self.config.num_keypoints)]
         keypoint_groups = KeypointGroups(groups.positions[pick], groups.colors[pick], groups.neighbours[pick],
@@ -327,9 +399,9 @@ class Distiller:
         placed = [r for (r, _), per_demo in zip(registrations, matches[1:], strict=True)
                   if r is not None and any(m.found for m in per_demo)]
         yaws, positions = demo_poses(reference, placed)
-        return DistillResult(task, True, [], record.candidates[pick], record.candidate_pixels[pick], keypoint_groups,
-                             reference, matches,
-                             message=f"{len(pick)} keypoints from {kept}/{len(rate)} verified candidates in round "
+        return DistillResult(this.task, True, [], record.candidates[pick], record.candidate_pixels[pick],
+                             keypoint_groups, reference, matches,
+                             message=f"{len(pick)} keypoints from {kept}/{total} verified candidates in round "
                                      f"{record.index + 1}", demo_yaws_deg=yaws, demo_positions=positions,
                              yaw_symmetry="none" if matcher.symmetry is None else matcher.symmetry.label)
 
@@ -348,7 +420,7 @@ class Distiller:
         if has_contacts:
             config = matcher.registration_config
             extra += contact_hypotheses(contacts[0], contacts[i])
-            admissible = carries_contact(contacts[0], contacts[i], config.contact_tolerance)
+            admissible = carries_contact(contacts[0], contacts[i], config.windows.contact_tolerance)
             near = near_contact(contacts[i], matcher.reference, config)
         registration = matcher.register(demo.frame, extra or None, search=known is None, admissible=admissible,
                                         near=near)
@@ -388,8 +460,8 @@ def runtime_disagreements(matcher: RegistrationMatcher, reference: FusedReferenc
     if len(placed) < 2:
         return
     yaws, positions = demo_poses(reference, placed)
-    config = matcher.registration_config
-    admissible, near = yaw_window(yaws, config.yaw_margin_deg), position_window(positions, config.position_margin)
+    windows = matcher.registration_config.windows
+    admissible, near = yaw_window(yaws, windows.yaw_margin_deg), position_window(positions, windows.position_margin)
     for j, (demo, (registration, _)) in enumerate(zip(demos[1:], registrations, strict=True)):
         if registration is None or not any(found[j]):
             continue

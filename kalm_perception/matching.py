@@ -1,6 +1,6 @@
 """Wide-baseline phi: locate keypoints through an object-level registration, then check each one locally.
 
-phi(k, I) registers the skill's reference object cloud into I (`registration.register`, computed once per image
+phi(k, I) registers the skill's reference object cloud into I (`registration.search.register`, computed once per image
 for all keypoints), transfers k and its N' group neighbours (within r of k on the reference), and checks them
 against I's depth and colour: a point is *confirmed* (I sees a surface of the right colour at its predicted
 depth), *occluded* (something nearer hides it), *seen past* (I sees farther: the transfer is wrong there) or
@@ -19,18 +19,12 @@ import numpy as np
 
 from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame, in_image, invert, project, transform_points
-from kalm_perception.registration import (
-    ObjectCloud,
-    Registration,
-    RegistrationConfig,
-    SceneCrop,
-    colours_agree,
-    register,
-    retried,
-    scaled_grid,
-    scene_crop,
-    yaw_symmetry,
-)
+from kalm_perception.registration.clouds import ObjectCloud, SceneCrop, scene_crop
+from kalm_perception.registration.config import RegistrationConfig
+from kalm_perception.registration.hypotheses import scaled_grid
+from kalm_perception.registration.scoring import colours_agree
+from kalm_perception.registration.search import Registration, SearchConstraints, register, retried
+from kalm_perception.registration.symmetry import yaw_symmetry
 
 CONFIRMED, OCCLUDED, SEEN_PAST, OUTSIDE = "confirmed", "occluded", "seen past", "outside the image"
 
@@ -41,7 +35,7 @@ class MatchConfig:
     neighbour_radius: float = 0.02  # r (m)
     depth_tolerance: float = 0.015  # |observed - predicted depth| for "confirmed" (m)
     colour_tolerance: float = 0.3
-    hue_tolerance_deg: float = 12.0  # or this close in hue (registration.colours_agree)
+    hue_tolerance_deg: float = 12.0  # or this close in hue (registration.scoring.colours_agree)
     confirm_window: int = 1         # pixels around the predicted one that may confirm it
     group_majority: float = 0.5     # strictly more than this fraction must agree
     min_registration_score: float = 0.2
@@ -123,27 +117,26 @@ class RegistrationMatcher:
                near: tuple[np.ndarray, float] | None = None, region: np.ndarray | None = None
                ) -> Registration | None:
         """The run-time search (no contact cue): `register` within the yaw and position windows; for a small
-        object that registers under accept_score, the better of that and a search on a finer grid (`scaled_grid`).
-        Meta-World's side button (0.15 m) seen from above found its half turn on the 2.5 cm grid while the truth
-        scored 0.57-0.72; the finer grid halved its detection failures (8 -> 4). Distilling on it lost the
-        button's views from above (28 failures), so demos register on the plain grid. Only the part of the view
-        the position window lets the object reach is searched (`scene_crop`)."""
+        object that registers under accept_score, the better of that and a search on a finer grid (`scaled_grid`),
+        since a small object's turns can outscore its truth on the plain grid. Demos register on the plain grid:
+        distilling on the finer one lost views. Only the part of the view the position window lets the object
+        reach is searched (`scene_crop`)."""
         crop = scene_crop(near, self.reference, self.registration_config, self.support_height)
         registration = self.register(frame, region=region, admissible=admissible, near=near, crop=crop)
         if self.fine_grid is None:
             return registration
         return retried(registration, lambda: self.register(frame, region=region, admissible=admissible, near=near,
                                                            config=self.fine_grid, crop=crop),
-                       self.fine_grid.accept_score)
+                       self.fine_grid.acceptance.accept_score)
 
     def register(self, frame: RGBDFrame, extra: list[np.ndarray] | None = None, search: bool = True,
                  admissible: Callable[[np.ndarray], bool] | None = None, region: np.ndarray | None = None,
                  near: tuple[np.ndarray, float] | None = None, config: RegistrationConfig | None = None,
                  crop: SceneCrop | None = None) -> Registration | None:
         """`register` of the reference in `frame`, with the matcher's config unless `config` is given."""
-        return register(self.reference, frame, config or self.registration_config, extra=extra, search=search,
-                        support_height=self.support_height, admissible=admissible, region=region,
-                        symmetry=self.symmetry, near=near, crop=crop)
+        constraints = SearchConstraints(extra=extra, search=search, support_height=self.support_height,
+                                        admissible=admissible, region=region, symmetry=self.symmetry, near=near)
+        return register(self.reference, frame, config or self.registration_config, constraints, crop=crop)
 
     def match(self, groups: KeypointGroups, frame: RGBDFrame, mode: str, registration: Registration | None,
               min_score: float | None = None) -> list[Match]:

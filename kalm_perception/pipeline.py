@@ -84,7 +84,7 @@ def distill_demos(demos: list[Demo], request: DistillRequest, progress: Progress
     fpfh = features.geometry.fpfh[voxels]
     backends = {"vlm": proposer.name, "segmenter": segmenter.name, "features": descriptor_backend.name}
     parameters = {"distill": vars(distiller.config), "match": vars(distiller.match_config),
-                  "registration": {k: v for k, v in vars(distiller.registration_config).items()}}
+                  "registration": distiller.registration_config.settings()}
     out = write_skill(request.out_dir, name, result, [d.frame for d in demos], proposer.grid, descriptors, fpfh,
                       backends, parameters)
     progress("write", 1.0, f"wrote {out}")

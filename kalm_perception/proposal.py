@@ -153,7 +153,9 @@ def find_contacts(demo: Demo, count: int = 3, min_separation: float = 0.05, igno
     """
     from scipy.spatial import cKDTree
 
-    from kalm_perception.registration import RegistrationConfig, remove_support_planes, scene_cloud
+    from kalm_perception.registration.clouds import scene_cloud
+    from kalm_perception.registration.config import RegistrationConfig
+    from kalm_perception.registration.scene import remove_support_planes
 
     frame = demo.frame
     path = np.asarray(demo.ee_positions, dtype=float)

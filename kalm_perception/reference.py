@@ -23,17 +23,12 @@ from kalm_perception.geometry import (
     seen_at,
     transform_points,
 )
-from kalm_perception.registration import (
-    ObjectCloud,
-    RegistrationConfig,
-    clusters,
-    make_object_cloud,
-    register,
-    remove_support_planes,
-    scene_cloud,
-)
+from kalm_perception.registration.clouds import ObjectCloud, make_object_cloud, scene_cloud
+from kalm_perception.registration.config import RegistrationConfig
+from kalm_perception.registration.scene import clusters, remove_support_planes
+from kalm_perception.registration.search import SearchConstraints, register
 
-# DBSCAN radius that keeps an object in one piece (detection clusters finer, see registration).
+# DBSCAN radius that keeps an object in one piece (detection clusters finer: `ClusterConfig.cluster_eps`).
 OBJECT_EPS = 0.025
 
 
@@ -61,7 +56,7 @@ def on_support(frame: RGBDFrame, masks: list[np.ndarray], support: float | None,
     flags = []
     for mask in masks:
         z = heights[mask & frame.valid]
-        flags.append(bool(len(z)) and float(np.mean(z <= support + config.plane_distance)) >= fraction)
+        flags.append(bool(len(z)) and float(np.mean(z <= support + config.support.plane_distance)) >= fraction)
     return flags
 
 
@@ -92,10 +87,10 @@ def object_points(frame: RGBDFrame, mask: np.ndarray, config: RegistrationConfig
     if len(mask_points) == 0:
         raise ValueError(f"{frame.name}: the chosen mask has no pixel with valid depth")
     kept = np.nonzero(keep)[0]
-    coarse = replace(config, cluster_eps=object_eps)
+    coarse = object_clusters(config, object_eps)
     groups = [kept[g] for g in clusters(points[kept], coarse)] if len(kept) else []
     tree = cKDTree(mask_points)
-    overlaps = [int(np.isfinite(tree.query(points[g], distance_upper_bound=config.voxel * 1.5)[0]).sum())
+    overlaps = [int(np.isfinite(tree.query(points[g], distance_upper_bound=config.cloud.voxel * 1.5)[0]).sum())
                 for g in groups]
     if not groups or max(overlaps) == 0:
         return mask_points, frame.rgb[mask & frame.valid].astype(float) / 255.0, support
@@ -117,6 +112,11 @@ def object_points(frame: RGBDFrame, mask: np.ndarray, config: RegistrationConfig
     return points[index], colors[index], support
 
 
+def object_clusters(config: RegistrationConfig, object_eps: float) -> RegistrationConfig:
+    """`config` clustering at `object_eps` (an object in one piece)."""
+    return replace(config, clusters=replace(config.clusters, cluster_eps=object_eps))
+
+
 def contact_hypotheses(contact_reference: np.ndarray, contact_demo: np.ndarray, steps: int = 24) -> list[np.ndarray]:
     """Yaw-grid transforms that map the reference contact point onto the demo's."""
     out = []
@@ -131,16 +131,16 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
                    progress=None, support_height: float | None = None,
                    bound_margin: float = 0.05) -> FusedReference:
     """Register demos 1..N-1 in order to the growing reference and add those registered at least
-    `config.fuse_score` well.
+    `config.acceptance.fuse_score` well.
 
     With contacts (where each demo's gripper touched the scene: the same part of the object in every demo), a
-    registration must carry the seed's contact onto the demo's within `config.contact_tolerance`; this rejects the
-    90/180-degree flips that fit the geometry equally well.
+    registration must carry the seed's contact onto the demo's within `config.windows.contact_tolerance`; this
+    rejects the 90/180-degree flips that fit the geometry equally well.
     """
     contacts = contacts or [None] * len(frames)
     # Each view's normals toward its own camera make the fused cloud's `outward` normals (`faces_camera`).
     points, colors = [seed_points], [seed_colors]
-    normals = [estimate_normals(seed_points, 3 * config.voxel, toward=frames[0].camera_position)]
+    normals = [estimate_normals(seed_points, 3 * config.cloud.voxel, toward=frames[0].camera_position)]
     cloud = make_object_cloud(seed_points, seed_colors, config, frames[0].camera_position)
     # New views may complete the seed's object, not grow it: a box around the seed object bounds what is added.
     bounds = (seed_points.min(axis=0) - bound_margin, seed_points.max(axis=0) + bound_margin)
@@ -151,10 +151,10 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
         extra, admissible, near = None, None, None
         if contacts[0] is not None and contacts[i] is not None:
             extra = contact_hypotheses(contacts[0], contacts[i])
-            admissible = carries_contact(contacts[0], contacts[i], config.contact_tolerance)
+            admissible = carries_contact(contacts[0], contacts[i], config.windows.contact_tolerance)
             near = near_contact(contacts[i], cloud, config)
-        result = register(cloud, frames[i], config, seed=i, extra=extra, support_height=support_height,
-                          admissible=admissible, near=near)
+        constraints = SearchConstraints(extra=extra, support_height=support_height, admissible=admissible, near=near)
+        result = register(cloud, frames[i], config, constraints, seed=i)
         if progress is not None:
             progress(i)
         if result is None:
@@ -163,7 +163,7 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
             continue
         transforms.append(result.transform)
         scores.append(result.score)
-        if result.score < config.fuse_score:
+        if result.score < config.acceptance.fuse_score:
             continue
         demo_points, demo_colors = _explained_cluster(frames[i], result.transform, cloud, bounds, config,
                                                       support_height)
@@ -172,7 +172,7 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
             back = invert(result.transform)
             points.append(transform_points(back, demo_points))
             colors.append(demo_colors)
-            demo_normals = estimate_normals(demo_points, 3 * config.voxel, toward=frames[i].camera_position)
+            demo_normals = estimate_normals(demo_points, 3 * config.cloud.voxel, toward=frames[i].camera_position)
             normals.append(demo_normals @ back[:3, :3].T)
             cloud = make_object_cloud(np.concatenate(points), np.concatenate(colors), config,
                                       outward=np.concatenate(normals))
@@ -183,7 +183,7 @@ def fuse_reference(frames: list[RGBDFrame], seed_points: np.ndarray, seed_colors
 def near_contact(contact: np.ndarray, cloud: ObjectCloud, config: RegistrationConfig) -> tuple[np.ndarray, float]:
     """`register`'s `near` for a demo with a contact cue: the object lies within its own diagonal of the cue, plus
     `contact_radius` (a cue is where the gripper came nearest, a few centimetres off the surface at most)."""
-    return contact, config.contact_radius + cloud.diagonal
+    return contact, config.windows.contact_radius + cloud.diagonal
 
 
 def carries_contact(seed_contact: np.ndarray, demo_contact: np.ndarray, tolerance: float
@@ -199,7 +199,7 @@ def _drop_static(points: np.ndarray, colors: np.ndarray, T: np.ndarray, seed: RG
     if len(points) == 0:
         return points, colors
     moved = np.linalg.norm(transform_points(invert(T), points) - points, axis=1) > min_motion
-    static = seen_at(seed, points, config.free_space_margin)[0] & moved
+    static = seen_at(seed, points, config.scoring.free_space_margin)[0] & moved
     return points[~static], colors[~static]
 
 
@@ -213,9 +213,9 @@ def _explained_cluster(frame: RGBDFrame, T: np.ndarray, cloud: ObjectCloud,
     kept = np.nonzero(keep)[0]
     moved = cKDTree(transform_points(T, cloud.points))
     best, best_overlap = None, 0
-    for group in clusters(points[kept], replace(config, cluster_eps=object_eps)):
+    for group in clusters(points[kept], object_clusters(config, object_eps)):
         index = kept[group]
-        distance, _ = moved.query(points[index], distance_upper_bound=config.inlier_distance)
+        distance, _ = moved.query(points[index], distance_upper_bound=config.ransac.inlier_distance)
         overlap = int(np.isfinite(distance).sum())
         if overlap > best_overlap:
             best, best_overlap = index, overlap

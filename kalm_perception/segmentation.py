@@ -119,7 +119,9 @@ class OfflineSegmenter:
         """(H, W) 3-D object components: DBSCAN clusters above the support plane (-1 elsewhere)."""
         from scipy.spatial import cKDTree
 
-        from kalm_perception.registration import RegistrationConfig, clusters, remove_support_planes, scene_cloud
+        from kalm_perception.registration.clouds import scene_cloud
+        from kalm_perception.registration.config import RegistrationConfig
+        from kalm_perception.registration.scene import clusters, remove_support_planes
 
         config = RegistrationConfig()
         points, _ = scene_cloud(frame, config)
@@ -130,7 +132,7 @@ class OfflineSegmenter:
         for number, group in enumerate(clusters(points[kept], config)):
             voxel_label[kept[group]] = number
         valid = frame.valid
-        distance, nearest = cKDTree(points).query(frame.points_world()[valid], distance_upper_bound=config.voxel)
+        distance, nearest = cKDTree(points).query(frame.points_world()[valid], distance_upper_bound=config.cloud.voxel)
         found = np.isfinite(distance)
         pixel_labels = np.full(len(found), -1, dtype=np.int64)
         pixel_labels[found] = voxel_label[nearest[found]]

@@ -23,7 +23,7 @@ from kalm_perception.distill import DistillResult, RoundRecord, found_rate
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import KeypointGroups
 from kalm_perception.proposal import Grid, draw_grid, draw_masks
-from kalm_perception.registration import ObjectCloud
+from kalm_perception.registration.clouds import ObjectCloud
 
 FORMAT_VERSION = 1
 

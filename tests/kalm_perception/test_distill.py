@@ -9,7 +9,7 @@ from kalm_perception.detect import KeypointDetector
 from kalm_perception.distill import DistillationError, DistillConfig, Distiller
 from kalm_perception.geometry import transform_points
 from kalm_perception.proposal import CellProposal, Demo, Grid, MaskChoice, OpenAIProposer, ProposalError
-from kalm_perception.registration import RegistrationConfig
+from kalm_perception.registration.config import CloudConfig, ClusterConfig, RegistrationConfig, SupportConfig
 from kalm_perception.segmentation import OfflineSegmenter
 from kalm_perception.skill import SkillError, load_skill, write_skill
 from tests.kalm_perception.perception_scenes import OBJECT, Part, clutter_mask, copy_at, object_pose, orbit, render
@@ -17,7 +17,9 @@ from tests.kalm_perception.stub_vlm import StubChat
 
 CLUTTER = [Part((0.08, 0.08, 0.06), (-0.35, 0.15, 0.0), (200, 60, 200))]  # only in the seeding demo
 HANDLE = np.array([0.0, -0.06, 0.06])
-REGISTRATION = RegistrationConfig(voxel=0.006, fpfh_radius=0.03, plane_min_points=100, min_cluster_points=30)
+REGISTRATION = RegistrationConfig(cloud=CloudConfig(voxel=0.006, fpfh_radius=0.03),
+                                  support=SupportConfig(plane_min_points=100),
+                                  clusters=ClusterConfig(min_cluster_points=30))
 POSES = [(0, (0.0, 0.0), -70), (35, (0.05, 0.02), -40), (-30, (-0.04, 0.03), -100), (60, (0.02, -0.03), -80)]
 
 
@@ -120,12 +122,13 @@ def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
 def test_a_small_object_registered_weakly_is_searched_again_on_a_finer_grid(distilled, tmp_path):
     """Detection of a reference under about 0.3 m across: a registration under accept_score is tried again on
     the finer grid and the better one kept; a good one is kept as it is (one search)."""
-    from kalm_perception.registration import Registration, scaled_grid
+    from kalm_perception.registration.hypotheses import scaled_grid
+    from kalm_perception.registration.search import Registration
 
     skill = load_skill(written(distilled, tmp_path))
     detector = KeypointDetector(skill, registration_config=REGISTRATION)
     fine = scaled_grid(skill.reference, REGISTRATION)
-    assert skill.reference.diagonal < 0.3 and fine.grid_voxel < REGISTRATION.grid_voxel
+    assert skill.reference.diagonal < 0.3 and fine.coarse.grid_voxel < REGISTRATION.coarse.grid_voxel
     frame, _ = render(orbit(-130, 50), object_pose(0), name="view")
     asked = []
 
@@ -141,8 +144,8 @@ def test_a_small_object_registered_weakly_is_searched_again_on_a_finer_grid(dist
     detector.matcher.register = scores(0.1, 0.05)
     assert detector.register(frame, None).score == 0.1 and asked == [None, fine]  # the better of the two
     asked.clear()
-    detector.matcher.register = scores(REGISTRATION.accept_score, 0.9)
-    assert detector.register(frame, None).score == REGISTRATION.accept_score and asked == [None]
+    detector.matcher.register = scores(REGISTRATION.acceptance.accept_score, 0.9)
+    assert detector.register(frame, None).score == REGISTRATION.acceptance.accept_score and asked == [None]
 
 
 def test_run_time_vlm_says_which_object_to_detect(distilled, tmp_path, stub):
@@ -257,7 +260,7 @@ def test_verification_counts_a_candidate_the_run_time_search_places_elsewhere_as
 
     from kalm_perception.distill import runtime_disagreements
     from kalm_perception.geometry import rigid
-    from kalm_perception.registration import Registration
+    from kalm_perception.registration.search import Registration
 
     candidates = np.array([[0.0, 0.0, 0.1], [0.1, 0.0, 0.1], [0.0, 0.1, 0.1]])
     shifted = rigid(np.eye(3), np.array([0.05, 0.0, 0.0]))
@@ -291,7 +294,8 @@ def test_a_yaw_symmetric_reference_is_checked_at_the_turn_nearest_its_registrati
 
     from kalm_perception.distill import runtime_disagreements
     from kalm_perception.geometry import rigid, rotation_about_z
-    from kalm_perception.registration import Registration, YawSymmetry
+    from kalm_perception.registration.search import Registration
+    from kalm_perception.registration.symmetry import YawSymmetry
 
     candidates = np.array([[0.1, 0.0, 0.1], [-0.1, 0.0, 0.1], [0.0, 0.05, 0.1]])
     half_turn = rigid(rotation_about_z(np.pi), np.zeros(3))
@@ -318,7 +322,8 @@ def test_a_mask_on_the_table_is_dropped_before_the_choice():
     a mask lying on it is dropped before the proposer chooses, counted in the round's record, and a round
     whose masks all lie on it fails saying so."""
     from kalm_perception.reference import on_support
-    from kalm_perception.registration import remove_support_planes, scene_cloud
+    from kalm_perception.registration.clouds import scene_cloud
+    from kalm_perception.registration.scene import remove_support_planes
     from kalm_perception.segmentation import ScoredMask
 
     demos = make_demos()

@@ -5,25 +5,20 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from kalm_perception.geometry import RGBDFrame, rigid, transform_points
+from kalm_perception.geometry import RGBDFrame, rigid, rotation_about_z, transform_points
 from kalm_perception.matching import MatchConfig, RegistrationMatcher, make_groups
 from kalm_perception.reference import fuse_reference
-from kalm_perception.registration import (
-    RegistrationConfig,
-    SceneScorer,
-    colours_agree,
-    flip_alternatives,
-    make_object_cloud,
-    plausible_clusters,
-    register,
-    rotation_about_z,
-    scene_cloud,
-    scene_crop,
-)
+from kalm_perception.registration.clouds import make_object_cloud, scene_cloud, scene_crop
+from kalm_perception.registration.config import CloudConfig, ClusterConfig, RegistrationConfig, SupportConfig
+from kalm_perception.registration.scene import plausible_clusters
+from kalm_perception.registration.scoring import SceneScorer, colours_agree
+from kalm_perception.registration.search import SearchConstraints, flip_alternatives, register
 from tests.kalm_perception.perception_scenes import clutter_mask, copy_at, object_pose, orbit, render
 
 HANDLE = np.array([0.0, -0.06, 0.06])
-CONFIG = RegistrationConfig(voxel=0.006, fpfh_radius=0.03, plane_min_points=100, min_cluster_points=30)
+CONFIG = RegistrationConfig(cloud=CloudConfig(voxel=0.006, fpfh_radius=0.03),
+                            support=SupportConfig(plane_min_points=100),
+                            clusters=ClusterConfig(min_cluster_points=30))
 
 
 def reference_from(views, pose):
@@ -85,7 +80,7 @@ def test_the_quarter_turns_are_searched_beyond_the_winners_own_centre():
 def test_only_turns_the_yaw_window_can_admit_are_tried():
     """At run time the demos' yaw window rules most quarter turns out: they are not searched and refined only
     for the caller to drop them."""
-    from kalm_perception.registration import YawWindow, yaw_of
+    from kalm_perception.registration.yaw import YawWindow, yaw_of
 
     reference, scorer, centre = scored_view()
     above = scorer.frame.valid & (scorer.frame.points_world()[..., 2] > 0.004)
@@ -101,17 +96,17 @@ def test_only_turns_the_yaw_window_can_admit_are_tried():
 def test_fpfh_ransac_runs_only_when_the_grid_does_not_register(monkeypatch):
     """The target's FPFH and RANSAC cost 60-90 ms a view at run time and changed no cell detection: they are
     computed only when the grid's and the caller's hypotheses refine under accept_score."""
-    import kalm_perception.registration as registration
+    import kalm_perception.registration.search as search
 
     calls = []
-    original = registration.ransac_hypotheses
-    monkeypatch.setattr(registration, "ransac_hypotheses", lambda *a, **k: calls.append(1) or original(*a, **k))
+    original = search.ransac_hypotheses
+    monkeypatch.setattr(search, "ransac_hypotheses", lambda *a, **k: calls.append(1) or original(*a, **k))
     pose_ref = object_pose(0)
     reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
     frame, _ = render(orbit(-40, 45), object_pose(30, (0.05, -0.03)), name="scene")
-    assert register(reference, frame, replace(CONFIG, hue_tolerance_deg=0.0)) is not None
+    assert register(reference, frame, CONFIG.with_settings(hue_tolerance_deg=0.0)) is not None
     assert calls == []
-    unreachable = replace(CONFIG, hue_tolerance_deg=0.0, accept_score=1.01)
+    unreachable = CONFIG.with_settings(hue_tolerance_deg=0.0, accept_score=1.01)
     assert register(reference, frame, unreachable) is not None
     assert len(calls) >= 1
 
@@ -119,7 +114,7 @@ def test_fpfh_ransac_runs_only_when_the_grid_does_not_register(monkeypatch):
 def wall_clouds(thickness: float = 0.012):
     """A wall's two faces (x = 0 facing -x, x = thickness facing +x) standing on a floor in front of it, as an
     reference with outward normals, and what a camera at x = -1 sees of it (the outer face and the floor)."""
-    from kalm_perception.registration import ObjectCloud
+    from kalm_perception.registration.clouds import ObjectCloud
 
     y, z = np.mgrid[-0.1:0.1:0.005, 0.005:0.15:0.005].reshape(2, -1)
     outer = np.c_[np.zeros(len(y)), y, z]
@@ -139,14 +134,15 @@ def wall_clouds(thickness: float = 0.012):
 def test_icp_fits_only_the_faces_turned_toward_the_camera():
     """The inside of a wall, in the reference from a demo on the other side, lies the wall's thickness behind the
     outside this camera sees: ICP must not pull the one onto the other (the cell's drawer-close, 1.6 cm off)."""
-    from kalm_perception.registration import faces_camera, icp_refine
+    from kalm_perception.registration.clouds import faces_camera
+    from kalm_perception.registration.icp import icp_refine
 
     reference, scene = wall_clouds()
     camera = np.array([-1.0, 0.0, 0.1])
     facing = faces_camera(reference, np.eye(4), camera)
     inner = reference.points[:, 0] > 0.006
     assert not facing[inner].any() and facing[~inner].all()
-    config = replace(CONFIG, icp_iterations=30)
+    config = CONFIG.with_settings(icp_iterations=30)
     culled = icp_refine(reference, scene, np.eye(4), config, keep_height=True, camera=camera)
     every = icp_refine(reference, scene, np.eye(4), config, keep_height=True)
     assert abs(culled[0, 3]) < 1e-3
@@ -158,7 +154,7 @@ def handle_clouds(step: float = 0.004, length: float = 0.15, radius: float = 0.0
     """A cylindrical handle along x, whole with both end caps, as the reference, and what a camera in front of
     its +x end sees of it (the near half and that cap), as the scene."""
     from kalm_perception.geometry import estimate_normals
-    from kalm_perception.registration import ObjectCloud
+    from kalm_perception.registration.clouds import ObjectCloud
 
     x, angle = np.meshgrid(np.arange(-length / 2, length / 2 + 1e-9, step), np.arange(0, 2 * np.pi, step / radius),
                            indexing="ij")
@@ -180,10 +176,10 @@ def handle_clouds(step: float = 0.004, length: float = 0.15, radius: float = 0.0
 def test_the_final_fit_holds_a_slide_along_a_handle_that_point_to_plane_leaves_free():
     """Seen along its length with one end cap, a handle barely resists a slide along itself under point-to-plane
     ICP (Meta-World's lever slid 8.5 mm, sd over 100 views); the final fit's plane-to-plane stage holds it."""
-    from kalm_perception.registration import icp_refine
+    from kalm_perception.registration.icp import icp_refine
 
     reference, scene = handle_clouds()
-    config = replace(CONFIG, icp_iterations=30)
+    config = CONFIG.with_settings(icp_iterations=30)
     plane, final = [], []
     for slide in (0.004, 0.008, 0.012):  # starts off along the handle's axis
         start = rigid(np.eye(3), [slide, 0.0, 0.0])
@@ -194,7 +190,7 @@ def test_the_final_fit_holds_a_slide_along_a_handle_that_point_to_plane_leaves_f
 
 
 def test_faces_seen_edge_on_stay_and_faces_clearly_turned_away_go():
-    from kalm_perception.registration import ObjectCloud, faces_camera
+    from kalm_perception.registration.clouds import ObjectCloud, faces_camera
 
     angles = np.radians([0.0, 80.0, 100.0, 110.0, 160.0])  # between each outward normal and the way to the camera
     outward = np.c_[np.cos(angles), np.sin(angles), np.zeros(len(angles))]
@@ -205,19 +201,19 @@ def test_faces_seen_edge_on_stay_and_faces_clearly_turned_away_go():
 def test_only_the_final_fit_leaves_out_faces_turned_away(monkeypatch):
     """Culling in every hypothesis' coarse ICP changed which hypothesis won (Meta-World's drawer, 95 -> 77% within
     2 cm): register passes the camera to the final fit alone."""
-    import kalm_perception.registration as registration
+    import kalm_perception.registration.search as search
 
     cameras = []
-    original = registration.icp_refine
+    original = search.icp_refine
 
     def recording(*args, camera=None, **kwargs):
         cameras.append(camera)
         return original(*args, camera=camera, **kwargs)
 
-    monkeypatch.setattr(registration, "icp_refine", recording)
+    monkeypatch.setattr(search, "icp_refine", recording)
     reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], object_pose(0))
     frame, _ = render(orbit(-40, 45), object_pose(30, (0.05, -0.03)), name="scene")
-    assert register(reference, frame, replace(CONFIG, hue_tolerance_deg=0.0)) is not None
+    assert register(reference, frame, CONFIG.with_settings(hue_tolerance_deg=0.0)) is not None
     assert len(cameras) > 2 and all(c is None for c in cameras[:-1])
     np.testing.assert_allclose(cameras[-1], frame.camera_position)
 
@@ -226,14 +222,14 @@ def test_the_batched_scorer_agrees_with_the_single_one():
     """SceneScorer.many (the grid search) gives each transform the score SceneScorer gives it alone, when
     the single scorer counts the reference's hidden faces too (the grid search does)."""
     reference, scorer, centre = scored_view()
-    scorer = SceneScorer(scorer.frame, replace(CONFIG, self_occlusion_margin=np.inf))
+    scorer = SceneScorer(scorer.frame, CONFIG.with_settings(self_occlusion_margin=np.inf))
     transforms = []
     for yaw, shift in ((0.0, 0.0), (0.3, 0.01), (np.pi, 0.0), (1.0, 0.05), (0.0, 2.0)):  # the last is out of view
         T = np.eye(4)
         T[:3, :3] = rotation_about_z(yaw)
         T[:3, 3] = centre - T[:3, :3] @ centre + [shift, 0.0, 0.0]
         transforms.append(T)
-    batched = scorer.many(reference.points, reference.colors, np.array(transforms), CONFIG.free_space_margin)
+    batched = scorer.many(reference.points, reference.colors, np.array(transforms), CONFIG.scoring.free_space_margin)
     single = [scorer(reference, T)[0] for T in transforms]
     assert np.allclose(batched, single, atol=0.02)
     assert batched[0] > 0.5 and batched[-1] == -1.0
@@ -257,7 +253,7 @@ def test_faces_the_camera_cannot_see_are_not_scored(elevation):
     pose = object_pose(0)
     reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose)
     frame, _ = render(orbit(-60, elevation), pose, name="scene")
-    with_hidden = SceneScorer(frame, replace(CONFIG, self_occlusion_margin=np.inf))(reference, np.eye(4))[0]
+    with_hidden = SceneScorer(frame, CONFIG.with_settings(self_occlusion_margin=np.inf))(reference, np.eye(4))[0]
     visible_only = SceneScorer(frame, CONFIG)(reference, np.eye(4))[0]
     assert visible_only > with_hidden + 0.15
     assert visible_only > 0.5
@@ -316,7 +312,7 @@ def test_a_face_lit_brighter_than_in_the_demos_still_confirms_the_placement():
     frame = scorer.frame
     brighter = np.clip(frame.rgb.astype(float) * 1.7, 0, 255).astype(np.uint8)
     lit = RGBDFrame(brighter, frame.depth, frame.K, frame.T_world_cam, name="lit")
-    assert SceneScorer(lit, replace(CONFIG, hue_tolerance_deg=0.0))(reference, np.eye(4))[0] < 0.3
+    assert SceneScorer(lit, CONFIG.with_settings(hue_tolerance_deg=0.0))(reference, np.eye(4))[0] < 0.3
     assert SceneScorer(lit, CONFIG)(reference, np.eye(4))[0] > 0.5
     swapped = RGBDFrame(frame.rgb[..., [2, 0, 1]].copy(), frame.depth, frame.K, frame.T_world_cam, name="hues")
     assert SceneScorer(swapped, CONFIG)(reference, np.eye(4))[0] < 0.3
@@ -325,21 +321,21 @@ def test_a_face_lit_brighter_than_in_the_demos_still_confirms_the_placement():
 def test_hue_is_tried_only_when_rgb_does_not_register(monkeypatch):
     """In the demos' light RGB alone registers (one pass, no hue); a frame lit brighter than the demos, which RGB
     scores under accept_score, is registered by the second, hue-tolerant pass."""
-    import kalm_perception.registration as registration
+    import kalm_perception.registration.search as search
 
     reference, scorer, _ = scored_view()
     frame = scorer.frame
     passes = []
-    real = registration.register_with
-    monkeypatch.setattr(registration, "register_with",
-                        lambda *a, **k: passes.append(a[2].hue_tolerance_deg) or real(*a, **k))
+    real = search.register_with
+    monkeypatch.setattr(search, "register_with",
+                        lambda *a, **k: passes.append(a[2].scoring.hue_tolerance_deg) or real(*a, **k))
     plain = register(reference, frame, CONFIG)
-    assert plain is not None and plain.score >= CONFIG.accept_score and passes == [0.0]
+    assert plain is not None and plain.score >= CONFIG.acceptance.accept_score and passes == [0.0]
     passes.clear()
     brighter = np.clip(frame.rgb.astype(float) * 1.7, 0, 255).astype(np.uint8)
     lit = register(reference, RGBDFrame(brighter, frame.depth, frame.K, frame.T_world_cam, name="lit"), CONFIG)
-    assert passes == [0.0, CONFIG.hue_tolerance_deg]
-    assert lit is not None and lit.score >= CONFIG.accept_score
+    assert passes == [0.0, CONFIG.scoring.hue_tolerance_deg]
+    assert lit is not None and lit.score >= CONFIG.acceptance.accept_score
     assert np.linalg.norm(lit.transform[:3, 3]) < 0.01 and abs(np.degrees(np.arctan2(lit.transform[1, 0],
                                                                                      lit.transform[0, 0]))) < 3
 
@@ -407,11 +403,13 @@ def test_registration_keeps_only_transforms_that_carry_the_contact():
     truth = pose @ np.linalg.inv(pose_ref)
     seed_contact = transform_points(pose_ref, HANDLE[None])[0]
     demo_contact = transform_points(pose, HANDLE[None])[0]
-    carried = register(reference, frame, CONFIG, admissible=carries_contact(seed_contact, demo_contact, 0.04))
+    carried = register(reference, frame, CONFIG,
+                       SearchConstraints(admissible=carries_contact(seed_contact, demo_contact, 0.04)))
     assert carried is not None and np.linalg.norm(carried.transform[:3, 3] - truth[:3, 3]) < 0.01
-    assert register(reference, frame, CONFIG, admissible=lambda _T: False) is None
+    assert register(reference, frame, CONFIG, SearchConstraints(admissible=lambda _T: False)) is None
     elsewhere = demo_contact + np.array([0.3, 0.0, 0.0])  # no placement of the object puts the handle there
-    assert register(reference, frame, CONFIG, admissible=carries_contact(seed_contact, elsewhere, 0.04)) is None
+    carries_elsewhere = SearchConstraints(admissible=carries_contact(seed_contact, elsewhere, 0.04))
+    assert register(reference, frame, CONFIG, carries_elsewhere) is None
 
 
 
@@ -426,12 +424,12 @@ def test_a_region_picks_which_of_two_identical_objects_is_registered():
     handle_on = {"object": transform_points(pose, HANDLE[None])[0],
                  "copy": HANDLE + np.array([copy_xy[0], copy_xy[1], 0.0])}
     for name, region in (("object", on_object), ("copy", on_copy)):
-        result = register(reference, frame, CONFIG, region=region)
+        result = register(reference, frame, CONFIG, SearchConstraints(region=region))
         assert result is not None
         handle = transform_points(result.transform, HANDLE[None])[0]
         assert np.linalg.norm(handle - handle_on[name]) < 0.01, name
     with pytest.raises(ValueError, match="region mask"):
-        register(reference, frame, CONFIG, region=np.ones((4, 4), bool))
+        register(reference, frame, CONFIG, SearchConstraints(region=np.ones((4, 4), bool)))
 
 
 def test_the_final_fit_refines_a_placement_off_every_cluster_tried():
@@ -447,7 +445,7 @@ def test_the_final_fit_refines_a_placement_off_every_cluster_tried():
     start = nudge @ truth
     start[:3, 3] += [0.004, -0.0045, 0.0]
     copy_only = (np.array([copy_xy[0], copy_xy[1], 0.0]), 0.05)
-    result = register(reference, frame, CONFIG, extra=[start], search=False, near=copy_only)
+    result = register(reference, frame, CONFIG, SearchConstraints(extra=[start], search=False, near=copy_only))
     assert result is not None
     corners = np.array([[-0.08, -0.05, 0.0], [0.14, 0.05, 0.1], [0.0, -0.07, 0.06]])
 
@@ -469,7 +467,7 @@ def test_on_a_known_table_a_hypothesis_loses_its_vertical_offset():
     truth = pose @ np.linalg.inv(pose_ref)
     raised = truth.copy()
     raised[2, 3] += 0.008
-    result = register(reference, frame, CONFIG, extra=[raised], search=False, support_height=0.0)
+    result = register(reference, frame, CONFIG, SearchConstraints(extra=[raised], search=False, support_height=0.0))
     assert result is not None
     assert abs(result.transform[2, 3] - truth[2, 3]) < 1e-9
     assert np.linalg.norm(result.transform[:2, 3] - truth[:2, 3]) < 0.005
@@ -485,11 +483,12 @@ def test_near_keeps_registration_to_where_the_object_must_be():
     handle_on = {"object": transform_points(pose, HANDLE[None])[0],
                  "copy": HANDLE + np.array([copy_xy[0], copy_xy[1], 0.0])}
     for name, point in (("object", pose[:3, 3]), ("copy", np.array([*copy_xy, 0.0]))):
-        result = register(reference, frame, CONFIG, near=(point, 0.08))
+        result = register(reference, frame, CONFIG, SearchConstraints(near=(point, 0.08)))
         assert result is not None
         handle = transform_points(result.transform, HANDLE[None])[0]
         assert np.linalg.norm(handle - handle_on[name]) < 0.01, name
-    assert register(reference, frame, CONFIG, near=(np.array([0.6, 0.6, 0.0]), 0.08)) is None  # nothing there
+    nothing_there = SearchConstraints(near=(np.array([0.6, 0.6, 0.0]), 0.08))
+    assert register(reference, frame, CONFIG, nothing_there) is None
 
 
 def test_a_cropped_scene_keeps_the_whole_views_voxels_inside_the_crop_bit_for_bit():
@@ -499,22 +498,22 @@ def test_a_cropped_scene_keeps_the_whole_views_voxels_inside_the_crop_bit_for_bi
                       name="two objects")
     crop = scene_crop((np.array([-0.05, -0.16, 0.05]), 0.02), reference, CONFIG, support_height=0.0)
     assert crop.radius == pytest.approx(0.02 + np.linalg.norm(reference.points[:, :2] - reference.points.mean(
-        axis=0)[:2], axis=1).max() + CONFIG.crop_margin)
-    assert crop.floor == pytest.approx(CONFIG.plane_distance - CONFIG.voxel)
+        axis=0)[:2], axis=1).max() + CONFIG.windows.crop_margin)
+    assert crop.floor == pytest.approx(CONFIG.support.plane_distance - CONFIG.cloud.voxel)
     whole, whole_colours = scene_cloud(frame, CONFIG)
     cropped, cropped_colours = scene_cloud(frame, CONFIG, crop)
     assert 0 < len(cropped) < len(whole) / 2
     assert crop.holds(cropped).all()
     # Away from the crop's edge (a voxel's width), every voxel is the whole view's, mean and colour exactly.
-    interior = (np.linalg.norm(cropped[:, :2] - crop.centre[:2], axis=1) < crop.radius - CONFIG.voxel) & \
-        (cropped[:, 2] > crop.floor + CONFIG.voxel)
+    interior = (np.linalg.norm(cropped[:, :2] - crop.centre[:2], axis=1) < crop.radius - CONFIG.cloud.voxel) & \
+        (cropped[:, 2] > crop.floor + CONFIG.cloud.voxel)
     rows = {tuple(row) for row in np.c_[whole, whole_colours]}
     assert interior.sum() > 100 and all(tuple(row) in rows for row in np.c_[cropped, cropped_colours][interior])
-    in_whole = (np.linalg.norm(whole[:, :2] - crop.centre[:2], axis=1) < crop.radius - CONFIG.voxel) & \
-        (whole[:, 2] > crop.floor + CONFIG.voxel)
+    in_whole = (np.linalg.norm(whole[:, :2] - crop.centre[:2], axis=1) < crop.radius - CONFIG.cloud.voxel) & \
+        (whole[:, 2] > crop.floor + CONFIG.cloud.voxel)
     assert in_whole.sum() == interior.sum()
     assert scene_crop(None, reference, CONFIG) is None
-    assert scene_crop((crop.centre, 0.02), reference, replace(CONFIG, crop_margin=-1.0)) is None
+    assert scene_crop((crop.centre, 0.02), reference, CONFIG.with_settings(crop_margin=-1.0)) is None
 
 
 def test_the_run_time_search_registers_the_object_within_its_crop_as_in_the_whole_view():
@@ -524,8 +523,8 @@ def test_the_run_time_search_registers_the_object_within_its_crop_as_in_the_whol
     frame, _ = render(orbit(-20, 50, distance=1.0), pose, clutter=copy_at((0.05, 0.16)), name="two objects")
     near = (pose[:3, 3], 0.05)
     crop = scene_crop(near, reference, CONFIG, support_height=0.0)
-    cropped = register(reference, frame, CONFIG, near=near, support_height=0.0, crop=crop)
-    whole = register(reference, frame, CONFIG, near=near, support_height=0.0)
+    cropped = register(reference, frame, CONFIG, SearchConstraints(near=near, support_height=0.0), crop=crop)
+    whole = register(reference, frame, CONFIG, SearchConstraints(near=near, support_height=0.0))
     assert cropped is not None and whole is not None
     handle = transform_points(pose, HANDLE[None])[0]
     for result in (cropped, whole):
@@ -533,14 +532,14 @@ def test_the_run_time_search_registers_the_object_within_its_crop_as_in_the_whol
 
 
 def test_the_matchers_run_time_search_voxelises_only_its_crop(monkeypatch):
-    import kalm_perception.registration as registration
+    import kalm_perception.registration.search as search
 
     pose_ref = object_pose(0)
     reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose_ref)
     frame, _ = render(orbit(-20, 50, distance=1.0), pose_ref, name="scene")
     crops = []
-    whole_view = registration.scene_cloud
-    monkeypatch.setattr(registration, "scene_cloud",
+    whole_view = search.scene_cloud
+    monkeypatch.setattr(search, "scene_cloud",
                         lambda f, c, crop=None: crops.append(crop) or whole_view(f, c, crop))
     matcher = RegistrationMatcher(reference, registration_config=CONFIG, support_height=0.0)
     near = (reference.points.mean(axis=0), 0.05)
@@ -554,7 +553,7 @@ def test_the_matchers_run_time_search_voxelises_only_its_crop(monkeypatch):
 
 
 def test_the_position_window_spans_the_demos_positions_plus_the_margin():
-    from kalm_perception.registration import position_window
+    from kalm_perception.registration.yaw import position_window
 
     centre, radius = position_window([[0.0, 0.0, 0.1], [0.2, 0.0, 0.1], [0.1, 0.1, 0.3]], 0.15)
     assert np.allclose(centre, [0.1, 1 / 30, 0.5 / 3]) and radius == pytest.approx(np.hypot(0.1, 1 / 30) + 0.15)
@@ -562,7 +561,7 @@ def test_the_position_window_spans_the_demos_positions_plus_the_margin():
 
 
 def test_the_yaw_window_spans_the_demos_yaws_plus_the_margin_across_the_wrap():
-    from kalm_perception.registration import yaw_window
+    from kalm_perception.registration.yaw import yaw_window
 
     def turned(deg: float) -> np.ndarray:
         return rigid(rotation_about_z(np.radians(deg)), np.zeros(3))
@@ -588,7 +587,7 @@ def surface_grid(low, high, step=0.004):
 
 
 def test_yaw_symmetry_tells_a_disc_a_square_box_and_a_box_with_a_handle_apart():
-    from kalm_perception.registration import yaw_symmetry
+    from kalm_perception.registration.symmetry import yaw_symmetry
 
     angle, height = np.meshgrid(np.linspace(0, 2 * np.pi, 180, endpoint=False), np.linspace(0.0, 0.03, 8))
     cylinder = np.stack([0.04 * np.cos(angle).ravel(), 0.04 * np.sin(angle).ravel(), height.ravel()], axis=1)
@@ -607,7 +606,7 @@ def test_a_square_box_seen_on_some_sides_only_is_still_four_fold():
     which moves its centroid 1-2 cm off the axis. The turns about the footprint's middle land on seen faces or
     on the unseen ones, never on another colour or outside the box: 4-fold. A red cap off the top's centre
     breaks it."""
-    from kalm_perception.registration import yaw_symmetry
+    from kalm_perception.registration.symmetry import yaw_symmetry
 
     box = surface_grid((-0.06, -0.06, 0.0), (0.06, 0.06, 0.08))
     seen = box[(box[:, 0] < 0.059) & (box[:, 1] < 0.059)]
@@ -623,7 +622,7 @@ def test_a_scrap_of_what_the_box_touched_does_not_hide_its_symmetry():
     """A 4 cm strip of a table's rim fused along with a square box moves the footprint's middle 2 cm off the box's
     axis (Meta-World's top-down button box); turns about the middle fit the box badly. The axis is searched near
     the middle, so the box stays 4-fold about its own centre."""
-    from kalm_perception.registration import yaw_symmetry
+    from kalm_perception.registration.symmetry import yaw_symmetry
 
     box = surface_grid((-0.06, -0.06, 0.0), (0.06, 0.06, 0.08))
     strip = surface_grid((0.06, -0.005, 0.0), (0.10, 0.005, 0.01))
@@ -635,7 +634,7 @@ def test_a_scrap_of_what_the_box_touched_does_not_hide_its_symmetry():
 
 
 def test_quarter_turns_within_the_references_symmetry_are_not_tried():
-    from kalm_perception.registration import YawSymmetry
+    from kalm_perception.registration.symmetry import YawSymmetry
 
     reference, scorer, centre = scored_view()
     target = reference  # the object in place
@@ -647,18 +646,19 @@ def test_quarter_turns_within_the_references_symmetry_are_not_tried():
 
 
 def test_the_finer_grid_is_finer_for_a_small_reference_only():
-    from kalm_perception.registration import scaled_grid
+    from kalm_perception.registration.hypotheses import scaled_grid
 
     small = synthetic_cloud(surface_grid((-0.05, -0.04, 0.0), (0.05, 0.04, 0.06)))   # 0.14 m across
     large = synthetic_cloud(surface_grid((-0.2, -0.15, 0.0), (0.2, 0.15, 0.2)))     # 0.54 m across
     fine = scaled_grid(small, CONFIG)
-    assert fine.grid_step == pytest.approx(small.diagonal / 10)
-    assert fine.grid_voxel == pytest.approx(small.diagonal / 12)
+    assert fine.coarse.grid_step == pytest.approx(small.diagonal / 10)
+    assert fine.coarse.grid_voxel == pytest.approx(small.diagonal / 12)
     assert scaled_grid(large, CONFIG) == CONFIG
 
 
 def test_canonical_turns_a_symmetric_registration_to_the_preferred_yaw_within_its_symmetry():
-    from kalm_perception.registration import YawSymmetry, canonical, yaw_of
+    from kalm_perception.registration.symmetry import YawSymmetry, canonical
+    from kalm_perception.registration.yaw import yaw_of
 
     pivot = np.array([0.1, 0.2, 0.0])
     T = rigid(rotation_about_z(np.radians(100.0)), [0.5, 0.0, 0.0])
@@ -673,13 +673,13 @@ def test_the_support_plane_search_is_repeatable():
     """The same points give the same planes whatever ran before (Open3D's own RANSAC did not, across threads)."""
     import open3d as o3d
 
-    from kalm_perception.registration import remove_support_planes
+    from kalm_perception.registration.scene import remove_support_planes
 
     rng = np.random.default_rng(3)
     table = np.c_[rng.uniform(-0.5, 0.5, (4000, 2)), rng.normal(0.0, 0.003, 4000)]
     shelf = np.c_[rng.uniform(-0.2, 0.2, (1500, 2)), 0.3 + rng.normal(0.0, 0.003, 1500)]
     points = np.vstack([table, shelf])
-    config = replace(CONFIG, plane_min_points=200)
+    config = CONFIG.with_settings(plane_min_points=200)
     answers = []
     for state in (1, 2, 3):
         o3d.utility.random.seed(state)
