@@ -77,7 +77,7 @@ def typical_extent(extents: list[float], whole: float) -> float:
     """The object's extent across the demos: the one that most of the others are within a factor `whole` of,
     the largest such when several are (0 without any). Not the median: an object cut apart (a button seen without
     its box) or merged (a box with the table's rim) in half the demos puts the median between the two, where no
-    demo is (Meta-World's side button: 0.03-0.15 m cut, 0.43-0.5 m whole, median 0.15)."""
+    demo is."""
     support = [sum(whole * e <= other <= e / whole for other in extents) for e in extents]
     return max((n, e) for n, e in zip(support, extents, strict=True))[1] if extents else 0.0
 
@@ -452,10 +452,9 @@ def runtime_disagreements(matcher: RegistrationMatcher, reference: FusedReferenc
     contact cue, within the yaw and position windows the demos give) and a candidate found under the demo's
     contact-checked registration counts as not found where the two put it more than `tolerance` apart, or where
     the search finds nothing. Verification then measures what the keypoints are for: being found again without a
-    demonstration. Without it, a reference the contact cues register in every demo but the search flips in new
-    views passed (Meta-World drawer seeded from demo3: 50/50 verified, 40% of its test keypoints within 2 cm). A
-    yaw-symmetric reference's turns are equally right: the search's pose is compared at the turn nearest the
-    registration's."""
+    demonstration: a reference the contact cues register in every demo but the search flips in new views would
+    pass otherwise. A yaw-symmetric reference's turns are equally right: the search's pose is compared at the turn
+    nearest the registration's."""
     placed = [r for r, _ in registrations if r is not None]
     if len(placed) < 2:
         return

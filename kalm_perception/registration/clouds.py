@@ -23,7 +23,7 @@ class ObjectCloud:
     fpfh: np.ndarray     # (N, 33)
     # (N, 3) or None: normals that point out of the surface, toward the cameras that saw each point, so that faces
     # turned away from a camera can be left out of a fit (`faces_camera`). Kept apart from `normals`, which FPFH
-    # and the coarse fits use as they were: orienting those changed a Meta-World drawer's fused reference.
+    # and the coarse fits use unoriented, since orienting those changes a fused reference.
     outward: np.ndarray | None = None
     # `coarsened` copies by voxel: a skill's reference is coarsened to the same two voxels for every cluster,
     # hypothesis and turn of every view
@@ -70,14 +70,10 @@ def faces_camera(source: ObjectCloud, T: np.ndarray, camera: np.ndarray, toleran
     """Which points of a cloud placed by T face `camera` by its `outward` normals: cosine to the camera above
     -`tolerance` (faces clearly turned away go, faces seen edge-on stay); every point when it has none.
 
-    ICP fits only these. The inside of a drawer's wall, seen by the seed from the other side, lies a wall's
-    thickness behind the outside this camera sees, and pulled ICP onto it (the cell's drawer-close, 1.6 cm off in
-    the views from that side). Only `register_with`'s final fit culls: culling in the coarse ICP of every
-    hypothesis as well changed which hypothesis won and cost Meta-World's drawer (95 -> 77% within 2 cm;
-    docs/benchmarks.md). So did a tolerance of 0.1: the demos' culled registrations fused a Meta-World drawer
-    reference that then flipped in 20 of 100 new views. At 0.3 it does not (93% within 2 cm), and the cell's
-    drawer-close is 0.98 cm. Leaving them out of the image score was no better and cost the lever's
-    distillation."""
+    The final ICP fits only these: the inside of a drawer's wall, seen by the seed from the other side, lies a
+    wall's thickness behind the outside this camera sees and would pull ICP onto it. Only `register_with`'s final
+    fit culls, since culling in every hypothesis' coarse ICP changes which hypothesis wins; a stricter tolerance
+    fuses references that flip in new views; the image score does not cull, which would cost distillations."""
     if source.outward is None:
         return np.ones(len(source.points), dtype=bool)
     placed = transform_points(T, source.points)
@@ -103,7 +99,7 @@ class SceneCrop:
 def scene_cloud(frame: RGBDFrame, config: RegistrationConfig, crop: SceneCrop | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Voxel-downsampled world points and colours ([0, 1]) of a frame, from every valid pixel (sampling fewer
-    thinned slanted faces until the cell's drawer-close no longer distilled; docs/benchmarks.md).
+    thins slanted faces out of the clouds).
 
     crop: only its points, on the whole frame's voxel grid (`voxel_means`), so each voxel inside averages the same
     points as the whole frame's does, to the bit; only voxels cut by the crop's edge differ.
@@ -127,8 +123,8 @@ def voxel_means(points: np.ndarray, colors: np.ndarray, voxel: float, corner: np
     """Mean point and colour of each voxel of the grid from `corner`, voxels in the order of their first point
     (for a frame's pixels, raster order). Hand-written: Open3D's voxel_down_sample puts its grid's corner at the
     cloud's own lowest point (a crop's grid would shift), and voxel_down_sample_and_trace, which takes a corner,
-    also builds every voxel's index list (20-30 ms for a cell view's 9k voxels, against 2-4 ms here). Open3D's
-    arithmetic (sums in point order, then one division), so the means are its means to the bit."""
+    also builds every voxel's index list, several times slower. Open3D's arithmetic (sums in point order, then one
+    division), so the means are its means to the bit."""
     if len(points) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3))
     keys = np.floor((points - corner) / voxel).astype(np.int64)

@@ -68,7 +68,7 @@ class RefinementConfig:
     icp_distance: float = 0.015
     icp_iterations: int = 10
     # ICP stops once an iteration changes fitness and RMSE by less than this (relative; Open3D's default): a looser
-    # threshold was faster but left fusion scores under fuse_score, which cost a skill views (docs/benchmarks.md).
+    # one is faster but leaves some fusion scores under fuse_score.
     icp_convergence: float = 1e-6
     # The coarse pull-in ICPs run on the reference at this voxel, or finer for a small reference (`coarse_voxel`).
     pull_in_voxel: float = 0.025
@@ -81,7 +81,7 @@ class FinalFitConfig:
 
     final_candidates: int = 4  # the best hypotheses ranked again at full resolution
     # The final fit's plane-to-plane (generalized ICP) stage after its point-to-plane one: at most this many
-    # iterations (`icp_refine`; 0: none); most fits converge well before more would help (docs/benchmarks.md).
+    # iterations (`icp_refine`; 0: none); most fits have converged by then.
     generalized_icp_iterations: int = 15
 
 
@@ -102,11 +102,11 @@ class AcceptanceConfig:
 
     min_score: float = 0.35
     min_coverage: float = 0.15
-    # A cluster registered this well ends the search (clusters go largest first): as accurate as a higher bar and
-    # faster, since fewer clusters are searched (docs/benchmarks.md).
+    # A cluster registered this well ends the search (clusters go largest first): as accurate as a higher bar, and
+    # fewer clusters are searched.
     accept_score: float = 0.45
     # A demo registered at least this well adds its view to the fused reference: fusing weaker registrations
-    # blurs the reference and the keypoints drift (docs/benchmarks.md).
+    # blurs the reference and the keypoints drift.
     fuse_score: float = 0.8
 
 

@@ -17,8 +17,7 @@ UP = np.array([0.0, 0.0, 1.0])
 def ransac_plane(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator) -> np.ndarray:
     """Plane (a, b, c, d), unit normal, with the most points within `threshold`, refitted to them by least squares.
     Hand-written instead of Open3D's `segment_plane`: that one draws from a global generator across threads, so
-    the same frame gave different planes from run to run even seeded, and a distillation (the lever's verified
-    count) was not repeatable."""
+    the same frame, seeded, gives different planes from run to run and a distillation is not repeatable."""
     triples = points[rng.integers(0, len(points), (iterations, 3))]
     normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
     length = np.linalg.norm(normals, axis=1)
@@ -94,9 +93,8 @@ def plausible_clusters(points: np.ndarray, colors: np.ndarray, keep: np.ndarray,
     button's pure red from the arm's paler red (a hue rule would merge them). Then the clusters of all points
     above the support (up to `max_clusters` more; those mostly made of an earlier cluster are skipped): the
     object's own colour may not match the reference's (a red cap lit pink from above, a button seen in shade while
-    the arm's red links match; Meta-World's side button, 16 of 100 views not found). A generator: `register`
-    stops at the first cluster registered well, so the second clustering (40-50 ms a view in the cell) runs only
-    where the coloured clusters failed.
+    the arm's red links match). A generator: `register` stops at the first cluster registered well, so the second,
+    costlier clustering runs only where the coloured clusters failed.
     """
     kept = np.nonzero(keep)[0]
     distance, _ = cKDTree(shading_invariant(source.colors)).query(shading_invariant(colors[kept]),

@@ -198,9 +198,9 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
 
     The caller's extras and the yaw grid are scored first; the best `refine_top` get an ICP from the hypothesis
     itself and after a coarse ICP, and a new score. Only when none reaches `accept_score` are FPFH RANSAC's
-    hypotheses (the target's FPFH computed here) refined the same way: over the cell's five tasks they changed no
-    detection, and the target's FPFH cost 60-70 ms per view (docs/benchmarks.md). `register` refines only the
-    final winner at full resolution. The pull-in runs on coarser clouds still (`pull_in_voxel`).
+    hypotheses (the target's FPFH computed here) refined the same way, since they rarely change the answer and the
+    target's FPFH is costly. `register` refines only the final winner at full resolution. The pull-in runs on
+    coarser clouds still (`pull_in_voxel`).
     """
     small_source, small_target = coarsened(source, 0.01), coarsened(target, 0.01)
     pull_voxel = coarse_voxel(source, config.refine.pull_in_voxel, config)
@@ -244,10 +244,9 @@ def around_placement(source: ObjectCloud, T: np.ndarray, points: np.ndarray, fra
     """The final ICP's target: the scene points (above the support) within 2 `icp_distance` of the reference
     placed by T, with normals; None when too few. Not the winner's cluster: the caller's hypotheses are tried on
     every cluster and scored against the image, which does not depend on the cluster, so a winner can carry a
-    cluster far from where it puts the object, and colour clusters can split an object into parts (Meta-World
-    lever: most final ICPs found no correspondence there and kept the hypothesis' 3.75 degree yaw step). Keeping
-    only points coloured like the reference was tried: no better over the cell's five tasks and the Meta-World
-    drawer and lever."""
+    cluster far from where it puts the object, and colour clusters can split an object into parts (where the final
+    ICP would find no correspondence). All points, not only those coloured like the reference: that was no
+    better."""
     margin = 2 * config.refine.icp_distance
     placed = transform_points(T, source.points)
     box = np.all((points >= placed.min(axis=0) - margin) & (points <= placed.max(axis=0) + margin), axis=1)
@@ -266,10 +265,10 @@ def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, s
     """The winner turned by 90, 180 and 270 degrees about its centre and also shifted along the object's own
     axes, each searched locally and refined on 1 cm clouds. Box-like objects fit their own quarter turns well, so
     the turns are always compared explicitly; and a quarter turn that keeps the visible face in place moves an
-    oblong object's centre by the difference of its half-lengths (the drawer's 7-9 cm), beyond the local search.
+    oblong object's centre by the difference of its half-lengths (several centimetres), beyond the local search.
     Turns of the reference's own `symmetry` look the same and are not tried, nor turns that leave the yaw
-    `window` by more than the local search and ICP can bring back (two coarse yaw steps): the caller drops what
-    ends outside it, and at run time the demos' window rules most turns out (3-4 of the 10-13 ICPs per view)."""
+    `window` by more than the local search and ICP can bring back (two coarse yaw steps), since the caller drops
+    what ends outside it."""
     turns = [turn for turn in (0.5 * np.pi, np.pi, 1.5 * np.pi) if symmetry is None or not (
         symmetry.order == 0 or np.any(angle_between(symmetry.turns(), turn) < 1e-6))]
     if window is not None:

@@ -40,18 +40,16 @@ def yaw_symmetry(cloud: ObjectCloud, min_fit: float = 0.7, max_outside: float = 
     most `max_conflict` within `near` of a point of another colour, and at most `max_outside` beyond the footprint
     (plus `far`). A turned point may land on nothing, on a side the demos saw little of; one that sticks out of the
     footprint, or lands on another colour, does not (a handle turned to the back, a cap off the top's centre).
-    Measured: the symmetric button boxes (cell, Meta-World) fit their turns 0.75-0.93 with 0.6-2.8% on another
-    colour, the drawers and levers 0.44 at most. Continuous: every 15-degree turn qualifies; else the quarter turns
-    (4-fold; of the half turn, which follows, only the colours are asked: the demos rarely see the back, and
-    Meta-World's square button box fits it 0.59-0.65), the half turn (2-fold).
+    The defaults sit between the symmetric objects' fits of their turns and the asymmetric ones' (drawers,
+    levers). Continuous: every 15-degree turn qualifies; else the quarter turns (4-fold; of the half turn, which
+    follows, only the colours are asked, since the demos rarely see the back), the half turn (2-fold).
 
     The quarter turns' axis: where, within `pivot_search` of the footprint's middle (to `pivot_step / 2`, coarse
     to fine), they fit `search_points` of the points best. Not the middle itself, nor the centroid: the demos see
-    some sides of an object more than others, which moves the centroid off the axis (3 cm in the cell's square
-    button box), and a scrap of what the object touched (a table's rim) moves the middle (2 cm in Meta-World's
-    button box). The half turn is judged about the middle: searched, its axis made the cell's drawer 2-fold (the
-    top, most of what the demos saw, fits itself half-turned about an axis 2 cm off the middle, and the front
-    lands on the back, which no demo saw).
+    some sides of an object more than others, which moves the centroid off the axis, and a scrap of what the
+    object touched (a table's rim) moves the middle. The half turn is judged about the middle: a searched axis
+    can make a drawer 2-fold (its top, most of what the demos saw, fits itself half-turned about an axis off the
+    middle, and the front lands on the back, which no demo saw).
     """
     low, high = cloud.points[:, :2].min(axis=0), cloud.points[:, :2].max(axis=0)
     middle = np.r_[(low + high) / 2, cloud.points[:, 2].mean()]

@@ -94,8 +94,8 @@ def test_only_turns_the_yaw_window_can_admit_are_tried():
 
 
 def test_fpfh_ransac_runs_only_when_the_grid_does_not_register(monkeypatch):
-    """The target's FPFH and RANSAC cost 60-90 ms a view at run time and changed no cell detection: they are
-    computed only when the grid's and the caller's hypotheses refine under accept_score."""
+    """The target's FPFH and RANSAC are costly and rarely change a detection: they are computed only when the
+    grid's and the caller's hypotheses refine under accept_score."""
     import kalm_perception.registration.search as search
 
     calls = []
@@ -199,8 +199,8 @@ def test_faces_seen_edge_on_stay_and_faces_clearly_turned_away_go():
 
 
 def test_only_the_final_fit_leaves_out_faces_turned_away(monkeypatch):
-    """Culling in every hypothesis' coarse ICP changed which hypothesis won (Meta-World's drawer, 95 -> 77% within
-    2 cm): register passes the camera to the final fit alone."""
+    """Culling in every hypothesis' coarse ICP changes which hypothesis wins: register passes the camera to the
+    final fit alone."""
     import kalm_perception.registration.search as search
 
     cameras = []
@@ -249,7 +249,7 @@ def test_the_scorer_remembers_a_placement_per_cloud_not_per_transform_alone():
 @pytest.mark.parametrize("elevation", [10, 85])
 def test_faces_the_camera_cannot_see_are_not_scored(elevation):
     """A reference fused from several views has faces a single view cannot show; the right placement keeps a
-    high score from the side and from above only if those are left out (they used to count as unconfirmed)."""
+    high score from the side and from above only if those are left out rather than counted as unconfirmed."""
     pose = object_pose(0)
     reference = reference_from([(-90, 40), (-30, 50), (-150, 50)], pose)
     frame, _ = render(orbit(-60, elevation), pose, name="scene")
@@ -291,7 +291,7 @@ def test_when_no_cluster_of_the_reference_colour_fits_every_cluster_is_tried():
 def test_a_look_alike_of_the_reference_colour_does_not_hide_the_object_in_shade():
     """A red arm link of the object's size matches the reference's colour and the object, seen in shade, does
     not: the link's cluster comes first, and the object's cluster (from all points above the table) after it, so
-    registration can still reach it (Meta-World's side button: 16 of 100 views had only the link tried)."""
+    registration can still reach it."""
     rng = np.random.default_rng(0)
     cap = rng.uniform([0.0, 0.0, 0.1], [0.08, 0.08, 0.14], (400, 3))
     reference = make_object_cloud(cap, np.tile([0.8, 0.05, 0.05], (len(cap), 1)), CONFIG)
