@@ -48,8 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from kalm_policy.config import PolicyConfig, PolicyError
-    from kalm_policy.metaworld.benchmark import POLICIES, BenchSettings, run_benchmark
+    from kalm_policy.metaworld.benchmark import BenchSettings, run_benchmark
     from kalm_policy.metaworld.tasks import TASKS, task_spec
+    from kalm_policy.registry import POLICIES
 
     try:
         tasks = tuple(TASKS) if args.tasks == "all" else tuple(task_spec(t.strip()).name for t in args.tasks.split(","))

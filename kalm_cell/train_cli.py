@@ -1,8 +1,9 @@
-"""`kalm train SKILL_DIR`: train the skill's keypoint-conditioned Diffuser from SKILL_DIR/demos/*.npz.
+"""`kalm train SKILL_DIR`: train the skill's policy (default the keypoint-conditioned Diffuser; `--policy` picks
+another of kalm_policy.registry) from SKILL_DIR/demos/*.npz.
 
-Writes SKILL_DIR/policy/checkpoint.pt (weights + normaliser + config + code version), loss_curve.png and
-train_log.json. Settings come from SKILL_DIR/policy.yaml when present (kalm_policy.config.PolicyConfig), then
-from the flags. The demo format is described in kalm_policy/skill.py.
+Writes SKILL_DIR/policy/checkpoint.pt (policy type + weights + normaliser + config + code version), loss_curve.png
+(for a policy that learns) and train_log.json. Settings come from SKILL_DIR/policy.yaml when present
+(kalm_policy.config.PolicyConfig), then from the flags. The demo format is described in kalm_policy/skill.py.
 """
 
 from __future__ import annotations
@@ -12,12 +13,20 @@ import dataclasses
 import sys
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from kalm_runtime.errors import CliError
 
+if TYPE_CHECKING:
+    from kalm_policy.base import TrainResult
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from kalm_policy.registry import DEFAULT_POLICY, POLICIES
+
     parser.add_argument("skill_dir", type=Path, help="skill directory with demos/*.npz")
+    parser.add_argument("--policy", choices=list(POLICIES), default=DEFAULT_POLICY,
+                        help=f"which policy to train (default {DEFAULT_POLICY})")
     parser.add_argument("--steps", type=int, help="training steps (default: the config's train_steps)")
     parser.add_argument("--seed", type=int, default=0, help="seed for initialisation, batches and noise")
     parser.add_argument("--frame", choices=("local", "centroid", "world"), help="keypoint frame (default: config)")
@@ -27,8 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from kalm_policy.config import PolicyConfig, PolicyError
+    from kalm_policy.registry import policy_class
     from kalm_policy.skill import POLICY_DIR, load_config, load_demos
-    from kalm_policy.train import train_policy, write_training_outputs
+    from kalm_policy.train import write_training_outputs
 
     try:
         config = PolicyConfig.from_yaml(args.config) if args.config else load_config(args.skill_dir)
@@ -39,13 +49,19 @@ def run(args: argparse.Namespace) -> int:
             demos = load_demos(args.skill_dir)
         for warning in caught:
             print(f"kalm train: warning: {warning.message}", file=sys.stderr)
-        result = train_policy(demos, config, seed=args.seed, progress=not args.quiet,
-                              metadata={"skill_dir": str(args.skill_dir)})
+        result = policy_class(args.policy).train(demos, config, seed=args.seed, progress=not args.quiet,
+                                                 metadata={"skill_dir": str(args.skill_dir)})
     except PolicyError as exc:
         raise CliError(str(exc)) from None
     paths = write_training_outputs(result, args.skill_dir / POLICY_DIR)
-    print(f"trained on {len(demos)} demos, {config.train_steps} steps in {result.seconds:.1f} s "
-          f"(final loss {result.policy.metadata['final_loss']:.4f})")
+    print(_summary(result, len(demos)))
     for label, path in paths.items():
         print(f"  {label}: {path}")
     return 0
+
+
+def _summary(result: TrainResult, demo_count: int) -> str:
+    if not len(result.losses):
+        return f"{result.policy.name}: indexed {demo_count} demos in {result.seconds:.1f} s (nothing to learn)"
+    return (f"trained on {demo_count} demos, {len(result.losses)} steps in {result.seconds:.1f} s "
+            f"(final loss {result.policy.metadata['final_loss']:.4f})")

@@ -11,8 +11,6 @@ import numpy as np
 
 from kalm_policy.dataset import FRAME_MODES, HORIZON, Augmentation
 
-CHECKPOINT_FORMAT = 1
-
 
 class PolicyError(ValueError):
     """A user-fixable problem with a skill directory, a checkpoint or the policy's input; says what and where."""

@@ -23,7 +23,7 @@ from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.errors import MessageFormatError
 from kalm_msgs_py.kalm_types import KeypointSet, TrajectoryCandidate, candidates_to_msg, msg_to_keypoint_set
 from kalm_policy.config import PolicyError
-from kalm_policy.policy import DiffusionPolicy
+from kalm_policy.registry import load_policy
 
 
 def keypoint_arrays(keypoints: KeypointSet, count: int, feature_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -70,7 +70,7 @@ class PolicyNode(Node):
         skill_dir = str(self.get_parameter("skill_dir").value)
         if not skill_dir:
             raise PolicyError("parameter 'skill_dir' is empty: give the skill directory trained with `kalm train`")
-        self.policy = DiffusionPolicy.load(Path(skill_dir))
+        self.policy = load_policy(Path(skill_dir))
         self.skill = str(self.get_parameter("skill").value) or skill_name(Path(skill_dir))
         self.frame = str(self.get_parameter("world_frame").value)
         self.create_service(SampleTrajectories, str(self.get_parameter("service").value), self._sample)

@@ -12,7 +12,7 @@ SKILL_DIR/
                            keypoint_found (K,)       optional bool (missing keypoints: positions are ignored)
                            split_index ()            optional int: start of the execution segment
   policy.yaml            optional PolicyConfig overrides for `kalm train`
-  policy/checkpoint.pt   written by `kalm train` (weights + normaliser + config + code version)
+  policy/checkpoint.pt   written by `kalm train` (policy type + its state + config + code version; base.py)
   policy/loss_curve.png, policy/train_log.json
 ```
 """

@@ -1,4 +1,5 @@
-"""Training the keypoint-conditioned Diffuser: augmentation on the fly, AdamW with cosine decay, EMA weights.
+"""Training the keypoint-conditioned Diffuser (`DiffusionPolicy.train`): augmentation on the fly, AdamW with cosine
+decay, EMA weights; the skill-directory outputs of any policy's training (`write_training_outputs`).
 
 Sized for 2 CPU cores (see docs/benchmarks.md, Policy): with the default config one skill trains in a few
 minutes. Reproducible: the seed fixes the network initialisation, batches, augmentation and diffusion noise.
@@ -10,22 +11,14 @@ import json
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from kalm_policy.base import TrainResult
 from kalm_policy.config import PolicyConfig, PolicyError
 from kalm_policy.dataset import DemoRecord, SkillDataset, augment_batch, build_dataset
-from kalm_policy.policy import DiffusionPolicy, model_shape
-
-
-@dataclass
-class TrainResult:
-    policy: DiffusionPolicy
-    losses: np.ndarray  # (steps,)
-    seconds: float
-    dataset: SkillDataset
+from kalm_policy.diffuser import DiffusionPolicy, model_shape
 
 
 def prepare_dataset(demos: Sequence[DemoRecord], config: PolicyConfig) -> SkillDataset:
@@ -44,9 +37,9 @@ def train_policy(demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 
     import torch
     from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-    from kalm_runtime.compute import configure_torch
     from kalm_policy.diffusion import Normaliser, diffusion_loss, make_schedulers
     from kalm_policy.model import KeypointUNet
+    from kalm_runtime.compute import configure_torch
 
     configure_torch()
     started, cpu_started = time.monotonic(), time.process_time()
@@ -100,14 +93,17 @@ def learning_rate_factor(step: int, total: int) -> float:
 
 
 def write_training_outputs(result: TrainResult, out_dir: Path) -> dict[str, Path]:
-    """checkpoint.pt, loss_curve.png and train_log.json in `out_dir`."""
+    """checkpoint.pt, loss_curve.png (for a policy that learns) and train_log.json in `out_dir`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"checkpoint": out_dir / "checkpoint.pt", "loss_curve": out_dir / "loss_curve.png",
-             "log": out_dir / "train_log.json"}
+    paths = {"checkpoint": out_dir / "checkpoint.pt"}
     result.policy.save(paths["checkpoint"])
-    plot_losses(result.losses, paths["loss_curve"])
-    log = result.policy.metadata | {"config": result.policy.config.to_dict(), "demos_used": result.dataset.names}
+    if len(result.losses):
+        paths["loss_curve"] = out_dir / "loss_curve.png"
+        plot_losses(result.losses, paths["loss_curve"])
+    paths["log"] = out_dir / "train_log.json"
+    log = result.policy.metadata | {"policy": result.policy.name, "config": result.policy.config.to_dict(),
+                                    "demos_used": result.dataset.names}
     paths["log"].write_text(json.dumps(log, indent=2, default=float))
     return paths
 

@@ -17,12 +17,13 @@ from typing import Any
 
 import numpy as np
 
+from kalm_policy.base import TrajectoryPolicy
 from kalm_policy.config import PolicyConfig
 from kalm_policy.dataset import DemoRecord
 from kalm_policy.metaworld.tasks import TASKS, task_spec
 from kalm_policy.metaworld.world import MetaWorldWorld
+from kalm_policy.registry import DEFAULT_POLICY, POLICIES, policy_class
 
-POLICIES = ("diffuser", "replay")
 DEMO_SPLIT, TEST_SPLIT = 0, 1
 PAPER_MEAN = float(np.mean([spec.paper_kalm[0] for spec in TASKS.values()]))
 
@@ -33,7 +34,7 @@ class BenchSettings:
     demos: tuple[int, ...] = (10,)
     episodes: int = 100
     seeds: tuple[int, ...] = (0, 1, 2)
-    policies: tuple[str, ...] = POLICIES
+    policies: tuple[str, ...] = tuple(POLICIES)
     frame: str = "local"
     train_steps: int | None = None  # None: the PolicyConfig default
     candidates: int = 16  # sampled per episode; the best-scored one is executed
@@ -70,7 +71,7 @@ def collect_demos(world: MetaWorldWorld, bench_seed: int, count: int) -> tuple[l
     return demos, failures
 
 
-def evaluate(world: MetaWorldWorld, policy, bench_seed: int, episodes: int, candidates: int,
+def evaluate(world: MetaWorldWorld, policy: TrajectoryPolicy, bench_seed: int, episodes: int, candidates: int,
              progress: bool = False) -> list[dict[str, Any]]:
     records = []
     indices = range(episodes)
@@ -100,9 +101,6 @@ def evaluate(world: MetaWorldWorld, policy, bench_seed: int, episodes: int, cand
 
 def run_benchmark(settings: BenchSettings, out_dir: Path, progress: bool = True, log=print) -> dict[str, Any]:
     """Run everything, write results.json, table.md and the chart(s) into `out_dir`; returns the results."""
-    from kalm_policy.policy import DiffusionPolicy, ReplayPolicy
-    from kalm_policy.train import prepare_dataset, train_policy
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     config = settings.policy_config()
@@ -119,32 +117,42 @@ def run_benchmark(settings: BenchSettings, out_dir: Path, progress: bool = True,
                     for policy_name in settings.policies:
                         run = {"task": task, "seed": bench_seed, "demos": count, "policy": policy_name,
                                "frame": config.frame_mode, "expert_failures": failures}
-                        if policy_name == "diffuser":
-                            name = Path("checkpoints") / f"{task}_seed{bench_seed}_demos{count}.pt"
-                            if settings.reuse is not None:
-                                policy = DiffusionPolicy.load(Path(settings.reuse) / name, expected=config)
-                                run["train_seconds"] = policy.metadata.get("train_seconds", 0.0)
-                                run["reused_checkpoint"] = str(Path(settings.reuse) / name)
-                            else:
-                                trained = train_policy(demos, config, seed=bench_seed, progress=progress)
-                                policy, run["train_seconds"] = trained.policy, round(trained.seconds, 1)
-                                run["train_cpu_seconds"] = round(policy.metadata["train_cpu_seconds"], 1)
-                                policy.save(out_dir / name)
-                                run["checkpoint"] = str(name)
-                        else:
-                            policy, run["train_seconds"] = ReplayPolicy(prepare_dataset(demos, config), config), 0.0
+                        policy, made = make_policy(policy_name, demos, settings, out_dir,
+                                                   f"{task}_seed{bench_seed}_demos{count}", bench_seed, progress)
+                        run |= made
                         run["episodes"] = evaluate(world, policy, bench_seed, settings.episodes, settings.candidates,
                                                    progress)
                         run["success_rate"] = 100.0 * float(np.mean([e["success"] for e in run["episodes"]]))
                         results["runs"].append(run)
                         log(f"{task:13s} seed {bench_seed} demos {count:3d} {policy_name:8s} ({config.frame_mode}): "
                             f"{run['success_rate']:5.1f}% of {settings.episodes}"
-                            + (f", trained in {run['train_seconds']:.0f} s" if policy_name == "diffuser" else ""))
+                            + (f", trained in {run['train_seconds']:.0f} s"
+                               if policy_class(policy_name).learns else ""))
                         _write(results, out_dir, time.monotonic() - started)
         finally:
             world.close()
     _write(results, out_dir, time.monotonic() - started)
     return results
+
+
+def make_policy(name: str, demos: list[DemoRecord], settings: BenchSettings, out_dir: Path, run_name: str,
+                bench_seed: int, progress: bool) -> tuple[TrajectoryPolicy, dict[str, Any]]:
+    """The run's policy and how it was made: trained with its checkpoint kept in `out_dir`, or with
+    `settings.reuse` loaded from the earlier run; a policy that learns nothing is just built (0 s of training)."""
+    cls, config = policy_class(name), settings.policy_config()
+    if not cls.learns:
+        return cls.train(demos, config, seed=bench_seed, progress=False).policy, {"train_seconds": 0.0}
+    checkpoint = Path("checkpoints") / (run_name + ("" if name == DEFAULT_POLICY else f"_{name}") + ".pt")
+    if settings.reuse is not None:
+        policy = cls.load(Path(settings.reuse) / checkpoint, expected=config)
+        return policy, {"train_seconds": policy.metadata.get("train_seconds", 0.0),
+                        "reused_checkpoint": str(Path(settings.reuse) / checkpoint)}
+    trained = cls.train(demos, config, seed=bench_seed, progress=progress)
+    made = {"train_seconds": round(trained.seconds, 1)}
+    if "train_cpu_seconds" in trained.policy.metadata:
+        made["train_cpu_seconds"] = round(trained.policy.metadata["train_cpu_seconds"], 1)
+    trained.policy.save(out_dir / checkpoint)
+    return trained.policy, made | {"checkpoint": str(checkpoint)}
 
 
 def _settings_dict(settings: BenchSettings, config: PolicyConfig) -> dict[str, Any]:

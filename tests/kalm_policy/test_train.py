@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 from kalm_cell.cli import main as kalm
+from kalm_policy.base import checkpoint_path
 from kalm_policy.config import PolicyConfig, PolicyError
 from kalm_policy.dataset import Augmentation, DemoRecord, decode_poses, transform_points, transform_poses, yaw_matrix
-from kalm_policy.policy import DiffusionPolicy, ReplayPolicy, checkpoint_path
+from kalm_policy.diffuser import DiffusionPolicy
+from kalm_policy.replay import ReplayPolicy
 from kalm_policy.skill import save_demo
 from kalm_policy.train import prepare_dataset, train_policy, write_training_outputs
 
@@ -126,8 +128,8 @@ def test_nan_keypoint_is_a_clear_error_unless_marked_missing(tiny_run):
 
 def test_replay_carries_the_nearest_demo_into_the_new_frame():
     demos = [demo("pull"), demo("press")]
-    replay = ReplayPolicy(prepare_dataset(demos, dataclasses.replace(TINY, frame_mode="local")),
-                          dataclasses.replace(TINY, frame_mode="local"))
+    replay = ReplayPolicy.from_dataset(prepare_dataset(demos, dataclasses.replace(TINY, frame_mode="local")),
+                                       dataclasses.replace(TINY, frame_mode="local"))
     moved = demo("pull", origin=(-0.1, 0.7, 0.02), yaw=0.35)  # the same skill, object moved and turned
     candidates = replay.sample(moved.keypoints, count=2)
     wanted = np.asarray(moved.ee_poses[-1])

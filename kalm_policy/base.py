@@ -1,0 +1,188 @@
+"""The seam every trajectory policy sits behind: keypoints of a new scene -> N candidate execution trajectories
+in the world (robot base) frame, best first.
+
+A policy is a `TrajectoryPolicy` subclass in a module of its own plus one line in `kalm_policy/registry.py`.
+Its checkpoint is a dict of plain data and tensors (no pickled code): the envelope (`format`, `policy`: the
+registry name, `code_version`, `config`, `metadata`) and the policy's own `state()`. Format 1 checkpoints (before
+policies had names) carry no `policy` field and hold the Diffuser.
+Candidate score: agreement with the other candidates, exp(-mean distance to them / 2 cm), in (0, 1]; an outlier
+sample (a trajectory few other samples agree with) scores low and is tried last.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar, Self
+
+import numpy as np
+
+import kalm_policy
+from kalm_policy.config import PolicyConfig, PolicyError
+from kalm_policy.dataset import DemoRecord, SkillDataset
+
+AGREEMENT_SCALE = 0.02  # metres
+CHECKPOINT_FORMAT = 2  # 2: the envelope names its policy; 1: no `policy` field, always the Diffuser
+READABLE_FORMATS = (1, 2)
+FORMAT_1_POLICY = "diffuser"
+ENVELOPE = ("format", "policy", "code_version", "config", "metadata")
+
+
+@dataclass
+class Candidates:
+    poses: np.ndarray  # (N, H, 4, 4) world
+    gripper: np.ndarray  # (N, H) in [0 closed, 1 open]
+    scores: np.ndarray  # (N,) best first
+    frame: np.ndarray  # (4, 4) world_from_keypoint_frame used for this scene
+
+
+@dataclass
+class TrainResult:
+    policy: TrajectoryPolicy
+    losses: np.ndarray  # (steps,); empty for a policy that learns nothing
+    seconds: float
+    dataset: SkillDataset
+
+
+class TrajectoryPolicy(ABC):
+    """Keypoints (K, 3) of a new scene in the world -> `Candidates` in the world; trained from demos, saved to and
+    loaded from one checkpoint file."""
+
+    name: ClassVar[str]  # the registry name, stored in the checkpoint
+    learns: ClassVar[bool] = True  # fits weights from the demos (a benchmark keeps and can reuse its checkpoints)
+    config: PolicyConfig
+    feature_dim: int  # keypoint feature size it conditions on (0: positions only)
+    metadata: dict[str, Any]
+
+    @property
+    @abstractmethod
+    def keypoint_count(self) -> int:
+        """The number of keypoints (the skill's distilled set, in its order) a request must carry."""
+
+    @abstractmethod
+    def sample(self, positions: np.ndarray, features: np.ndarray | None = None, found: np.ndarray | None = None,
+               count: int = 16, seed: int | None = None, steps: int | None = None) -> Candidates:
+        """Up to `count` candidates for keypoints `positions` (K, 3), best first; `steps` is a sampling budget
+        that a policy without one ignores. Bad input is a PolicyError naming the problem."""
+
+    @classmethod
+    @abstractmethod
+    def train(cls, demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 0, progress: bool = True,
+              metadata: dict[str, Any] | None = None) -> TrainResult:
+        """A policy fitted to `demos` (reproducible for a seed)."""
+
+    @abstractmethod
+    def state(self) -> dict[str, Any]:
+        """What the checkpoint holds besides the envelope: plain data and tensors."""
+
+    @classmethod
+    @abstractmethod
+    def from_state(cls, state: dict[str, Any], config: PolicyConfig, metadata: dict[str, Any], path: Path) -> Self:
+        """The policy saved as `state()` in checkpoint `path` (name it in errors)."""
+
+    def save(self, path: Path) -> None:
+        write_checkpoint(Path(path), self)
+
+    @classmethod
+    def load(cls, path: Path, expected: PolicyConfig | None = None) -> Self:
+        """Load a checkpoint of this policy (a skill directory finds its own); with `expected`, refuse one trained
+        under a different architecture config."""
+        path = resolve_checkpoint(path)
+        payload = read_checkpoint(path)
+        if (found := policy_type(payload)) != cls.name:
+            raise PolicyError(f"{path} holds a '{found}' policy, not '{cls.name}'")
+        return cls.from_checkpoint(payload, path, expected)
+
+    @classmethod
+    def from_checkpoint(cls, payload: dict[str, Any], path: Path, expected: PolicyConfig | None = None) -> Self:
+        config = PolicyConfig.from_dict(payload["config"], f"{path} config")
+        if expected is not None and (differences := config.architecture_differences(expected)):
+            raise PolicyError(f"{path} was trained with another config (checkpoint vs expected: "
+                              f"{'; '.join(differences)}): retrain with `kalm train` or change the config")
+        metadata = payload.get("metadata", {}) | {"code_version": payload["code_version"]}
+        return cls.from_state(payload, config, metadata, path)
+
+
+def check_keypoints(positions: np.ndarray, features: np.ndarray | None, found: np.ndarray | None,
+                    keypoint_count: int, feature_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Validated (positions (K, 3), features (K, F), found (K,)) or a PolicyError naming the problem."""
+    positions = np.asarray(positions, dtype=float)
+    if positions.ndim != 2 or positions.shape[1] != 3:
+        raise PolicyError(f"keypoint positions must be (K, 3), got {positions.shape}")
+    if len(positions) != keypoint_count:
+        raise PolicyError(f"the policy was trained on {keypoint_count} keypoints, got {len(positions)}: keypoints "
+                          "must be the skill's distilled set, in its order (mark missing ones found=False)")
+    found = np.ones(keypoint_count, bool) if found is None else np.asarray(found, dtype=bool).reshape(-1)
+    if found.shape != (keypoint_count,):
+        raise PolicyError(f"found must have {keypoint_count} flags, got {found.size}")
+    if not found.any():
+        raise PolicyError("no keypoint is marked found: nothing to condition on")
+    bad = np.flatnonzero(found & ~np.all(np.isfinite(positions), axis=1))
+    if bad.size:
+        raise PolicyError(f"keypoint {int(bad[0])} is marked found but its position is NaN/inf ({positions[bad[0]]})")
+    if features is None or feature_dim == 0:
+        features = np.zeros((keypoint_count, feature_dim), np.float32)
+    features = np.asarray(features, dtype=np.float32).reshape(keypoint_count, -1)
+    if features.shape[1] != feature_dim:
+        raise PolicyError(f"the policy was trained on {feature_dim}-D keypoint features, got {features.shape[1]}-D")
+    if not np.all(np.isfinite(features[found])):
+        raise PolicyError("keypoint features contain NaN or inf")
+    return np.where(found[:, None], positions, 0.0), features, found
+
+
+def agreement_scores(poses: np.ndarray) -> np.ndarray:
+    """exp(-mean xyz distance to the other candidates / AGREEMENT_SCALE); 1 for a single candidate."""
+    if len(poses) == 1:
+        return np.ones(1)
+    xyz = poses[:, :, :3, 3]
+    distances = np.linalg.norm(xyz[:, None] - xyz[None], axis=-1).mean(-1)
+    return np.exp(-distances.sum(1) / (len(poses) - 1) / AGREEMENT_SCALE)
+
+
+# --- checkpoint files -------------------------------------------------------------------------------------------
+def checkpoint_path(skill_dir: Path) -> Path:
+    return Path(skill_dir) / "policy" / "checkpoint.pt"
+
+
+def resolve_checkpoint(path: Path) -> Path:
+    """The checkpoint file itself, or a skill directory's; a PolicyError when there is none."""
+    path = Path(path)
+    if path.is_dir():
+        path = checkpoint_path(path)
+    if not path.is_file():
+        raise PolicyError(f"no policy checkpoint at {path}: train one with `kalm train {path.parent.parent}`")
+    return path
+
+
+def write_checkpoint(path: Path, policy: TrajectoryPolicy) -> None:
+    import torch
+
+    state = policy.state()
+    if clash := sorted(set(state) & set(ENVELOPE)):
+        raise ValueError(f"{type(policy).__name__}.state() uses the envelope's key(s) {', '.join(clash)}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"format": CHECKPOINT_FORMAT, "policy": policy.name, "code_version": kalm_policy.__version__,
+                "config": policy.config.to_dict(), "metadata": policy.metadata} | state, path)
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """A checkpoint file's payload, checked for a format this code reads."""
+    import torch
+
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise PolicyError(f"{path}: not a readable policy checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") not in READABLE_FORMATS:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise PolicyError(f"{path}: checkpoint format {found!r}, this code reads formats "
+                          f"{', '.join(map(str, READABLE_FORMATS))} (kalm_policy {kalm_policy.__version__}): "
+                          "retrain with `kalm train`")
+    return payload
+
+
+def policy_type(payload: dict[str, Any]) -> str:
+    """The registry name of the policy a checkpoint payload holds (format 1 has no `policy` field)."""
+    return str(payload.get("policy", FORMAT_1_POLICY))
