@@ -149,8 +149,8 @@ class RegistrationConfig:
         return {f.name: getattr(stage, f.name) for stage in self._stages().values() for f in fields(stage)}
 
     def with_settings(self, **settings: Any) -> RegistrationConfig:
-        """This config with the named fields replaced, each in the stage that holds it; a name no stage has raises
-        a TypeError naming it."""
+        """This config with the named fields replaced, each in the stage that holds it (what `settings()` gives,
+        also read back from JSON); a name no stage has raises a TypeError naming it."""
         stages = self._stages()
         owner = {f.name: name for name, stage in stages.items() for f in fields(stage)}
         unknown = sorted(set(settings) - set(owner))
@@ -158,6 +158,8 @@ class RegistrationConfig:
             raise TypeError(f"not a RegistrationConfig field: {', '.join(unknown)}")
         changed: dict[str, dict[str, Any]] = {}
         for key, value in settings.items():
+            if isinstance(getattr(stages[owner[key]], key), tuple):
+                value = tuple(value)  # JSON gives lists
             changed.setdefault(owner[key], {})[key] = value
         return replace(self, **{name: replace(stages[name], **values) for name, values in changed.items()})
 

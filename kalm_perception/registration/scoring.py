@@ -16,6 +16,7 @@ from kalm_perception.registration.clouds import ObjectCloud
 from kalm_perception.registration.config import RegistrationConfig
 from kalm_perception.registration.yaw import angle_between
 
+Scored = tuple[float, float, float, np.ndarray]  # (score, coverage, violation, T) of a placement
 
 class SceneScorer:
     """Scores a reference->scene transform against the depth and colour images of one frame.
@@ -140,7 +141,7 @@ def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, confi
 
 
 def better(scorer: SceneScorer, source: ObjectCloud, refined: np.ndarray, start: np.ndarray
-           ) -> tuple[float, float, float, np.ndarray]:
+           ) -> Scored:
     """(score, coverage, violation, T) of the ICP result, or of its start when ICP lost the image's support
     (score lower by more than `icp_score_drop`): at grazing views ICP can slide a correct placement off the
     silhouette the image confirms. Small drops are kept: ICP's fit to the geometry is the finer one."""

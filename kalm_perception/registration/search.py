@@ -22,13 +22,12 @@ from kalm_perception.registration.config import RegistrationConfig
 from kalm_perception.registration.hypotheses import coarse_voxel, grid_hypotheses, local_search, ransac_hypotheses
 from kalm_perception.registration.icp import icp_refine
 from kalm_perception.registration.scene import in_region_first, plausible_clusters, remove_support_planes
-from kalm_perception.registration.scoring import SceneScorer, better
+from kalm_perception.registration.scoring import SceneScorer, Scored, better
 from kalm_perception.registration.symmetry import YawSymmetry, canonical
 from kalm_perception.registration.yaw import YawWindow, angle_between, yaw_of, yaw_placements
 from kalm_runtime.compute import parallel_map
 
-# (score, coverage, violation, T) of a refined hypothesis; with the index of its cluster in the search's order
-Scored = tuple[float, float, float, np.ndarray]
+# a `Scored` hypothesis with the number of its cluster in the search's order
 Placed = tuple[float, float, float, np.ndarray, int]
 
 
@@ -111,7 +110,7 @@ def register_with(source: ObjectCloud, frame: RGBDFrame, config: RegistrationCon
 
     Clusters are tried largest first; one registered with `accept_score` ends the search. Hypotheses are ranked
     on 1 cm clouds; the best few are ranked again, and the best gets a final ICP and score, at the reference's full
-    resolution. seed: the RANSAC's random generator's. scene: the frame's `scene_cloud` (points, colours), when
+    resolution. seed: RANSAC's random generator's seed. scene: the frame's `scene_cloud` (points, colours), when
     the caller has it (else made here from the whole view).
     """
     constraints = constraints or SearchConstraints()
@@ -193,7 +192,7 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
                         config: RegistrationConfig, rng: np.random.Generator,
                         extra: list[np.ndarray] | None = None, search: bool = True, support_known: bool = False,
                         admissible: Callable[[np.ndarray], bool] = lambda _T: True
-                        ) -> list[tuple[float, float, float, np.ndarray]]:
+                        ) -> list[Scored]:
     """Refined hypotheses for one cluster as (score, coverage, violation, T), best first, all on 1 cm clouds.
 
     The caller's extras and the yaw grid are scored first; the best `refine_top` get an ICP from the hypothesis
@@ -206,13 +205,13 @@ def register_to_cluster(source: ObjectCloud, target: ObjectCloud, scorer: SceneS
     pull_voxel = coarse_voxel(source, config.refine.pull_in_voxel, config)
     pull_source, pull_target = coarsened(source, pull_voxel), coarsened(target, pull_voxel)
 
-    def refine(hypotheses: list[np.ndarray]) -> list[tuple[float, float, float, np.ndarray]]:
+    def refine(hypotheses: list[np.ndarray]) -> list[Scored]:
         if support_known:  # reference and scene stand on the same table: no vertical offset (the contact cues'
             hypotheses = [on_support(T) for T in hypotheses]  # and FPFH's hypotheses carry one, ICP kept it)
         hypotheses = [T for T in hypotheses if admissible(T)]  # before ranking: refinement is spent on these only
         coarse = sorted(((scorer(small_source, T)[0], k) for k, T in enumerate(hypotheses)), reverse=True)
 
-        def from_hypothesis(k: int) -> list[tuple[float, float, float, np.ndarray]]:
+        def from_hypothesis(k: int) -> list[Scored]:
             pulled_in = icp_refine(pull_source, pull_target, hypotheses[k], config, True, support_known)
             return [better(scorer, small_source, icp_refine(small_source, small_target, start, config,
                                                             keep_height=support_known), start)
@@ -261,7 +260,7 @@ def around_placement(source: ObjectCloud, T: np.ndarray, points: np.ndarray, fra
 
 def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, scorer: SceneScorer,
                       config: RegistrationConfig, keep_height: bool = False, symmetry: YawSymmetry | None = None,
-                      window: YawWindow | None = None) -> list[tuple[float, float, float, np.ndarray]]:
+                      window: YawWindow | None = None) -> list[Scored]:
     """The winner turned by 90, 180 and 270 degrees about its centre and also shifted along the object's own
     axes, each searched locally and refined on 1 cm clouds. Box-like objects fit their own quarter turns well, so
     the turns are always compared explicitly; and a quarter turn that keeps the visible face in place moves an
@@ -288,7 +287,7 @@ def flip_alternatives(source: ObjectCloud, target: ObjectCloud, T: np.ndarray, s
     shifts = np.array([a * world_axes[:, 0] + b * world_axes[:, 1] for a in steps for b in steps])
     yaw_step = 2 * np.pi / config.coarse.yaw_steps
 
-    def turned(turn: float) -> tuple[float, float, float, np.ndarray]:
+    def turned(turn: float) -> Scored:
         R = rotation_about_z(turn) @ T[:3, :3]
         placements = yaw_placements(np.array([-yaw_step, 0.0, yaw_step]), centre + shifts, pivot, base=R)
         scores = scorer.many(small.points, small.colors, placements, config.coarse.grid_margin)
