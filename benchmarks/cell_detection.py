@@ -60,19 +60,17 @@ def seed_object_pose(demos_dir: Path, reference_camera: np.ndarray) -> np.ndarra
 
 def registration_config(settings: list[str]):
     """RegistrationConfig with NAME=VALUE overrides (values parsed as the field's default type)."""
-    from dataclasses import fields, replace
-
-    from kalm_perception.registration import RegistrationConfig
+    from kalm_perception.registration.config import RegistrationConfig
 
     config = RegistrationConfig()
-    types = {f.name: type(getattr(config, f.name)) for f in fields(config)}
+    types = {name: type(value) for name, value in config.settings().items()}
     overrides = {}
     for setting in settings:
         name, _, value = setting.partition("=")
         if name not in types or types[name] not in (int, float):
             raise SystemExit(f"--set {setting}: not a numeric RegistrationConfig field ({', '.join(types)})")
         overrides[name] = types[name](value)
-    return replace(config, **overrides)
+    return config.with_settings(**overrides)
 
 
 THREAD_SETTINGS = ("blas_threads", "perception_threads", "open3d_threads")

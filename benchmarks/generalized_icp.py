@@ -3,7 +3,7 @@
     python -m benchmarks.generalized_icp [--source 7000] [--target 5000] [--repeats 20]
 
 Two clouds of a curved surface at the cell's final-fit sizes (reference and scene points at 5 mm), the source 4 mm
-off. Times `registration_generalized_icp` at most 15 iterations (`RegistrationConfig.generalized_icp_iterations`)
+off. Times `registration_generalized_icp` at most 15 iterations (`FinalFitConfig.generalized_icp_iterations`)
 as `icp_refine` runs it now (both clouds with normals: Open3D builds each covariance from the normal) and as it did
 before 9ca8c3a (without normals: Open3D estimates them over each point's 20 nearest first), and the estimation
 alone. Prints a markdown table for docs/benchmarks.md.
