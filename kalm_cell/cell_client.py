@@ -1,7 +1,8 @@
 """A client of the running cell graph for CLIs (`kalm run`, `kalm demo`, `kalm bench cell`).
 
 Holds one rclpy node spun in a background thread, with the simulator's reset service and task state (when a sim
-bridge runs), /kalm/run_skill, and /kalm/distill. Every wait is bounded; errors name the service or action.
+bridge runs), kalm/run_skill, and kalm/distill. The node sits in the cell's namespace (`namespace`, default none),
+so every name resolves as the cell's nodes resolve it. Every wait is bounded; errors name the service or action.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ class TrialRecord:
 
 
 class CellClient:
-    def __init__(self, name: str = "kalm_cli") -> None:
+    def __init__(self, name: str = "kalm_cli", namespace: str = "") -> None:
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
 
@@ -42,7 +43,7 @@ class CellClient:
 
         self._context = rclpy.Context()
         rclpy.init(context=self._context)
-        self.node = rclpy.create_node(name, context=self._context)
+        self.node = rclpy.create_node(name, namespace=namespace, context=self._context)
         self._executor = MultiThreadedExecutor(num_threads=2, context=self._context)
         self._executor.add_node(self.node)
         self._spinner = SpinThread(self._executor, "kalm-cli-spin").start()
@@ -51,7 +52,7 @@ class CellClient:
         self.reset_client = self.node.create_client(ResetCell, graph_names.SIM_RESET)
         self._task_state = None
         self.node.create_subscription(TaskState, graph_names.SIM_TASK_STATE, self._on_task_state, 10)
-        self.markers = None  # latest /kalm/executive/markers (keypoints, candidates, chosen)
+        self.markers = None  # latest kalm/executive/markers (keypoints, candidates, chosen)
         self.tool_path: list[tuple[float, float, float]] = []  # tool positions during the last trial
         self._subscribe_views()
 
@@ -70,6 +71,10 @@ class CellClient:
     def __exit__(self, *_) -> None:
         self.close()
 
+    def name(self, relative: str) -> str:
+        """The absolute name a graph name has in the addressed cell (for messages)."""
+        return self.node.resolve_topic_name(relative)
+
     def _subscribe_views(self) -> None:
         from geometry_msgs.msg import PoseStamped
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -77,7 +82,7 @@ class CellClient:
 
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self.node.create_subscription(MarkerArray, "/kalm/executive/markers", self._on_markers, latched)
+        self.node.create_subscription(MarkerArray, graph_names.EXECUTIVE_MARKERS, self._on_markers, latched)
         self.node.create_subscription(PoseStamped, graph_names.TOOL_POSE, self._on_tool_pose, qos_profile_sensor_data)
 
     def _on_markers(self, msg) -> None:
@@ -111,11 +116,11 @@ class CellClient:
         return handle
 
     def wait_for_graph(self, timeout: float = 120.0, simulator: bool = True) -> None:
-        """Until /kalm/run_skill (and the simulator's reset) answer; names what is missing."""
+        """Until kalm/run_skill (and the simulator's reset) answer; names what is missing."""
         if not self.run_skill_client.wait_for_server(timeout_sec=timeout):
-            raise CliError(f"action {graph_names.RUN_SKILL} is not available: is the cell graph launched?")
+            raise CliError(f"action {self.name(graph_names.RUN_SKILL)} is not available: is the cell graph launched?")
         if simulator and not self.reset_client.wait_for_service(timeout_sec=timeout):
-            raise CliError(f"service {graph_names.SIM_RESET} is not available: is the sim bridge running?")
+            raise CliError(f"service {self.name(graph_names.SIM_RESET)} is not available: is the sim bridge running?")
 
     def reset(self, task: str, seed: int, settle: float = 1.0) -> None:
         from kalm_msgs.srv import ResetCell
@@ -123,9 +128,9 @@ class CellClient:
         response = call_with_resend(self.reset_client, ResetCell.Request(task=task, seed=seed), RESET_TIMEOUT,
                                     resend_after=RESET_TIMEOUT / 3)
         if response is None:
-            raise CliError(f"{graph_names.SIM_RESET}: no answer within {RESET_TIMEOUT:.0f} s")
+            raise CliError(f"{self.name(graph_names.SIM_RESET)}: no answer within {RESET_TIMEOUT:.0f} s")
         if not response.success:
-            raise CliError(f"{graph_names.SIM_RESET}: {response.message}")
+            raise CliError(f"{self.name(graph_names.SIM_RESET)}: {response.message}")
         self._task_state = None
         deadline = time.monotonic() + 30.0
         while (self._task_state is None or self._task_state.seed != seed) and time.monotonic() < deadline:
@@ -139,8 +144,9 @@ class CellClient:
         started = time.monotonic()
         self.tool_path = []
         goal = RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run)
-        handle = self._accepted(self.run_skill_client, goal, graph_names.RUN_SKILL, on_feedback)
-        result = self._wait(handle.get_result_async(), timeout, graph_names.RUN_SKILL).result
+        action = self.name(graph_names.RUN_SKILL)
+        handle = self._accepted(self.run_skill_client, goal, action, on_feedback)
+        result = self._wait(handle.get_result_async(), timeout, action).result
         state = self._task_state
         simulated = state is not None and state.seed == seed
         success = bool(state.success) if simulated and not dry_run else bool(result.success)
@@ -148,10 +154,11 @@ class CellClient:
                            stage_times=list(result.stage_times), seconds=time.monotonic() - started)
 
     def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None):
+        action = self.name(graph_names.DISTILL)
         if not self.distill_client.wait_for_server(timeout_sec=60.0):
-            raise CliError(f"action {graph_names.DISTILL} is not available: is the distill node running?")
-        handle = self._accepted(self.distill_client, goal, graph_names.DISTILL, on_feedback)
-        return self._wait(handle.get_result_async(), timeout, graph_names.DISTILL).result
+            raise CliError(f"action {action} is not available: is the distill node running?")
+        handle = self._accepted(self.distill_client, goal, action, on_feedback)
+        return self._wait(handle.get_result_async(), timeout, action).result
 
 
 def marker_views(markers) -> dict:

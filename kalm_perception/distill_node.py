@@ -1,38 +1,37 @@
-"""kalm_distill: the /kalm/distill action server (kalm_msgs/action/Distill) with stage + progress feedback."""
+"""kalm_distill: the kalm/distill action server (kalm_msgs/action/Distill) with stage + progress feedback."""
 
 from __future__ import annotations
 
 import sys
+from functools import partial
 from pathlib import Path
 
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
-from kalm_runtime.node_runtime import run_node
 from kalm_msgs.action import Distill
 from kalm_perception.demos import DemoError, DemoTopics
 from kalm_perception.distill import Cancelled
 from kalm_perception.pipeline import DistillRequest, distill_skill
+from kalm_runtime import graph_names
+from kalm_runtime.node_runtime import declare, run_node
 
 
 class DistillNode(Node):
     def __init__(self) -> None:
         super().__init__("kalm_distill")
-        self.declare_parameter("skills_root", "skills",
-                               ParameterDescriptor(description="where skills go when a goal gives no output_dir"))
-        self.declare_parameter("base_url", "", ParameterDescriptor(description="OpenAI-compatible endpoint"))
-        defaults = DemoTopics()
-        for name, value, description in (
-                ("color_topic", defaults.color, "colour image topic in the demo bags"),
-                ("depth_topic", defaults.depth, "aligned depth topic in the demo bags"),
-                ("camera_info_topic", defaults.camera_info, "camera_info topic in the demo bags"),
-                ("joint_states_topic", defaults.joint_states, "joint states (EE path by forward kinematics)"),
-                ("ee_pose_topic", defaults.ee_pose, "PoseStamped EE topic; empty = forward kinematics"),
-                ("base_frame", defaults.base_frame, "robot base frame of the /tf_static chain")):
-            self.declare_parameter(name, value, ParameterDescriptor(description=description))
-        self._server = ActionServer(self, Distill, "/kalm/distill", self._execute, goal_callback=self._accept,
+        p = partial(declare, self, dynamic=True)  # read again for every goal
+        p("skills_root", "skills", "where skills go when a goal gives no output_dir")
+        p("base_url", "", "OpenAI-compatible endpoint")
+        defaults = DemoTopics()  # names inside the demo bags (as recorded), not names on this graph
+        p("color_topic", defaults.color, "colour image topic in the demo bags")
+        p("depth_topic", defaults.depth, "aligned depth topic in the demo bags")
+        p("camera_info_topic", defaults.camera_info, "camera_info topic in the demo bags")
+        p("joint_states_topic", defaults.joint_states, "joint states in the demo bags (EE path by forward kinematics)")
+        p("ee_pose_topic", defaults.ee_pose, "PoseStamped EE topic in the demo bags; empty = forward kinematics")
+        p("base_frame", defaults.base_frame, "robot base frame of the bags' /tf_static chain")
+        self._server = ActionServer(self, Distill, graph_names.DISTILL, self._execute, goal_callback=self._accept,
                                     cancel_callback=lambda _: CancelResponse.ACCEPT,
                                     callback_group=ReentrantCallbackGroup())
 

@@ -1,4 +1,4 @@
-"""kalm_perception: serves /kalm/detect_keypoints for a loaded skill; publishes markers and an annotated image.
+"""kalm_perception: serves kalm/detect_keypoints for a loaded skill; publishes markers and an annotated image.
 
 Subscribes colour, aligned depth and camera_info (sensor-data QoS) and pairs them by approximate time (nearest
 stamps within `sync_slop`; message_filters is not available from pip). The camera pose comes from the request,
@@ -23,9 +23,6 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_runtime import graph_names
-from kalm_runtime.qos import camera_qos
-from kalm_runtime.node_runtime import declare, run_node, sensor_node
 from kalm_msgs.srv import DetectKeypoints
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError
@@ -36,7 +33,10 @@ from kalm_msgs_py.stamps import time_to_seconds
 from kalm_perception.detect import Detection, KeypointDetector
 from kalm_perception.geometry import FrameError, RGBDFrame
 from kalm_perception.proposal import ProposalError, make_locator
-from kalm_perception.registration import RegistrationConfig
+from kalm_perception.registration.config import RegistrationConfig, WindowConfig
+from kalm_runtime import graph_names
+from kalm_runtime.node_runtime import declare, run_node, sensor_node
+from kalm_runtime.qos import camera_qos
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -51,47 +51,39 @@ class PerceptionNode(Node):
     def __init__(self) -> None:
         super().__init__("kalm_perception")
         p = partial(declare, self)
-        p("skill_dir", "", "skill directory written by `kalm distill`")
-        p("color_topic", "/camera/camera/color/image_raw", "colour image")
-        p("depth_topic", "/camera/camera/aligned_depth_to_color/image_raw",
-          "depth aligned to colour (16UC1 mm or 32FC1 m)")
-        p("camera_info_topic", "/camera/camera/color/camera_info", "intrinsics")
+        skill_dir = p("skill_dir", "", "skill directory written by `kalm distill`")
+        # Resolved here (namespace and remaps): the sensor node that subscribes takes no remaps of its own.
+        self.color_topic = self.resolve_topic_name(p("color_topic", graph_names.COLOR_IMAGE, "colour image"))
+        self.depth_topic = self.resolve_topic_name(p("depth_topic", graph_names.ALIGNED_DEPTH,
+                                                     "depth aligned to colour (16UC1 mm or 32FC1 m)"))
+        self.camera_info_topic = self.resolve_topic_name(p("camera_info_topic", graph_names.COLOR_CAMERA_INFO,
+                                                           "intrinsics"))
         fixed_pose = p("camera_pose", Parameter.Type.DOUBLE_ARRAY,
-                       "camera optical frame in world_frame, x y z qx qy qz qw (use_latest), for a camera whose "
+                       "camera optical frame in base_frame, x y z qx qy qz qw (use_latest), for a camera whose "
                        "pose nobody publishes on camera_pose_topic; unset: wait for that topic")
-        p("camera_pose_topic", graph_names.CAMERA_POSE,
-          "PoseStamped of the optical frame in world_frame (latched; bridges "
-          "publish it); overrides camera_pose once received")
-        p("world_frame", "world", "frame of the keypoint positions")
-        p("sync_slop", 0.05, "max colour/depth stamp difference (s)")
-        p("frame_wait", 10.0, "s a detection waits for the camera's first frames and its pose")
-        p("image_reliability", "reliable",
-          "camera topics' QoS: reliable (realsense2_camera's default) or best_effort")
-        p("vlm", "offline", "offline (search every cluster) or openai:<model>: "
-                            "ask the VLM where the task object is in each view")
-        p("base_url", "", "OpenAI-compatible endpoint (default $OPENAI_BASE_URL); "
-                          "the key is read from $OPENAI_API_KEY")
-        p("yaw_margin", RegistrationConfig().yaw_margin_deg,
-          "deg the object may turn beyond the yaws it had across the demos; negative: any yaw")
-        p("position_margin", RegistrationConfig().position_margin,
-          "m the object may stand beyond where it stood across the demos; negative: anywhere")
+        self.camera_pose_topic = self.resolve_topic_name(p(
+            "camera_pose_topic", graph_names.CAMERA_POSE,
+            "PoseStamped of the optical frame in base_frame (latched; bridges publish it); overrides camera_pose "
+            "once received"))
+        self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame: frame of the keypoint positions")
+        p("sync_slop", 0.05, "max colour/depth stamp difference (s)", dynamic=True)
+        p("frame_wait", 10.0, "s a detection waits for the camera's first frames and its pose", dynamic=True)
+        reliability = p("image_reliability", "reliable",
+                        "camera topics' QoS: reliable (realsense2_camera's default) or best_effort")
+        self.vlm = p("vlm", "offline", "offline (search every cluster) or openai:<model>: "
+                                       "ask the VLM where the task object is in each view")
+        base_url = p("base_url", "", "OpenAI-compatible endpoint (default $OPENAI_BASE_URL); "
+                                     "the key is read from $OPENAI_API_KEY")
+        config = RegistrationConfig(windows=WindowConfig(
+            yaw_margin_deg=p("yaw_margin", WindowConfig().yaw_margin_deg,
+                             "deg the object may turn beyond the yaws it had across the demos; negative: any yaw"),
+            position_margin=p("position_margin", WindowConfig().position_margin,
+                              "m the object may stand beyond where it stood across the demos; negative: anywhere")))
         self._detector: KeypointDetector | None = None
-        skill_dir = str(self.get_parameter("skill_dir").value)
         if skill_dir:
-            vlm = self._str("vlm")
-            config = RegistrationConfig(yaw_margin_deg=float(self.get_parameter("yaw_margin").value),
-                                        position_margin=float(self.get_parameter("position_margin").value))
             self._detector = KeypointDetector(skill_dir, registration_config=config,
-                                              locator=make_locator(vlm, self._str("base_url") or None))
-            yaws = self._detector.admissible
-            window = "any yaw" if yaws is None else \
-                f"yaw {np.degrees(yaws.centre):.0f} +- {np.degrees(yaws.half_width):.0f} deg"
-            near = self._detector.near
-            window += ", anywhere" if near is None else \
-                f", within {near[1]:.2f} m of ({near[0][0]:.2f}, {near[0][1]:.2f})"
-            self.get_logger().info(f"loaded skill '{self._detector.skill.name}' "
-                                   f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}, "
-                                   f"run-time proposals: {vlm}, {window}")
+                                              locator=make_locator(self.vlm, base_url or None))
+            self._log_skill(skill_dir)
         self._lock = threading.Lock()
         self._colors: deque = deque(maxlen=5)
         self._depths: deque = deque(maxlen=5)
@@ -101,20 +93,27 @@ class PerceptionNode(Node):
         self._camera_pose: np.ndarray | None = None
         self._camera_pose_stamp = -np.inf
         self._waited_for_pose = False
-        self.create_subscription(PoseStamped, self._str("camera_pose_topic"), self._on_camera_pose, LATCHED,
+        self.create_subscription(PoseStamped, self.camera_pose_topic, self._on_camera_pose, LATCHED,
                                  callback_group=ReentrantCallbackGroup())
-        images = camera_qos(self._str("image_reliability"))
+        images = camera_qos(reliability)
         sensors = sensor_node(self)  # its own executor: frames keep arriving while a detection waits for them
-        for topic, kind, callback in ((self._str("color_topic"), Image, self._on_color),
-                                      (self._str("depth_topic"), Image, self._on_depth),
-                                      (self._str("camera_info_topic"), CameraInfo, self._on_info)):
+        for topic, kind, callback in ((self.color_topic, Image, self._on_color),
+                                      (self.depth_topic, Image, self._on_depth),
+                                      (self.camera_info_topic, CameraInfo, self._on_info)):
             sensors.create_subscription(kind, topic, callback, images)
-        self._markers = self.create_publisher(MarkerArray, "~/markers", LATCHED)
-        self._annotated = self.create_publisher(Image, "~/annotated", LATCHED)
-        self.create_service(DetectKeypoints, "/kalm/detect_keypoints", self._detect)
+        self._markers = self.create_publisher(MarkerArray, graph_names.PERCEPTION_MARKERS, LATCHED)
+        self._annotated = self.create_publisher(Image, graph_names.PERCEPTION_ANNOTATED, LATCHED)
+        self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect)
 
-    def _str(self, name: str) -> str:
-        return str(self.get_parameter(name).value)
+    def _log_skill(self, skill_dir: str) -> None:
+        yaws, near = self._detector.admissible, self._detector.near
+        window = "any yaw" if yaws is None else \
+            f"yaw {np.degrees(yaws.centre):.0f} +- {np.degrees(yaws.half_width):.0f} deg"
+        window += ", anywhere" if near is None else \
+            f", within {near[1]:.2f} m of ({near[0][0]:.2f}, {near[0][1]:.2f})"
+        self.get_logger().info(f"loaded skill '{self._detector.skill.name}' "
+                               f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}, "
+                               f"run-time proposals: {self.vlm}, {window}")
 
     def _on_color(self, msg: Image) -> None:
         with self._lock:
@@ -128,7 +127,7 @@ class PerceptionNode(Node):
         self._info = msg
 
     def _on_camera_pose(self, msg: PoseStamped) -> None:
-        pose = pose_to_matrix(msg.pose, self._str("camera_pose_topic"))
+        pose = pose_to_matrix(msg.pose, self.camera_pose_topic)
         with self._lock:
             self._camera_pose, self._camera_pose_stamp = pose, time_to_seconds(msg.header.stamp)
 
@@ -181,7 +180,7 @@ class PerceptionNode(Node):
         try:
             detection = self._detector.detect(frame)
         except ProposalError as exc:
-            response.success, response.message = False, f"VLM ({self._str('vlm')}): {exc}"
+            response.success, response.message = False, f"VLM ({self.vlm}): {exc}"
             return response
         keypoints = self._keypoints(detection, color_msg)
         response.keypoints = keypoint_set_to_msg(keypoints)
@@ -203,16 +202,16 @@ class PerceptionNode(Node):
             pair = self._wait_for_frames()
             if pair is None and self._colors and np.isfinite(self._camera_pose_stamp):
                 raise LookupError(f"no colour + depth frame taken since the camera pose on "
-                                  f"{self._str('camera_pose_topic')} changed (stamp {self._camera_pose_stamp:.3f} s)")
+                                  f"{self.camera_pose_topic} changed (stamp {self._camera_pose_stamp:.3f} s)")
             if pair is None or self._info is None:
                 raise LookupError("no synchronised colour + depth + camera_info received yet on "
-                                  f"{self._str('color_topic')}, {self._str('depth_topic')}, "
-                                  f"{self._str('camera_info_topic')} ({self._frames_received()})")
+                                  f"{self.color_topic}, {self.depth_topic}, "
+                                  f"{self.camera_info_topic} ({self._frames_received()})")
             color, depth, pose = pair
             info = self._info
             pose = pose if pose is not None else self._fixed_camera_pose
             if pose is None:
-                raise LookupError(f"no camera pose: nothing received on {self._str('camera_pose_topic')} (a "
+                raise LookupError(f"no camera pose: nothing received on {self.camera_pose_topic} (a "
                                   "bridge publishes it, from the hand-eye calibration) and the camera_pose "
                                   "parameter is not set")
         else:
@@ -235,7 +234,7 @@ class PerceptionNode(Node):
             keypoints.append(Keypoint(
                 id=k, position=match.position if match.found else np.zeros(3), feature=skill.descriptors[k],
                 score=match.score, pixel=match.pixel if match.pixel is not None else (-1, -1), found=match.found))
-        return KeypointSet(skill.name, keypoints, frame_id=self._str("world_frame"),
+        return KeypointSet(skill.name, keypoints, frame_id=self.base_frame,
                            camera_frame=str(color_msg.header.frame_id), stamp=color_msg.header.stamp)
 
     def _publish(self, frame: RGBDFrame, detection: Detection, keypoints: KeypointSet, color_msg: Image) -> None:

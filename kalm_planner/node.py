@@ -1,14 +1,17 @@
-"""kalm_planner node: serves kalm_msgs/srv/CheckFeasibility on /kalm/check_feasibility.
+"""kalm_planner node: serves kalm_msgs/srv/CheckFeasibility on kalm/check_feasibility.
 
 It decodes the request with kalm_msgs_py, asks `kalm_planner.feasibility.FeasibilityChecker` for the first
 feasible candidate, encodes the approach and execution trajectories, and publishes the chosen approach and
-execution tool paths as a visualization_msgs/MarkerArray on `~/markers` (transient local, for a late RViz).
+execution tool paths as a visualization_msgs/MarkerArray on kalm/planner/markers (transient local, for a late
+RViz).
 Requests are served one at a time (the node's default mutually exclusive callback group).
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -18,7 +21,6 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_runtime.node_runtime import declare, run_node
 from kalm_msgs.srv import CheckFeasibility
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError
@@ -42,76 +44,76 @@ from kalm_planner.feasibility import (
 from kalm_planner.planning import PlannerSettings
 from kalm_planner.scene import SceneSettings
 from kalm_planner.timing import TimedPath, TimingSettings
+from kalm_runtime import graph_names
+from kalm_runtime.node_runtime import declare, run_node
 
-SERVICE = "/kalm/check_feasibility"
 MARKER_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-PARAMETERS: dict[str, tuple[Any, str]] = {
-    "robot_variant": ("fr3", "Franka variant whose joint limits apply: 'fr3' or 'panda'"),
-    "joint_names": ([""], "the 7 arm joint names on /joint_states, joint1..joint7 ([''] = the variant's "
-                          "defaults: fr3_joint1..7 / panda_joint1..7)"),
-    "base_frame": ("world", "frame of the candidates' poses and of camera_pose (the robot base frame); "
-                            "candidates in another frame are rejected"),
-    "planning_time_limit": (0.2, "seconds of RRT-Connect per candidate when the request gives 0"),
-    "request_time_limit": (1.0, "seconds for all candidates of one request; later candidates are not planned"),
-    "approach_padding": (0.01, "metres of clearance the approach keeps from the table, boxes and the depth scene"),
-    "keypoint_margin": (0.08, "radius (m) around each keypoint removed from the scene for the approach check"),
-    "robot_margin": (0.03, "points this close (m) to the robot at its start state are the robot, not obstacles"),
-    "scene_resolution": (0.02, "octree leaf size (m) of the depth scene"),
-    "pixel_stride": (2, "use every n-th depth row and column"),
-    "velocity_scale": (0.5, "fraction of the joint velocity limits the trajectories use"),
-    "acceleration_scale": (0.5, "fraction of the joint acceleration limits the trajectories use"),
-    "workspace_lower": ([-0.3, -0.8, 0.005], "lower corner (m, base frame) of the box every execution tool pose "
-                                             "must stay in"),
-    "workspace_upper": ([1.0, 0.8, 1.2], "upper corner (m, base frame) of the execution workspace box"),
-    "table_center": (list(TABLE_CENTER), "centre (m, base frame) of the table box the robot stands on"),
-    "table_size": (list(TABLE_SIZE), "edge lengths (m) of the table box"),
-    "obstacle_boxes": ([0.0], "extra fixed boxes, 6 numbers each: centre x y z, size x y z ([0.0] = none)"),
-}
 
 
 def _color(r: float, g: float, b: float, a: float = 1.0) -> ColorRGBA:
     return ColorRGBA(r=r, g=g, b=b, a=a)
 
 
+def obstacle_boxes(numbers: np.ndarray) -> list[Box]:
+    """The `obstacle_boxes` parameter as boxes: 6 numbers each ([0.0]: none)."""
+    if numbers.size <= 1:
+        return []
+    if numbers.size % 6:
+        raise ValueError(f"parameter obstacle_boxes: {numbers.size} numbers is not a multiple of 6")
+    return [Box(f"obstacle{i}", row[:3], row[3:]) for i, row in enumerate(numbers.reshape(-1, 6))]
+
+
 class PlannerNode(Node):
     def __init__(self) -> None:
         super().__init__("kalm_planner")
-        for name, (default, description) in PARAMETERS.items():
-            declare(self, name, default, description)
-        joint_names = tuple(n for n in self._param("joint_names") if n)
-        self.description = FrankaDescription(variant=str(self._param("robot_variant")), joint_names=joint_names)
-        self.base_frame = str(self._param("base_frame"))
+        p = partial(declare, self)
+        variant = p("robot_variant", "fr3", "Franka variant whose joint limits apply: 'fr3' or 'panda'")
+        joint_names = p("joint_names", [""], "the 7 arm joint names on joint_states, joint1..joint7 ([''] = the "
+                                             "variant's defaults: fr3_joint1..7 / panda_joint1..7)")
+        self.base_frame = p("base_frame", graph_names.BASE_FRAME,
+                            "robot base frame: frame of the candidates' poses and of camera_pose; candidates in "
+                            "another frame are rejected")
+        self.description = FrankaDescription(variant=variant, joint_names=tuple(n for n in joint_names if n))
         self.franka = load_franka(self.description)
-        self.checker = FeasibilityChecker(self.franka, self._settings())
-        self.markers = self.create_publisher(MarkerArray, "~/markers", MARKER_QOS)
-        self.create_service(CheckFeasibility, SERVICE, self._serve)
-        self.get_logger().info(f"serving {SERVICE}: {self.description.variant}, joints "
+        self.checker = FeasibilityChecker(self.franka, self._settings(p))
+        self.markers = self.create_publisher(MarkerArray, graph_names.PLANNER_MARKERS, MARKER_QOS)
+        service = self.create_service(CheckFeasibility, graph_names.CHECK_FEASIBILITY, self._serve)
+        self.get_logger().info(f"serving {service.srv_name}: {self.description.variant}, joints "
                                f"{list(self.description.joint_names)}, frame '{self.base_frame}'")
 
-    def _param(self, name: str) -> Any:
-        return self.get_parameter(name).value
-
-    def _settings(self) -> FeasibilitySettings:
-        boxes = [Box("table", np.array(self._param("table_center"), dtype=float),
-                     np.array(self._param("table_size"), dtype=float), support=True)]
-        extra = np.asarray(self._param("obstacle_boxes"), dtype=float)
-        if extra.size > 1:
-            if extra.size % 6:
-                raise ValueError(f"parameter obstacle_boxes: {extra.size} numbers is not a multiple of 6")
-            boxes += [Box(f"obstacle{i}", row[:3], row[3:]) for i, row in enumerate(extra.reshape(-1, 6))]
-        return FeasibilitySettings(
-            planner=PlannerSettings(time_limit=float(self._param("planning_time_limit"))),
-            timing=TimingSettings(velocity_scale=float(self._param("velocity_scale")),
-                                  acceleration_scale=float(self._param("acceleration_scale"))),
-            scene=SceneSettings(pixel_stride=int(self._param("pixel_stride")),
-                                keypoint_margin=float(self._param("keypoint_margin")),
-                                robot_margin=float(self._param("robot_margin")),
-                                resolution=float(self._param("scene_resolution"))),
-            boxes=tuple(boxes),
-            workspace=Workspace(tuple(self._param("workspace_lower")), tuple(self._param("workspace_upper"))),
-            approach_padding=float(self._param("approach_padding")),
-            request_time_limit=float(self._param("request_time_limit")))
+    @staticmethod
+    def _settings(p: Callable[..., Any]) -> FeasibilitySettings:
+        """The checker's settings from the node's parameters (`p`: declare on this node)."""
+        planner = PlannerSettings(time_limit=p("planning_time_limit", 0.2,
+                                               "seconds of RRT-Connect per candidate when the request gives 0"))
+        request_time_limit = p("request_time_limit", 1.0,
+                               "seconds for all candidates of one request; later candidates are not planned")
+        approach_padding = p("approach_padding", 0.01,
+                             "metres of clearance the approach keeps from the table, boxes and the depth scene")
+        scene = SceneSettings(
+            keypoint_margin=p("keypoint_margin", 0.08,
+                              "radius (m) around each keypoint removed from the scene for the approach check"),
+            robot_margin=p("robot_margin", 0.03,
+                           "points this close (m) to the robot at its start state are the robot, not obstacles"),
+            resolution=p("scene_resolution", 0.02, "octree leaf size (m) of the depth scene"),
+            pixel_stride=p("pixel_stride", 2, "use every n-th depth row and column"))
+        timing = TimingSettings(
+            velocity_scale=p("velocity_scale", 0.5, "fraction of the joint velocity limits the trajectories use"),
+            acceleration_scale=p("acceleration_scale", 0.5,
+                                 "fraction of the joint acceleration limits the trajectories use"))
+        workspace = Workspace(
+            tuple(p("workspace_lower", [-0.3, -0.8, 0.005],
+                    "lower corner (m, base frame) of the box every execution tool pose must stay in")),
+            tuple(p("workspace_upper", [1.0, 0.8, 1.2], "upper corner (m, base frame) of the execution workspace box")))
+        table = Box("table", np.array(p("table_center", list(TABLE_CENTER),
+                                        "centre (m, base frame) of the table box the robot stands on"), dtype=float),
+                    np.array(p("table_size", list(TABLE_SIZE), "edge lengths (m) of the table box"), dtype=float),
+                    support=True)
+        extra = np.asarray(p("obstacle_boxes", [0.0], "extra fixed boxes, 6 numbers each: centre x y z, size x y z "
+                                                       "([0.0] = none)"), dtype=float)
+        return FeasibilitySettings(planner=planner, timing=timing, scene=scene, boxes=(table, *obstacle_boxes(extra)),
+                                   workspace=workspace, approach_padding=approach_padding,
+                                   request_time_limit=request_time_limit)
 
     def _serve(self, request: Any, response: Any) -> Any:
         count = len(request.candidates.candidates)

@@ -1,8 +1,8 @@
-"""kalm_policy: serves /kalm/sample_trajectories (kalm_msgs/srv/SampleTrajectories) for a loaded skill.
+"""kalm_policy: serves kalm/sample_trajectories (kalm_msgs/srv/SampleTrajectories) for a loaded skill.
 
 Loads SKILL_DIR/policy/checkpoint.pt at start (a missing or incompatible checkpoint stops the node with one line
 saying why). A request's keypoints are matched to the skill's by id (ids missing from the request, or sent with
-found = false, are treated as not detected); they must be in `world_frame`, and the candidates come back in it,
+found = false, are treated as not detected); they must be in `base_frame`, and the candidates come back in it,
 best first. Bad requests are answered with success = false and a message naming the problem.
 """
 
@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 from rclpy.node import Node
 
-from kalm_runtime import graph_names
-from kalm_runtime.node_runtime import declare, run_node
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.errors import MessageFormatError
 from kalm_msgs_py.kalm_types import KeypointSet, TrajectoryCandidate, candidates_to_msg, msg_to_keypoint_set
 from kalm_policy.config import PolicyError
 from kalm_policy.registry import load_policy
+from kalm_runtime import graph_names
+from kalm_runtime.node_runtime import declare, run_node
 
 
 def keypoint_arrays(keypoints: KeypointSet, count: int, feature_dim: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -59,21 +59,20 @@ class PolicyNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__("kalm_policy", **kwargs)
         p = partial(declare, self)
-        p("skill_dir", "", "skill directory with policy/checkpoint.pt (`kalm train`)")
-        p("skill", "", "skill name requests must carry ('' = skill.json's name, "
-                       "else the skill directory's name)")
-        p("world_frame", "world", "frame of request keypoints and of the candidates")
-        p("num_samples", 16, "candidates per request when the request says 0")
-        p("max_samples", 64, "refuse requests for more candidates than this")
-        p("sampling_steps", 0, "DDIM steps (0 = the checkpoint's config)")
-        p("service", graph_names.SAMPLE_TRAJECTORIES, "service name to serve")
-        skill_dir = str(self.get_parameter("skill_dir").value)
+        skill_dir = p("skill_dir", "", "skill directory with policy/checkpoint.pt (`kalm train`)")
+        skill = p("skill", "", "skill name requests must carry ('' = skill.json's name, else the skill directory's "
+                               "name)")
+        self.frame = p("base_frame", graph_names.BASE_FRAME,
+                       "robot base frame: frame of request keypoints and of the candidates")
+        p("num_samples", 16, "candidates per request when the request says 0", dynamic=True)
+        p("max_samples", 64, "refuse requests for more candidates than this", dynamic=True)
+        p("sampling_steps", 0, "DDIM steps (0 = the checkpoint's config)", dynamic=True)
+        service = p("service", graph_names.SAMPLE_TRAJECTORIES, "service name to serve")
         if not skill_dir:
             raise PolicyError("parameter 'skill_dir' is empty: give the skill directory trained with `kalm train`")
         self.policy = load_policy(Path(skill_dir))
-        self.skill = str(self.get_parameter("skill").value) or skill_name(Path(skill_dir))
-        self.frame = str(self.get_parameter("world_frame").value)
-        self.create_service(SampleTrajectories, str(self.get_parameter("service").value), self._sample)
+        self.skill = skill or skill_name(Path(skill_dir))
+        self.create_service(SampleTrajectories, service, self._sample)
         self.get_logger().info(f"skill '{self.skill}': {self.policy.keypoint_count} keypoints, frame "
                                f"{self.policy.config.frame_mode}, {self.policy.config.sampling_steps} DDIM steps")
 
@@ -99,7 +98,7 @@ class PolicyNode(Node):
         if keypoints.skill and keypoints.skill != self.skill:
             raise PolicyError(f"request is for skill '{keypoints.skill}', this node serves '{self.skill}'")
         if keypoints.frame_id != self.frame:
-            raise PolicyError(f"keypoints are in frame '{keypoints.frame_id}', expected '{self.frame}' (world_frame)")
+            raise PolicyError(f"keypoints are in frame '{keypoints.frame_id}', expected '{self.frame}' (base_frame)")
         count = int(request.num_samples) or int(self.get_parameter("num_samples").value)
         if count > int(self.get_parameter("max_samples").value):
             raise PolicyError(f"num_samples {count} exceeds max_samples {self.get_parameter('max_samples').value}")

@@ -22,37 +22,46 @@ from typing import Any
 SENSOR_NODES = "_kalm_sensor_nodes"
 
 
-def declare(node: Any, name: str, default: Any, description: str) -> Any:
-    """Declare a parameter with its description and return its value.
+def declare(node: Any, name: str, default: Any, description: str, *, dynamic: bool = False) -> Any:
+    """Declare a parameter (description, its default's type, read-only unless `dynamic`) and return its value.
 
-    A float parameter also takes an integer (`camera_rate:=10`; rclpy alone refuses it with a traceback), and
-    any other wrong type is a ValueError naming the parameter (`run_node` prints it on one line). A default that
-    is a `rclpy.parameter.Parameter.Type` declares a parameter with no value: it returns None until one is set.
+    Every KALM node declares its parameters here. A node that reads a parameter once, at start-up, declares it
+    read-only (the default): `ros2 param set` is then refused instead of silently doing nothing; `dynamic=True` is
+    for a parameter the node reads again at each use. A float parameter also takes an integer (`camera_rate:=10`;
+    rclpy alone refuses it with a traceback) and keeps the DOUBLE type; any other wrong type is a ValueError naming
+    the parameter (`run_node` prints it on one line). A default that is a `rclpy.parameter.Parameter.Type`
+    declares a parameter with no value: it returns None unless one is given at start-up.
     """
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.exceptions import InvalidParameterTypeException
     from rclpy.parameter import Parameter
 
-    number = isinstance(default, float)
-    descriptor = ParameterDescriptor(description=description, dynamic_typing=number)
+    kind = default if isinstance(default, Parameter.Type) else Parameter.Type.from_parameter_value(default)
+    descriptor = ParameterDescriptor(description=description, type=kind.value, read_only=not dynamic)
+    if kind is Parameter.Type.DOUBLE:
+        return _declare_float(node, name, float(default), descriptor)
     try:
-        value = node.declare_parameter(name, default, descriptor).value
+        return node.declare_parameter(name, default, descriptor).value
     except InvalidParameterTypeException as exc:
         raise ValueError(f"parameter {name}: {exc}") from None
-    if isinstance(default, Parameter.Type):
-        return value
-    if number:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"parameter {name}: expected a number, got {value!r}")
-        value = float(value)
-        node.set_parameters([Parameter(name, value=value)])
-    return value
+
+
+def _declare_float(node: Any, name: str, default: float, descriptor: Any) -> float:
+    """Read the start-up value with any type, check it is a number, then declare the parameter as DOUBLE."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    given = node.declare_parameter(name, default, ParameterDescriptor(dynamic_typing=True)).value
+    node.undeclare_parameter(name)
+    if isinstance(given, bool) or not isinstance(given, int | float):
+        raise ValueError(f"parameter {name}: expected a number, got {given!r}")
+    return node.declare_parameter(name, float(given), descriptor, ignore_override=True).value
 
 
 def sensor_node(owner: Any) -> Any:
     """A companion node `<owner>_sensors` (same namespace) for the owner's high-rate subscriptions; `run_node`
     spins it on its own SingleThreadedExecutor. It takes no command-line arguments (a `__node:=` remap would give
-    it the owner's name): topics come from the owner's parameters."""
+    it the owner's name): subscribe it to names the owner resolved (`owner.resolve_topic_name`: the owner's
+    namespace and remaps)."""
     import rclpy
 
     node = rclpy.create_node(f"{owner.get_name()}_sensors", namespace=owner.get_namespace(), context=owner.context,

@@ -1,16 +1,18 @@
-"""kalm_executive: serves /kalm/run_skill; the only node that commands motion.
+"""kalm_executive: serves kalm/run_skill; the only node that commands motion.
 
 Per trial: ask the perception node for keypoints in its latest frame, the policy node for candidates, the planner
 for the first feasible one (with the latest joint state, and the depth image the keypoints were found in as the
 collision scene: perception returns it, so this node reads no camera topic), then the bridge's
 ExecuteTrajectory for the approach and the skill. Feedback per stage; cancel stops motion at once; every stage has
-a time limit; the result says which stage failed and why. Publishes `~/markers` (keypoints, candidates, chosen).
+a time limit; the result says which stage failed and why. Publishes kalm/executive/markers (keypoints,
+candidates, chosen).
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from functools import partial
 
 import numpy as np
 from geometry_msgs.msg import Point
@@ -21,11 +23,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_runtime import graph_names
-from kalm_runtime.action_client import ActionClient
 from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
-from kalm_runtime.node_runtime import declare, run_node, sensor_node
-from kalm_runtime.service_call import call_with_resend
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
 from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
 from kalm_msgs_py.kalm_types import (
@@ -37,6 +35,10 @@ from kalm_msgs_py.kalm_types import (
     msg_to_keypoint_set,
 )
 from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory, joint_trajectory_to_data
+from kalm_runtime import graph_names
+from kalm_runtime.action_client import ActionClient
+from kalm_runtime.node_runtime import declare, run_node, sensor_node
+from kalm_runtime.service_call import call_with_resend
 
 POLL = 0.01
 # An unanswered service request is sent again after this fraction of its stage's time limit (kalm_runtime.service_call).
@@ -64,7 +66,7 @@ class RosBackends:
         return response
 
     def _answer(self, stage: Stage, owner: str, client, request, timeout: float):
-        name = client.srv_name
+        name = self.node.resolve_service_name(client.srv_name)
         if not client.wait_for_service(timeout_sec=self.node.service_wait):
             raise StageFailed(stage, f"{owner} service {name} is not available after {self.node.service_wait:.1f} s "
                                      f"(is the {owner} node running?)")
@@ -141,42 +143,41 @@ class RosBackends:
 
 class ExecutiveNode(Node):
     def __init__(self) -> None:
-        super().__init__("executive")
-        p = self._declare
+        super().__init__("kalm_executive")
+        p = partial(declare, self)
         self.settings = ExecutiveSettings(
-            candidates=int(p("candidates", 16, "trajectory candidates sampled per trial")),
-            min_keypoints=int(p("min_keypoints", 3, "found keypoints needed to run")),
-            detect_timeout=float(p("detect_timeout", 5.0, "s for keypoint detection")),
-            sample_timeout=float(p("sample_timeout", 5.0, "s for trajectory sampling")),
-            feasibility_timeout=float(p("feasibility_timeout", 10.0, "s for the feasibility check")),
-            motion_margin=float(p("motion_margin", 10.0, "s allowed beyond a trajectory's duration")))
-        self.planning_time_limit = float(p("planning_time_limit", 0.0, "s per candidate; 0 = planner default"))
-        self.joint_topic = str(p("joint_states_topic", graph_names.JOINT_STATES, "joint states"))
-        self.joint_state_wait = float(p("joint_state_wait", 5.0, "s to wait for the first joint state"))
+            candidates=p("candidates", 16, "trajectory candidates sampled per trial"),
+            min_keypoints=p("min_keypoints", 3, "found keypoints needed to run"),
+            detect_timeout=p("detect_timeout", 5.0, "s for keypoint detection"),
+            sample_timeout=p("sample_timeout", 5.0, "s for trajectory sampling"),
+            feasibility_timeout=p("feasibility_timeout", 10.0, "s for the feasibility check"),
+            motion_margin=p("motion_margin", 10.0, "s allowed beyond a trajectory's duration"))
+        self.planning_time_limit = p("planning_time_limit", 0.0, "s per candidate; 0 = planner default")
+        # Resolved here (namespace and remaps): the sensor node that subscribes takes no remaps of its own.
+        self.joint_topic = self.resolve_topic_name(p("joint_states_topic", graph_names.JOINT_STATES, "joint states"))
+        self.joint_state_wait = p("joint_state_wait", 5.0, "s to wait for the first joint state")
         # Separate from the stage limits, which bound the work: a graph just started on 2 loaded cores took over 5 s
         # before this node saw a service that was already up (the trial then failed although every node was
         # running). Nothing moves while waiting.
-        self.service_wait = float(p("service_wait", 15.0, "s to wait for a service or the bridge's action to "
-                                                           "appear"))
-        self.execute_action = str(p("execute_action", graph_names.EXECUTE_TRAJECTORY, "the bridge's action"))
+        self.service_wait = p("service_wait", 15.0, "s to wait for a service or the bridge's action to appear")
+        self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame: of markers without a frame")
         group = ReentrantCallbackGroup()
-        self.detect_client = self.create_client(DetectKeypoints, str(p(
-            "detect_service", graph_names.DETECT_KEYPOINTS, "perception service")), callback_group=group)
-        self.sample_client = self.create_client(SampleTrajectories, str(p(
-            "sample_service", graph_names.SAMPLE_TRAJECTORIES, "policy service")), callback_group=group)
-        self.feasibility_client = self.create_client(CheckFeasibility, str(p(
-            "feasibility_service", graph_names.CHECK_FEASIBILITY, "planner service")), callback_group=group)
-        self.execute_client = ActionClient(self, ExecuteTrajectory, self.execute_action, callback_group=group)
+        self.detect_client = self.create_client(DetectKeypoints, p(
+            "detect_service", graph_names.DETECT_KEYPOINTS, "perception service"), callback_group=group)
+        self.sample_client = self.create_client(SampleTrajectories, p(
+            "sample_service", graph_names.SAMPLE_TRAJECTORIES, "policy service"), callback_group=group)
+        self.feasibility_client = self.create_client(CheckFeasibility, p(
+            "feasibility_service", graph_names.CHECK_FEASIBILITY, "planner service"), callback_group=group)
+        execute_action = p("execute_action", graph_names.EXECUTE_TRAJECTORY, "the bridge's action")
+        self.execute_client = ActionClient(self, ExecuteTrajectory, execute_action, callback_group=group)
+        self.execute_action = self.resolve_topic_name(execute_action)  # for messages: the name it resolves to
         self._joint_state: JointState | None = None
         self._lock = threading.Lock()
         sensor_node(self).create_subscription(JointState, self.joint_topic, self._on_joint_state, 10)
-        self.markers = self.create_publisher(MarkerArray, "~/markers", LATCHED)
+        self.markers = self.create_publisher(MarkerArray, graph_names.EXECUTIVE_MARKERS, LATCHED)
         self._busy = threading.Lock()
         ActionServer(self, RunSkill, graph_names.RUN_SKILL, execute_callback=self._run,
                      cancel_callback=lambda _: CancelResponse.ACCEPT, callback_group=group)
-
-    def _declare(self, name: str, default, description: str):
-        return declare(self, name, default, description)
 
     def _on_joint_state(self, msg: JointState) -> None:
         with self._lock:
@@ -202,13 +203,15 @@ class ExecutiveNode(Node):
         markers = [Marker(action=Marker.DELETEALL)]
         for k in keypoints.keypoints:
             if k.found:
-                marker = self._marker(Marker.SPHERE, "keypoints", k.id, keypoints.frame_id, (0.1, 0.8, 0.2, 1.0))
+                marker = self._marker(Marker.SPHERE, "keypoints", k.id, keypoints.frame_id or self.base_frame,
+                                      (0.1, 0.8, 0.2, 1.0))
                 marker.pose.position = Point(x=float(k.position[0]), y=float(k.position[1]), z=float(k.position[2]))
                 marker.scale.x = marker.scale.y = marker.scale.z = 0.015
                 markers.append(marker)
         for index, candidate in enumerate(candidates):
             colour = (1.0, 0.5, 0.0, 1.0) if index == chosen else (0.3, 0.5, 1.0, 0.35)
-            marker = self._marker(Marker.LINE_STRIP, "candidates", index, candidate.frame_id, colour)
+            marker = self._marker(Marker.LINE_STRIP, "candidates", index, candidate.frame_id or self.base_frame,
+                                  colour)
             marker.scale.x = 0.006 if index == chosen else 0.002
             marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in candidate.poses[:, :3, 3]]
             markers.append(marker)
@@ -217,7 +220,7 @@ class ExecutiveNode(Node):
     @staticmethod
     def _marker(kind: int, ns: str, marker_id: int, frame: str, rgba: tuple) -> Marker:
         marker = Marker(type=kind, action=Marker.ADD, ns=ns, id=int(marker_id))
-        marker.header.frame_id = frame or "base"
+        marker.header.frame_id = frame
         marker.pose.orientation.w = 1.0
         marker.color.r, marker.color.g, marker.color.b, marker.color.a = rgba
         return marker

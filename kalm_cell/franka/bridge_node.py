@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -28,11 +29,8 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_runtime import graph_names
-from kalm_runtime.action_client import ActionClient
 from kalm_cell.bridge_common import OneTrajectoryAtATime
 from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
-from kalm_runtime.node_runtime import declare, run_node, sensor_node
 from kalm_cell.safety import SafetyGuard, SafetySettings
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs_py import MessageFormatError
@@ -40,6 +38,9 @@ from kalm_msgs_py.joints import data_to_joint_state
 from kalm_msgs_py.poses import matrix_to_pose
 from kalm_msgs_py.trajectory import data_to_joint_trajectory, joint_trajectory_to_data
 from kalm_planner.description import FrankaDescription, load_franka
+from kalm_runtime import graph_names
+from kalm_runtime.action_client import ActionClient
+from kalm_runtime.node_runtime import declare, run_node, sensor_node
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 # franka_ros2's joint_state_broadcaster publishes reliable; a best-effort subscriber also matches best-effort ones.
@@ -54,15 +55,18 @@ class StepFailed(Exception):
 class FrankaBridge(Node):
     def __init__(self) -> None:
         super().__init__("franka_bridge")
-        p = self._declare
+        p = partial(declare, self)
         self.armed = bool(p("armed", False, "false = dry run: check and publish, never send motion"))
         variant = str(p("robot_variant", "fr3", "fr3 or panda (selects joint limits)"))
-        names = list(p("joint_names", [""], "arm joint names as on /joint_states; [''] = variant default"))
+        names = list(p("joint_names", [""], "arm joint names as on joint_states; [''] = variant default"))
         self.controller_name = str(p("arm_controller_action", graph_names.FRANKA_ARM_CONTROLLER,
                                      "FollowJointTrajectory action of the arm controller"))
         prefix = str(p("gripper_prefix", graph_names.FRANKA_GRIPPER_PREFIX, "franka gripper action prefix"))
-        self.finger_joint = str(p("finger_joint", "fr3_finger_joint1", "finger joint on /joint_states (gripper state)"))
-        joint_topic = str(p("joint_states_topic", graph_names.JOINT_STATES, "where franka_ros2 publishes joints"))
+        self.finger_joint = str(p("finger_joint", "fr3_finger_joint1", "finger joint on joint_states (gripper state)"))
+        joint_topic = self.resolve_topic_name(p("joint_states_topic", graph_names.JOINT_STATES,
+                                                "where franka_ros2 publishes joints (relayed to joint_states)"))
+        self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame: of the planned tool path and "
+                                                                  "of a calibration that names no frame_id")
         self.server_timeout = float(p("server_timeout", 2.0, "s to wait for a controller action server"))
         self.execution_margin = float(p("execution_margin", 5.0, "s allowed beyond a segment's duration"))
         self.joint_state_grace = float(p("joint_state_grace", 5.0, "s a goal waits for the very first joint state"))
@@ -80,8 +84,8 @@ class FrankaBridge(Node):
         self._gripper_open: bool | None = None
         self._gate = OneTrajectoryAtATime(self.get_logger())
         sensor_node(self).create_subscription(JointState, joint_topic, self._on_joint_state, JOINT_STATE_QOS)
-        self._relay = (self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
-                       if joint_topic != graph_names.JOINT_STATES else None)
+        relayed = self.resolve_topic_name(graph_names.JOINT_STATES)
+        self._relay = self.create_publisher(JointState, relayed, 10) if joint_topic != relayed else None
         self._planned = self.create_publisher(JointTrajectory, "~/planned", LATCHED)
         self._dry_run_end: np.ndarray | None = None  # last point of the last dry-run trajectory (URDF order)
         self._markers = self.create_publisher(MarkerArray, "~/planned_markers", LATCHED)
@@ -94,9 +98,6 @@ class FrankaBridge(Node):
                      callback_group=self._group)
         self.get_logger().info(f"{'ARMED: trajectories will move the arm' if self.armed else 'dry run'} "
                                f"(controller {self.controller_name}, joints {list(self.guard.joint_names)})")
-
-    def _declare(self, name: str, default, description: str):
-        return declare(self, name, default, description)
 
     # --- inputs -------------------------------------------------------------------------------------------
     def _on_joint_state(self, msg: JointState) -> None:
@@ -140,7 +141,7 @@ class FrankaBridge(Node):
             raise ValueError(f"camera_calibration_file '{calibration_file}': {exc}") from None
         publisher = self.create_publisher(PoseStamped, graph_names.CAMERA_POSE, LATCHED)
         message = PoseStamped(pose=pose)
-        message.header.frame_id = str(data.get("frame_id", "base"))
+        message.header.frame_id = str(data.get("frame_id", self.base_frame))
         publisher.publish(message)
 
     # --- the action ---------------------------------------------------------------------------------------
@@ -210,7 +211,7 @@ class FrankaBridge(Node):
         tool = self.guard.franka.tool_positions(trajectory.positions[:, order])
         marker = Marker(type=Marker.LINE_STRIP, action=Marker.ADD, ns="planned_tool_path", id=0,
                         points=[Point(x=float(x), y=float(y), z=float(z)) for x, y, z in tool])
-        marker.header.frame_id = "base"
+        marker.header.frame_id = self.base_frame
         marker.scale.x = 0.005
         marker.color.r, marker.color.g, marker.color.a = 1.0, 0.6, 1.0
         self._markers.publish(MarkerArray(markers=[marker]))

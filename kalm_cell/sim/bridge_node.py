@@ -1,5 +1,6 @@
 """kalm_sim_bridge: the MuJoCo Franka cell on the real cell's topics, with the ExecuteTrajectory action.
 
+Every name is relative (kalm_runtime.graph_names): the absolute names below are those of an un-namespaced cell.
 Publishes (stamps in simulation time, also on /clock):
 - /joint_states (sensor_msgs/JointState): arm joints named as configured + the two finger joints;
 - /camera/camera/color/image_raw (rgb8), /camera/camera/color/camera_info,
@@ -21,6 +22,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from functools import partial
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
@@ -31,10 +33,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profi
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
-from kalm_runtime import graph_names
 from kalm_cell.bridge_common import OneTrajectoryAtATime
-from kalm_runtime.qos import camera_qos
-from kalm_runtime.node_runtime import declare, run_node
 from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
 from kalm_cell.sim.camera import RgbdFrame
 from kalm_cell.sim.cell import CellConfig
@@ -53,10 +52,13 @@ from kalm_msgs_py.poses import matrix_to_pose
 from kalm_msgs_py.stamps import make_header, seconds_to_time
 from kalm_msgs_py.trajectory import joint_trajectory_to_data
 from kalm_planner.description import FrankaDescription
+from kalm_runtime import graph_names
+from kalm_runtime.node_runtime import declare, run_node
+from kalm_runtime.qos import camera_qos
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 BEST_EFFORT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
-WRIST_PREFIX = "/wrist_camera/camera"
+WRIST_PREFIX = graph_names.WRIST_CAMERA_PREFIX
 POLL = 0.005  # s between checks of a running trajectory
 FEEDBACK_PERIOD = 0.1  # s (wall) between action feedback messages
 SETTLE = 1.0  # s (simulation) allowed after a trajectory's end to reach its last waypoint
@@ -87,9 +89,9 @@ class CameraPublishers:
 class SimBridgeNode(Node):
     def __init__(self) -> None:
         super().__init__("sim_bridge")
-        p = self._declare
+        p = partial(declare, self)
         variant = str(p("robot_variant", "fr3", "fr3 or panda: joint limits and default joint names"))
-        names = [n for n in p("joint_names", [""], "arm joint names on /joint_states; [''] = variant default") if n]
+        names = [n for n in p("joint_names", [""], "arm joint names on joint_states; [''] = variant default") if n]
         description = FrankaDescription(variant=variant, joint_names=tuple(names))
         randomization = RandomizationConfig(
             object_pose=bool(p("randomize_object", True, "random object translation and yaw per seed")),
@@ -107,9 +109,9 @@ class SimBridgeNode(Node):
             real_time=bool(p("real_time", True, "true: pace to the wall clock; false: as fast as possible")),
             wrist_camera=bool(p("wrist_camera", False, "also render and publish the wrist camera")),
             cell=CellConfig(description=description, randomization=randomization))
-        self.base_frame = str(p("base_frame", "base", "frame of every pose: the robot base (the sim world)"))
-        camera_frame = str(p("camera_frame", "camera_color_optical_frame", "scene camera optical frame"))
-        action_name = str(p("action_name", graph_names.EXECUTE_TRAJECTORY, "the ExecuteTrajectory action served"))
+        self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame (the sim world): of every pose")
+        camera_frame = p("camera_frame", "camera_color_optical_frame", "scene camera optical frame")
+        action_name = p("action_name", graph_names.EXECUTE_TRAJECTORY, "the ExecuteTrajectory action served")
         self.joint_names = list(description.joint_names) + [f"{variant}_finger_joint1", f"{variant}_finger_joint2"]
         self.arm_joint_names = list(description.joint_names)
 
@@ -117,16 +119,16 @@ class SimBridgeNode(Node):
         self._latest: BridgeOutputs | None = None
         self._gate = OneTrajectoryAtATime(self.get_logger())
         self._published_camera: np.ndarray | None = None  # extrinsics last sent on the camera-pose topic
-        self._clock_publisher = self.create_publisher(Clock, "/clock", 10)
+        self._clock_publisher = self.create_publisher(Clock, graph_names.CLOCK, 10)
         self._joints = self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
-        self._tool = self.create_publisher(PoseStamped, "/franka_robot_state_broadcaster/current_pose", BEST_EFFORT)
-        self._scene = CameraPublishers(self, "/camera/camera", camera_frame)
+        self._tool = self.create_publisher(PoseStamped, graph_names.TOOL_POSE, BEST_EFFORT)
+        self._scene = CameraPublishers(self, graph_names.CAMERA_PREFIX, camera_frame)
         self._camera_pose = self.create_publisher(PoseStamped, graph_names.CAMERA_POSE, LATCHED)
         self._wrist = CameraPublishers(self, WRIST_PREFIX, "wrist_camera_color_optical_frame")
         self._wrist_pose = self.create_publisher(PoseStamped, f"{WRIST_PREFIX}/pose", qos_profile_sensor_data)
         self._task_state = self.create_publisher(TaskState, graph_names.SIM_TASK_STATE, 10)
-        self._object_pose = self.create_publisher(PoseStamped, "/kalm/sim/object_pose", 10)
-        self._keypoints = self.create_publisher(KeypointSetMsg, "/kalm/sim/keypoints", 10)
+        self._object_pose = self.create_publisher(PoseStamped, graph_names.SIM_OBJECT_POSE, 10)
+        self._keypoints = self.create_publisher(KeypointSetMsg, graph_names.SIM_KEYPOINTS, 10)
         group = ReentrantCallbackGroup()
         ActionServer(self, ExecuteTrajectory, action_name, execute_callback=self._execute,
                      goal_callback=self._gate.accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
@@ -142,9 +144,6 @@ class SimBridgeNode(Node):
         self.get_logger().info(f"sim cell up: task {config.task} seed {config.seed}, "
                                f"{'real time' if config.real_time else 'as fast as possible'}, "
                                f"camera {config.camera_rate} Hz, joints {self.arm_joint_names}")
-
-    def _declare(self, name: str, default, description: str):
-        return declare(self, name, default, description)
 
     def _run(self) -> None:
         try:

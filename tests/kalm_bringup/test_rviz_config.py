@@ -8,8 +8,8 @@ from pathlib import Path
 
 import yaml
 
-from kalm_runtime import graph_names
 from kalm_cell.launcher.description import package_share, parse_launch_file
+from kalm_runtime import graph_names
 
 ROOT = Path(__file__).resolve().parents[2]
 BRINGUP = ROOT / "ros2_ws" / "src" / "kalm_bringup"
@@ -23,9 +23,10 @@ def _nodes() -> dict[str, str]:
 
 
 def _launched_topics() -> set[str]:
-    """The graph's shared topic names plus <namespace>/<node name>/<private topic> of every launched node, the
-    private topics read from the node's source ("~/name")."""
-    topics = {value for name, value in vars(graph_names).items() if name.isupper() and isinstance(value, str)}
+    """The graph's shared topic names (relative: as an un-namespaced cell resolves them) plus
+    <namespace>/<node name>/<private topic> of every launched node, the private topics read from the node's source
+    ("~/name")."""
+    topics = {f"/{value}" for name, value in vars(graph_names).items() if name.isupper() and isinstance(value, str)}
     nodes = _nodes()
     for launch in ("sim_cell.launch.yaml", "robot_cell.launch.yaml"):
         for spec in parse_launch_file(BRINGUP / "launch" / launch, {"skill_dir": "skills/x"}):

@@ -33,8 +33,8 @@ pytestmark = pytest.mark.graph
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def start(module: str, name: str, *params: str) -> subprocess.Popen:
-    command = [sys.executable, "-m", module, "--ros-args", "-r", "__ns:=/kalm", "-r", f"__node:={name}"]
+def start(module: str, *params: str) -> subprocess.Popen:
+    command = [sys.executable, "-m", module, "--ros-args"]
     for param in params:
         command += ["-p", param]
     return subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -73,7 +73,7 @@ def request_for(pose, camera, clutter=()):
 
 def test_detection_service_markers_and_errors(ros, skill_dir):
     directory, keypoints = skill_dir
-    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=2.0")
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "frame_wait:=2.0")
     try:
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -142,13 +142,13 @@ class CameraPublishers:
 
         from kalm_msgs_py.stamps import make_header
 
-        self.pose.publish(PoseStamped(header=make_header("world", stamp), pose=self.frame.camera_pose))
+        self.pose.publish(PoseStamped(header=make_header("base", stamp), pose=self.frame.camera_pose))
 
 
 def test_latest_frame_must_be_newer_than_the_camera_pose(ros, skill_dir):
     """A camera that moved (the simulator's after a reset) makes older frames useless: they are not detected in."""
     directory, keypoints = skill_dir
-    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=1.0")
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "frame_wait:=1.0")
     try:
         pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
         publishers = CameraPublishers(ros, request_for(pose, camera))
@@ -180,7 +180,7 @@ def test_latest_frame_takes_its_pose_from_the_topic_or_the_camera_pose_parameter
     pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
     publishers = CameraPublishers(ros, request_for(pose, camera))
     latest = DetectKeypoints.Request(skill="drawer", use_latest=True)
-    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=1.0")
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "frame_wait:=1.0")
     try:
         assert wait_for(lambda: publishers.subscribed(with_pose=False), 30)
         publishers.publish_frame(1.0)
@@ -191,7 +191,7 @@ def test_latest_frame_takes_its_pose_from_the_topic_or_the_camera_pose_parameter
     finally:
         stop(process)
     fixed = [*camera[:3, 3], *Rotation.from_matrix(camera[:3, :3]).as_quat()]
-    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "frame_wait:=1.0",
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "frame_wait:=1.0",
                     f"camera_pose:=[{', '.join(f'{v:.9f}' for v in fixed)}]")
     try:
         assert wait_for(lambda: publishers.subscribed(with_pose=False), 30)
@@ -205,7 +205,7 @@ def test_latest_frame_takes_its_pose_from_the_topic_or_the_camera_pose_parameter
 
 def test_a_malformed_camera_pose_parameter_stops_the_node_naming_it(skill_dir):
     directory, _ = skill_dir
-    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "camera_pose:=[1.0, 2.0]")
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "camera_pose:=[1.0, 2.0]")
     output, _ = process.communicate(timeout=60)
     assert process.returncode != 0
     assert "camera_pose" in output and "7 finite numbers" in output and "Traceback" not in output
@@ -221,7 +221,7 @@ def test_detection_asks_the_configured_vlm_and_names_it_when_it_fails(ros, skill
     cells = sorted({Grid().cell_of(frame.shape, (a, b)) for a, b in zip(u, v, strict=True)})  # the node's grid
     StubChat.replies = ['The copy.\n```json\n{"object": "drawer", "cells": ' + json.dumps(cells) + '}\n```',
                         500, 500, 500]
-    process = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "vlm:=openai:stub-vlm",
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "vlm:=openai:stub-vlm",
                     f"base_url:={stub}")
     try:
         request = request_for(pose, camera, copy_at(copy_xy))
@@ -238,7 +238,7 @@ def test_detection_asks_the_configured_vlm_and_names_it_when_it_fails(ros, skill
     finally:
         output = stop(process)
     assert "sk-node-key" not in output
-    bad = start("kalm_perception.node", "perception", f"skill_dir:={directory}", "vlm:=gpt")
+    bad = start("kalm_perception.node", f"skill_dir:={directory}", "vlm:=gpt")
     output, _ = bad.communicate(timeout=60)
     assert bad.returncode == 2 and "unknown proposal backend 'gpt'" in output and "Traceback" not in output
 
@@ -248,7 +248,7 @@ def test_distill_action_feedback_result_and_cancel(ros, tmp_path):
 
     bags = tmp_path / "demos"
     write_demo_bags(bags)
-    process = start("kalm_perception.distill_node", "distill", "ee_pose_topic:=/ee_pose")
+    process = start("kalm_perception.distill_node", "ee_pose_topic:=/ee_pose")
     try:
         client = ros.action_client(Distill, "/kalm/distill")
         assert client.wait_for_server(timeout_sec=30)

@@ -33,8 +33,7 @@ UNREACHABLE = line_candidate([0.9, 0.0, 1.15], [0.95, 0.0, 1.15])
 
 @pytest.fixture(scope="module")
 def planner_process():
-    command = [sys.executable, "-m", "kalm_planner.node", "--ros-args", "-r", "__ns:=/kalm", "-r",
-               "__node:=planner", "-p", "planning_time_limit:=0.5"]
+    command = [sys.executable, "-m", "kalm_planner.node", "--ros-args", "-p", "planning_time_limit:=0.5"]
     with running(command) as process:
         yield process
 
@@ -46,9 +45,9 @@ def call(planner_process, ros):
 
 
 def _request(candidates, names=FR3_JOINT_NAMES, positions=READY_POSE):
-    messages = [TrajectoryCandidate(c.poses, c.gripper, score=1.0) for c in candidates]
+    messages = [TrajectoryCandidate(c.poses, c.gripper, score=1.0, frame_id="base") for c in candidates]
     state_names = [*names, "fr3_finger_joint1"]
-    return CheckFeasibility.Request(candidates=candidates_to_msg(messages, frame_id="world"),
+    return CheckFeasibility.Request(candidates=candidates_to_msg(messages, frame_id="base"),
                                     start_state=data_to_joint_state(state_names, np.r_[positions, 0.04]))
 
 

@@ -23,8 +23,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def node_command(skill_dir: Path) -> list[str]:
-    return [sys.executable, "-m", "kalm_policy.node", "--ros-args", "-r", "__ns:=/kalm", "-r", "__node:=policy",
-            "-p", f"skill_dir:={skill_dir}"]
+    return [sys.executable, "-m", "kalm_policy.node", "--ros-args", "-p", f"skill_dir:={skill_dir}"]
 
 
 @pytest.fixture(scope="module")
@@ -49,19 +48,19 @@ def call(policy_process, ros):
                              appear_timeout=90.0)
 
 
-def keypoint_request(positions, skill="pull_handle", frame="world", count=5, seed=3, found=None):
+def keypoint_request(positions, skill="pull_handle", frame="base", count=5, seed=3, found=None):
     keypoints = [Keypoint(id=i, position=np.asarray(p, float), found=True if found is None else bool(found[i]))
                  for i, p in enumerate(positions)]
     return SampleTrajectories.Request(keypoints=keypoint_set_to_msg(KeypointSet(skill, keypoints, frame_id=frame)),
                                       num_samples=count, seed=seed)
 
 
-def test_node_answers_with_candidates_in_the_world(call):
+def test_node_answers_with_candidates_in_the_base_frame(call):
     keypoints = demo("pull").keypoints
     response = call(keypoint_request(keypoints))
     assert response.success, response.message
     candidates = msg_to_candidates(response.candidates)
-    assert len(candidates) == 5 and response.candidates.header.frame_id == "world"
+    assert len(candidates) == 5 and response.candidates.header.frame_id == "base"
     assert all(c.poses.shape == (TINY.horizon, 4, 4) and np.all(np.isfinite(c.poses)) for c in candidates)
     scores = [c.score for c in candidates]
     assert scores == sorted(scores, reverse=True) and 0 < scores[-1] <= 1
@@ -81,7 +80,7 @@ def test_node_accepts_a_missing_keypoint(call):
 @pytest.mark.parametrize(("change", "message"), [
     ({"positions": demo("pull").keypoints[:3] + 0.0, "count": 2}, None),  # fewer ids: treated as missing
     ({"skill": "open_drawer"}, "request is for skill 'open_drawer', this node serves 'pull_handle'"),
-    ({"frame": "camera"}, "keypoints are in frame 'camera', expected 'world'"),
+    ({"frame": "camera"}, "keypoints are in frame 'camera', expected 'base'"),
     ({"positions": np.zeros((5, 3))}, "keypoint id 4 is outside the skill's ids 0..3"),
     ({"count": 1000}, "num_samples 1000 exceeds max_samples 64"),
 ])

@@ -1,8 +1,9 @@
 """Stand-in perception and policy nodes for executive tests (`python -m tests.kalm_cell.executive.standins ROLE`).
 
-perception: serves /kalm/detect_keypoints with four fixed keypoints of skill `test-skill` around (0.5, 0, 0.2);
+perception: serves kalm/detect_keypoints with four fixed keypoints of skill `test-skill` around (0.5, 0, 0.2) in
+`base`;
 `~/bad_scene` (SetBool) makes its answers carry a depth frame whose size disagrees with its camera_info.
-policy: serves /kalm/sample_trajectories with straight descents onto the keypoint centroid, tool pointing down;
+policy: serves kalm/sample_trajectories with straight descents onto the keypoint centroid, tool pointing down;
 `~/reachable` (SetBool) switches to candidates 3 m away that no Franka can reach.
 """
 
@@ -15,8 +16,6 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import SetBool
 
-from kalm_runtime import graph_names
-from kalm_runtime.node_runtime import run_node
 from kalm_msgs.srv import DetectKeypoints, SampleTrajectories
 from kalm_msgs_py.kalm_types import (
     Keypoint,
@@ -26,6 +25,8 @@ from kalm_msgs_py.kalm_types import (
     keypoint_set_to_msg,
     msg_to_keypoint_set,
 )
+from kalm_runtime import graph_names
+from kalm_runtime.node_runtime import run_node
 
 SKILL = "test-skill"
 CENTRE = np.array([0.5, 0.0, 0.2])
@@ -46,7 +47,8 @@ class StandInPerception(Node):
 
     def _detect(self, request, response):
         offsets = np.array([[0.03, 0, 0], [-0.03, 0, 0], [0, 0.03, 0], [0, -0.03, 0]])
-        keypoints = KeypointSet(SKILL, [Keypoint(i, CENTRE + o, score=0.9) for i, o in enumerate(offsets)])
+        keypoints = KeypointSet(SKILL, [Keypoint(i, CENTRE + o, score=0.9) for i, o in enumerate(offsets)],
+                                frame_id=graph_names.BASE_FRAME)
         response.keypoints = keypoint_set_to_msg(keypoints)
         if self.bad_scene:
             response.depth = Image(height=6, width=8, encoding="32FC1", step=32, data=bytes(6 * 32))
@@ -75,8 +77,8 @@ class StandInPolicy(Node):
             poses = np.tile(np.eye(4), (48, 1, 1))
             poses[:, :3, :3] = TOOL_DOWN
             poses[:, :3, 3] = centre + np.linspace([0, 0.01 * i, 0.15], [0, 0.01 * i, 0.02], 48)
-            candidates.append(TrajectoryCandidate(poses, np.linspace(1, 0, 48), 1.0 - 0.01 * i, "world"))
-        response.candidates = candidates_to_msg(candidates, "world")
+            candidates.append(TrajectoryCandidate(poses, np.linspace(1, 0, 48), 1.0 - 0.01 * i, keypoints.frame_id))
+        response.candidates = candidates_to_msg(candidates, keypoints.frame_id)
         response.success = True
         return response
 

@@ -23,9 +23,9 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_srvs.srv import SetBool
 
-from kalm_runtime.node_runtime import run_node
 from kalm_msgs_py.trajectory import joint_trajectory_to_data
 from kalm_planner.description import FR3_JOINT_NAMES, READY_POSE
+from kalm_runtime.node_runtime import run_node
 
 RATE = 100.0
 

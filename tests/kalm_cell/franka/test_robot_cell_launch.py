@@ -26,12 +26,12 @@ from sensor_msgs.msg import Image  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from kalm_cell.cli import main  # noqa: E402
-from kalm_runtime.graph_names import CAMERA_POSE  # noqa: E402
-from kalm_runtime.qos import camera_qos  # noqa: E402
+from kalm_cell.record import CAMERA_POSE  # noqa: E402  (the topic in the recorded bags)
 from kalm_msgs.action import RunSkill  # noqa: E402
 from kalm_msgs_py.bags import first_message  # noqa: E402
 from kalm_msgs_py.poses import pose_to_matrix  # noqa: E402
 from kalm_msgs_py.trajectory import joint_trajectory_to_data  # noqa: E402
+from kalm_runtime.qos import camera_qos  # noqa: E402
 from tests.processes import read_records, start_process, stop_process, wait_for_graph  # noqa: E402
 from tests.ros_harness import wait_for  # noqa: E402
 

@@ -12,9 +12,6 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
-from kalm_runtime.action_client import ActionClient
-from kalm_runtime.qos import camera_qos
-from kalm_runtime.service_call import call_with_resend
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs.msg import TaskState
 from kalm_msgs.srv import ResetCell
@@ -23,6 +20,9 @@ from kalm_msgs_py.image import color_to_rgb, depth_to_metres
 from kalm_msgs_py.joints import joint_state_to_data
 from kalm_msgs_py.trajectory import data_to_joint_trajectory, make_trajectory
 from kalm_planner.description import FR3_JOINT_NAMES
+from kalm_runtime.action_client import ActionClient
+from kalm_runtime.qos import camera_qos
+from kalm_runtime.service_call import call_with_resend
 from tests.processes import running
 from tests.ros_harness import wait_for
 

@@ -1,5 +1,6 @@
-# kalm_executive (kalm_cell/executive/node.py): /kalm/run_skill, the only node that commands motion.
-/kalm/executive:
+# kalm_executive (kalm_cell/executive/node.py): kalm/run_skill, the only node that commands motion.
+# Keys match the node in any namespace (`/**/NAME`): a launch `namespace:=cell_a` moves the whole cell.
+/**/kalm_executive:
   ros__parameters:
     candidates: 16                 # trajectories sampled per trial
     min_keypoints: 3               # found keypoints needed to run

@@ -1,10 +1,11 @@
-# kalm_planner (kalm_planner/node.py): check-feasibility service /kalm/check_feasibility.
-# Every parameter is declared with a description: `ros2 param describe /kalm/planner <name>`.
-/kalm/planner:
+# kalm_planner (kalm_planner/node.py): check-feasibility service kalm/check_feasibility.
+# Every parameter is declared with a description: `ros2 param describe /kalm_planner <name>`.
+# Keys match the node in any namespace (`/**/NAME`): a launch `namespace:=cell_a` moves the whole cell.
+/**/kalm_planner:
   ros__parameters:
     robot_variant: "fr3"              # joint limits: "fr3" or "panda"
     joint_names: [""]                 # [""] = the variant's names (fr3_joint1..7)
-    base_frame: "world"               # the sim cell's world = robot base frame (panda_link0)
+    base_frame: "base"                # robot base frame (the sim cell's world)
     planning_time_limit: 0.2          # s of RRT-Connect per candidate (a request's 0 means this)
     request_time_limit: 1.0           # s for all candidates of one request
     approach_padding: 0.01            # m clearance of the approach from table, boxes and depth scene

@@ -2,6 +2,7 @@
 #   ros2 launch kalm_bringup robot_cell.launch.yaml skill_dir:=skills/drawer-open            (dry run)
 #   ros2 launch kalm_bringup robot_cell.launch.yaml skill_dir:=skills/drawer-open armed:=true (moves the arm)
 launch:
+- arg: {name: namespace, default: "", description: "cell namespace: every node and name of the cell under it; empty = none"}
 - arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
 - arg: {name: armed, default: "false", description: "true = send trajectories to the arm"}
 - arg: {name: camera_calibration_file, default: "", description: "hand-eye calibration YAML"}
@@ -9,6 +10,7 @@ launch:
     pkg: kalm_bringup
     exec: kalm_franka_bridge
     name: franka_bridge
+    namespace: "$(var namespace)"
     param:
     - {from: "$(find-pkg-share kalm_bringup)/config/franka_bridge.yaml"}
     - {name: armed, value: "$(var armed)"}
@@ -17,6 +19,7 @@ launch:
 - include:
     file: "$(find-pkg-share kalm_bringup)/launch/cell_nodes.launch.yaml"
     arg:
+    - {name: namespace, value: "$(var namespace)"}
     - {name: skill_dir, value: "$(var skill_dir)"}
     - {name: base_frame, value: "base"}
     - {name: detect_timeout, value: "30.0"}

@@ -2,6 +2,7 @@
 #   kalm launch kalm_bringup sim_cell.launch.yaml skill_dir:=skills/drawer-open task:=drawer-open
 #   ros2 launch kalm_bringup sim_cell.launch.yaml skill_dir:=... (robot PC with apt ROS)
 launch:
+- arg: {name: namespace, default: "", description: "cell namespace: every node and name of the cell under it; empty = none"}
 - arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
 - arg: {name: task, default: "drawer-open", description: "drawer-open, drawer-close, button-side, button-top, lever-pull"}
 - arg: {name: seed, default: "0", description: "scene seed at start-up"}
@@ -13,6 +14,7 @@ launch:
     pkg: kalm_bringup
     exec: kalm_sim_bridge
     name: sim_bridge
+    namespace: "$(var namespace)"
     param:
     - {from: "$(find-pkg-share kalm_bringup)/config/sim_bridge.yaml"}
     - {name: task, value: "$(var task)"}
@@ -24,6 +26,7 @@ launch:
 - include:
     file: "$(find-pkg-share kalm_bringup)/launch/cell_nodes.launch.yaml"
     arg:
+    - {name: namespace, value: "$(var namespace)"}
     - {name: skill_dir, value: "$(var skill_dir)"}
     - {name: base_frame, value: "base"}
     - {name: detect_timeout, value: "$(var detect_timeout)"}
