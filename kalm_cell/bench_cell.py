@@ -18,12 +18,13 @@ import time
 from pathlib import Path
 
 from kalm_cell.demo_cli import CELL_CAMERA_DISTANCE, prepare_skill, step_banner
+from kalm_cell.run_cli import run_trials
+from kalm_cell.sim.tasks import task_names
 from kalm_runtime.errors import CliError
-from kalm_cell.run_cli import SIM_TASKS, run_trials
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", default="all", help=f"comma-separated tasks or 'all' ({', '.join(SIM_TASKS)})")
+    parser.add_argument("--tasks", default="all", help=f"comma-separated tasks or 'all' ({', '.join(task_names())})")
     parser.add_argument("--demos", type=int, default=10, help="demos recorded per task (default 10)")
     parser.add_argument("--trials", type=int, default=50, help="trials per task on new scenes (default 50)")
     parser.add_argument("--steps", type=int, help="training steps (default: the policy config's)")
@@ -36,10 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def parse_tasks(text: str) -> list[str]:
-    tasks = list(SIM_TASKS) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
-    unknown = [t for t in tasks if t not in SIM_TASKS]
+    """The tasks of `--tasks`: comma-separated registered names, or `all` (every registered task)."""
+    known = task_names()
+    tasks = list(known) if text == "all" else [t.strip() for t in text.split(",") if t.strip()]
+    unknown = [t for t in tasks if t not in known]
     if unknown or not tasks:
-        raise CliError(f"--tasks: unknown task(s) {unknown or [text]} (known: {', '.join(SIM_TASKS)}, or all)")
+        raise CliError(f"--tasks: unknown task(s) {unknown or [text]} (known: {', '.join(known)}, or all)")
     return tasks
 
 

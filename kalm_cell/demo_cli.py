@@ -17,14 +17,16 @@ import sys
 import time
 from pathlib import Path
 
+from kalm_cell.run_cli import run_trials
+from kalm_cell.sim.tasks import DEFAULT_TASK, TASKS, task_names
 from kalm_runtime.errors import CliError
-from kalm_cell.run_cli import SIM_TASKS, run_trials
 
 CELL_CAMERA_DISTANCE = (0.9, 1.3)  # m: a scene camera in a real Franka cell sits about a metre from the object
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", default="drawer-open", choices=SIM_TASKS, help="sim task (default drawer-open)")
+    parser.add_argument("--task", default=DEFAULT_TASK, choices=task_names(),
+                        help=f"sim task (default {DEFAULT_TASK})")
     parser.add_argument("--demos", type=int, default=10, help="demonstrations to record (default 10)")
     parser.add_argument("--trials", type=int, default=20, help="evaluation trials on new scenes (default 20)")
     parser.add_argument("--steps", type=int, help="training steps (default: the policy config's)")
@@ -80,7 +82,6 @@ def prepare_skill(task: str, demos: int, out: Path, camera_distance: tuple[float
                   steps: int | None = None) -> tuple[Path, dict[str, float]]:
     """Steps 1-3 of the main job for one task: record demos into out/demos/TASK, distill them through the
     /kalm/distill action into out/skills/TASK, train its Diffuser. Returns the skill directory and step times."""
-    from kalm_cell.sim.tasks import TASKS
     from kalm_cell.skill_demos import demo_bags, export_policy_demos
 
     demos_dir, skill_dir = out / "demos" / task, out / "skills" / task

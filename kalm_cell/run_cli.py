@@ -18,9 +18,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from kalm_cell.sim.tasks import task_names
 from kalm_runtime.errors import CliError
 
-SIM_TASKS = ("drawer-open", "drawer-close", "button-side", "button-top", "lever-pull")
 # Hz of the simulated scene camera during trials. A trial needs one frame per decision; at the bridge's 30 Hz the
 # software renderer takes about half a core from the nodes that are deciding, which a real camera does not.
 TRIAL_CAMERA_RATE = 10.0
@@ -29,7 +29,7 @@ TRIAL_CAMERA_RATE = 10.0
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("skill_dir", type=Path, help="skill directory (kalm distill + kalm train)")
     parser.add_argument("--trials", type=int, default=1, help="trials, each on a new random scene (default 1)")
-    parser.add_argument("--task", choices=SIM_TASKS, help="sim task (default: from the skill directory's name)")
+    parser.add_argument("--task", choices=task_names(), help="sim task (default: from the skill directory's name)")
     parser.add_argument("--first-seed", type=int, default=1000, help="scene seed of the first trial (default 1000; "
                         "demos are recorded from seed 0)")
     parser.add_argument("--dry-run", action="store_true", help="plan every trial, move nothing")
@@ -47,10 +47,17 @@ def skill_identity(skill_dir: Path, task: str | None) -> tuple[str, str]:
     if not (skill_dir / "policy" / "checkpoint.pt").is_file():
         raise CliError(f"{skill_dir}: no policy/checkpoint.pt: run `kalm train {skill_dir}` first")
     name = json.loads(metadata_file.read_text()).get("name") or skill_dir.resolve().name
-    task = task or next((t for t in SIM_TASKS if t in skill_dir.resolve().name), None)
+    task = task or task_in_name(skill_dir.resolve().name)
     if task is None:
-        raise CliError(f"cannot tell the sim task from '{skill_dir.name}': give --task ({', '.join(SIM_TASKS)})")
+        raise CliError(f"cannot tell the sim task from '{skill_dir.name}': give --task ({', '.join(task_names())})")
     return name, task
+
+
+def task_in_name(name: str) -> str | None:
+    """The first registered task whose name `name` contains, skipping one that another match contains
+    (a directory `drawer-open-far` is that task, not drawer-open)."""
+    found = [task for task in task_names() if task in name]
+    return next((task for task in found if not any(task != other and task in other for other in found)), None)
 
 
 @contextmanager

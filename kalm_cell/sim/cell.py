@@ -50,7 +50,7 @@ from kalm_cell.sim.scene import (
     build_model,
     yaw_quaternion,
 )
-from kalm_cell.sim.tasks import TaskSpec, task_spec
+from kalm_cell.sim.tasks import DEFAULT_TASK, TaskSpec, task_spec
 from kalm_planner.description import FINGER_MAX_OPENING, FrankaDescription
 
 CAMERAS = {"scene": SCENE_CAMERA, "wrist": NAMES.wrist_camera}
@@ -125,7 +125,7 @@ class _Execution:
 class SimCell:
     """One simulated Franka cell. Not thread-safe: drive it from one thread."""
 
-    def __init__(self, task: str = "drawer-open", config: CellConfig | None = None):
+    def __init__(self, task: str = DEFAULT_TASK, config: CellConfig | None = None):
         self.config = config or CellConfig()
         self.task: TaskSpec = task_spec(task)
         self.sample: SceneSample | None = None

@@ -1,15 +1,11 @@
-"""Scripted experts: tool waypoints defined in the object's frame, solved with the planner's IK.
+"""Planning a task's scripted expert: its object-frame waypoints, solved with the planner's IK, timed, checked.
 
-Each task's expert is a short list of `Waypoint`s (tool pose in the object frame O, gripper opening on arrival,
-tool speed on the way there). `plan_expert` maps them to the world with the scene's object pose, interpolates
-straight tool paths (1 cm / 3 deg steps, rotations by slerp), solves them with `kalm_planner.ik.IkSolver.
-solve_trajectory` (continuous, no branch flips), and times the joint path within half the velocity limits. The
-result is an ordinary joint trajectory that goes through the same limit check and execution as a trajectory
-sent to the bridge.
-
-Tool frame conventions (kalm_tool: z = approach, y = finger closing axis):
-- TOP_DOWN: approach -z_O, fingers close along y_O;
-- FORWARD: approach into the object's front (+y_O) pitched 45 deg down, fingers close along x_O.
+A task's expert (`TaskSpec.expert`, kalm_cell/sim/expert_scripts.py) is a short list of `Waypoint`s (tool pose in
+the object frame O, gripper opening on arrival, tool speed on the way there). `plan_expert` maps them to the world
+with the scene's object pose, interpolates straight tool paths (1 cm / 3 deg steps, rotations by slerp), solves
+them with `kalm_planner.ik.IkSolver.solve_trajectory` (continuous, no branch flips), and times the joint path
+within half the velocity limits. The result is an ordinary joint trajectory that goes through the same limit check
+and execution as a trajectory sent to the bridge.
 """
 
 from __future__ import annotations
@@ -22,6 +18,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from kalm_cell.safety import SafetySettings
 from kalm_cell.sim.cell import SimCell
+from kalm_cell.sim.expert_scripts import Waypoint
 from kalm_cell.sim.limits import CheckedTrajectory, TrajectoryRejected
 from kalm_planner.collision import CollisionWorld
 from kalm_planner.description import FrankaDescription, FrankaModel, load_franka
@@ -29,32 +26,6 @@ from kalm_planner.feasibility import default_table
 from kalm_planner.ik import IkSettings, IkSolver, TrajectoryIkResult
 from kalm_planner.timing import TimingSettings, retime_segments
 
-TOP_DOWN = np.diag([-1.0, 1.0, -1.0])
-# Top-down with the fingers closing along x_O: the hand's 20 cm width then runs parallel to the object's front.
-TOP_DOWN_ACROSS = np.column_stack([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-FORWARD_TILT = np.radians(45.0)
-
-
-def forward(tilt: float = FORWARD_TILT) -> np.ndarray:
-    """Approach into the object's front (+y_O), pitched down by `tilt`; fingers close along x_O.
-
-    A level approach (tilt 0) near the table needs the Franka's wrist past its joint-6 range, so the IK finds only
-    contorted arms; 45 degrees keeps the arm in its usual elbow-up posture.
-    """
-    approach = np.array([0.0, np.cos(tilt), -np.sin(tilt)])
-    closing = np.array([1.0, 0.0, 0.0])
-    return np.column_stack([np.cross(closing, approach), closing, approach])
-
-
-FORWARD = forward()
-# The approach pitched 50 deg and turned a quarter turn about itself: the fingers pinch a bar that lies along x_O
-# (drawer handle). A top-down pinch puts the 20 cm wide hand on the drawer case; at 60 deg its corner still
-# touches the case, and below 40 deg the opened drawer folds the elbow past joint 4's limit.
-FORWARD_PINCH = forward(np.radians(50.0)) @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-OPEN, HALF_OPEN, CLOSED = 1.0, 0.6, 0.0
-APPROACH_SPEED = 0.25  # m/s in free space
-CONTACT_SPEED = 0.06  # m/s while touching the object
-GRIPPER_TIME = 0.6  # s to close or open the fingers
 POSITION_STEP = 0.01  # m between interpolated tool poses
 ROTATION_STEP = np.radians(3.0)
 ROTATION_SPEED = 1.0  # rad/s of the tool
@@ -66,80 +37,6 @@ COLLISION_STEP = SafetySettings().collision_step  # rad between the collision ch
 
 class ExpertFailure(RuntimeError):
     """The expert's path has no continuous IK solution in this scene."""
-
-
-@dataclass(frozen=True)
-class Waypoint:
-    position: np.ndarray  # tool position in O (m)
-    rotation: np.ndarray  # tool orientation in O (3x3)
-    gripper: float  # opening on arrival, [0 closed, 1 open]
-    speed: float = APPROACH_SPEED  # tool speed on the way here (m/s)
-    min_duration: float = 0.0  # s; a gripper-only step uses GRIPPER_TIME
-
-
-def _at(position: np.ndarray, rotation: np.ndarray, gripper: float, speed: float = APPROACH_SPEED,
-        min_duration: float = 0.0) -> Waypoint:
-    return Waypoint(np.asarray(position, dtype=float), rotation, gripper, speed, min_duration)
-
-
-def _grip(previous: Waypoint, gripper: float) -> Waypoint:
-    return Waypoint(previous.position, previous.rotation, gripper, previous.speed, GRIPPER_TIME)
-
-
-def _in_object(cell: SimCell, site: str) -> np.ndarray:
-    """A site's position in the object frame O."""
-    world_to_object = np.linalg.inv(cell.object_pose())
-    return (world_to_object @ np.append(cell.site_position(site), 1.0))[:3]
-
-
-def drawer_open(cell: SimCell) -> list[Waypoint]:
-    handle = _in_object(cell, "handle")
-    approach_axis = FORWARD_PINCH[:, 2]
-    above = _at(handle - 0.10 * approach_axis, FORWARD_PINCH, HALF_OPEN)
-    at_handle = _at(handle, FORWARD_PINCH, HALF_OPEN, CONTACT_SPEED)
-    grasped = _grip(at_handle, CLOSED)
-    pulled = _at(handle + [0, -0.15, 0], FORWARD_PINCH, CLOSED, CONTACT_SPEED)
-    released = _grip(pulled, HALF_OPEN)
-    return [above, at_handle, grasped, pulled, released,
-            _at(pulled.position - 0.10 * approach_axis, FORWARD_PINCH, HALF_OPEN)]
-
-
-def drawer_close(cell: SimCell) -> list[Waypoint]:
-    handle = _in_object(cell, "handle")
-    front = handle + [0, -0.05, 0]  # closed fingertips (8.75 mm ahead of the tool) clear of the 9 mm handle bar
-    pushed = handle + [0, 0.132, 0]  # the drawer is 0.15 m open; contact starts 17.75 mm ahead of the tool
-    return [_at(front + [0, 0, 0.10], TOP_DOWN_ACROSS, CLOSED), _at(front, TOP_DOWN_ACROSS, CLOSED, CONTACT_SPEED),
-            _at(pushed, TOP_DOWN_ACROSS, CLOSED, CONTACT_SPEED), _at(pushed + [0, 0, 0.10], TOP_DOWN_ACROSS, CLOSED)]
-
-
-def button_side(cell: SimCell) -> list[Waypoint]:
-    button = _in_object(cell, "button")  # centre of the button's face; pressing moves it along +y_O
-    return [_at(button + [0, -0.07, 0], FORWARD, CLOSED), _at(button + [0, -0.02, 0], FORWARD, CLOSED, 0.1),
-            _at(button + [0, 0.042, 0], FORWARD, CLOSED, CONTACT_SPEED),
-            _at(button + [0, -0.07, 0], FORWARD, CLOSED, 0.15)]
-
-
-def button_top(cell: SimCell) -> list[Waypoint]:
-    button = _in_object(cell, "button")  # the face points up; pressing moves it along -z_O
-    return [_at(button + [0, 0, 0.10], TOP_DOWN, CLOSED), _at(button + [0, 0, 0.02], TOP_DOWN, CLOSED, 0.1),
-            _at(button + [0, 0, -0.046], TOP_DOWN, CLOSED, CONTACT_SPEED),
-            _at(button + [0, 0, 0.10], TOP_DOWN, CLOSED, 0.15)]
-
-
-def lever_pull(cell: SimCell) -> list[Waypoint]:
-    handle, hinge = _in_object(cell, "handle"), _in_object(cell, "hinge")
-    approach = _at(handle + [0, -0.08, 0], FORWARD, OPEN)
-    at_handle = _at(handle, FORWARD, OPEN, CONTACT_SPEED)
-    grasped = _grip(at_handle, CLOSED)
-    # The ball turns freely in the pinch about the hinge axis (x_O), so the tool keeps its orientation.
-    arc = [_at(hinge + Rotation.from_rotvec([-angle, 0, 0]).apply(handle - hinge), FORWARD, CLOSED, 0.08)
-           for angle in np.linspace(0, np.pi / 2 - 0.03, 13)[1:]]
-    released = _grip(arc[-1], OPEN)
-    return [approach, at_handle, grasped, *arc, released, _at(arc[-1].position + [0, -0.10, 0], FORWARD, OPEN)]
-
-
-EXPERTS = {"drawer-open": drawer_open, "drawer-close": drawer_close, "button-side": button_side,
-           "button-top": button_top, "lever-pull": lever_pull}
 
 
 @lru_cache(maxsize=4)
@@ -197,7 +94,7 @@ def plan_expert(cell: SimCell) -> ExpertPlan:
     The first waypoint is reached by a smooth joint-space move (free space above the table); the rest are
     straight tool paths solved continuously from there.
     """
-    waypoints = EXPERTS[cell.task.name](cell)
+    waypoints = cell.task.expert(cell)
     try:
         return _plan(cell, waypoints)
     except ExpertFailure as first_failure:

@@ -1,4 +1,10 @@
-"""The five tasks of the simulated cell: which object, where it stands, what counts as success.
+"""The registry of sim-cell tasks: one `TaskSpec` record per task, everything else reads `TASKS`.
+
+A record holds the task's object, nominal placement and randomisation ranges, its start articulation, its success
+goal and its scripted expert (kalm_cell/sim/expert_scripts.py). The CLI's task choices (`kalm record/demo/run
+--task`, `kalm bench cell --tasks`, where `all` is every registered task), the sim bridge's `task` parameter,
+`SimCell` and the experts all derive from it: adding a task is one `register_task(TaskSpec(...))` here plus its
+expert.
 
 Objects are Meta-World's models (installed `metaworld` package, used as data). Each object keeps Meta-World's
 own axes: its front (handle, button) faces -y. The object's root frame O sits on the table top; its world yaw is
@@ -10,13 +16,22 @@ directly; Meta-World's own joint limits are soft enough that its objects travel 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+from kalm_cell.sim.expert_scripts import Waypoint, button_side, button_top, drawer_close, drawer_open, lever_pull
+
+if TYPE_CHECKING:
+    from kalm_cell.sim.cell import SimCell
 
 DRAWER_TRAVEL = 0.16  # m, drawer slide range
 BUTTON_TRAVEL = 0.06  # m, button slide range
 LEVER_TRAVEL = np.pi / 2  # rad, lever from horizontal to vertical
+DEFAULT_TASK = "drawer-open"
+Expert = Callable[["SimCell"], list[Waypoint]]
 
 
 @dataclass(frozen=True)
@@ -45,63 +60,69 @@ LEVER = ObjectModel(
     sites=(("handle", "lever_link1", (0.0, -0.2, 0.0)), ("hinge", "lever_link1", (0.0, 0.0, 0.0))))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class TaskSpec:
-    """One task: object, nominal placement, randomisation ranges, start articulation and success check."""
+    """One cell task: object, nominal placement, randomisation ranges, start articulation, goal and expert.
+
+    Success and progress are read on the articulation measure q = `progress_quantity(joint)`: success when q is
+    within `tolerance` of `goal`, or past it (away from the start) when `past_goal_succeeds`; progress runs
+    linearly from q at reset (0) to `goal` (1).
+    """
 
     name: str
     text: str  # the task description d given to the method
     object: ObjectModel
+    expert: Expert  # the scripted expert: its tool waypoints in O for the cell's current scene
     nominal_xy: tuple[float, float]  # O's origin on the table, robot base frame (m)
+    goal: float  # q at the goal: drawer opening (m), button depth (m) or lever angle (rad)
+    tolerance: float = 0.0  # |q - goal| that still counts as success
+    past_goal_succeeds: bool = True  # False: overshooting the goal by more than `tolerance` fails (the lever)
     xy_range: tuple[float, float] = (0.08, 0.12)  # uniform +- offsets (m)
     yaw_range: float = np.radians(30.0)  # uniform +- yaw offset (rad)
     nominal_yaw: float = -np.pi / 2
     initial_joint: float = 0.0  # articulation at reset
     keypoint_site: str = "handle"  # the oracle keypoint the camera must see (occlusion check)
     camera_target_height: float = 0.1  # the scene camera looks at O + this height
-    success_threshold: float = 0.0  # in units of `progress_quantity`
 
     def progress_quantity(self, joint_position: float) -> float:
-        """The task's articulation measure: drawer opening (m), button depth (m) or lever angle (rad)."""
+        """The task's articulation measure q: drawer opening (m), button depth (m) or lever angle (rad)."""
         return float(-joint_position)
+
+    @property
+    def start(self) -> float:
+        """q at reset."""
+        return self.progress_quantity(self.initial_joint)
 
     def success(self, joint_position: float) -> bool:
         quantity = self.progress_quantity(joint_position)
-        if self.name == "drawer-close":
-            return quantity <= self.success_threshold
-        if self.name == "lever-pull":
-            return abs(quantity - LEVER_TRAVEL) <= self.success_threshold
-        return quantity >= self.success_threshold
+        if not self.past_goal_succeeds:
+            return abs(quantity - self.goal) <= self.tolerance
+        if self.goal >= self.start:
+            return quantity >= self.goal - self.tolerance
+        return quantity <= self.goal + self.tolerance
 
     def progress(self, joint_position: float) -> float:
-        """Articulation progress in [0, 1] towards the goal."""
+        """Articulation progress in [0, 1] from the start towards the goal."""
         quantity = self.progress_quantity(joint_position)
-        low, high = self.object.joint_range
-        travel = high - low
-        value = 1.0 - quantity / -self.initial_joint if self.name == "drawer-close" else quantity / travel
-        return float(np.clip(value, 0.0, 1.0))
+        return float(np.clip((quantity - self.start) / (self.goal - self.start), 0.0, 1.0))
 
 
-TASKS: dict[str, TaskSpec] = {
-    spec.name: spec for spec in (
-        # Meta-World drawer-open-v3: handle within 3 cm of fully open.
-        TaskSpec("drawer-open", "open the drawer", DRAWER, nominal_xy=(0.82, 0.0), xy_range=(0.05, 0.12),
-                 success_threshold=DRAWER_TRAVEL - 0.03),
-        # Meta-World drawer-close-v3: starts 0.15 m open; success when within ~3 cm of closed.
-        TaskSpec("drawer-close", "close the drawer", DRAWER, nominal_xy=(0.74, 0.0), xy_range=(0.06, 0.12),
-                 initial_joint=-0.15,
-                 success_threshold=0.03),
-        # Meta-World button-press-v3 (the paper's ButtonSide): button pressed to within 2 cm of its stop.
-        TaskSpec("button-side", "press the button from the side", BUTTON_SIDE, nominal_xy=(0.78, 0.0),
-                 keypoint_site="button", success_threshold=BUTTON_TRAVEL - 0.02, camera_target_height=0.12),
-        # Meta-World button-press-topdown-v3: the same, pressing down.
-        TaskSpec("button-top", "press the button from the top", BUTTON_TOP, nominal_xy=(0.56, 0.0),
-                 keypoint_site="button", success_threshold=BUTTON_TRAVEL - 0.02, camera_target_height=0.2),
-        # Meta-World lever-pull-v3: lever within pi/24 of vertical.
-        TaskSpec("lever-pull", "pull the lever up", LEVER, nominal_xy=(0.78, 0.10), xy_range=(0.05, 0.12),
-                 success_threshold=np.pi / 24, camera_target_height=0.25),
-    )
-}
+TASKS: dict[str, TaskSpec] = {}
+
+
+def register_task(spec: TaskSpec) -> TaskSpec:
+    """Add `spec` to the registry under its (new) name; returns it."""
+    if spec.name in TASKS:
+        raise ValueError(f"task '{spec.name}' is already registered")
+    if spec.goal == spec.start:
+        raise ValueError(f"task '{spec.name}': the goal {spec.goal} is where the articulation starts")
+    TASKS[spec.name] = spec
+    return spec
+
+
+def task_names() -> tuple[str, ...]:
+    """The registered tasks' names, in registration order."""
+    return tuple(TASKS)
 
 
 def task_spec(name: str) -> TaskSpec:
@@ -109,3 +130,24 @@ def task_spec(name: str) -> TaskSpec:
     if name not in TASKS:
         raise ValueError(f"unknown task '{name}' (known tasks: {', '.join(TASKS)})")
     return TASKS[name]
+
+
+# Meta-World drawer-open-v3: handle within 3 cm of fully open.
+register_task(TaskSpec(name="drawer-open", text="open the drawer", object=DRAWER, expert=drawer_open,
+                       nominal_xy=(0.82, 0.0), xy_range=(0.05, 0.12), goal=DRAWER_TRAVEL, tolerance=0.03))
+# Meta-World drawer-close-v3: starts 0.15 m open; success when within ~3 cm of closed.
+register_task(TaskSpec(name="drawer-close", text="close the drawer", object=DRAWER, expert=drawer_close,
+                       nominal_xy=(0.74, 0.0), xy_range=(0.06, 0.12), initial_joint=-0.15, goal=0.0,
+                       tolerance=0.03))
+# Meta-World button-press-v3 (the paper's ButtonSide): button pressed to within 2 cm of its stop.
+register_task(TaskSpec(name="button-side", text="press the button from the side", object=BUTTON_SIDE,
+                       expert=button_side, nominal_xy=(0.78, 0.0), keypoint_site="button",
+                       goal=BUTTON_TRAVEL, tolerance=0.02, camera_target_height=0.12))
+# Meta-World button-press-topdown-v3: the same, pressing down.
+register_task(TaskSpec(name="button-top", text="press the button from the top", object=BUTTON_TOP,
+                       expert=button_top, nominal_xy=(0.56, 0.0), keypoint_site="button",
+                       goal=BUTTON_TRAVEL, tolerance=0.02, camera_target_height=0.2))
+# Meta-World lever-pull-v3: lever within pi/24 of vertical.
+register_task(TaskSpec(name="lever-pull", text="pull the lever up", object=LEVER, expert=lever_pull,
+                       nominal_xy=(0.78, 0.10), xy_range=(0.05, 0.12), goal=LEVER_TRAVEL, tolerance=np.pi / 24,
+                       past_goal_succeeds=False, camera_target_height=0.25))

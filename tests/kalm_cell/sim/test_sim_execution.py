@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from kalm_cell.sim.cell import SimCell
-from kalm_cell.sim.experts import EXPERTS, ExpertFailure, plan_expert, run_expert
+from kalm_cell.sim.experts import ExpertFailure, plan_expert, run_expert
 from kalm_cell.sim.limits import TrajectoryRejected
+from kalm_cell.sim.tasks import TASKS
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +73,7 @@ def test_bad_trajectories_are_rejected_with_the_reason(cell: SimCell, change: st
         cell.check(names, positions, times, gripper)
 
 
-@pytest.mark.parametrize("task", list(EXPERTS))
+@pytest.mark.parametrize("task", list(TASKS))
 def test_expert_succeeds_on_a_few_seeds(task: str) -> None:
     cell = SimCell(task)
     for seed in (0, 1):
