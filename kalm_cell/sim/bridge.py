@@ -26,13 +26,14 @@ from kalm_cell.sim.camera import RgbdFrame
 from kalm_cell.sim.cell import CellConfig, ExecutionStatus, SimCell, TaskStatus
 from kalm_cell.sim.limits import CheckedTrajectory
 from kalm_cell.sim.randomization import SceneSample
+from kalm_cell.sim.tasks import DEFAULT_TASK
 
 T = TypeVar("T")
 
 
 @dataclass(frozen=True)
 class BridgeConfig:
-    task: str = "drawer-open"
+    task: str = DEFAULT_TASK
     seed: int = 0
     control_period: float = 0.01  # s of simulation per tick (joint states at 1 / control_period)
     camera_rate: float = 30.0  # Hz of simulation time
