@@ -21,7 +21,6 @@ import yaml
 from control_msgs.action import FollowJointTrajectory
 from franka_msgs.action import Grasp, Move
 from geometry_msgs.msg import Point, PoseStamped
-from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -29,14 +28,13 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_cell.bridge_common import OneTrajectoryAtATime
+from kalm_cell.bridge_common import Outcome, TrajectoryBridge
 from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
 from kalm_cell.safety import SafetyGuard, SafetySettings
 from kalm_msgs.action import ExecuteTrajectory
-from kalm_msgs_py import MessageFormatError
 from kalm_msgs_py.joints import data_to_joint_state
 from kalm_msgs_py.poses import matrix_to_pose
-from kalm_msgs_py.trajectory import data_to_joint_trajectory, joint_trajectory_to_data
+from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory
 from kalm_planner.description import FrankaDescription, load_franka
 from kalm_runtime import graph_names
 from kalm_runtime.action_client import ActionClient
@@ -52,7 +50,7 @@ class StepFailed(Exception):
     """One step of the execution failed; the message is the goal's failure reason."""
 
 
-class FrankaBridge(Node):
+class FrankaBridge(TrajectoryBridge, Node):
     def __init__(self) -> None:
         super().__init__("franka_bridge")
         p = partial(declare, self)
@@ -82,7 +80,6 @@ class FrankaBridge(Node):
         self._state_lock = threading.Lock()
         self._joint_state: tuple[np.ndarray, float] | None = None  # URDF-order positions, receive time
         self._gripper_open: bool | None = None
-        self._gate = OneTrajectoryAtATime(self.get_logger())
         sensor_node(self).create_subscription(JointState, joint_topic, self._on_joint_state, JOINT_STATE_QOS)
         relayed = self.resolve_topic_name(graph_names.JOINT_STATES)
         self._relay = self.create_publisher(JointState, relayed, 10) if joint_topic != relayed else None
@@ -93,9 +90,7 @@ class FrankaBridge(Node):
         self._move = ActionClient(self, Move, f"{prefix}/move", callback_group=self._group)
         self._grasp = ActionClient(self, Grasp, f"{prefix}/grasp", callback_group=self._group)
         self._publish_camera_pose(str(p("camera_calibration_file", "", "YAML hand-eye calibration (see docs)")))
-        ActionServer(self, ExecuteTrajectory, action_name, execute_callback=self._execute,
-                     goal_callback=self._gate.accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
-                     callback_group=self._group)
+        self.serve_trajectories(action_name, self._group)
         self.get_logger().info(f"{'ARMED: trajectories will move the arm' if self.armed else 'dry run'} "
                                f"(controller {self.controller_name}, joints {list(self.guard.joint_names)})")
 
@@ -145,65 +140,45 @@ class FrankaBridge(Node):
         publisher.publish(message)
 
     # --- the action ---------------------------------------------------------------------------------------
-    def _execute(self, goal_handle) -> ExecuteTrajectory.Result:
-        with self._gate.running:
-            result = ExecuteTrajectory.Result()
-            try:
-                trajectory = joint_trajectory_to_data(goal_handle.request.trajectory)
-            except MessageFormatError as exc:
-                return self._fail(goal_handle, result, f"invalid trajectory: {exc}")
-            gripper = np.asarray(goal_handle.request.gripper, dtype=float)
-            q, age = self._await_first_state()
-            violations = self.guard.check(trajectory, q, age, gripper)
-            if violations and not self.armed and self._dry_run_end is not None:
-                # A dry run never moves the arm: the trajectory that follows a dry-run one (the skill after its
-                # approach) starts where that one ended, so it is checked from there.
-                violations = self.guard.check(trajectory, self._dry_run_end, age, gripper) and violations
-            if violations:
-                reasons = "; ".join(str(v) for v in violations[:4])
-                return self._fail(goal_handle, result, f"rejected by the safety layer: {reasons}")
-            self._publish_plan(goal_handle.request.trajectory, trajectory)
-            if not self.armed:
-                order = [list(trajectory.names).index(n) for n in self.guard.joint_names]
-                self._dry_run_end = np.asarray(trajectory.positions, dtype=float)[-1, order]
-                goal_handle.succeed()
-                result.success = True
-                result.message = "dry run (armed:=false): trajectory checked and published on ~/planned; not sent"
-                return self._finish(result)
-            try:
-                for step in execution_steps(trajectory, gripper, self.gripper_settings, self._gripper_open):
-                    if goal_handle.is_cancel_requested:
-                        raise StepFailed("stopped on request before the next step")
-                    if isinstance(step, ArmStep):
-                        self._run_arm(goal_handle, step, len(trajectory.times))
-                    else:
-                        self._run_gripper(step)
-                    result.points_executed = step.first_point + len(step.trajectory.times) \
-                        if isinstance(step, ArmStep) else step.at_point + 1
-            except StepFailed as exc:
+    def run_trajectory(self, goal_handle, trajectory: JointTrajectoryData, gripper: np.ndarray) -> Outcome:
+        """kalm_cell.bridge_common.TrajectoryBridge: safety check, then the dry run or the arm and gripper steps."""
+        q, age = self._await_first_state()
+        violations = self.guard.check(trajectory, q, age, gripper)
+        if violations and not self.armed and self._dry_run_end is not None:
+            # A dry run never moves the arm: the trajectory that follows a dry-run one (the skill after its
+            # approach) starts where that one ended, so it is checked from there.
+            violations = self.guard.check(trajectory, self._dry_run_end, age, gripper) and violations
+        if violations:
+            return Outcome("aborted", "rejected by the safety layer: " + "; ".join(str(v) for v in violations[:4]))
+        self._publish_plan(goal_handle.request.trajectory, trajectory)
+        if not self.armed:
+            order = [list(trajectory.names).index(n) for n in self.guard.joint_names]
+            self._dry_run_end = np.asarray(trajectory.positions, dtype=float)[-1, order]
+            return Outcome("succeeded", "dry run (armed:=false): trajectory checked and published on ~/planned; "
+                                        "not sent")
+        return self._run_steps(goal_handle, trajectory, gripper)
+
+    def _run_steps(self, goal_handle, trajectory: JointTrajectoryData, gripper: np.ndarray) -> Outcome:
+        executed = 0
+        try:
+            for step in execution_steps(trajectory, gripper, self.gripper_settings, self._gripper_open):
                 if goal_handle.is_cancel_requested:
-                    goal_handle.canceled()
-                    result.message = f"cancelled: {exc}"
-                    return self._finish(result)
-                return self._fail(goal_handle, result, str(exc))
-            goal_handle.succeed()
-            result.success = True
-            result.points_executed = len(trajectory.times)
-            result.message = "executed"
-            return self._finish(result)
+                    raise StepFailed("stopped on request before the next step")
+                if isinstance(step, ArmStep):
+                    self._run_arm(goal_handle, step, len(trajectory.times))
+                    executed = step.first_point + len(step.trajectory.times)
+                else:
+                    self._run_gripper(step)
+                    executed = step.at_point + 1
+        except StepFailed as exc:
+            if goal_handle.is_cancel_requested:
+                return Outcome("canceled", f"cancelled: {exc}", executed)
+            return Outcome("aborted", str(exc), executed)
+        return Outcome("succeeded", "executed", len(trajectory.times))
 
-    def _fail(self, goal_handle, result, message: str) -> ExecuteTrajectory.Result:
-        self.get_logger().error(message)
-        goal_handle.abort()
-        result.success = False
-        result.message = message
-        return self._finish(result)
-
-    def _finish(self, result: ExecuteTrajectory.Result) -> ExecuteTrajectory.Result:
+    def final_joint_state(self):
         q, _ = self._current_state()
-        if q is not None:
-            result.final_state = data_to_joint_state(self.guard.joint_names, q)
-        return result
+        return None if q is None else data_to_joint_state(self.guard.joint_names, q)
 
     def _publish_plan(self, message: JointTrajectory, trajectory) -> None:
         self._planned.publish(message)

@@ -26,31 +26,30 @@ from functools import partial
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
-from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
-from kalm_cell.bridge_common import OneTrajectoryAtATime
+from kalm_cell.bridge_common import Outcome, TrajectoryBridge
 from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
 from kalm_cell.sim.camera import RgbdFrame
 from kalm_cell.sim.cell import CellConfig
 from kalm_cell.sim.limits import TrajectoryRejected
 from kalm_cell.sim.randomization import RandomizationConfig
+from kalm_cell.sim.tasks import DEFAULT_TASK, task_names
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs.msg import KeypointSet as KeypointSetMsg
 from kalm_msgs.msg import TaskState
 from kalm_msgs.srv import ResetCell
-from kalm_msgs_py import MessageFormatError
 from kalm_msgs_py.camera import Intrinsics, intrinsics_to_camera_info
 from kalm_msgs_py.image import array_to_image, metres_to_depth_image
 from kalm_msgs_py.joints import data_to_joint_state
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg
 from kalm_msgs_py.poses import matrix_to_pose
 from kalm_msgs_py.stamps import make_header, seconds_to_time
-from kalm_msgs_py.trajectory import joint_trajectory_to_data
+from kalm_msgs_py.trajectory import JointTrajectoryData
 from kalm_planner.description import FrankaDescription
 from kalm_runtime import graph_names
 from kalm_runtime.node_runtime import declare, run_node
@@ -86,7 +85,7 @@ class CameraPublishers:
         self.depth_info.publish(info)
 
 
-class SimBridgeNode(Node):
+class SimBridgeNode(TrajectoryBridge, Node):
     def __init__(self) -> None:
         super().__init__("sim_bridge")
         p = partial(declare, self)
@@ -101,7 +100,7 @@ class SimBridgeNode(Node):
             distance_range=tuple(float(d) for d in p("camera_distance", [1.5, 2.0],
                                                       "scene camera distance range [min, max] in m")))
         config = BridgeConfig(
-            task=str(p("task", "drawer-open", "drawer-open, drawer-close, button-side, button-top, lever-pull")),
+            task=str(p("task", DEFAULT_TASK, f"the sim task: {', '.join(task_names())}")),
             seed=int(p("seed", 0, "scene seed at start-up")),
             control_period=float(p("control_period", 0.01, "s of simulation per tick (joint state period)")),
             camera_rate=float(p("camera_rate", 30.0, "Hz (simulation time) of RGBD frames")),
@@ -117,7 +116,6 @@ class SimBridgeNode(Node):
 
         self.bridge = SimBridge(config)
         self._latest: BridgeOutputs | None = None
-        self._gate = OneTrajectoryAtATime(self.get_logger())
         self._published_camera: np.ndarray | None = None  # extrinsics last sent on the camera-pose topic
         self._clock_publisher = self.create_publisher(Clock, graph_names.CLOCK, 10)
         self._joints = self.create_publisher(JointState, graph_names.JOINT_STATES, 10)
@@ -130,9 +128,7 @@ class SimBridgeNode(Node):
         self._object_pose = self.create_publisher(PoseStamped, graph_names.SIM_OBJECT_POSE, 10)
         self._keypoints = self.create_publisher(KeypointSetMsg, graph_names.SIM_KEYPOINTS, 10)
         group = ReentrantCallbackGroup()
-        ActionServer(self, ExecuteTrajectory, action_name, execute_callback=self._execute,
-                     goal_callback=self._gate.accept, cancel_callback=lambda _: CancelResponse.ACCEPT,
-                     callback_group=group)
+        self.serve_trajectories(action_name, group)
         self.create_service(ResetCell, graph_names.SIM_RESET, self._reset, callback_group=group)
         self._stop = threading.Event()
         # Bounded: when publishing falls behind, stepping waits (nothing is dropped; real time slips).
@@ -204,7 +200,7 @@ class SimBridgeNode(Node):
 
     # --- reset --------------------------------------------------------------------------------------------
     def _reset(self, request: ResetCell.Request, response: ResetCell.Response) -> ResetCell.Response:
-        if self._gate.running.locked():
+        if self.gate.running.locked():
             response.success, response.message = False, "a trajectory is executing: cancel it before a reset"
             return response
         task = request.task or None
@@ -219,29 +215,23 @@ class SimBridgeNode(Node):
                             f"{np.degrees(sample.object_yaw):.1f} deg")
         return response
 
-    # --- the action ---------------------------------------------------------------------------------------
-    def _execute(self, goal_handle) -> ExecuteTrajectory.Result:
-        with self._gate.running:
-            result = ExecuteTrajectory.Result()
-            try:
-                trajectory = joint_trajectory_to_data(goal_handle.request.trajectory)
-                started = self.bridge.execute(list(trajectory.names), trajectory.positions, trajectory.times,
-                                              list(goal_handle.request.gripper)).result(timeout=10.0)
-            except (MessageFormatError, TrajectoryRejected) as exc:
-                return self._finish(goal_handle, result, False, f"rejected: {exc}")
-            checked, start_time = started
-            return self._follow(goal_handle, result, checked, start_time)
+    # --- the action (kalm_cell.bridge_common.TrajectoryBridge) --------------------------------------------
+    def run_trajectory(self, goal_handle, trajectory: JointTrajectoryData, gripper: np.ndarray) -> Outcome:
+        try:
+            checked, start_time = self.bridge.execute(list(trajectory.names), trajectory.positions, trajectory.times,
+                                                      [float(g) for g in gripper]).result(timeout=10.0)
+        except TrajectoryRejected as exc:
+            return Outcome("aborted", f"rejected: {exc}")
+        return self._follow(goal_handle, checked, start_time)
 
-    def _follow(self, goal_handle, result, checked, start_time: float) -> ExecuteTrajectory.Result:
+    def _follow(self, goal_handle, checked, start_time: float) -> Outcome:
         duration = float(checked.times[-1])
         next_feedback = 0.0
         while True:
             out = self._latest
             if goal_handle.is_cancel_requested:
                 self.bridge.request(lambda cell: cell.stop_trajectory()).result(timeout=5.0)
-                goal_handle.canceled()
-                result.message = "cancelled: the arm holds its position"
-                return self._final_state(result)
+                return Outcome("canceled", "cancelled: the arm holds its position")
             if out is not None and out.time >= start_time:
                 elapsed = out.time - start_time
                 if time.monotonic() >= next_feedback:
@@ -251,29 +241,15 @@ class SimBridgeNode(Node):
                     next_feedback = time.monotonic() + FEEDBACK_PERIOD
                 error = float(np.abs(out.joints.position[:7] - checked.positions[-1]).max())
                 if elapsed >= duration and error <= FINAL_TOLERANCE:
-                    result.points_executed = len(checked.times)
-                    return self._finish(goal_handle, result, True, "executed")
+                    return Outcome("succeeded", "executed", len(checked.times))
                 if elapsed >= duration + SETTLE:
-                    result.points_executed = len(checked.times)
-                    return self._finish(goal_handle, result, False,
-                                        f"did not reach the last waypoint: {error:.3f} rad off {SETTLE} s after the "
-                                        "trajectory's end (blocked by contact?)")
+                    return Outcome("aborted", f"did not reach the last waypoint: {error:.3f} rad off {SETTLE} s after "
+                                              "the trajectory's end (blocked by contact?)", len(checked.times))
             time.sleep(POLL)
 
-    def _finish(self, goal_handle, result, success: bool, message: str) -> ExecuteTrajectory.Result:
-        result.success, result.message = success, message
-        if success:
-            goal_handle.succeed()
-        else:
-            self.get_logger().error(message)
-            goal_handle.abort()
-        return self._final_state(result)
-
-    def _final_state(self, result) -> ExecuteTrajectory.Result:
+    def final_joint_state(self):
         out = self._latest
-        if out is not None:
-            result.final_state = data_to_joint_state(self.joint_names, out.joints.position, stamp=out.time)
-        return result
+        return None if out is None else data_to_joint_state(self.joint_names, out.joints.position, stamp=out.time)
 
 
 def main() -> int:
