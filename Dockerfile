@@ -28,6 +28,7 @@ COPY kalm_msgs_py kalm_msgs_py
 COPY kalm_perception kalm_perception
 COPY kalm_policy kalm_policy
 COPY kalm_planner kalm_planner
+COPY kalm_envs kalm_envs
 COPY kalm_cell kalm_cell
 COPY ros2_ws/src ros2_ws/src
 RUN /kalm/.venv/bin/pip install --no-cache-dir --no-deps --no-build-isolation -e . \

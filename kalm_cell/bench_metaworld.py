@@ -1,11 +1,11 @@
-"""`kalm bench metaworld`: the paper's Table 1 protocol on Meta-World v3 (kalm_policy/metaworld).
+"""`kalm bench metaworld`: the paper's Table 1 protocol on Meta-World v3 (kalm_envs/metaworld).
 
     kalm bench metaworld --tasks all --demos 10 --episodes 100 --seeds 0,1,2 --out DIR
 
 writes DIR/results.json (every episode), DIR/table.md (mean ± sd per task beside the paper's KALM column),
 DIR/success.png (bar chart), and with several demo counts (`--demos 10,20,50,100`) DIR/data_efficiency.png.
-`--policy` chooses diffuser, replay (the no-learning floor) or both; `--frame world` is the ablation without the
-keypoint-centric frame.
+`--policy` chooses policies of kalm_policy.registry (diffuser, replay: the no-learning floor, ...); `--frame world`
+is the ablation without the keypoint-centric frame. The run itself is kalm_cell/metaworld_benchmark.py.
 """
 
 from __future__ import annotations
@@ -28,12 +28,16 @@ def _int_list(text: str) -> tuple[int, ...]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", default="all", help="comma-separated tasks or env names, or 'all' "
-                        "(drawer-open, drawer-close, button-side, button-top, lever-pull)")
+    from kalm_envs.metaworld.tasks import TASKS
+    from kalm_policy.registry import POLICIES
+
+    parser.add_argument("--tasks", default="all", help=f"comma-separated tasks or env names, or 'all' "
+                        f"({', '.join(TASKS)})")
     parser.add_argument("--demos", type=_int_list, default=(10,), help="demos per task, e.g. 10 or 10,20,50,100")
     parser.add_argument("--episodes", type=int, default=100, help="test episodes per task and seed")
     parser.add_argument("--seeds", type=_int_list, default=(0, 1, 2), help="benchmark seeds, e.g. 0,1,2")
-    parser.add_argument("--policy", default="diffuser,replay", help="diffuser, replay or both (comma-separated)")
+    parser.add_argument("--policy", default=",".join(POLICIES),
+                        help=f"comma-separated policies of {', '.join(POLICIES)} (default: all)")
     parser.add_argument("--frame", choices=("local", "centroid", "world"), default="local",
                         help="keypoint frame of the policies (world = the ablation without it)")
     parser.add_argument("--train-steps", type=int, help="Diffuser training steps (default: PolicyConfig's)")
@@ -47,9 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from kalm_cell.metaworld_benchmark import BenchSettings, run_benchmark
+    from kalm_envs.metaworld.tasks import TASKS, task_spec
     from kalm_policy.config import PolicyConfig, PolicyError
-    from kalm_policy.metaworld.benchmark import BenchSettings, run_benchmark
-    from kalm_policy.metaworld.tasks import TASKS, task_spec
     from kalm_policy.registry import POLICIES
 
     try:

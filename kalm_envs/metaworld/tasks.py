@@ -1,11 +1,13 @@
-"""The five Meta-World v3 tasks of the paper's Table 1: oracle keypoints, stock observations and success, all
-expressed in the object's own frame so that they stay right when the object is rotated on the table.
+"""The five Meta-World v3 tasks of the paper's Table 1, one registry of records (`TASKS`): each names its env,
+its object, its oracle keypoints (points fixed on the task XML's bodies), the stock observation's object point and
+the stock success check, all expressed in the object's own frame so that they stay right when the object is
+rotated on the table. A sixth task is one more record.
 
 The stock v3 envs assume an axis-aligned object: their observed "object position" adds a world-frame offset to a
 body origin, and their success checks compare against world-frame targets (drawer-open: handle within 3 cm of a
 goal offset along -y). Here the same offsets and targets are applied in the object frame (origin = the object's
 root body, yaw-only rotation about world z), which equals the stock definition exactly when yaw = 0
-(tests/kalm_policy/metaworld check this step by step against the env's own flag).
+(tests/kalm_envs/metaworld check this step by step against the env's own flag).
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ class KeypointSpec:
 
 
 @dataclass(frozen=True)
-class TaskSpec:
+class MetaWorldTask:
+    """One Meta-World task under the paper's protocol."""
+
     name: str  # our short name, e.g. "drawer-open"
     env_name: str  # Meta-World v3 env, e.g. "drawer-open-v3"
     paper_name: str  # column name in the paper's Table 1
@@ -149,24 +153,24 @@ def _lever_success(frame: ObjectFrame) -> bool:
     return bool(abs(-frame.joint("LeverAxis") - np.pi / 2.0) <= np.pi / 24.0)
 
 
-TASKS: dict[str, TaskSpec] = {
+TASKS: dict[str, MetaWorldTask] = {
     spec.name: spec
     for spec in (
-        TaskSpec("drawer-open", "drawer-open-v3", "DrawerOpen", (77.00, 2.94), "drawer", DRAWER_KEYPOINTS,
+        MetaWorldTask("drawer-open", "drawer-open-v3", "DrawerOpen", (77.00, 2.94), "drawer", DRAWER_KEYPOINTS,
                  _drawer_open_object, _drawer_open_success),
-        TaskSpec("drawer-close", "drawer-close-v3", "DrawerClose", (92.33, 0.47), "drawer", DRAWER_KEYPOINTS,
+        MetaWorldTask("drawer-close", "drawer-close-v3", "DrawerClose", (92.33, 0.47), "drawer", DRAWER_KEYPOINTS,
                  _drawer_close_object, _drawer_close_success),
-        TaskSpec("button-side", "button-press-v3", "ButtonSide", (79.67, 1.25), "box", BUTTON_KEYPOINTS,
+        MetaWorldTask("button-side", "button-press-v3", "ButtonSide", (79.67, 1.25), "box", BUTTON_KEYPOINTS,
                  _button_side_object, _button_side_success),
-        TaskSpec("button-top", "button-press-topdown-v3", "ButtonTop", (97.33, 0.47), "box", BUTTON_KEYPOINTS,
+        MetaWorldTask("button-top", "button-press-topdown-v3", "ButtonTop", (97.33, 0.47), "box", BUTTON_KEYPOINTS,
                  _button_top_object, _button_top_success),
-        TaskSpec("lever-pull", "lever-pull-v3", "LeverPull", (61.67, 6.13), "lever", LEVER_KEYPOINTS,
+        MetaWorldTask("lever-pull", "lever-pull-v3", "LeverPull", (61.67, 6.13), "lever", LEVER_KEYPOINTS,
                  _lever_object, _lever_success),
     )
 }
 
 
-def task_spec(name: str) -> TaskSpec:
+def task_spec(name: str) -> MetaWorldTask:
     """Look a task up by our short name or by its Meta-World env name."""
     for spec in TASKS.values():
         if name in (spec.name, spec.env_name):

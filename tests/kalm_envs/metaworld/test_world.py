@@ -8,10 +8,10 @@ import warnings
 import numpy as np
 import pytest
 
+from kalm_envs.metaworld.camera import AZIMUTH_RANGE, DISTANCE_RANGE, ELEVATION_RANGE
+from kalm_envs.metaworld.tasks import TASKS, task_spec
+from kalm_envs.metaworld.world import MAX_OCCLUDED_FRACTION, MetaWorldWorld
 from kalm_policy.dataset import DemoRecord, decode_poses, execution_segment, resample, transform_poses
-from kalm_policy.metaworld.camera import AZIMUTH_RANGE, DISTANCE_RANGE, ELEVATION_RANGE
-from kalm_policy.metaworld.tasks import TASKS, task_spec
-from kalm_policy.metaworld.world import MAX_OCCLUDED_FRACTION, MetaWorldWorld
 
 TASK_NAMES = list(TASKS)
 
@@ -80,7 +80,7 @@ def test_scene_camera_follows_the_paper_distribution_and_sees_the_object(world):
 
 
 def occluded_fraction(world: MetaWorldWorld, scene) -> float:
-    from kalm_policy.metaworld.camera import free_camera
+    from kalm_envs.metaworld.camera import free_camera
 
     camera = free_camera(scene.view, scene.object_pose.yaw)
     seen = np.isin(world.renderer.geom_ids(world.data, camera), world._object_geoms).sum()
@@ -134,7 +134,7 @@ def test_each_pixel_sees_along_the_ray_through_its_centre(world):
 
 @pytest.mark.parametrize("world", ["drawer-open"], indirect=True)  # one renderer alive at a time (osmesa)
 def test_views_where_the_arm_hides_the_object_are_rejected(world):
-    from kalm_policy.metaworld.camera import ViewSample
+    from kalm_envs.metaworld.camera import ViewSample
 
     world.reset(0)
     keypoints = world.keypoints()

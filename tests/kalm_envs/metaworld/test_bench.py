@@ -7,7 +7,7 @@ import json
 import pytest
 
 from kalm_cell.cli import main as kalm
-from kalm_policy.metaworld.tasks import TASKS
+from kalm_envs.metaworld.tasks import TASKS
 
 pytestmark = pytest.mark.slow
 

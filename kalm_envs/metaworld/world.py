@@ -21,8 +21,8 @@ import mujoco
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from kalm_policy.metaworld.camera import CameraModel, SceneRenderer, ViewSample, free_camera, sample_view
-from kalm_policy.metaworld.tasks import ObjectFrame, TaskSpec, task_spec
+from kalm_envs.metaworld.camera import CameraModel, SceneRenderer, ViewSample, free_camera, sample_view
+from kalm_envs.metaworld.tasks import MetaWorldTask, ObjectFrame, task_spec
 
 YAW_RANGE = (-np.radians(25.0), np.radians(25.0))  # object yaw on the table (the paper gives no range: docs)
 EPISODE_STEPS = 500  # Meta-World's max_path_length
@@ -126,7 +126,7 @@ class MetaWorldWorld:
                  yaw_range: tuple[float, float] = YAW_RANGE):
         from metaworld.policies import ENV_POLICY_MAP
 
-        self.spec: TaskSpec = task_spec(task)
+        self.spec: MetaWorldTask = task_spec(task)
         self.env = make_env(self.spec.env_name)
         self.model, self.data = self.env.model, self.env.data
         self.expert = ENV_POLICY_MAP[self.spec.env_name]()

@@ -1,5 +1,6 @@
-"""The Meta-World benchmark of the paper's Table 1: per task and seed, record expert demos in random scenes,
-train (or, for replay, just index) a policy, and run it on held-out random scenes.
+"""The Meta-World benchmark of the paper's Table 1 (`kalm bench metaworld`): per task and seed, record expert
+demos in random scenes of the environment (kalm_envs.metaworld), train each policy of the registry asked for
+(kalm_policy.registry; one that learns nothing, like replay, is just built), and run it on held-out random scenes.
 
 Scenes are drawn from seeds derived from (benchmark seed, split, index), so demos and test episodes never share a
 scene, every policy meets the same test scenes, and a run is reproducible. With several demo counts the smaller
@@ -9,6 +10,7 @@ demo sets are prefixes of the larger ones.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import time
 from dataclasses import dataclass, field
@@ -17,11 +19,11 @@ from typing import Any
 
 import numpy as np
 
+from kalm_envs.metaworld.tasks import TASKS, task_spec
+from kalm_envs.metaworld.world import MetaWorldWorld
 from kalm_policy.base import TrajectoryPolicy
 from kalm_policy.config import PolicyConfig
 from kalm_policy.dataset import DemoRecord
-from kalm_policy.metaworld.tasks import TASKS, task_spec
-from kalm_policy.metaworld.world import MetaWorldWorld
 from kalm_policy.registry import DEFAULT_POLICY, POLICIES, policy_class
 
 DEMO_SPLIT, TEST_SPLIT = 0, 1
@@ -41,7 +43,7 @@ class BenchSettings:
     width: int = 320
     height: int = 240
     config: PolicyConfig = field(default_factory=PolicyConfig)
-    reuse: Path | None = None  # an earlier run's output dir: load its Diffuser checkpoints instead of training
+    reuse: Path | None = None  # an earlier run's output dir: load its checkpoints instead of training
 
     def policy_config(self) -> PolicyConfig:
         overrides: dict[str, Any] = {"frame_mode": self.frame}
@@ -103,8 +105,7 @@ def run_benchmark(settings: BenchSettings, out_dir: Path, progress: bool = True,
     """Run everything, write results.json, table.md and the chart(s) into `out_dir`; returns the results."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    config = settings.policy_config()
-    results: dict[str, Any] = {"settings": _settings_dict(settings, config), "paper_kalm": {
+    results: dict[str, Any] = {"settings": _settings_dict(settings, settings.policy_config()), "paper_kalm": {
         task: list(task_spec(task).paper_kalm) for task in settings.tasks}, "runs": []}
     started = time.monotonic()
     for task in settings.tasks:
@@ -112,27 +113,35 @@ def run_benchmark(settings: BenchSettings, out_dir: Path, progress: bool = True,
         try:
             for bench_seed in settings.seeds:
                 all_demos, failures = collect_demos(world, bench_seed, max(settings.demos))
-                for count in settings.demos:
-                    demos = all_demos[:count]
-                    for policy_name in settings.policies:
-                        run = {"task": task, "seed": bench_seed, "demos": count, "policy": policy_name,
-                               "frame": config.frame_mode, "expert_failures": failures}
-                        policy, made = make_policy(policy_name, demos, settings, out_dir,
-                                                   f"{task}_seed{bench_seed}_demos{count}", bench_seed, progress)
-                        run |= made
-                        run["episodes"] = evaluate(world, policy, bench_seed, settings.episodes, settings.candidates,
-                                                   progress)
-                        run["success_rate"] = 100.0 * float(np.mean([e["success"] for e in run["episodes"]]))
-                        results["runs"].append(run)
-                        log(f"{task:13s} seed {bench_seed} demos {count:3d} {policy_name:8s} ({config.frame_mode}): "
-                            f"{run['success_rate']:5.1f}% of {settings.episodes}"
-                            + (f", trained in {run['train_seconds']:.0f} s"
-                               if policy_class(policy_name).learns else ""))
-                        _write(results, out_dir, time.monotonic() - started)
+                for count, policy_name in itertools.product(settings.demos, settings.policies):
+                    run = {"task": task, "seed": bench_seed, "demos": count, "policy": policy_name,
+                           "frame": settings.policy_config().frame_mode, "expert_failures": failures}
+                    run |= run_policy(world, run, all_demos[:count], settings, out_dir, progress)
+                    results["runs"].append(run)
+                    log(_run_line(run, settings.episodes))
+                    _write(results, out_dir, time.monotonic() - started)
         finally:
             world.close()
     _write(results, out_dir, time.monotonic() - started)
     return results
+
+
+def run_policy(world: MetaWorldWorld, run: dict[str, Any], demos: list[DemoRecord], settings: BenchSettings,
+               out_dir: Path, progress: bool) -> dict[str, Any]:
+    """One run's outcome (how its policy was made, every episode, the success rate): the policy `run` names, made
+    from `demos`, evaluated on the test scenes of `run`'s seed."""
+    name, seed = run["policy"], run["seed"]
+    policy, outcome = make_policy(name, demos, settings, out_dir, f"{run['task']}_seed{seed}_demos{run['demos']}",
+                                  seed, progress)
+    outcome["episodes"] = evaluate(world, policy, seed, settings.episodes, settings.candidates, progress)
+    outcome["success_rate"] = 100.0 * float(np.mean([e["success"] for e in outcome["episodes"]]))
+    return outcome
+
+
+def _run_line(run: dict[str, Any], episodes: int) -> str:
+    trained = f", trained in {run['train_seconds']:.0f} s" if policy_class(run["policy"]).learns else ""
+    return (f"{run['task']:13s} seed {run['seed']} demos {run['demos']:3d} {run['policy']:8s} ({run['frame']}): "
+            f"{run['success_rate']:5.1f}% of {episodes}{trained}")
 
 
 def make_policy(name: str, demos: list[DemoRecord], settings: BenchSettings, out_dir: Path, run_name: str,
