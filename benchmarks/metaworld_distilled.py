@@ -3,7 +3,7 @@
     MUJOCO_GL=osmesa python -m benchmarks.metaworld_distilled --tasks all --seed 0 --episodes 100 \
         --oracle /tmp/mw_main --out /tmp/mw_distilled
 
-Per task, with the Meta-World benchmark's demo and test scenes of `--seed` (kalm_policy.metaworld.benchmark: same
+Per task, with the Meta-World benchmark's demo and test scenes of `--seed` (kalm_cell.metaworld_benchmark: same
 scene seeds, same training seed, same 16 candidates): the 10 expert demos' initial RGBD views (the paper's random
 camera) are distilled with the offline backends through `kalm_perception.pipeline.distill_demos` (what
 `kalm distill` runs); the Diffuser is trained on the distilled keypoints as distillation matched them in each demo;
@@ -46,7 +46,7 @@ def frame_of(scene, name: str | None = None):
 
 def demo_scenes(world, bench_seed: int, count: int) -> list[tuple]:
     """(scene, expert demo) of the benchmark's first `count` successful demo episodes (collect_demos' scenes)."""
-    from kalm_policy.metaworld.benchmark import DEMO_SPLIT, scene_seed
+    from kalm_cell.metaworld_benchmark import DEMO_SPLIT, scene_seed
 
     kept, index = [], 0
     while len(kept) < count:
@@ -138,7 +138,7 @@ def training_errors(skill_dir: Path, kept: list[tuple], truth: TrueKeypoints) ->
 def evaluate(world, detector, policy, bench_seed: int, episodes: int, candidates: int,
              truth: TrueKeypoints, act_on_truth: bool = False) -> list[dict]:
     """Per episode: detection, its error against the truth, and (with a policy) the executed sample's outcome."""
-    from kalm_policy.metaworld.benchmark import TEST_SPLIT, scene_seed
+    from kalm_cell.metaworld_benchmark import TEST_SPLIT, scene_seed
 
     records = []
     for index in tqdm(range(episodes), desc=f"  eval {world.spec.name}", unit="ep", leave=False):
@@ -232,10 +232,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
 
+    from kalm_envs.metaworld.tasks import TASKS
+    from kalm_envs.metaworld.world import MetaWorldWorld
     from kalm_perception.detect import KeypointDetector
     from kalm_policy.config import PolicyConfig, PolicyError
-    from kalm_policy.metaworld.tasks import TASKS
-    from kalm_policy.metaworld.world import MetaWorldWorld
     from kalm_policy.train import train_policy
     from kalm_runtime.compute import configure_torch
 

@@ -20,17 +20,12 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import mujoco  # noqa: E402
 
+from kalm_envs.metaworld.tasks import TASKS  # noqa: E402
 from kalm_msgs_py.camera import intrinsics_from_fovy  # noqa: E402
 from kalm_perception.geometry import RGBDFrame, rigid, rotation_about_z  # noqa: E402
 
-# task -> root body of the object (its subtree is "the object")
-OBJECT_ROOTS = {
-    "drawer-open-v3": "drawer",
-    "drawer-close-v3": "drawer",
-    "lever-pull-v3": "lever",
-    "button-press-topdown-v3": "box",
-    "button-press-v3": "box",
-}
+# Meta-World env -> root body of the object (its subtree is "the object"), from the task records
+OBJECT_ROOTS = {task.env_name: task.object_body for task in TASKS.values()}
 NOT_ROBOT = {"world", "tablelink", "RetainingWall", "mocap"}
 
 

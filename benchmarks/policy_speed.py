@@ -29,9 +29,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", help="skip training: time sampling with this checkpoint")
     args = parser.parse_args(argv)
 
+    from kalm_cell.metaworld_benchmark import collect_demos
+    from kalm_envs.metaworld.world import MetaWorldWorld
     from kalm_policy.config import PolicyConfig
-    from kalm_policy.metaworld.benchmark import collect_demos
-    from kalm_policy.metaworld.world import MetaWorldWorld
     from kalm_policy.train import train_policy
     from kalm_runtime.compute import torch_threads
 
@@ -39,11 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     load_before = os.getloadavg()[0]
     print(f"\n### policy_speed ({time.strftime('%Y-%m-%d')}, task {args.task})\n")
     if args.checkpoint:
-        from kalm_policy.policy import DiffusionPolicy
+        from kalm_policy.registry import load_policy
         from kalm_runtime.compute import configure_torch
 
         configure_torch()
-        policy = DiffusionPolicy.load(args.checkpoint)
+        policy = load_policy(args.checkpoint)
         config = policy.config
     else:
         config = PolicyConfig() if args.steps is None else dataclasses.replace(PolicyConfig(), train_steps=args.steps)

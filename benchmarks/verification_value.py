@@ -85,10 +85,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="write the skills (report.md, overlays) under DIR instead of a temporary directory")
     args = parser.parse_args(argv)
 
+    from kalm_cell.metaworld_benchmark import TEST_SPLIT, scene_seed
+    from kalm_envs.metaworld.world import MetaWorldWorld
     from kalm_perception.distill import DistillConfig, contact_cue
     from kalm_perception.proposal import Demo
-    from kalm_policy.metaworld.benchmark import TEST_SPLIT, scene_seed
-    from kalm_policy.metaworld.world import MetaWorldWorld
     from kalm_runtime.compute import configure_torch
 
     configure_torch()

@@ -8,6 +8,7 @@ import pytest
 
 from kalm_cell.cli import main as kalm
 from kalm_envs.metaworld.tasks import TASKS
+from tests.kalm_policy.conftest import _one_torch_thread  # noqa: F401  (autouse: one torch thread)
 
 pytestmark = pytest.mark.slow
 
