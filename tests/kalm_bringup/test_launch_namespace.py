@@ -34,3 +34,19 @@ def test_the_cell_nodes_names_and_no_graph_name_in_a_config_is_absolute():
             assert key.startswith("/**/"), f"{config.name}: {key} matches the node in one namespace only"
             for name, value in section["ros__parameters"].items():
                 assert not (isinstance(value, str) and value.startswith("/")), f"{config.name}: {name}: {value}"
+
+
+@pytest.mark.parametrize("config", sorted(p.name for p in (BRINGUP / "config").glob("*.yaml")))
+def test_a_config_reaches_its_node_in_a_namespace(ros, config):
+    import rclpy
+
+    path = BRINGUP / "config" / config
+    for key, section in yaml.safe_load(path.read_text()).items():
+        node = rclpy.create_node(key.removeprefix("/**/"), namespace="cell_a", context=ros.context,
+                                 cli_args=["--ros-args", "--params-file", str(path)],
+                                 automatically_declare_parameters_from_overrides=True)
+        try:
+            missing = [name for name in section["ros__parameters"] if not node.has_parameter(name)]
+            assert not missing, f"{config}: {key} does not reach /cell_a/{node.get_name()}: {missing}"
+        finally:
+            node.destroy_node()
