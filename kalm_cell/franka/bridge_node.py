@@ -54,26 +54,26 @@ class FrankaBridge(TrajectoryBridge, Node):
     def __init__(self) -> None:
         super().__init__("franka_bridge")
         p = partial(declare, self)
-        self.armed = bool(p("armed", False, "false = dry run: check and publish, never send motion"))
-        variant = str(p("robot_variant", "fr3", "fr3 or panda (selects joint limits)"))
-        names = list(p("joint_names", [""], "arm joint names as on joint_states; [''] = variant default"))
-        self.controller_name = str(p("arm_controller_action", graph_names.FRANKA_ARM_CONTROLLER,
-                                     "FollowJointTrajectory action of the arm controller"))
-        prefix = str(p("gripper_prefix", graph_names.FRANKA_GRIPPER_PREFIX, "franka gripper action prefix"))
-        self.finger_joint = str(p("finger_joint", "fr3_finger_joint1", "finger joint on joint_states (gripper state)"))
+        self.armed = p("armed", False, "false = dry run: check and publish, never send motion")
+        variant = p("robot_variant", "fr3", "fr3 or panda (selects joint limits)")
+        names = p("joint_names", [""], "arm joint names as on joint_states; [''] = variant default")
+        self.controller_name = p("arm_controller_action", graph_names.FRANKA_ARM_CONTROLLER,
+                                 "FollowJointTrajectory action of the arm controller")
+        prefix = p("gripper_prefix", graph_names.FRANKA_GRIPPER_PREFIX, "franka gripper action prefix")
+        self.finger_joint = p("finger_joint", "fr3_finger_joint1", "finger joint on joint_states (gripper state)")
         joint_topic = self.resolve_topic_name(p("joint_states_topic", graph_names.JOINT_STATES,
                                                 "where franka_ros2 publishes joints (relayed to joint_states)"))
         self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame: of the planned tool path and "
                                                                   "of a calibration that names no frame_id")
-        self.server_timeout = float(p("server_timeout", 2.0, "s to wait for a controller action server"))
-        self.execution_margin = float(p("execution_margin", 5.0, "s allowed beyond a segment's duration"))
-        self.joint_state_grace = float(p("joint_state_grace", 5.0, "s a goal waits for the very first joint state"))
+        self.server_timeout = p("server_timeout", 2.0, "s to wait for a controller action server")
+        self.execution_margin = p("execution_margin", 5.0, "s allowed beyond a segment's duration")
+        self.joint_state_grace = p("joint_state_grace", 5.0, "s a goal waits for the very first joint state")
         safety = SafetySettings(
-            max_joint_state_age=float(p("max_joint_state_age", 0.5, "s; older joint states are stale")),
-            max_tool_speed=float(p("max_tool_speed", 1.0, "m/s cap on the tool frame")),
-            velocity_fraction=float(p("velocity_fraction", 0.9, "fraction of the joint velocity limits")))
-        self.gripper_settings = GripperSettings(force=float(p("grasp_force", 30.0, "N")))
-        action_name = str(p("action_name", graph_names.EXECUTE_TRAJECTORY, "the ExecuteTrajectory action served"))
+            max_joint_state_age=p("max_joint_state_age", 0.5, "s; older joint states are stale"),
+            max_tool_speed=p("max_tool_speed", 1.0, "m/s cap on the tool frame"),
+            velocity_fraction=p("velocity_fraction", 0.9, "fraction of the joint velocity limits"))
+        self.gripper_settings = GripperSettings(force=p("grasp_force", 30.0, "N"))
+        action_name = p("action_name", graph_names.EXECUTE_TRAJECTORY, "the ExecuteTrajectory action served")
         description = FrankaDescription(variant=variant, joint_names=tuple(n for n in names if n))
         self.guard = SafetyGuard(load_franka(description), safety)
         self._group = ReentrantCallbackGroup()
@@ -89,7 +89,7 @@ class FrankaBridge(TrajectoryBridge, Node):
         self._controller = ActionClient(self, FollowJointTrajectory, self.controller_name, callback_group=self._group)
         self._move = ActionClient(self, Move, f"{prefix}/move", callback_group=self._group)
         self._grasp = ActionClient(self, Grasp, f"{prefix}/grasp", callback_group=self._group)
-        self._publish_camera_pose(str(p("camera_calibration_file", "", "YAML hand-eye calibration (see docs)")))
+        self._publish_camera_pose(p("camera_calibration_file", "", "YAML hand-eye calibration (see docs)"))
         self.serve_trajectories(action_name, self._group)
         self.get_logger().info(f"{'ARMED: trajectories will move the arm' if self.armed else 'dry run'} "
                                f"(controller {self.controller_name}, joints {list(self.guard.joint_names)})")

@@ -89,24 +89,24 @@ class SimBridgeNode(TrajectoryBridge, Node):
     def __init__(self) -> None:
         super().__init__("sim_bridge")
         p = partial(declare, self)
-        variant = str(p("robot_variant", "fr3", "fr3 or panda: joint limits and default joint names"))
+        variant = p("robot_variant", "fr3", "fr3 or panda: joint limits and default joint names")
         names = [n for n in p("joint_names", [""], "arm joint names on joint_states; [''] = variant default") if n]
         description = FrankaDescription(variant=variant, joint_names=tuple(names))
         randomization = RandomizationConfig(
-            object_pose=bool(p("randomize_object", True, "random object translation and yaw per seed")),
-            camera_pose=bool(p("randomize_camera", True, "random scene-camera elevation/azimuth/distance per seed")),
-            lighting=bool(p("randomize_lighting", False, "random light direction and intensity per seed")),
-            depth_noise=bool(p("depth_noise", False, "depth noise growing with depth squared, and dropout")),
+            object_pose=p("randomize_object", True, "random object translation and yaw per seed"),
+            camera_pose=p("randomize_camera", True, "random scene-camera elevation/azimuth/distance per seed"),
+            lighting=p("randomize_lighting", False, "random light direction and intensity per seed"),
+            depth_noise=p("depth_noise", False, "depth noise growing with depth squared, and dropout"),
             distance_range=tuple(float(d) for d in p("camera_distance", [1.5, 2.0],
                                                       "scene camera distance range [min, max] in m")))
         config = BridgeConfig(
             task=str(p("task", DEFAULT_TASK, f"the sim task: {', '.join(task_names())}")),
-            seed=int(p("seed", 0, "scene seed at start-up")),
-            control_period=float(p("control_period", 0.01, "s of simulation per tick (joint state period)")),
-            camera_rate=float(p("camera_rate", 30.0, "Hz (simulation time) of RGBD frames")),
-            state_rate=float(p("state_rate", 10.0, "Hz of task state and ground truth")),
-            real_time=bool(p("real_time", True, "true: pace to the wall clock; false: as fast as possible")),
-            wrist_camera=bool(p("wrist_camera", False, "also render and publish the wrist camera")),
+            seed=p("seed", 0, "scene seed at start-up"),
+            control_period=p("control_period", 0.01, "s of simulation per tick (joint state period)"),
+            camera_rate=p("camera_rate", 30.0, "Hz (simulation time) of RGBD frames"),
+            state_rate=p("state_rate", 10.0, "Hz of task state and ground truth"),
+            real_time=p("real_time", True, "true: pace to the wall clock; false: as fast as possible"),
+            wrist_camera=p("wrist_camera", False, "also render and publish the wrist camera"),
             cell=CellConfig(description=description, randomization=randomization))
         self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame (the sim world): of every pose")
         camera_frame = p("camera_frame", "camera_color_optical_frame", "scene camera optical frame")
