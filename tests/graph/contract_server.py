@@ -13,10 +13,10 @@ from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 
-from kalm_runtime.node_runtime import run_node
 from kalm_msgs.action import Distill
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.kalm_types import TrajectoryCandidate, candidates_to_msg, msg_to_keypoint_set
+from kalm_runtime.node_runtime import run_node
 
 STAGES = ("load_demos", "propose", "verify", "write")
 

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kalm_runtime.action_client import ActionClient
-from kalm_runtime.service_call import call_with_resend
 from kalm_msgs.action import Distill
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg, msg_to_candidates
+from kalm_runtime.action_client import ActionClient
+from kalm_runtime.service_call import call_with_resend
 from tests.processes import running
 from tests.ros_harness import wait_for
 
