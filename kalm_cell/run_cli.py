@@ -34,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "demos are recorded from seed 0)")
     parser.add_argument("--dry-run", action="store_true", help="plan every trial, move nothing")
     parser.add_argument("--no-launch", action="store_true", help="use an already running cell graph")
+    parser.add_argument("--namespace", default="", help="the cell's namespace (a launch's namespace:=; default none)")
     parser.add_argument("--out", type=Path, help="report folder (default runs/<timestamp>-<task>)")
     parser.add_argument("--camera-distance", type=float, nargs=2, default=(1.5, 2.0), metavar=("MIN", "MAX"),
                         help="scene camera distance range in m (default 1.5 2.0, the paper's)")
@@ -62,7 +63,7 @@ def task_in_name(name: str) -> str | None:
 
 @contextmanager
 def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
-              camera_distance: tuple[float, float] = (1.5, 2.0)):
+              camera_distance: tuple[float, float] = (1.5, 2.0), namespace: str = ""):
     """The sim cell graph as a `kalm launch` child process, stopped with SIGINT on exit.
 
     The simulator runs in real time, as the arm would, with the camera at TRIAL_CAMERA_RATE: run as fast as
@@ -73,7 +74,8 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
         process = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup",
                                     "sim_cell.launch.yaml", f"skill_dir:={skill_dir.resolve()}", f"task:={task}",
                                     f"seed:={first_seed}", "real_time:=true", f"camera_rate:={TRIAL_CAMERA_RATE}",
-                                    f"camera_distance:=[{camera_distance[0]}, {camera_distance[1]}]"],
+                                    f"camera_distance:=[{camera_distance[0]}, {camera_distance[1]}]",
+                                    f"namespace:={namespace}"],
                                    stdout=log, stderr=subprocess.STDOUT)
         try:
             yield process
@@ -87,15 +89,16 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
 
 
 def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: int, dry_run: bool,
-               out: Path, launch: bool = True, camera_distance: tuple[float, float] = (1.5, 2.0)) -> Path:
+               out: Path, launch: bool = True, camera_distance: tuple[float, float] = (1.5, 2.0),
+               namespace: str = "") -> Path:
     from kalm_cell.cell_client import CellClient, marker_views
     from kalm_cell.report import write_run_report
 
     graph_log = out / "graph.log"
-    context = sim_graph(skill_dir, task, graph_log, first_seed, camera_distance) if launch else _nothing()
+    context = sim_graph(skill_dir, task, graph_log, first_seed, camera_distance, namespace) if launch else _nothing()
     records = []
     views, executed = None, None
-    with context as process, CellClient() as cell:
+    with context as process, CellClient(namespace=namespace) as cell:
         print(f"waiting for the cell graph{' (log: ' + str(graph_log) + ')' if launch else ''} ...", flush=True)
         _wait_graph(cell, process, graph_log)
         _wait_for_first_frame(cell, task, skill, first_seed)
@@ -154,5 +157,5 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out}: exists and is not a directory")
     run_trials(args.skill_dir, task, skill, args.trials, args.first_seed, args.dry_run, out,
-               launch=not args.no_launch, camera_distance=tuple(args.camera_distance))
+               launch=not args.no_launch, camera_distance=tuple(args.camera_distance), namespace=args.namespace)
     return 0

@@ -26,7 +26,7 @@ class Keypoint:
 class KeypointSet:
     skill: str
     keypoints: list[Keypoint]
-    frame_id: str = "world"
+    frame_id: str = "base"
     camera_frame: str = ""
     stamp: float = 0.0
 
@@ -42,7 +42,7 @@ class TrajectoryCandidate:
     poses: np.ndarray  # (H, 4, 4) tool poses
     gripper: np.ndarray  # (H,) in [0 closed, 1 open]
     score: float = 0.0
-    frame_id: str = "world"
+    frame_id: str = "base"
 
 
 def keypoint_to_msg(keypoint: Keypoint) -> Any:
@@ -104,7 +104,7 @@ def msg_to_candidate(msg: Any, field_name: str = "candidate") -> TrajectoryCandi
                                frame_id=str(msg.header.frame_id))
 
 
-def candidates_to_msg(candidates: list[TrajectoryCandidate], frame_id: str = "world",
+def candidates_to_msg(candidates: list[TrajectoryCandidate], frame_id: str = "base",
                       stamp: float | Any = 0.0) -> Any:
     from kalm_msgs.msg import TrajectoryCandidateList
 

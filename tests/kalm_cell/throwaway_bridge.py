@@ -20,7 +20,7 @@ class ThrowawayBridge(TrajectoryBridge, Node):
         super().__init__("throwaway_bridge")
         self.label = str(declare(self, "label", "none", "text echoed in every success message"))
         self.last: np.ndarray | None = None
-        self.serve_trajectories(graph_names.EXECUTE_TRAJECTORY.lstrip("/"))
+        self.serve_trajectories(graph_names.EXECUTE_TRAJECTORY)
 
     def run_trajectory(self, goal_handle, trajectory, gripper) -> Outcome:
         if gripper.size and gripper[0] == -1:
