@@ -7,9 +7,9 @@ import shlex
 import signal
 from pathlib import Path
 
-from kalm_runtime.errors import CliError
 from kalm_cell.launcher.description import LaunchFileError, package_share, parse_launch_file
 from kalm_cell.launcher.runner import Supervisor
+from kalm_runtime.errors import CliError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

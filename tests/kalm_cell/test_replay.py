@@ -16,12 +16,12 @@ from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Image, JointState
 
 from kalm_cell.cli import main
-from kalm_runtime.errors import CliError
-from kalm_runtime.qos import camera_qos
 from kalm_cell.replay import BagMessage, Player, bag_messages, bag_paths, bag_topics
 from kalm_msgs_py.bags import open_bag
 from kalm_msgs_py.image import color_to_rgb
 from kalm_msgs_py.joints import joint_state_to_data
+from kalm_runtime.errors import CliError
+from kalm_runtime.qos import camera_qos
 from tests.ros_harness import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]

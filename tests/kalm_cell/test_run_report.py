@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from kalm_cell.cell_client import TrialRecord
-from kalm_runtime.errors import CliError
 from kalm_cell.report import stage_summary, write_run_report
 from kalm_cell.run_cli import skill_identity
+from kalm_runtime.errors import CliError
 
 
 def _trials():
