@@ -1,10 +1,11 @@
 """The safety layer every bridge (simulated or real) applies before anything moves.
 
 A trajectory is rejected, with every violation named by its limit and waypoint, unless: its joints are exactly
-the 7 arm joints; it starts at the current joint state; every waypoint is inside the position limits less a
-margin; finite-difference joint velocities and accelerations are inside the (scaled) published limits; the tool
-stays inside the workspace box and under a speed cap; the densely interpolated path is free of self-collision
-and table collision; the joint state it starts from is fresh (watchdog); gripper values are in [0, 1].
+the 7 arm joints; it has at least 2 points, no negative time and a duration > 0; it starts at the current joint
+state; every waypoint is inside the position limits less a margin; finite-difference joint velocities and
+accelerations are inside the (scaled) published limits; the tool stays inside the workspace box and under a speed
+cap; the densely interpolated path is free of self-collision and table collision; the joint state it starts from
+is fresh (watchdog); gripper values are in [0, 1].
 
 Kinematics, limits, collision geometry and the workspace come from `kalm_planner` (the same description the
 planner and the MuJoCo cell use), so the bridges check exactly what the planner planned against.
@@ -72,8 +73,11 @@ class SafetyGuard:
         order = self._urdf_order(trajectory)
         if isinstance(order, Violation):
             return [order]
-        q = np.asarray(trajectory.positions, dtype=float)[:, order]
         times = np.asarray(trajectory.times, dtype=float)
+        timing = self._check_timing(times)
+        if timing:  # velocities and progress are undefined without a start, an end and time between them
+            return timing
+        q = np.asarray(trajectory.positions, dtype=float)[:, order]
         violations = self._check_state(q, current_q, joint_state_age)
         violations += self._check_positions(q)
         violations += self._check_dynamics(q, times)
@@ -88,9 +92,22 @@ class SafetyGuard:
         if sorted(names) != sorted(self.joint_names):
             return Violation("joint names", -1, f"trajectory joints {names} are not the arm joints "
                                                 f"{list(self.joint_names)}")
-        if len(trajectory.times) == 0:
-            return Violation("trajectory", -1, "has no points")
         return [names.index(name) for name in self.joint_names]
+
+    @staticmethod
+    def _check_timing(times: np.ndarray) -> list[Violation]:
+        """At least a start and an end point, no negative time, a duration > 0 (times strictly increase already:
+        JointTrajectoryData)."""
+        if len(times) < 2:
+            return [Violation("trajectory", -1, f"has {len(times)} point(s): at least 2 (a start and an end) "
+                                                "are needed")]
+        found = []
+        if times[0] < 0:
+            found.append(Violation("trajectory timing", 0, f"time_from_start {times[0]:.3f} s is negative"))
+        if times[-1] <= 0:
+            found.append(Violation("trajectory duration", -1, f"ends at time_from_start {times[-1]:.3f} s: "
+                                                              "the duration must be > 0"))
+        return found
 
     def _check_state(self, q: np.ndarray, current_q: np.ndarray | None, age: float | None) -> list[Violation]:
         if current_q is None or age is None:

@@ -1,10 +1,10 @@
 """What the sim cell accepts to execute: a trajectory that passes the shared safety layer.
 
 The simulated arm re-checks every trajectory with `kalm_cell.safety.SafetyGuard`, the same checks the real
-Franka bridge applies (joint names, start state, position / velocity / acceleration limits, workspace, tool speed,
-self- and table collision, gripper range), so a trajectory that the sim executes is one the real cell would
-accept. A rejection is a `TrajectoryRejected` whose message names every violated limit and its waypoint; nothing
-moves.
+Franka bridge applies (joint names, at least 2 points and a duration > 0, start state, position / velocity /
+acceleration limits, workspace, tool speed, self- and table collision, gripper range), so a trajectory that the
+sim executes is one the real cell would accept. A rejection is a `TrajectoryRejected` whose message names every
+violated limit and its waypoint; nothing moves.
 """
 
 from __future__ import annotations
@@ -48,8 +48,6 @@ class TrajectoryChecker:
                                              np.asarray(times, dtype=float))
         except MessageFormatError as exc:
             raise TrajectoryRejected(f"malformed trajectory: {exc}") from None
-        if len(trajectory.times) and trajectory.times[0] < 0:
-            raise TrajectoryRejected(f"waypoint 0: time_from_start {trajectory.times[0]:.3f} s is negative")
         gripper_values = np.asarray(gripper, dtype=float).ravel()
         violations = self.guard.check(trajectory, np.asarray(current_q, dtype=float), 0.0,
                                       gripper_values if gripper_values.size else None)

@@ -76,3 +76,26 @@ def test_wrong_joints_and_bad_gripper(guard):
 def test_settings_are_validated():
     with pytest.raises(ValueError, match="velocity_fraction"):
         SafetySettings(velocity_fraction=1.5)
+
+
+def test_single_point_zero_duration_trajectory_is_refused_by_name(guard):
+    single = make_trajectory(guard.joint_names, READY_POSE[None], np.zeros(1))
+    violations = guard.check(single, READY_POSE, 0.01)
+    assert _limits(violations) == ["trajectory"]
+    assert "1 point(s)" in str(violations[0]) and "at least 2" in str(violations[0])
+    empty = make_trajectory(guard.joint_names, np.zeros((0, 7)), np.zeros(0))
+    assert "0 point(s)" in str(guard.check(empty, READY_POSE, 0.01)[0])
+
+
+def test_trajectory_ending_at_or_before_time_zero_is_refused(guard):
+    trajectory = _smooth(guard, points=2)
+    shifted = make_trajectory(trajectory.names, trajectory.positions, trajectory.times - trajectory.times[-1])
+    violations = guard.check(shifted, READY_POSE, 0.01)
+    assert _limits(violations) == ["trajectory timing", "trajectory duration"]
+    assert violations[0].waypoint == 0 and "negative" in violations[0].detail
+    assert "ends at time_from_start 0.000 s" in str(violations[1])
+
+
+def test_two_points_with_positive_duration_pass(guard):
+    q = np.array([READY_POSE, READY_POSE + 0.01])
+    assert guard.check(make_trajectory(guard.joint_names, q, np.array([0.0, 1.0])), READY_POSE, 0.01) == []

@@ -53,6 +53,8 @@ def test_trajectory_outside_the_joint_limits_is_rejected_and_nothing_moves(cell:
     ("start", "start state at waypoint 0"),
     ("gripper", "gripper at waypoint 3: opening 1.5"),
     ("times", "times must strictly increase"),
+    ("single", r"trajectory: has 1 point\(s\): at least 2"),
+    ("negative", "trajectory timing at waypoint 0: time_from_start -"),
 ])
 def test_bad_trajectories_are_rejected_with_the_reason(cell: SimCell, change: str, reason: str) -> None:
     cell.reset(0)
@@ -69,6 +71,10 @@ def test_bad_trajectories_are_rejected_with_the_reason(cell: SimCell, change: st
     elif change == "times":
         times = times.copy()
         times[5] = times[4]
+    elif change == "single":  # one point at t = 0: the sim bridge would divide by the zero duration
+        positions, times, gripper = positions[:1], np.zeros(1), gripper[:1]
+    elif change == "negative":
+        times = times - times[-1]
     with pytest.raises(TrajectoryRejected, match=reason):
         cell.check(names, positions, times, gripper)
 
