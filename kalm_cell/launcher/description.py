@@ -3,7 +3,8 @@
 Supported (the subset our launch files use, same syntax as `ros2 launch`): actions `arg`, `let`, `include`
 (with `arg`), `node` (`pkg`, `exec`, `name`, `namespace`, `param` (`name`/`value` or `from`), `remap`, `args`,
 `ros_args`, `output`, `on_exit: shutdown`), `executable` (`cmd`, `name`, `on_exit`); substitutions `$(var NAME)`,
-`$(env NAME [DEFAULT])`, `$(find-pkg-share PKG)`, `$(dirname)`. Anything else is an error naming file and action.
+`$(env NAME [DEFAULT])`, `$(find-pkg-share PKG)`, `$(dirname)`. Anything else (an action, a key of a node or
+executable, a substitution) is a one-line error naming the file and what it does not support.
 """
 
 from __future__ import annotations
@@ -18,9 +19,10 @@ from typing import Any
 import yaml
 
 SUBSTITUTION = re.compile(r"\$\(([^()]*)\)")
-NODE_KEYS = {"pkg", "exec", "name", "namespace", "param", "remap", "args", "ros_args", "output", "on_exit",
-             "respawn", "exec_name", "launch-prefix"}
-EXECUTABLE_KEYS = {"cmd", "name", "output", "on_exit", "cwd"}
+# Only keys the runner honours: an ignored one (`respawn: "true"`, `cwd`) would silently run something else than
+# the file says. `output` is accepted because every process's output is shown, prefixed.
+NODE_KEYS = {"pkg", "exec", "name", "namespace", "param", "remap", "args", "ros_args", "output", "on_exit"}
+EXECUTABLE_KEYS = {"cmd", "name", "output", "on_exit"}
 
 
 class LaunchFileError(Exception):
@@ -195,7 +197,8 @@ def _required(body: dict, key: str, where: str) -> Any:
 def _reject_unknown(body: dict, allowed: set[str], where: str) -> None:
     unknown = set(body) - allowed
     if unknown:
-        raise LaunchFileError(f"{where}: unsupported key(s) {sorted(unknown)} (supported: {sorted(allowed)})")
+        raise LaunchFileError(f"{where}: unsupported key(s) {sorted(map(str, unknown))} "
+                              f"(supported: {', '.join(sorted(allowed))})")
 
 
 def substitute(text: str, context: _Context, where: str) -> str:

@@ -70,6 +70,10 @@ launch:
     ("launch:\n- node: {pkg: a\n", {}, "is not valid YAML"),
     ("nodes: []", {}, "top-level 'launch:' list"),
     ("launch: [{node: {pkg: kalm_test_nodes, exec: crasher, on_exit: restart}}]", {}, "on_exit 'restart'"),
+    ("launch: [{node: {pkg: kalm_test_nodes, exec: crasher, respawn: 'true'}}]", {},
+     "action 1 (node): unsupported key(s) ['respawn']"),
+    ("launch: [{node: {pkg: kalm_test_nodes, exec: crasher, launch-prefix: gdb}}]", {}, "['launch-prefix']"),
+    ("launch: [{executable: {cmd: 'echo hi', cwd: /tmp}}]", {}, "action 1 (executable): unsupported key(s) ['cwd']"),
 ])
 def test_bad_launch_files_give_one_line_errors(tmp_path, test_prefix, text, arguments, message):
     path = _write(tmp_path / "bad.launch.yaml", text)

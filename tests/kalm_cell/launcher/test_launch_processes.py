@@ -78,6 +78,16 @@ def test_bad_launch_file_is_one_line_error(tmp_path):
     assert "Traceback" not in result.stderr
 
 
+def test_unknown_node_key_is_a_one_line_error_naming_file_and_key(tmp_path):
+    path = tmp_path / "respawn.launch.yaml"
+    path.write_text("launch: [{node: {pkg: kalm_bringup, exec: kalm_planner, respawn: 'true'}}]")
+    result = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "launch", str(path), "--print"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stdout
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert str(path) in result.stderr and "unsupported key(s) ['respawn']" in result.stderr
+
+
 def test_shipped_launch_file_resolves_from_the_installed_package():
     result = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup", "distill.launch.yaml",
                              "skills_root:=x", "--print"], capture_output=True, text=True, timeout=60)
