@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +30,10 @@ from kalm_planner.ik import IkSettings, IkSolver, TrajectoryIkFailure, Trajector
 from kalm_planner.planning import PlannerSettings, PlanStatus, plan_joint_path
 from kalm_planner.scene import PinholeIntrinsics, SceneSettings, depth_to_points, scene_obstacle_points
 from kalm_planner.timing import TimedPath, TimingError, TimingSettings, retime_segments, retime_smooth
+from kalm_planner.workspace import Workspace
+
+__all__ = ["FeasibilityChecker", "FeasibilityResult", "FeasibilitySettings", "InvalidRequestError", "Reason",
+           "Verdict", "Workspace", "check_time_limit", "default_table"]
 
 
 class Reason(IntEnum):
@@ -52,20 +57,16 @@ class CandidateLike(Protocol):
     gripper: np.ndarray  # (H,)
 
 
-@dataclass(frozen=True)
-class Workspace:
-    """Axis-aligned box (robot base frame, metres) that every tool pose of an execution must stay in."""
+# No request may hold the planner longer than a minute (the executive waits 10 s by default); beyond that a time
+# limit is a unit mistake, and NaN would make every comparison with it false.
+MAX_TIME_LIMIT = 60.0  # s
 
-    lower: tuple[float, float, float] = (-0.3, -0.8, 0.005)
-    upper: tuple[float, float, float] = (1.0, 0.8, 1.2)
 
-    def __post_init__(self) -> None:
-        if np.any(np.asarray(self.lower) >= np.asarray(self.upper)):
-            raise ValueError(f"workspace: lower {self.lower} must be below upper {self.upper} on every axis")
-
-    def first_outside(self, positions: np.ndarray) -> int:
-        outside = np.any((positions < self.lower) | (positions > self.upper), axis=1)
-        return int(np.argmax(outside)) if outside.any() else -1
+def check_time_limit(name: str, seconds: float) -> float:
+    """`seconds` when finite and in (0, MAX_TIME_LIMIT], else a ValueError naming `name`."""
+    if not (math.isfinite(seconds) and 0 < seconds <= MAX_TIME_LIMIT):
+        raise ValueError(f"{name} must be a finite number of seconds in (0, {MAX_TIME_LIMIT:g}], got {seconds}")
+    return seconds
 
 
 TABLE_CENTER = (0.45, 0.0, -0.02)  # the sim cell's table (kalm_cell.sim.scene): 1.3 x 1.6 m, top at z = 0
@@ -90,6 +91,10 @@ class FeasibilitySettings:
     request_time_limit: float = 1.0  # seconds for all candidates of one request; later ones are not planned
     start_tolerance: float = 1e-3  # rad a start state may lie beyond a position limit (clipped to it)
     max_ik_branches: int = 4  # IK solutions of the first pose tried when a branch collides
+
+    def __post_init__(self) -> None:
+        check_time_limit("planning_time_limit", self.planner.time_limit)
+        check_time_limit("request_time_limit", self.request_time_limit)
 
 
 @dataclass(frozen=True)
@@ -145,6 +150,25 @@ class FeasibilityChecker:
                                       f"[{self.limits.lower[joint]:.4f}, {self.limits.upper[joint]:.4f}]")
         return np.clip(q, self.limits.lower, self.limits.upper)
 
+    def keypoints(self, positions: np.ndarray) -> np.ndarray:
+        """A request's keypoint positions (K, 3), checked: finite and near the workspace (`Workspace`)."""
+        positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+        if not np.all(np.isfinite(positions)):
+            raise InvalidRequestError("keypoint_positions: contains NaN or inf")
+        problem = self.settings.workspace.keypoint_outside(positions)
+        if problem:
+            raise InvalidRequestError(f"keypoint_positions: {problem}")
+        return positions
+
+    def _time_limit(self, requested: float | None) -> float:
+        """RRT-Connect seconds per candidate for a request's limit (None or 0: the settings' value)."""
+        if requested is None or requested == 0:
+            return self.settings.planner.time_limit
+        try:
+            return check_time_limit("planning_time_limit", float(requested))
+        except ValueError as exc:
+            raise InvalidRequestError(f"request {exc} (0 = the planner's default)") from None
+
     def scene_points(self, depth_m: np.ndarray, intrinsics: PinholeIntrinsics, camera_pose: np.ndarray,
                      q_start: np.ndarray, keypoints: np.ndarray | None = None) -> np.ndarray:
         """Obstacle points of a depth image (metres, NaN invalid) for the approach world."""
@@ -154,6 +178,7 @@ class FeasibilityChecker:
         if not np.any(np.isfinite(depth_m) & (depth_m > 0)):
             raise InvalidRequestError("depth: no valid pixel (all zero/NaN); send an empty image for no scene")
         scene = self.settings.scene
+        keypoints = None if keypoints is None else self.keypoints(keypoints)
         try:
             validate_pose(camera_pose, "camera_pose")
         except ValueError as exc:
@@ -176,10 +201,12 @@ class FeasibilityChecker:
 
         candidates: in the order to try; an Exception in the list stands for a candidate that could not be
         decoded and is rejected as INVALID_INPUT with its message.
-        time_limit: RRT-Connect seconds per candidate (None or <= 0: the settings' value). check_all: keep
-        checking after the chosen one (the verdicts of later candidates then say whether they were feasible too).
+        time_limit: RRT-Connect seconds per candidate (None or 0: the settings' value; anything else outside
+        (0, MAX_TIME_LIMIT] is an InvalidRequestError). check_all: keep checking after the chosen one (the verdicts
+        of later candidates then say whether they were feasible too).
         """
         began = time.perf_counter()
+        limit = self._time_limit(time_limit)
         q_start = self.start_state(q_start)
         self._seconds = seconds = dict.fromkeys(("worlds", "ik", "execution_check", "approach", "timing"), 0.0)
         with self._stage("worlds"):
@@ -200,7 +227,6 @@ class FeasibilityChecker:
                 verdicts.append(Verdict(Reason.PLANNER_TIMEOUT, "not checked: the request's time budget of "
                                         f"{self.settings.request_time_limit:.2f} s was spent"))
                 continue
-            limit = self.settings.planner.time_limit if time_limit is None or time_limit <= 0 else time_limit
             checked = self._check_one(candidate, q_start, approach_world, execution_world, min(limit, remaining))
             if checked.verdict.reason == Reason.NONE and chosen is None:
                 with self._stage("timing"):

@@ -32,6 +32,7 @@ from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajector
 from kalm_planner.collision import Box
 from kalm_planner.description import FrankaDescription, load_franka
 from kalm_planner.feasibility import (
+    MAX_TIME_LIMIT,
     TABLE_CENTER,
     TABLE_SIZE,
     FeasibilityChecker,
@@ -40,6 +41,7 @@ from kalm_planner.feasibility import (
     InvalidRequestError,
     Reason,
     Workspace,
+    check_time_limit,
 )
 from kalm_planner.planning import PlannerSettings
 from kalm_planner.scene import SceneSettings
@@ -63,6 +65,11 @@ def obstacle_boxes(numbers: np.ndarray) -> list[Box]:
     return [Box(f"obstacle{i}", row[:3], row[3:]) for i, row in enumerate(numbers.reshape(-1, 6))]
 
 
+def _time_limit(p: Callable[..., Any], name: str, default: float, description: str) -> float:
+    """A time-limit parameter, refused at start-up (one line naming it) unless finite and in range."""
+    return check_time_limit(f"parameter {name}", p(name, default, f"{description}; in (0, {MAX_TIME_LIMIT:g}]"))
+
+
 class PlannerNode(Node):
     def __init__(self) -> None:
         super().__init__("kalm_planner")
@@ -84,10 +91,13 @@ class PlannerNode(Node):
     @staticmethod
     def _settings(p: Callable[..., Any]) -> FeasibilitySettings:
         """The checker's settings from the node's parameters (`p`: declare on this node)."""
-        planner = PlannerSettings(time_limit=p("planning_time_limit", 0.2,
-                                               "seconds of RRT-Connect per candidate when the request gives 0"))
-        request_time_limit = p("request_time_limit", 1.0,
-                               "seconds for all candidates of one request; later candidates are not planned")
+        # Checked here, before PlannerSettings, so that a bad value is refused under its parameter's name.
+        planner = PlannerSettings(time_limit=_time_limit(p, "planning_time_limit", 0.2,
+                                                         "seconds of RRT-Connect per candidate when the request "
+                                                         "gives 0"))
+        request_time_limit = _time_limit(p, "request_time_limit", 1.0,
+                                         "seconds for all candidates of one request; later candidates are not "
+                                         "planned")
         approach_padding = p("approach_padding", 0.01,
                              "metres of clearance the approach keeps from the table, boxes and the depth scene")
         scene = SceneSettings(
@@ -102,9 +112,10 @@ class PlannerNode(Node):
             acceleration_scale=p("acceleration_scale", 0.5,
                                  "fraction of the joint acceleration limits the trajectories use"))
         workspace = Workspace(
-            tuple(p("workspace_lower", [-0.3, -0.8, 0.005],
+            tuple(p("workspace_lower", list(Workspace.lower),
                     "lower corner (m, base frame) of the box every execution tool pose must stay in")),
-            tuple(p("workspace_upper", [1.0, 0.8, 1.2], "upper corner (m, base frame) of the execution workspace box")))
+            tuple(p("workspace_upper", list(Workspace.upper),
+                    "upper corner (m, base frame) of the execution workspace box")))
         table = Box("table", np.array(p("table_center", list(TABLE_CENTER),
                                         "centre (m, base frame) of the table box the robot stands on"), dtype=float),
                     np.array(p("table_size", list(TABLE_SIZE), "edge lengths (m) of the table box"), dtype=float),
@@ -120,7 +131,8 @@ class PlannerNode(Node):
         started = time.perf_counter()
         try:
             q_start = self._start_state(request)
-            scene = self._scene(request, q_start)
+            keypoints = self.checker.keypoints([[p.x, p.y, p.z] for p in request.keypoint_positions])
+            scene = self._scene(request, q_start, keypoints)
             scened = time.perf_counter()
             candidates = self._candidates(request)
             decoded = time.perf_counter()
@@ -158,7 +170,7 @@ class PlannerNode(Node):
                 decoded.append(exc)
         return decoded
 
-    def _scene(self, request: Any, q_start: np.ndarray) -> np.ndarray | None:
+    def _scene(self, request: Any, q_start: np.ndarray, keypoints: np.ndarray) -> np.ndarray | None:
         depth = request.depth
         if depth.width == 0 and depth.height == 0 and len(depth.data) == 0:
             return None  # no depth given: boxes only
@@ -168,9 +180,6 @@ class PlannerNode(Node):
             raise InvalidRequestError(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but camera_info says "
                                       f"{intrinsics.width}x{intrinsics.height}")
         camera_pose = pose_to_matrix(request.camera_pose, "camera_pose")
-        keypoints = np.array([[p.x, p.y, p.z] for p in request.keypoint_positions], dtype=float).reshape(-1, 3)
-        if not np.all(np.isfinite(keypoints)):
-            raise InvalidRequestError("keypoint_positions: contains NaN or inf")
         return self.checker.scene_points(depth_m, intrinsics, camera_pose, q_start, keypoints)
 
     def _trajectory(self, timed: TimedPath) -> Any:

@@ -188,3 +188,36 @@ def test_depth_wall_is_avoided_and_keypoint_region_lets_the_tool_reach_the_objec
     free = checker.scene_points(depth, intrinsics, camera, READY_POSE, keypoints=np.array([[0.5, 0.3, 0.12]]))
     assert len(free) < len(blocked)
     assert checker.check([touches_block_top], READY_POSE, free).success
+
+
+
+@pytest.mark.parametrize("limit", [-1.0, 1e9, float("nan"), float("inf")])
+def test_out_of_range_time_limits_are_refused(checker, limit):
+    with pytest.raises(InvalidRequestError, match=r"request planning_time_limit must be a finite number of seconds "
+                                                  r"in \(0, 60\], got .*\(0 = the planner's default\)"):
+        checker.check([REACHABLE], READY_POSE, time_limit=limit)
+    with pytest.raises(ValueError, match="request_time_limit must be a finite number"):
+        FeasibilitySettings(request_time_limit=limit)
+    if limit > 0 or limit != limit:  # PlannerSettings itself refuses <= 0
+        with pytest.raises(ValueError, match="planning_time_limit must be a finite number"):
+            FeasibilitySettings(planner=PlannerSettings(time_limit=limit))
+
+
+def test_zero_request_time_limit_means_the_default_and_a_valid_one_is_used(checker):
+    assert checker.check([REACHABLE], READY_POSE, time_limit=0.0).success
+    assert checker.check([REACHABLE], READY_POSE, time_limit=60.0).success
+
+
+def test_keypoints_far_outside_the_workspace_are_refused_by_index(checker):
+    near = np.array([[0.5, 0.3, 0.12], [0.5, 0.3, 0.0]])  # on the table top: inside the keypoint margin
+    np.testing.assert_array_equal(checker.keypoints(near), near)
+    with pytest.raises(InvalidRequestError, match=r"keypoint_positions: keypoint 1 at \(1e\+06, 0, 0.1\) m is "
+                                                  r"outside the workspace"):
+        checker.keypoints([[0.5, 0.3, 0.12], [1e6, 0.0, 0.1]])
+    with pytest.raises(InvalidRequestError, match="keypoint_positions: contains NaN or inf"):
+        checker.keypoints([[np.nan, 0.0, 0.1]])
+    from tests.kalm_planner.test_scene import Intrinsics, looking_down
+
+    with pytest.raises(InvalidRequestError, match="keypoint 0 at"):
+        checker.scene_points(np.ones((48, 64), np.float32), Intrinsics(), looking_down(1.0), READY_POSE,
+                             keypoints=np.array([[0.5, 0.3, -5.0]]))

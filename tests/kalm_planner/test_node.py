@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import subprocess
 import sys
 from pathlib import Path
 
@@ -126,3 +127,32 @@ def test_bad_depth_is_a_clear_error(call):
     request.camera_info.width = 320
     response = call(request)
     assert not response.success and "camera_info says 320x120" in response.message
+
+
+@pytest.mark.parametrize(("parameter", "value"), [("planning_time_limit", "-1.0"), ("planning_time_limit", "1e9"),
+                                                  ("planning_time_limit", ".nan"), ("request_time_limit", "-1.0")])
+def test_out_of_range_time_limit_parameter_stops_the_node_with_one_line(parameter, value):
+    result = subprocess.run([sys.executable, "-m", "kalm_planner.node", "--ros-args", "-p", f"{parameter}:={value}"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert f"parameter {parameter} must be a finite number of seconds in (0, 60], got" in result.stderr
+
+
+@pytest.mark.parametrize("limit", [-1.0, 1e9, float("nan")])
+def test_out_of_range_request_time_limit_is_a_clear_answer(call, limit):
+    request = _request([REACHABLE])
+    request.planning_time_limit = limit
+    response = call(request)
+    assert not response.success and response.chosen_index == -1
+    assert list(response.rejection_codes) == [CheckFeasibility.Request.REASON_INVALID_INPUT]
+    assert "request planning_time_limit must be a finite number of seconds in (0, 60]" in response.message
+    assert call(_request([REACHABLE])).success  # the node answers the next good request
+
+
+def test_keypoint_far_outside_the_workspace_is_refused_naming_it(call):
+    request = _request([REACHABLE])
+    request.keypoint_positions = [Point(x=0.5, y=0.3, z=0.12), Point(x=1e6, y=0.0, z=0.0)]
+    response = call(request)
+    assert not response.success
+    assert "keypoint_positions: keypoint 1 at (1e+06, 0, 0) m is outside the workspace" in response.message
