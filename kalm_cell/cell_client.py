@@ -3,14 +3,18 @@
 Holds one rclpy node spun in a background thread, with the simulator's reset service and task state (when a sim
 bridge runs), kalm/run_skill, and kalm/distill. The node sits in the cell's namespace (`namespace`, default none),
 so every name resolves as the cell's nodes resolve it. Every wait is bounded; errors name the service or action.
+A trial's waits also watch the nodes serving the cell (kalm_cell.graph_watch): one that leaves the graph ends the
+wait at once with a `NodeGone` naming it.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from kalm_cell.graph_watch import GraphWatch, Server
 from kalm_runtime import graph_names
 from kalm_runtime.action_client import ActionClient
 from kalm_runtime.errors import CliError
@@ -20,6 +24,21 @@ from kalm_runtime.service_call import call_with_resend
 POLL = 0.02
 RESET_TIMEOUT = 60.0  # s for the sim reset (sent again after a third of it without an answer)
 GOAL_TIMEOUT = 30.0  # s for an action server to accept a goal
+# The cell's names whose servers a trial watches: (graph name, is an action). The sim reset only where one runs.
+CELL_NAMES = ((graph_names.RUN_SKILL, True), (graph_names.DETECT_KEYPOINTS, False),
+              (graph_names.SAMPLE_TRAJECTORIES, False), (graph_names.CHECK_FEASIBILITY, False),
+              (graph_names.EXECUTE_TRAJECTORY, True), (graph_names.SIM_RESET, False))
+
+
+class NodeGone(CliError):
+    """A node of the cell (or the process that runs them) went away during a trial; the message names it."""
+
+    def __init__(self, message: str, node: str = ""):
+        self.node = node
+        super().__init__(message)
+
+
+FaultCheck = Callable[[], NodeGone | None]  # why the cell cannot go on, None while it can
 
 
 @dataclass
@@ -52,6 +71,7 @@ class CellClient:
         self.reset_client = self.node.create_client(ResetCell, graph_names.SIM_RESET)
         self._task_state = None
         self.node.create_subscription(TaskState, graph_names.SIM_TASK_STATE, self._on_task_state, 10)
+        self.watch = GraphWatch(self.node)
         self.markers = None  # latest kalm/executive/markers (keypoints, candidates, chosen)
         self.tool_path: list[tuple[float, float, float]] = []  # tool positions during the last trial
         self._subscribe_views()
@@ -96,24 +116,55 @@ class CellClient:
         self._task_state = msg
 
     @staticmethod
-    def _wait(future, timeout: float, what: str):
+    def _wait(future, timeout: float, what: str, fault: FaultCheck = lambda: None):
         deadline = time.monotonic() + timeout
         while not future.done():
+            _raise_fault(fault)
             if time.monotonic() > deadline:
                 raise CliError(f"{what}: no answer within {timeout:.0f} s")
             time.sleep(POLL)
         return future.result()
 
     @staticmethod
-    def _accepted(client: ActionClient, goal, what: str, on_feedback: Callable[[object], None] | None):
-        try:
-            handle = client.send_goal_and_wait(goal, GOAL_TIMEOUT,
-                                               (lambda f: on_feedback(f.feedback)) if on_feedback else None)
-        except TimeoutError as exc:
-            raise CliError(str(exc)) from None
-        if handle is None:
+    def _accepted(client: ActionClient, goal, what: str, on_feedback: Callable[[object], None] | None,
+                  fault: FaultCheck = lambda: None):
+        """The goal's handle once accepted, sent from a worker thread so that `fault` is watched meanwhile."""
+        answer: dict[str, object] = {}
+
+        def send() -> None:
+            try:
+                answer["handle"] = client.send_goal_and_wait(
+                    goal, GOAL_TIMEOUT, (lambda f: on_feedback(f.feedback)) if on_feedback else None)
+            except TimeoutError as exc:
+                answer["error"] = exc
+
+        sender = threading.Thread(target=send, name="kalm-cli-goal", daemon=True)
+        sender.start()
+        while sender.is_alive():
+            _raise_fault(fault)
+            sender.join(timeout=POLL)
+        if "error" in answer:
+            raise CliError(str(answer["error"]))
+        if answer.get("handle") is None:
             raise CliError(f"{what} rejected the goal")
-        return handle
+        return answer["handle"]
+
+    def cell_servers(self) -> list[Server]:
+        """The servers of the cell's names (CELL_NAMES) that are on the graph now."""
+        servers = (self.watch.server(self.name(name), action) for name, action in CELL_NAMES)
+        return [server for server in servers if server is not None]
+
+    def fault_check(self, also: FaultCheck | None = None) -> FaultCheck:
+        """Why the cell lost a node (any of `cell_servers()` now, or `also()`), None while none is lost."""
+        watcher = self.watch.watcher(self.cell_servers())
+
+        def check() -> NodeGone | None:
+            fault = also() if also is not None else None
+            if fault is None and watcher() is not None:
+                fault = NodeGone(str(watcher.why), node=watcher.lost.node if watcher.lost else "")
+            return fault
+
+        return check
 
     def wait_for_graph(self, timeout: float = 120.0, simulator: bool = True) -> None:
         """Until kalm/run_skill (and the simulator's reset) answer; names what is missing."""
@@ -122,11 +173,21 @@ class CellClient:
         if simulator and not self.reset_client.wait_for_service(timeout_sec=timeout):
             raise CliError(f"service {self.name(graph_names.SIM_RESET)} is not available: is the sim bridge running?")
 
-    def reset(self, task: str, seed: int, settle: float = 1.0) -> None:
+    def reset(self, task: str, seed: int, settle: float = 1.0, also: FaultCheck | None = None) -> None:
+        """The simulator reset to `seed`; a `NodeGone` as soon as a node of the cell is lost meanwhile."""
         from kalm_msgs.srv import ResetCell
 
+        fault = self.fault_check(also)
+        lost: list[NodeGone] = []
+
+        def stop() -> bool:
+            lost.extend(filter(None, [fault()]))
+            return bool(lost)
+
         response = call_with_resend(self.reset_client, ResetCell.Request(task=task, seed=seed), RESET_TIMEOUT,
-                                    resend_after=RESET_TIMEOUT / 3)
+                                    resend_after=RESET_TIMEOUT / 3, stop=stop)
+        if lost:
+            raise lost[0]
         if response is None:
             raise CliError(f"{self.name(graph_names.SIM_RESET)}: no answer within {RESET_TIMEOUT:.0f} s")
         if not response.success:
@@ -138,15 +199,22 @@ class CellClient:
         time.sleep(settle)  # let the perception node receive frames of the new scene
 
     def run_trial(self, skill: str, seed: int, dry_run: bool = False, timeout: float = 300.0,
-                  on_feedback: Callable[[object], None] | None = None) -> TrialRecord:
+                  on_feedback: Callable[[object], None] | None = None, also: FaultCheck | None = None) -> TrialRecord:
+        """One trial through kalm/run_skill. A `NodeGone` (after cancelling the goal) as soon as a node serving
+        the cell leaves the graph or `also()` says why the cell cannot go on."""
         from kalm_msgs.action import RunSkill
 
         started = time.monotonic()
         self.tool_path = []
         goal = RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run)
         action = self.name(graph_names.RUN_SKILL)
-        handle = self._accepted(self.run_skill_client, goal, action, on_feedback)
-        result = self._wait(handle.get_result_async(), timeout, action).result
+        fault = self.fault_check(also)
+        handle = self._accepted(self.run_skill_client, goal, action, on_feedback, fault)
+        try:
+            result = self._wait(handle.get_result_async(), timeout, action, fault).result
+        except NodeGone:
+            handle.cancel_goal_async()  # the executive, if it is still there, stops the arm
+            raise
         state = self._task_state
         simulated = state is not None and state.seed == seed
         success = bool(state.success) if simulated and not dry_run else bool(result.success)
@@ -159,6 +227,12 @@ class CellClient:
             raise CliError(f"action {action} is not available: is the distill node running?")
         handle = self._accepted(self.distill_client, goal, action, on_feedback)
         return self._wait(handle.get_result_async(), timeout, action).result
+
+
+def _raise_fault(fault: FaultCheck) -> None:
+    found = fault()
+    if found is not None:
+        raise found
 
 
 def marker_views(markers) -> dict:

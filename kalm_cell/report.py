@@ -1,13 +1,20 @@
-"""Run reports users look at: results.json, table.md, report.md with a trajectory plot and a success chart."""
+"""Run reports users look at: results.json, table.md, report.md with a trajectory plot and a success chart.
+
+Every file is written atomically (kalm_runtime.files: a temporary file, then os.replace), so a report rewritten after
+each trial is always whole: a run that stops (a node died, Ctrl-C) keeps every trial that finished.
+"""
 
 from __future__ import annotations
 
 import json
 import shutil
 from dataclasses import asdict
+from functools import partial
 from pathlib import Path
 
 import numpy as np
+
+from kalm_runtime.files import atomic_write, atomic_write_text
 
 STAGES = ("detect", "sample", "feasibility", "motion")
 
@@ -36,7 +43,13 @@ def _plot_trajectories(path: Path, views: dict, executed: np.ndarray) -> None:
     if axes.get_legend_handles_labels()[0]:
         axes.legend(loc="upper left", fontsize=7)
     figure.tight_layout()
-    figure.savefig(path, dpi=120)
+    _save(figure, path)
+
+
+def _save(figure, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    atomic_write(path, lambda temporary: figure.savefig(temporary, dpi=120), backup=False)
     plt.close(figure)
 
 
@@ -51,8 +64,7 @@ def plot_success(path: Path, rows: list[tuple[str, float]]) -> None:
     axes.set_ylim(0, 100)
     axes.set_ylabel("success [%]")
     figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
+    _save(figure, path)
 
 
 def stage_summary(trials: list) -> dict[str, float]:
@@ -68,18 +80,22 @@ def stage_summary(trials: list) -> dict[str, float]:
 
 def write_run_report(out: Path, task: str, skill_dir: Path, trials: list, views: dict | None = None,
                      executed: np.ndarray | None = None, extra: dict | None = None) -> Path:
-    """Write results.json, table.md, trajectories.png, success.png and report.md into `out`."""
+    """Write results.json, table.md, trajectories.png, success.png and report.md into `out` (each atomically); an
+    `error` in `extra` (why the run stopped) is also the report's first section."""
     out.mkdir(parents=True, exist_ok=True)
     successes = sum(t.success for t in trials)
     rate = successes / len(trials) if trials else 0.0
     timings = stage_summary(trials)
-    (out / "results.json").write_text(json.dumps({"task": task, "skill_dir": str(skill_dir), "success_rate": rate,
-                                                  "trials": [asdict(t) for t in trials], "stage_seconds": timings,
-                                                  **(extra or {})}, indent=2))
+    atomic_write_text(out / "results.json", json.dumps({
+        "task": task, "skill_dir": str(skill_dir), "success_rate": rate, "trials": [asdict(t) for t in trials],
+        "stage_seconds": timings, **(extra or {})}, indent=2), backup=False)
     table = ["| task | trials | successes | success % |", "|---|---|---|---|",
              f"| {task} | {len(trials)} | {successes} | {100 * rate:.1f} |"]
-    (out / "table.md").write_text("\n".join(table) + "\n")
-    lines = [f"# KALM cell run: {task}", "", f"Skill: `{skill_dir}`", "", *table, "", "## Per-stage time (median)",
+    atomic_write_text(out / "table.md", "\n".join(table) + "\n", backup=False)
+    error = (extra or {}).get("error")
+    stopped = [f"**The run stopped after {len(trials)} trial(s):** {error}", ""] if error else []
+    lines = [f"# KALM cell run: {task}", "", *stopped, f"Skill: `{skill_dir}`", "", *table, "",
+             "## Per-stage time (median)",
              "", "| stage | seconds |", "|---|---|", *[f"| {k} | {v:.3f} |" for k, v in timings.items()], ""]
     plot_success(out / "success.png", [(task, rate)])
     lines += ["![success](success.png)", ""]
@@ -90,11 +106,11 @@ def write_run_report(out: Path, task: str, skill_dir: Path, trials: list, views:
     if overlays:
         lines += ["## Distilled keypoints", ""]
         for overlay in overlays[:4]:
-            shutil.copy(overlay, out / f"skill_{overlay.name}")
+            atomic_write(out / f"skill_{overlay.name}", partial(shutil.copyfile, overlay), backup=False)
             lines.append(f"![{overlay.stem}](skill_{overlay.name})")
         lines.append("")
     lines += ["## Trials", "", "| seed | success | executive | reason | seconds |", "|---|---|---|---|---|"]
     lines += [f"| {t.seed} | {'yes' if t.success else 'no'} | {'ok' if t.executive_success else 'failed'} | "
               f"{t.reason.replace('|', '/')[:160]} | {t.seconds:.1f} |" for t in trials]
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n", backup=False)
     return out / "report.md"

@@ -2,13 +2,18 @@
 
 With --launch (default when no graph is up) it starts `sim_cell.launch.yaml` itself, resets the simulator to a new
 seed before every trial, judges success by the simulator's task check, and writes results.json, table.md and
-report.md (trajectory plot, per-stage timings, keypoint overlays) to --out.
+report.md (trajectory plot, per-stage timings, keypoint overlays) to --out, rewritten after every trial.
+
+A node of the cell that dies (or, with --launch, the launched graph stopping) ends the run within seconds with an
+error naming the node, and with --launch the cause from its lines in graph.log; the trials that finished stay in
+the report.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -47,6 +52,10 @@ def skill_identity(skill_dir: Path, task: str | None) -> tuple[str, str]:
         raise CliError(f"{skill_dir}: not a skill directory (no skill.json): run `kalm distill` first")
     if not (skill_dir / "policy" / "checkpoint.pt").is_file():
         raise CliError(f"{skill_dir}: no policy/checkpoint.pt: run `kalm train {skill_dir}` first")
+    from kalm_policy.base import keypoint_set_problem  # a checkpoint trained for other keypoints (re-distilled)
+
+    if problem := keypoint_set_problem(skill_dir):
+        raise CliError(problem)
     name = json.loads(metadata_file.read_text()).get("name") or skill_dir.resolve().name
     task = task or task_in_name(skill_dir.resolve().name)
     if task is None:
@@ -91,33 +100,85 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
 def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: int, dry_run: bool,
                out: Path, launch: bool = True, camera_distance: tuple[float, float] = (1.5, 2.0),
                namespace: str = "") -> Path:
-    from kalm_cell.cell_client import CellClient, marker_views
+    from kalm_cell.cell_client import CellClient, NodeGone, marker_views
     from kalm_cell.report import write_run_report
 
     graph_log = out / "graph.log"
     context = sim_graph(skill_dir, task, graph_log, first_seed, camera_distance, namespace) if launch else _nothing()
     records = []
     views, executed = None, None
+
+    def save(error: str | None = None) -> Path:
+        return write_run_report(out, task, skill_dir, records, views, executed, {"error": error} if error else None)
+
     with context as process, CellClient(namespace=namespace) as cell:
         print(f"waiting for the cell graph{' (log: ' + str(graph_log) + ')' if launch else ''} ...", flush=True)
-        _wait_graph(cell, process, graph_log)
-        _wait_for_first_frame(cell, task, skill, first_seed)
-        bar = tqdm(range(trials), desc=f"{task} trials", unit="trial")
-        for index in bar:
-            seed = first_seed + index
-            cell.reset(task, seed)
-            record = cell.run_trial(skill, seed, dry_run=dry_run)
-            records.append(record)
-            if views is None and marker_views(cell.markers)["candidates"]:  # the first trial that sampled
-                import numpy as np
+        launched = LaunchWatch(graph_log, process) if launch else None
+        try:
+            _wait_graph(cell, launched, graph_log)
+            _wait_for_first_frame(cell, task, skill, first_seed, also=launched)
+            bar = tqdm(range(trials), desc=f"{task} trials", unit="trial")
+            for index in bar:
+                seed = first_seed + index
+                cell.reset(task, seed, also=launched)
+                record = cell.run_trial(skill, seed, dry_run=dry_run, also=launched)
+                records.append(record)
+                if views is None and marker_views(cell.markers)["candidates"]:  # the first trial that sampled
+                    import numpy as np
 
-                views, executed = marker_views(cell.markers), np.array(cell.tool_path).reshape(-1, 3)
-            bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
-            if not record.executive_success:
-                tqdm.write(f"seed {seed}: {record.reason}")
-    report = write_run_report(out, task, skill_dir, records, views, executed)
+                    views, executed = marker_views(cell.markers), np.array(cell.tool_path).reshape(-1, 3)
+                bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
+                if not record.executive_success:
+                    tqdm.write(f"seed {seed}: {record.reason}")
+                report = save()
+        except NodeGone as fault:
+            message = str(fault) if launched is None else launched.explain(fault)
+            kept = f"; the {len(records)} finished trial(s) are in {save(message)}" if records else ""
+            raise CliError(f"the cell lost a node: {message}{kept}") from None
+    if not records:
+        report = save()
     print(f"{sum(r.success for r in records)}/{len(records)} successful; report: {report}")
     return report
+
+
+class LaunchWatch:
+    """The launched graph as `kalm launch` reports it in graph.log: a node that exits is a `NodeGone` naming it
+    and its last error line (the launcher logs "<node> exited with code N" within 50 ms of the exit)."""
+
+    EXITED = re.compile(r"^\[kalm launch\] (\S+) exited with code (-?\d+)", re.MULTILINE)
+    ERROR = re.compile(r"([\w.]*(Error|Exception)\b.*|.*\berror\b.*)", re.IGNORECASE)
+
+    def __init__(self, log: Path, process: subprocess.Popen | None) -> None:
+        self.log, self.process = log, process
+
+    def __call__(self):
+        from kalm_cell.cell_client import NodeGone
+
+        text = self.log.read_text(errors="replace") if self.log.is_file() else ""
+        exited = self.EXITED.search(text)
+        if exited is not None:
+            return NodeGone(self._describe(text, exited.group(1), int(exited.group(2))), node=exited.group(1))
+        if self.process is not None and self.process.poll() is not None:
+            return NodeGone(f"kalm launch exited with code {self.process.returncode} (see {self.log})")
+        return None
+
+    def explain(self, fault) -> str:
+        """`fault` with the cause from graph.log when the node it names logged one."""
+        name = fault.node.rsplit("/", 1)[-1]
+        if not name or str(fault).startswith(name):
+            return str(fault)
+        cause = self.cause(self.log.read_text(errors="replace") if self.log.is_file() else "", name)
+        return f"{fault}{f' ({name} logged: {cause})' if cause else ''}"
+
+    def cause(self, text: str, name: str) -> str:
+        """The last error-like line node `name` printed (its lines are `[name   ] ...`), or ""."""
+        lines = re.findall(rf"^\[{re.escape(name)}\s*\] (.*)$", text, re.MULTILINE)
+        errors = [line.strip() for line in lines if self.ERROR.fullmatch(line.strip())]
+        return errors[-1] if errors else ""
+
+    def _describe(self, text: str, name: str, code: int) -> str:
+        cause = self.cause(text, name)
+        return f"{name} exited with code {code}{f': {cause}' if cause else ''} (see {self.log})"
 
 
 @contextmanager
@@ -125,12 +186,13 @@ def _nothing():
     yield None
 
 
-def _wait_graph(cell, process, graph_log: Path, timeout: float = 180.0) -> None:
+def _wait_graph(cell, launched: LaunchWatch | None, graph_log: Path, timeout: float = 180.0) -> None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        if process is not None and process.poll() is not None:
-            tail = graph_log.read_text().splitlines()[-15:]
-            raise CliError("the cell graph stopped during start-up:\n  " + "\n  ".join(tail))
+        fault = launched() if launched is not None else None
+        if fault is not None:
+            tail = graph_log.read_text(errors="replace").splitlines()[-15:]
+            raise CliError(f"the cell graph stopped during start-up: {fault}\n  " + "\n  ".join(tail))
         try:
             cell.wait_for_graph(timeout=2.0)
             return
@@ -139,12 +201,12 @@ def _wait_graph(cell, process, graph_log: Path, timeout: float = 180.0) -> None:
     raise CliError(f"the cell graph did not come up within {timeout:.0f} s (see {graph_log})")
 
 
-def _wait_for_first_frame(cell, task: str, skill: str, seed: int, timeout: float = 60.0) -> None:
+def _wait_for_first_frame(cell, task: str, skill: str, seed: int, timeout: float = 60.0, also=None) -> None:
     """Right after launch the perception node may not have its first RGBD frame: dry-run until it has."""
     deadline = time.monotonic() + timeout
-    cell.reset(task, seed)
+    cell.reset(task, seed, also=also)
     while time.monotonic() < deadline:
-        record = cell.run_trial(skill, seed, dry_run=True)
+        record = cell.run_trial(skill, seed, dry_run=True, also=also)
         if "received yet" not in record.reason:
             return
         time.sleep(1.0)

@@ -64,11 +64,16 @@ class DistillNode(Node):
             outcome = distill_skill(request, progress, cancelled=lambda: goal_handle.is_cancel_requested)
         except Cancelled as exc:
             goal_handle.canceled()
-            result.success, result.message = False, str(exc)
+            result.success, result.message = False, str(exc) or "cancelled"
             return result
         except (DemoError, ValueError) as exc:
             goal_handle.abort()
-            result.success, result.message = False, str(exc)
+            result.success, result.message = False, str(exc) or type(exc).__name__
+            return result
+        except Exception as exc:  # anything else (a bug, a full disk): the client reads what, never an empty message
+            self.get_logger().error(f"distill failed: {type(exc).__name__}: {exc}")
+            goal_handle.abort()
+            result.success, result.message = False, f"distill error: {type(exc).__name__}: {exc}"
             return result
         result.success, result.message = outcome.success, outcome.message
         result.skill_dir, result.report_path = str(outcome.skill_dir), str(outcome.report_path)

@@ -4,8 +4,13 @@ Per trial: ask the perception node for keypoints in its latest frame, the policy
 for the first feasible one (with the latest joint state, and the depth image the keypoints were found in as the
 collision scene: perception returns it, so this node reads no camera topic), then the bridge's
 ExecuteTrajectory for the approach and the skill. Feedback per stage; cancel stops motion at once; every stage has
-a time limit; the result says which stage failed and why. Publishes kalm/executive/markers (keypoints,
-candidates, chosen).
+a time limit; the result says which stage failed and why, and a wait on a node that leaves the graph ends at once
+naming it (kalm_cell.graph_watch). Anything the callback raises aborts the goal naming it. Publishes
+kalm/executive/markers (keypoints, candidates, chosen).
+
+Stopping (SIGINT/SIGTERM): `destroy_node` first ends the running goal (every wait here watches `stopping`): a
+callback still blocked in a wait keeps the process alive after `run_node` returns, as rclpy's executor threads are
+joined at interpreter exit (kalm launch then had to send SIGTERM).
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
+from kalm_cell.graph_watch import GraphWatch, Watcher
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
 from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
 from kalm_msgs_py.kalm_types import (
@@ -44,6 +50,7 @@ POLL = 0.01
 # An unanswered service request is sent again after this fraction of its stage's time limit (kalm_runtime.service_call).
 RESEND_FRACTION = 0.5
 BRIDGE_ANSWER_WAIT = 5.0  # s for the bridge to accept or reject a trajectory goal
+STOP_WAIT = 3.0  # s destroy_node gives the running goal to end (its waits poll `stopping` every POLL)
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
@@ -56,7 +63,23 @@ class RosBackends:
         self.detection: DetectKeypoints.Response | None = None  # the latest, with the frame it was found in
 
     def cancelled(self) -> bool:
-        return bool(self.goal_handle.is_cancel_requested)
+        return bool(self.goal_handle.is_cancel_requested) or self.node.stopping.is_set()
+
+    def _interrupted(self, stage: Stage) -> StageFailed:
+        return StageFailed(stage, "the executive is stopping" if self.node.stopping.is_set() else "cancelled")
+
+    def _appeared(self, stage: Stage, ready, name: str, owner: str, action: bool = False) -> Watcher:
+        """Wait (service_wait s at most) until `ready()`; then a watch on the node serving `name`."""
+        deadline = time.monotonic() + self.node.service_wait
+        while not ready():
+            if self.cancelled():
+                raise self._interrupted(stage)
+            if time.monotonic() > deadline:
+                raise StageFailed(stage, f"{owner} {'action' if action else 'service'} {name} is not available after "
+                                         f"{self.node.service_wait:.1f} s (is the {owner} node running?)")
+            time.sleep(POLL)
+        server = self.node.watch.server(name, action)
+        return self.node.watch.watcher([server] if server is not None else [])
 
     def _call(self, stage: Stage, owner: str, client, request, timeout: float):
         """The answer of an idempotent service that must report success."""
@@ -67,13 +90,13 @@ class RosBackends:
 
     def _answer(self, stage: Stage, owner: str, client, request, timeout: float):
         name = self.node.resolve_service_name(client.srv_name)
-        if not client.wait_for_service(timeout_sec=self.node.service_wait):
-            raise StageFailed(stage, f"{owner} service {name} is not available after {self.node.service_wait:.1f} s "
-                                     f"(is the {owner} node running?)")
+        watcher = self._appeared(stage, client.service_is_ready, name, owner)
         response = call_with_resend(client, request, timeout, resend_after=timeout * RESEND_FRACTION,
-                                    stop=self.cancelled)
+                                    stop=lambda: self.cancelled() or watcher() is not None)
         if self.cancelled():
-            raise StageFailed(stage, "cancelled")
+            raise self._interrupted(stage)
+        if watcher.why is not None:
+            raise StageFailed(stage, f"{owner}: {watcher.why}")
         if response is None:
             raise StageFailed(stage, f"{owner} service {name} did not answer within {timeout:.1f} s")
         return response
@@ -98,7 +121,7 @@ class RosBackends:
         deadline = time.monotonic() + self.node.joint_state_wait
         while request is None:  # just started: the arm's first joint state may still be on its way
             if self.cancelled():
-                raise StageFailed(Stage.FEASIBILITY, "cancelled")
+                raise self._interrupted(Stage.FEASIBILITY)
             if time.monotonic() > deadline:
                 raise StageFailed(Stage.FEASIBILITY, f"no joint state on {self.node.joint_topic} within "
                                                      f"{self.node.joint_state_wait:.1f} s (is the arm bridge up?)")
@@ -116,9 +139,7 @@ class RosBackends:
 
     def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float) -> None:
         client = self.node.execute_client
-        if not client.wait_for_server(timeout_sec=self.node.service_wait):
-            raise StageFailed(stage, f"bridge action {self.node.execute_action} is not available after "
-                                     f"{self.node.service_wait:.1f} s (is the bridge node running?)")
+        watcher = self._appeared(stage, client.server_is_ready, self.node.execute_action, "bridge", action=True)
         goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory),
                                       gripper=[float(g) for g in gripper])
         try:  # a cancel from here on reaches the bridge's goal through the result wait below
@@ -131,9 +152,12 @@ class RosBackends:
         result_future = handle.get_result_async()
         deadline = time.monotonic() + timeout
         while not result_future.done():
+            if watcher() is not None:
+                raise StageFailed(stage, f"bridge: {watcher.why}")
             if self.cancelled() or time.monotonic() > deadline:
                 handle.cancel_goal_async()  # stop the arm at once
-                why = "cancelled: arm stopped" if self.cancelled() else f"no result within {timeout:.1f} s: stopped"
+                why = f"no result within {timeout:.1f} s: stopped" if not self.cancelled() else \
+                    f"{self._interrupted(stage).reason}: arm stopped"
                 raise StageFailed(stage, why)
             time.sleep(POLL)
         result = result_future.result().result
@@ -169,12 +193,16 @@ class ExecutiveNode(Node):
         self.feasibility_client = self.create_client(CheckFeasibility, p(
             "feasibility_service", graph_names.CHECK_FEASIBILITY, "planner service"), callback_group=group)
         execute_action = p("execute_action", graph_names.EXECUTE_TRAJECTORY, "the bridge's action")
-        self.execute_client = ActionClient(self, ExecuteTrajectory, execute_action, callback_group=group)
+        # heartbeat: the bridge stops the arm within its lease when this node dies (kalm_cell.bridge_common)
+        self.execute_client = ActionClient(self, ExecuteTrajectory, execute_action, callback_group=group,
+                                           heartbeat=True)
         self.execute_action = self.resolve_topic_name(execute_action)  # for messages: the name it resolves to
         self._joint_state: JointState | None = None
         self._lock = threading.Lock()
         sensor_node(self).create_subscription(JointState, self.joint_topic, self._on_joint_state, 10)
         self.markers = self.create_publisher(MarkerArray, graph_names.EXECUTIVE_MARKERS, LATCHED)
+        self.watch = GraphWatch(self)
+        self.stopping = threading.Event()
         self._busy = threading.Lock()
         ActionServer(self, RunSkill, graph_names.RUN_SKILL, execute_callback=self._run,
                      cancel_callback=lambda _: CancelResponse.ACCEPT, callback_group=group)
@@ -225,6 +253,13 @@ class ExecutiveNode(Node):
         marker.color.r, marker.color.g, marker.color.b, marker.color.a = rgba
         return marker
 
+    def destroy_node(self) -> None:
+        """End the running goal first (its waits watch `stopping`), then destroy the node."""
+        self.stopping.set()
+        if self._busy.acquire(timeout=STOP_WAIT):
+            self._busy.release()
+        super().destroy_node()
+
     def _run(self, goal_handle) -> RunSkill.Result:
         result = RunSkill.Result()
         if not self._busy.acquire(blocking=False):
@@ -233,6 +268,12 @@ class ExecutiveNode(Node):
             return result
         try:
             return self._trials(goal_handle, result)
+        except Exception as exc:  # a bug or a malformed answer: the client reads what it was, never an empty reason
+            self.get_logger().error(f"run_skill failed: {type(exc).__name__}: {exc}")
+            result.success = False
+            result.reason = f"executive error: {type(exc).__name__}: {exc}"
+            goal_handle.abort()
+            return result
         finally:
             self._busy.release()
 
@@ -255,6 +296,10 @@ class ExecutiveNode(Node):
             if not outcome.success:
                 result.reason = outcome.reason
                 self.get_logger().warning(f"trial {trial}: {outcome.reason}")
+            if self.stopping.is_set():
+                goal_handle.abort()
+                result.reason = result.reason or "the executive is stopping"
+                return result
             if goal_handle.is_cancel_requested:
                 goal_handle.canceled()
                 result.reason = result.reason or "cancelled"

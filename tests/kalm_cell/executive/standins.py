@@ -5,13 +5,17 @@ perception: serves kalm/detect_keypoints with four fixed keypoints of skill `tes
 `~/bad_scene` (SetBool) makes its answers carry a depth frame whose size disagrees with its camera_info.
 policy: serves kalm/sample_trajectories with straight descents onto the keypoint centroid, tool pointing down;
 `~/reachable` (SetBool) switches to candidates 3 m away that no Franka can reach.
+Both take a parameter `delay` (s before each answer, default 0), so a test can catch a trial inside their stage;
+the wait ends when the node stops.
 """
 
 from __future__ import annotations
 
 import sys
+import threading
 
 import numpy as np
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import SetBool
@@ -26,19 +30,36 @@ from kalm_msgs_py.kalm_types import (
     msg_to_keypoint_set,
 )
 from kalm_runtime import graph_names
-from kalm_runtime.node_runtime import run_node
+from kalm_runtime.node_runtime import declare, run_node
 
 SKILL = "test-skill"
 CENTRE = np.array([0.5, 0.0, 0.2])
 TOOL_DOWN = np.diag([1.0, -1.0, -1.0])
 
 
-class StandInPerception(Node):
+class Delayed(Node):
+    """A node whose answers wait `delay` s (reentrant callbacks: its switches answer meanwhile)."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(name)
+        self.delay = declare(self, "delay", 0.0, "s before each answer")
+        self.group = ReentrantCallbackGroup()
+        self._stopping = threading.Event()
+
+    def wait(self) -> None:
+        self._stopping.wait(self.delay)
+
+    def destroy_node(self) -> None:
+        self._stopping.set()
+        super().destroy_node()
+
+
+class StandInPerception(Delayed):
     def __init__(self) -> None:
         super().__init__("standin_perception")
         self.bad_scene = False
-        self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect)
-        self.create_service(SetBool, "~/bad_scene", self._set_bad_scene)
+        self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect, callback_group=self.group)
+        self.create_service(SetBool, "~/bad_scene", self._set_bad_scene, callback_group=self.group)
 
     def _set_bad_scene(self, request, response):
         self.bad_scene = request.data
@@ -46,6 +67,7 @@ class StandInPerception(Node):
         return response
 
     def _detect(self, request, response):
+        self.wait()
         offsets = np.array([[0.03, 0, 0], [-0.03, 0, 0], [0, 0.03, 0], [0, -0.03, 0]])
         keypoints = KeypointSet(SKILL, [Keypoint(i, CENTRE + o, score=0.9) for i, o in enumerate(offsets)],
                                 frame_id=graph_names.BASE_FRAME)
@@ -57,12 +79,13 @@ class StandInPerception(Node):
         return response
 
 
-class StandInPolicy(Node):
+class StandInPolicy(Delayed):
     def __init__(self) -> None:
         super().__init__("standin_policy")
         self.reachable = True
-        self.create_service(SampleTrajectories, graph_names.SAMPLE_TRAJECTORIES, self._sample)
-        self.create_service(SetBool, "~/reachable", self._set_reachable)
+        self.create_service(SampleTrajectories, graph_names.SAMPLE_TRAJECTORIES, self._sample,
+                            callback_group=self.group)
+        self.create_service(SetBool, "~/reachable", self._set_reachable, callback_group=self.group)
 
     def _set_reachable(self, request, response):
         self.reachable = request.data
@@ -70,6 +93,7 @@ class StandInPolicy(Node):
         return response
 
     def _sample(self, request, response):
+        self.wait()
         keypoints = msg_to_keypoint_set(request.keypoints)
         centre = keypoints.positions().mean(axis=0) + (0 if self.reachable else np.array([3.0, 0, 0]))
         candidates = []
