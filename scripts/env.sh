@@ -29,6 +29,7 @@ export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 # DDS discovery stays on this host unless the user opens it (docs/robot.md: a multi-host cell sets SUBNET or
 # ROS_STATIC_PEERS): a demo must not meet, or command, another cell on the same network.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$KALM_ROOT/scripts/fastdds.xml}"  # 5 s lease
 # The 2 CI cores are shared: torch code reads this (kalm_runtime.compute.configure_torch).
 export KALM_TORCH_THREADS="${KALM_TORCH_THREADS:-2}"
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
