@@ -40,12 +40,12 @@ from kalm_planner.feasibility import (
     FeasibilitySettings,
     InvalidRequestError,
     Reason,
-    Workspace,
     check_time_limit,
 )
 from kalm_planner.planning import PlannerSettings
 from kalm_planner.scene import SceneSettings
 from kalm_planner.timing import TimedPath, TimingSettings
+from kalm_planner.workspace import workspace_parameters
 from kalm_runtime import graph_names
 from kalm_runtime.node_runtime import declare, run_node
 
@@ -111,11 +111,7 @@ class PlannerNode(Node):
             velocity_scale=p("velocity_scale", 0.5, "fraction of the joint velocity limits the trajectories use"),
             acceleration_scale=p("acceleration_scale", 0.5,
                                  "fraction of the joint acceleration limits the trajectories use"))
-        workspace = Workspace(
-            tuple(p("workspace_lower", list(Workspace.lower),
-                    "lower corner (m, base frame) of the box every execution tool pose must stay in")),
-            tuple(p("workspace_upper", list(Workspace.upper),
-                    "upper corner (m, base frame) of the execution workspace box")))
+        workspace = workspace_parameters(p)
         table = Box("table", np.array(p("table_center", list(TABLE_CENTER),
                                         "centre (m, base frame) of the table box the robot stands on"), dtype=float),
                     np.array(p("table_size", list(TABLE_SIZE), "edge lengths (m) of the table box"), dtype=float),

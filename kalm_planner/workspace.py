@@ -7,7 +7,9 @@ the bridges' safety layer every executed tool position, and the policy and the p
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -49,3 +51,13 @@ class Workspace:
         x, y, z = positions[index]
         return (f"keypoint {index} at ({x:.4g}, {y:.4g}, {z:.4g}) m is outside the workspace {list(self.lower)}.."
                 f"{list(self.upper)} m (base frame, {KEYPOINT_MARGIN} m margin)")
+
+
+def workspace_parameters(declare: Callable[..., Any]) -> Workspace:
+    """The box from a node's `workspace_lower` / `workspace_upper` parameters (`declare(name, default,
+    description)`: kalm_runtime.node_runtime.declare bound to the node); the planner and the policy declare both."""
+    return Workspace(
+        tuple(declare("workspace_lower", list(Workspace.lower), "lower corner (m, base frame) of the cell's "
+                      f"workspace box: execution tool poses stay in it, keypoints within {KEYPOINT_MARGIN} m of it")),
+        tuple(declare("workspace_upper", list(Workspace.upper), "upper corner (m, base frame) of the cell's "
+                      "workspace box")))

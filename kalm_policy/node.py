@@ -2,8 +2,9 @@
 
 Loads SKILL_DIR/policy/checkpoint.pt at start (a missing or incompatible checkpoint stops the node with one line
 saying why). A request's keypoints are matched to the skill's by id (ids missing from the request, or sent with
-found = false, are treated as not detected); they must be in `base_frame`, and the candidates come back in it,
-best first. Bad requests are answered with success = false and a message naming the problem.
+found = false, are treated as not detected); they must be in `base_frame`, found ones near the cell's workspace box
+(`workspace_lower` / `workspace_upper`, as the planner's), and the candidates come back in it, best first. Bad
+requests are answered with success = false and a message naming the problem.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from rclpy.node import Node
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.errors import MessageFormatError
 from kalm_msgs_py.kalm_types import KeypointSet, TrajectoryCandidate, candidates_to_msg, msg_to_keypoint_set
+from kalm_planner.workspace import workspace_parameters
 from kalm_policy.config import PolicyError
 from kalm_policy.registry import load_policy
 from kalm_runtime import graph_names
@@ -64,6 +66,7 @@ class PolicyNode(Node):
                                "name)")
         self.frame = p("base_frame", graph_names.BASE_FRAME,
                        "robot base frame: frame of request keypoints and of the candidates")
+        self.workspace = workspace_parameters(p)  # the planner's box: found keypoints beyond it are refused
         p("num_samples", 16, "candidates per request when the request says 0", dynamic=True)
         p("max_samples", 64, "refuse requests for more candidates than this", dynamic=True)
         p("sampling_steps", 0, "DDIM steps (0 = the checkpoint's config)", dynamic=True)
@@ -103,6 +106,9 @@ class PolicyNode(Node):
         if count > int(self.get_parameter("max_samples").value):
             raise PolicyError(f"num_samples {count} exceeds max_samples {self.get_parameter('max_samples').value}")
         positions, features, found = keypoint_arrays(keypoints, self.policy.keypoint_count, self.policy.feature_dim)
+        outside = self.workspace.keypoint_outside(positions, found)  # index = keypoint id
+        if outside:
+            raise PolicyError(f"keypoints: {outside}")
         steps = int(self.get_parameter("sampling_steps").value) or None
         sampled = self.policy.sample(positions, features, found, count=count,
                                      seed=int(request.seed) if request.seed >= 0 else None, steps=steps)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,8 @@ import pytest
 
 from kalm_msgs.srv import SampleTrajectories
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg, msg_to_candidates
+from kalm_policy.base import KEYPOINT_SET_KEY, keypoint_set_hash
+from kalm_policy.registry import load_policy
 from kalm_policy.train import train_policy, write_training_outputs
 from tests.kalm_policy.test_train import TINY, demo
 from tests.processes import running
@@ -93,7 +96,33 @@ def test_node_answers_bad_requests_with_a_reason(call, change, message):
         assert not response.success and message in response.message
 
 
+def test_keypoint_outside_the_workspace_is_refused_naming_it(call):
+    keypoints = demo("pull").keypoints.copy()
+    keypoints[2] = [1e6, 0.0, 0.1]
+    response = call(keypoint_request(keypoints))
+    assert not response.success and not response.candidates.candidates
+    assert "keypoints: keypoint 2 at (1e+06, 0, 0.1) m is outside the workspace" in response.message
+    far_but_missing = demo("pull").keypoints.copy()
+    far_but_missing[2] = 1e6  # not found: its position is not used, so it is not checked
+    assert call(keypoint_request(far_but_missing, found=[True, True, False, True])).success
+
+
 def test_node_without_checkpoint_exits_with_one_line(tmp_path):
     result = subprocess.run(node_command(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert "no policy checkpoint at" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_node_with_a_checkpoint_for_other_keypoints_exits_with_one_line(skill_dir, tmp_path):
+    skill = tmp_path / "redistilled"
+    shutil.copytree(skill_dir, skill)
+    np.savez(skill / "keypoints.npz", positions=demo("pull").keypoints)
+    policy = load_policy(skill)
+    policy.metadata[KEYPOINT_SET_KEY] = keypoint_set_hash(skill)  # trained for this set
+    policy.save(skill / "policy" / "checkpoint.pt")
+    np.savez(skill / "keypoints.npz", positions=demo("pull").keypoints + 0.01)  # distilled again: other keypoints
+    result = subprocess.run(node_command(skill), cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    line = f"kalm_policy: {skill}/policy/checkpoint.pt was trained for another keypoint set: {skill}/keypoints.npz"
+    assert line in result.stderr and f"`kalm train {skill} --overwrite`" in result.stderr
+    assert "Traceback" not in result.stderr
