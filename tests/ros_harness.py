@@ -23,13 +23,14 @@ class RosHarness:
         self.executor.add_node(self.node)
         self._spinner = SpinThread(self.executor, "kalm-test-spin").start()
 
-    def action_client(self, action_type, name: str):
-        """One client per action name: several clients of one action in one node steal each other's answers."""
+    def action_client(self, action_type, name: str, heartbeat: bool = False):
+        """One client per action name: several clients of one action in one node steal each other's answers.
+        `heartbeat`: proves this client alive for its goals (a bridge's ExecuteTrajectory needs it)."""
         from kalm_runtime.action_client import ActionClient
 
         clients = self.__dict__.setdefault("_action_clients", {})
         if name not in clients:
-            clients[name] = ActionClient(self.node, action_type, name)
+            clients[name] = ActionClient(self.node, action_type, name, heartbeat=heartbeat)
         return clients[name]
 
     def call(self, service_type, name: str, request, timeout: float = 30.0, appear_timeout: float | None = None):

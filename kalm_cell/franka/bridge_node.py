@@ -4,9 +4,10 @@ Every goal goes through the safety layer (kalm_cell.safety) against the latest j
 with `armed:=false` a checked trajectory is published on `~/planned` (JointTrajectory) and `~/planned_markers`
 (tool path) and nothing is sent to the arm; since the arm stays put, a trajectory may start where the previous
 dry-run one ended (the skill after its approach) instead of at the arm. With `armed:=true` the arm segments go to
-the FollowJointTrajectory controller and the gripper steps to franka_msgs Move / Grasp; a cancel of our goal
-cancels the controller goal (the arm stops), a controller that aborts or is preempted fails our goal with its
-reason.
+the FollowJointTrajectory controller and the gripper steps to franka_msgs Move / Grasp. A cancel of our goal, its
+client's lost lease (no heartbeat) and this bridge's shutdown (SIGINT / SIGTERM) all cancel the running controller
+or gripper goal and wait, at most `server_timeout` s, for the cancel answer (the arm stops); a controller that
+aborts or is preempted fails our goal with its reason.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from action_msgs.srv import CancelGoal
 from control_msgs.action import FollowJointTrajectory
 from franka_msgs.action import Grasp, Move
 from geometry_msgs.msg import Point, PoseStamped
@@ -44,6 +46,7 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability
 # franka_ros2's joint_state_broadcaster publishes reliable; a best-effort subscriber also matches best-effort ones.
 JOINT_STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 POLL = 0.01
+GRIPPER_TIMEOUT = 10.0  # s for a gripper move or grasp
 
 
 class StepFailed(Exception):
@@ -95,6 +98,10 @@ class FrankaBridge(TrajectoryBridge, Node):
                                f"(controller {self.controller_name}, joints {list(self.guard.joint_names)})")
 
     # --- inputs -------------------------------------------------------------------------------------------
+    def destroy_node(self) -> None:
+        self.stop_motions()  # a running controller goal is cancelled, its answer awaited
+        super().destroy_node()
+
     def _on_joint_state(self, msg: JointState) -> None:
         try:
             q = self.guard.franka.description.arm_positions(msg.name, msg.position)
@@ -162,18 +169,18 @@ class FrankaBridge(TrajectoryBridge, Node):
         executed = 0
         try:
             for step in execution_steps(trajectory, gripper, self.gripper_settings, self._gripper_open):
-                if goal_handle.is_cancel_requested:
-                    raise StepFailed("stopped on request before the next step")
+                if (stop := self.stop_requested(goal_handle)) is not None:
+                    raise StepFailed(f"{stop.reason}: stopped before the next step")
                 if isinstance(step, ArmStep):
                     self._run_arm(goal_handle, step, len(trajectory.times))
                     executed = step.first_point + len(step.trajectory.times)
                 else:
-                    self._run_gripper(step)
+                    self._run_gripper(goal_handle, step)
                     executed = step.at_point + 1
         except StepFailed as exc:
-            if goal_handle.is_cancel_requested:
-                return Outcome("canceled", f"cancelled: {exc}", executed)
-            return Outcome("aborted", str(exc), executed)
+            stop = self.stop_requested(goal_handle)
+            return Outcome("canceled" if stop is not None and stop.status == "canceled" else "aborted", str(exc),
+                           executed)
         return Outcome("succeeded", "executed", len(trajectory.times))
 
     def final_joint_state(self):
@@ -191,16 +198,36 @@ class FrankaBridge(TrajectoryBridge, Node):
         marker.color.r, marker.color.g, marker.color.a = 1.0, 0.6, 1.0
         self._markers.publish(MarkerArray(markers=[marker]))
 
-    def _wait(self, future, timeout: float, what: str, goal_handle=None, on_cancel=None):
+    def _wait(self, future, timeout: float, what: str):
         deadline = time.monotonic() + timeout
         while not future.done():
-            if goal_handle is not None and goal_handle.is_cancel_requested and on_cancel is not None:
-                on_cancel()
-                on_cancel = None
             if time.monotonic() > deadline:
                 raise StepFailed(f"{what}: no answer within {timeout:.1f} s")
             time.sleep(POLL)
         return future.result()
+
+    def _result(self, goal_handle, handle, timeout: float, what: str):
+        """The result of a franka_ros2 goal; on a stop request (or no result within `timeout` s) the goal is
+        cancelled and StepFailed names why."""
+        future = handle.get_result_async()
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if (stop := self.stop_requested(goal_handle)) is not None:
+                raise StepFailed(f"{stop.reason}: {self._cancel(handle, what)}")
+            if time.monotonic() > deadline:
+                raise StepFailed(f"{what} did not finish within {timeout:.1f} s: {self._cancel(handle, what)}")
+            time.sleep(POLL)
+        return future.result()
+
+    def _cancel(self, handle, what: str) -> str:
+        """Cancel a franka_ros2 goal and wait (at most server_timeout s) for the answer; says how it went."""
+        try:
+            answer = self._wait(handle.cancel_goal_async(), self.server_timeout, f"{what} cancel")
+        except StepFailed as exc:
+            return f"cancelled the {what} goal ({exc})"
+        if answer.return_code == CancelGoal.Response.ERROR_REJECTED:
+            return f"the {what} refused to cancel its goal"
+        return f"cancelled the {what} goal"
 
     def _run_arm(self, goal_handle, step: ArmStep, total_points: int) -> None:
         if not self._controller.wait_for_server(timeout_sec=self.server_timeout):
@@ -220,20 +247,15 @@ class FrankaBridge(TrajectoryBridge, Node):
         if not handle.accepted:
             raise StepFailed(f"arm controller {self.controller_name} rejected the trajectory")
         duration = float(step.trajectory.times[-1]) + self.execution_margin
-        try:
-            outcome = self._wait(handle.get_result_async(), duration, "arm controller", goal_handle,
-                                 on_cancel=handle.cancel_goal_async)
-        except StepFailed:
-            handle.cancel_goal_async()
-            raise StepFailed(f"arm controller did not finish within {duration:.1f} s: cancelled it") from None
+        outcome = self._result(goal_handle, handle, duration, "arm controller")
         code, text = outcome.result.error_code, outcome.result.error_string
-        if goal_handle.is_cancel_requested:
-            raise StepFailed("arm stopped on request")
+        if (stop := self.stop_requested(goal_handle)) is not None:
+            raise StepFailed(f"{stop.reason}: the arm had stopped")
         if outcome.status != 4 or code != FollowJointTrajectory.Result.SUCCESSFUL:  # 4 = GoalStatus.SUCCEEDED
             state = {5: "cancelled or preempted", 6: "aborted"}.get(outcome.status, f"status {outcome.status}")
             raise StepFailed(f"arm controller {state} the trajectory (error_code {code}: {text or 'no reason'})")
 
-    def _run_gripper(self, step: GripperStep) -> None:
+    def _run_gripper(self, goal_handle, step: GripperStep) -> None:
         s = self.gripper_settings
         client, goal, name = ((self._move, Move.Goal(width=s.open_width, speed=s.speed), "move") if step.open else
                               (self._grasp, Grasp.Goal(width=s.grasp_width, speed=s.speed, force=s.force), "grasp"))
@@ -244,7 +266,7 @@ class FrankaBridge(TrajectoryBridge, Node):
         handle = self._wait(client.send_goal_async(goal), self.server_timeout, f"gripper {name} goal")
         if not handle.accepted:
             raise StepFailed(f"gripper {name} rejected the goal at waypoint {step.at_point}")
-        outcome = self._wait(handle.get_result_async(), 10.0, f"gripper {name}")
+        outcome = self._result(goal_handle, handle, GRIPPER_TIMEOUT, f"gripper {name}")
         if not outcome.result.success:
             raise StepFailed(f"gripper {name} failed at waypoint {step.at_point}: {outcome.result.error}")
         self._gripper_open = step.open

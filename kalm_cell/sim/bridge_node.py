@@ -14,7 +14,8 @@ Publishes (stamps in simulation time, also on /clock):
   time since the reset, Meta-World's episode success), /kalm/sim/object_pose (PoseStamped),
   /kalm/sim/keypoints (kalm_msgs/KeypointSet: the object's oracle keypoints in the base frame).
 Serves /kalm/execute_trajectory (kalm_msgs/ExecuteTrajectory; every goal re-checked by the shared safety layer,
-a rejection names the limit and waypoint and nothing moves) and /kalm/sim/reset (kalm_msgs/ResetCell).
+a rejection names the limit and waypoint and nothing moves; the arm is brought to rest on a cancel, when the goal's
+client stops sending heartbeats, and at shutdown) and /kalm/sim/reset (kalm_msgs/ResetCell).
 """
 
 from __future__ import annotations
@@ -156,6 +157,7 @@ class SimBridgeNode(TrajectoryBridge, Node):
             self._publish(out)
 
     def destroy_node(self) -> None:
+        self.stop_motions()  # while the stepping thread still runs: it brings the arm to rest
         self._stop.set()
         while not self._outbox.empty():  # unblock a stepping thread waiting on a full outbox
             self._outbox.get_nowait()
@@ -229,9 +231,11 @@ class SimBridgeNode(TrajectoryBridge, Node):
         next_feedback = 0.0
         while True:
             out = self._latest
-            if goal_handle.is_cancel_requested:
+            stop = self.stop_requested(goal_handle)
+            if stop is not None:
                 self.bridge.request(lambda cell: cell.stop_trajectory()).result(timeout=5.0)
-                return Outcome("canceled", "cancelled: the arm holds its position")
+                executed = 0 if out is None else out.execution.point_index + 1
+                return Outcome(stop.status, f"{stop.reason}: the arm was brought to rest", executed)
             if out is not None and out.time >= start_time:
                 elapsed = out.time - start_time
                 if time.monotonic() >= next_feedback:

@@ -40,7 +40,7 @@ def launched(tmp_path_factory, ros_module, graph_domain):
     environment = {**os.environ, "ROS_DOMAIN_ID": str(graph_domain)}
     process = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", str(launch_file), "label:=cli"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=environment)
-    client = ros_module.action_client(ExecuteTrajectory, "/kalm/execute_trajectory")
+    client = ros_module.action_client(ExecuteTrajectory, "/kalm/execute_trajectory", heartbeat=True)
     try:
         assert client.wait_for_server(timeout_sec=60), "the launched bridge never served /kalm/execute_trajectory"
         yield client

@@ -3,8 +3,9 @@
 Run: `python -m tests.kalm_cell.franka.fake_franka RECORD.jsonl`. Every goal it receives (and every cancel) is
 appended to RECORD.jsonl so tests can check exactly what the bridge sent. The controller interpolates the
 trajectory in real time, publishes /joint_states at 100 Hz, aborts the running goal when a new one arrives
-(preemption, as joint_trajectory_controller does), and stops where it is on cancel. Services under ~/ switch
-behaviours: reject_goals, stall (accept but never move), publish_joint_states.
+(preemption, as joint_trajectory_controller does), and stops where it is on cancel (a gripper action too). Every
+record carries its wall-clock time `t`. Services under ~/ switch behaviours: reject_goals, stall (accept but never
+move), publish_joint_states, slow_gripper (a gripper action takes 5 s instead of 0.1 s).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ class FakeFranka(Node):
         self.record_path = record_path
         self.q = READY_POSE.copy()
         self.width = 0.08
-        self.flags = {"reject_goals": False, "stall": False, "publish_joint_states": True}
+        self.flags = {"reject_goals": False, "stall": False, "publish_joint_states": True, "slow_gripper": False}
         self.lock = threading.Lock()
         self.generation = 0
         group = ReentrantCallbackGroup()
@@ -47,14 +48,14 @@ class FakeFranka(Node):
         ActionServer(self, FollowJointTrajectory, "/fr3_arm_controller/follow_joint_trajectory",
                      execute_callback=self._follow, goal_callback=self._accept_arm,
                      cancel_callback=self._cancel, callback_group=group)
-        ActionServer(self, Move, "/fr3_gripper/move", execute_callback=self._gripper("move"), callback_group=group)
-        ActionServer(self, Grasp, "/fr3_gripper/grasp", execute_callback=self._gripper("grasp"), callback_group=group)
-        ActionServer(self, Homing, "/fr3_gripper/homing", execute_callback=self._gripper("homing"),
-                     callback_group=group)
+        for kind, action in (("move", Move), ("grasp", Grasp), ("homing", Homing)):
+            ActionServer(self, action, f"/fr3_gripper/{kind}", execute_callback=self._gripper(kind),
+                         cancel_callback=self._cancel_gripper(kind), callback_group=group)
 
     def _record(self, entry: dict) -> None:
+        """Appends `entry` with its wall-clock time `t` (time.time(): comparable across processes on one host)."""
         with open(self.record_path, "a") as record:
-            record.write(json.dumps(entry) + "\n")
+            record.write(json.dumps({**entry, "t": time.time()}) + "\n")
 
     def _setter(self, flag: str):
         def set_flag(request: SetBool.Request, response: SetBool.Response):
@@ -82,6 +83,12 @@ class FakeFranka(Node):
     def _cancel(self, _handle) -> CancelResponse:
         self._record({"kind": "cancel"})
         return CancelResponse.ACCEPT
+
+    def _cancel_gripper(self, kind: str):
+        def cancel(_handle) -> CancelResponse:
+            self._record({"kind": "cancel", "action": kind})
+            return CancelResponse.ACCEPT
+        return cancel
 
     def _follow(self, goal_handle):
         data = joint_trajectory_to_data(goal_handle.request.trajectory)
@@ -127,7 +134,12 @@ class FakeFranka(Node):
             if kind == "grasp":
                 entry.update(force=request.force, inner=request.epsilon.inner, outer=request.epsilon.outer)
             self._record(entry)
-            time.sleep(0.1)
+            deadline = time.monotonic() + (5.0 if self.flags["slow_gripper"] else 0.1)
+            while time.monotonic() < deadline:
+                if goal_handle.is_cancel_requested:
+                    goal_handle.canceled()
+                    return {"move": Move, "grasp": Grasp, "homing": Homing}[kind].Result(success=False)
+                time.sleep(0.01)
             with self.lock:
                 self.width = 0.08 if kind in ("move", "homing") else 0.02
             goal_handle.succeed()

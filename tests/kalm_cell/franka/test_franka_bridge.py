@@ -50,7 +50,7 @@ def _trajectory(delta: float = 0.2, duration: float = 1.0, points: int = 21, nam
 
 
 def _send(ros, trajectory, gripper=(), action="/kalm/execute_trajectory", cancel_after=None, during=None):
-    client = ros.action_client(ExecuteTrajectory, action)
+    client = ros.action_client(ExecuteTrajectory, action, heartbeat=True)
     assert client.wait_for_server(timeout_sec=30), f"{action} not served"
     goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory), gripper=list(gripper))
     feedback = []

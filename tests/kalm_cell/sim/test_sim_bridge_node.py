@@ -65,7 +65,7 @@ def latest(ros, bridge_process) -> Latest:
 
 
 def _goal(ros, trajectory, gripper=()) -> ExecuteTrajectory.Result:
-    client = ActionClient(ros.node, ExecuteTrajectory, "/kalm/execute_trajectory")
+    client = ActionClient(ros.node, ExecuteTrajectory, "/kalm/execute_trajectory", heartbeat=True)
     assert client.wait_for_server(timeout_sec=30)
     goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory), gripper=list(gripper))
     handle = client.send_goal_and_wait(goal, 30)
