@@ -20,7 +20,8 @@ import numpy as np
 from kalm_msgs_py.trajectory import JointTrajectoryData
 from kalm_planner.collision import Box, CollisionWorld
 from kalm_planner.description import FrankaModel
-from kalm_planner.feasibility import Workspace, default_table
+from kalm_planner.feasibility import default_table
+from kalm_planner.workspace import Workspace
 
 
 @dataclass(frozen=True)
