@@ -2,15 +2,21 @@
 in the world (robot base) frame, best first.
 
 A policy is a `TrajectoryPolicy` subclass in a module of its own plus one line in `kalm_policy/registry.py`.
-Its checkpoint is a dict of plain data and tensors (no pickled code): the envelope (`format`, `policy`: the
-registry name, `code_version`, `config`, `metadata`) and the policy's own `state()`. Format 1 checkpoints (before
-policies had names) carry no `policy` field and hold the Diffuser.
+Its checkpoint is a dict of tensors and plain data (dict, list, tuple, str, int, float, bool, None), loaded with
+`torch.load(weights_only=True)`: a file holding any other object (a pickle that could run code) is refused. The
+envelope: `format`, `policy` (the registry name), `code_version`, `config`, `metadata` (JSON-able; `kalm train`
+records `keypoint_set_sha256`, the hash of the skill's keypoint set the policy was trained for), then the policy's
+own `state()`. A checkpoint in SKILL_DIR/policy/ that records a hash loads only against that keypoint set. Format 1
+checkpoints (before policies had names) carry no `policy` field and hold the Diffuser.
 Candidate score: agreement with the other candidates, exp(-mean distance to them / 2 cm), in (0, 1]; an outlier
 sample (a trajectory few other samples agree with) scores low and is tried last.
 """
 
 from __future__ import annotations
 
+import hashlib
+import pickle
+import re
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,12 +28,16 @@ import numpy as np
 import kalm_policy
 from kalm_policy.config import PolicyConfig, PolicyError
 from kalm_policy.dataset import DemoRecord, SkillDataset
+from kalm_runtime.files import atomic_write
 
 AGREEMENT_SCALE = 0.02  # metres
 CHECKPOINT_FORMAT = 2  # 2: the envelope names its policy; 1: no `policy` field, always the Diffuser
 READABLE_FORMATS = (1, 2)
 FORMAT_1_POLICY = "diffuser"
 ENVELOPE = ("format", "policy", "code_version", "config", "metadata")
+KEYPOINTS_FILE = "keypoints.npz"  # the skill's distilled keypoint set (kalm_perception/skill.py)
+HASHED_ARRAYS = ("positions", "match_positions", "match_found")  # the set and its matches in the demos
+KEYPOINT_SET_KEY = "keypoint_set_sha256"  # in a checkpoint's metadata
 
 
 @dataclass
@@ -101,6 +111,7 @@ class TrajectoryPolicy(ABC):
         if expected is not None and (differences := config.architecture_differences(expected)):
             raise PolicyError(f"{path} was trained with another config (checkpoint vs expected: "
                               f"{'; '.join(differences)}): retrain with `kalm train` or change the config")
+        check_keypoint_set(path, payload.get("metadata", {}))
         metadata = payload.get("metadata", {}) | {"code_version": payload["code_version"]}
         return cls.from_state(payload, config, metadata, path)
 
@@ -157,24 +168,60 @@ def resolve_checkpoint(path: Path) -> Path:
 
 
 def write_checkpoint(path: Path, policy: TrajectoryPolicy) -> None:
+    """Atomically, keeping the previous checkpoint as <name>.bak (kalm_runtime.files); numpy values become plain
+    numbers and lists, so that weights-only loading reads the file."""
     import torch
 
     state = policy.state()
     if clash := sorted(set(state) & set(ENVELOPE)):
         raise ValueError(f"{type(policy).__name__}.state() uses the envelope's key(s) {', '.join(clash)}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"format": CHECKPOINT_FORMAT, "policy": policy.name, "code_version": kalm_policy.__version__,
-                "config": policy.config.to_dict(), "metadata": policy.metadata} | state, path)
+    payload = plain_data({"format": CHECKPOINT_FORMAT, "policy": policy.name, "code_version": kalm_policy.__version__,
+                          "config": policy.config.to_dict(), "metadata": policy.metadata} | state,
+                         "checkpoint", (torch.Tensor,))
+    atomic_write(path, lambda temporary: torch.save(payload, temporary))
+
+
+def plain_data(value: Any, where: str, leaves: tuple[type, ...] = ()) -> Any:
+    """`value` with numpy scalars and arrays as Python numbers and lists and paths as strings; dicts, lists,
+    tuples, str, int, float, bool, None and the `leaves` types stay. Anything else is a TypeError naming where."""
+    if isinstance(value, np.generic | np.ndarray):  # before float: np.float64 is one
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    if value is None or isinstance(value, (str, int, float, *leaves)):
+        return value
+    if isinstance(value, dict):
+        return {key: plain_data(item, f"{where}.{key}", leaves) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(plain_data(item, f"{where}[{i}]", leaves) for i, item in enumerate(value))
+    raise TypeError(f"{where}: {type(value).__name__} is not plain data ({value!r})")
+
+
+def _numpy_scalars() -> list:
+    """What a numpy scalar unpickles from (its dtype and bytes: data, no code): checkpoints written before
+    `plain_data` hold them (the default augmentation yaw_range is np.float64), and keep loading."""
+    from numpy._core.multiarray import scalar
+
+    return [scalar, np.dtype, *(type(np.dtype(t)) for t in (np.float64, np.float32, np.int64, np.int32, np.bool_))]
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
-    """A checkpoint file's payload, checked for a format this code reads."""
+    """A checkpoint file's payload, checked for a format this code reads. Weights-only loading: a file holding
+    objects other than tensors and plain data is refused before any of it runs."""
     import torch
 
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        with torch.serialization.safe_globals(_numpy_scalars()):
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if not (unsafe := re.search(r"Unsupported global: GLOBAL (\S+)|but got <class '([^']+)'>", str(exc))):
+            raise PolicyError(f"{path}: not a readable policy checkpoint (UnpicklingError)") from None
+        refusal = (f"{path}: refused to load: it holds a '{unsafe[1] or unsafe[2]}' object, not only tensors and "
+                   "plain data, and unpickling it could run code; load only checkpoints written by `kalm train`")
+        raise PolicyError(refusal) from None
     except Exception as exc:  # torch raises many types for a damaged file
-        raise PolicyError(f"{path}: not a readable policy checkpoint ({type(exc).__name__}: {exc})") from None
+        raise PolicyError(f"{path}: not a readable policy checkpoint ({type(exc).__name__}: "
+                          f"{_first_line(exc)})") from None
     if not isinstance(payload, dict) or payload.get("format") not in READABLE_FORMATS:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise PolicyError(f"{path}: checkpoint format {found!r}, this code reads formats "
@@ -183,6 +230,68 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
     return payload
 
 
+def _first_line(exc: Exception) -> str:
+    """The first sentence of an exception's message (torch's run to several lines of advice)."""
+    return (str(exc).strip().splitlines() or [""])[0].split(". ")[0]
+
+
 def policy_type(payload: dict[str, Any]) -> str:
     """The registry name of the policy a checkpoint payload holds (format 1 has no `policy` field)."""
     return str(payload.get("policy", FORMAT_1_POLICY))
+
+
+# --- the keypoint set a checkpoint was trained for ---------------------------------------------------------------
+def keypoint_set_hash(skill_dir: Path) -> str | None:
+    """sha256 of the skill's keypoint set as training reads it (SKILL_DIR/keypoints.npz: positions, matches per
+    demo, found flags), over the array values (not the file's bytes: the zip's time stamps differ between
+    identical distillations); None when the skill has no keypoints.npz (its demos carry their keypoints)."""
+    path = Path(skill_dir) / KEYPOINTS_FILE
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    try:
+        with np.load(path) as data:
+            for name in (n for n in HASHED_ARRAYS if n in data.files):
+                values = np.asarray(data[name], dtype=bool if name == "match_found" else np.float64)
+                if values.dtype == np.float64:  # unmatched keypoints are NaN: one canonical value
+                    values = np.where(np.isfinite(values), values, 0.0)
+                digest.update(f"{name}{values.dtype.str}{values.shape}".encode())
+                digest.update(np.ascontiguousarray(values).tobytes())
+    except (OSError, ValueError) as exc:
+        raise PolicyError(f"{path}: not a readable keypoint set ({exc})") from None
+    return digest.hexdigest()
+
+
+def check_keypoint_set(checkpoint: Path, metadata: dict[str, Any]) -> None:
+    """A PolicyError when a skill's checkpoint (SKILL_DIR/policy/checkpoint.pt) records a keypoint set other
+    than the skill's keypoints.npz now holds. Checkpoints outside a skill directory, and those from before the
+    hash was recorded, are not checked."""
+    checkpoint = Path(checkpoint)
+    if checkpoint.parent.name != "policy" or KEYPOINT_SET_KEY not in metadata:
+        return
+    skill_dir = checkpoint.parent.parent
+    trained, current = metadata[KEYPOINT_SET_KEY], keypoint_set_hash(skill_dir)
+    if trained == current:
+        return
+    keypoints = skill_dir / KEYPOINTS_FILE
+    what = (f"{keypoints} is missing" if current is None else
+            f"{keypoints} holds another keypoint set" if trained else
+            f"{keypoints} was added since (it was trained on keypoints its demos carry)")
+    raise PolicyError(f"{checkpoint} was trained for another keypoint set: {what} (sha256 trained "
+                      f"{str(trained)[:12]}, now {str(current)[:12]}): re-train with "
+                      f"`kalm train {skill_dir} --overwrite`")
+
+
+def keypoint_set_problem(skill_dir: Path) -> str | None:
+    """Why SKILL_DIR's checkpoint does not fit the skill's keypoint set (check_keypoint_set), or None; a checkpoint
+    that cannot be read is left to the loader, which names the problem."""
+    path = checkpoint_path(skill_dir)
+    try:
+        metadata = read_checkpoint(path).get("metadata", {})
+    except PolicyError:
+        return None
+    try:
+        check_keypoint_set(path, metadata)
+    except PolicyError as exc:
+        return str(exc)
+    return None

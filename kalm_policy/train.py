@@ -19,6 +19,7 @@ from kalm_policy.base import TrainResult
 from kalm_policy.config import PolicyConfig, PolicyError
 from kalm_policy.dataset import DemoRecord, SkillDataset, augment_batch, build_dataset
 from kalm_policy.diffuser import DiffusionPolicy, model_shape
+from kalm_runtime.files import atomic_write, atomic_write_text
 
 
 def prepare_dataset(demos: Sequence[DemoRecord], config: PolicyConfig) -> SkillDataset:
@@ -93,18 +94,18 @@ def learning_rate_factor(step: int, total: int) -> float:
 
 
 def write_training_outputs(result: TrainResult, out_dir: Path) -> dict[str, Path]:
-    """checkpoint.pt, loss_curve.png (for a policy that learns) and train_log.json in `out_dir`."""
+    """checkpoint.pt, loss_curve.png (for a policy that learns) and train_log.json in `out_dir`, each written
+    atomically with the previous version kept as <name>.bak (kalm_runtime.files)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"checkpoint": out_dir / "checkpoint.pt"}
     result.policy.save(paths["checkpoint"])
     if len(result.losses):
-        paths["loss_curve"] = out_dir / "loss_curve.png"
-        plot_losses(result.losses, paths["loss_curve"])
-    paths["log"] = out_dir / "train_log.json"
+        paths["loss_curve"] = atomic_write(out_dir / "loss_curve.png",
+                                           lambda temporary: plot_losses(result.losses, temporary))
     log = result.policy.metadata | {"policy": result.policy.name, "config": result.policy.config.to_dict(),
                                     "demos_used": result.dataset.names}
-    paths["log"].write_text(json.dumps(log, indent=2, default=float))
+    paths["log"] = atomic_write_text(out_dir / "train_log.json", json.dumps(log, indent=2, default=float))
     return paths
 
 

@@ -123,6 +123,6 @@ def test_node_with_a_checkpoint_for_other_keypoints_exits_with_one_line(skill_di
     np.savez(skill / "keypoints.npz", positions=demo("pull").keypoints + 0.01)  # distilled again: other keypoints
     result = subprocess.run(node_command(skill), cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr
-    line = f"kalm_policy: {skill}/policy/checkpoint.pt was trained for another keypoint set: {skill}/keypoints.npz"
+    line = f"{skill}/policy/checkpoint.pt was trained for another keypoint set: {skill}/keypoints.npz holds another"
     assert line in result.stderr and f"`kalm train {skill} --overwrite`" in result.stderr
     assert "Traceback" not in result.stderr
