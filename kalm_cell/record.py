@@ -5,7 +5,10 @@
 Each demo is one randomised scene (seed = --first-seed, then upwards) executed by the task's scripted expert.
 A seed whose expert fails (no IK, or the success check never held) is skipped and the next seed is used. A bag
 is written under `<out>/.partial/<name>/` and moved to `<out>/<name>/` only when complete, so an interrupted
-recording leaves no half bag among the demos (a leftover `.partial` folder is cleared on the next run).
+recording leaves no half bag among the demos (a leftover `.partial` folder is cleared on the next run). With
+--overwrite an existing bag of the same seed is replaced only then: it is moved aside to `<out>/.previous/<name>/`,
+the new bag moved in, and the old one deleted (a run interrupted between the two moves puts it back next time);
+a recording that fails or is interrupted leaves the old bag as it was.
 
 Topics (the names the real cell's drivers use, so the same readers work on both):
 - /camera/camera/color/image_raw (rgb8), /camera/camera/aligned_depth_to_color/image_raw (16UC1 mm), both
@@ -48,6 +51,7 @@ TASK_STATE = "/kalm/sim/task_state"
 OBJECT_POSE = "/kalm/sim/object_pose"
 KEYPOINTS = "/kalm/sim/keypoints"
 STATE_RATE = 10.0  # Hz of the ground-truth topics
+PARTIAL, PREVIOUS = ".partial", ".previous"  # under --out: bags being written, old bags being replaced
 
 
 @dataclass(frozen=True)
@@ -283,6 +287,29 @@ def record_demo(cell: Any, seed: int, partial: Path, settings: RecordSettings) -
     return DemoResult(seed, partial, recorder.frames, cell.time)
 
 
+def replace_demo(new: Path, final: Path) -> None:
+    """Move the complete bag `new` to `final`; a bag already there is moved aside first and deleted only once the
+    new one is in place."""
+    aside = final.parent / PREVIOUS / final.name
+    if final.exists():
+        aside.parent.mkdir(exist_ok=True)
+        shutil.rmtree(aside, ignore_errors=True)
+        final.rename(aside)
+    new.rename(final)
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def restore_replaced(out: Path) -> None:
+    """Put back an old bag whose replacement never arrived (a run stopped between the moves of `replace_demo`)."""
+    for aside in sorted((out / PREVIOUS).glob("*")):
+        if (out / aside.name).exists():
+            shutil.rmtree(aside)
+        else:
+            aside.rename(out / aside.name)
+    if (out / PREVIOUS).is_dir():
+        (out / PREVIOUS).rmdir()
+
+
 def record(settings: RecordSettings, progress: bool = True) -> list[DemoResult]:
     """Record `settings.demos` successful demos; returns every attempt (kept ones have a path)."""
     from tqdm import tqdm
@@ -292,8 +319,9 @@ def record(settings: RecordSettings, progress: bool = True) -> list[DemoResult]:
 
     out = settings.out
     out.mkdir(parents=True, exist_ok=True)
-    staging = out / ".partial"
+    staging = out / PARTIAL
     shutil.rmtree(staging, ignore_errors=True)  # leftovers of an interrupted run: never bags
+    restore_replaced(out)
     staging.mkdir()
     randomization = RandomizationConfig(object_pose=settings.randomize_object, camera_pose=settings.randomize_camera,
                                         distance_range=settings.camera_distance)
@@ -308,13 +336,11 @@ def record(settings: RecordSettings, progress: bool = True) -> list[DemoResult]:
                 break
             name = f"{settings.task}_seed{seed:04d}"
             final = out / name
-            if final.exists():
-                if not settings.overwrite:
-                    raise CliError(f"{final} already exists (use --overwrite, another --out or --first-seed)")
-                shutil.rmtree(final)
+            if final.exists() and not settings.overwrite:
+                raise CliError(f"{final} already exists (use --overwrite, another --out or --first-seed)")
             result = record_demo(cell, seed, staging / name, settings)
             if result.path is not None:
-                result.path.rename(final)
+                replace_demo(result.path, final)
                 result = DemoResult(seed, final, result.frames, result.duration)
                 kept += 1
                 bar.update()
@@ -323,6 +349,7 @@ def record(settings: RecordSettings, progress: bool = True) -> list[DemoResult]:
         bar.close()
         cell.close()
         shutil.rmtree(staging, ignore_errors=True)
+        restore_replaced(out)
     return results
 
 
@@ -337,7 +364,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--joint-rate", type=float, default=50.0,
                         help="joint states, tool poses and gripper commands per second (default 50)")
     parser.add_argument("--max-attempts", type=int, default=0, help="seeds to try at most (default 3 x demos)")
-    parser.add_argument("--overwrite", action="store_true", help="replace bags of the same seeds in --out")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace bags of the same seeds in --out (each once its new recording is complete)")
     parser.add_argument("--fixed-camera", action="store_true", help="do not randomise the scene camera")
     parser.add_argument("--camera-distance", type=float, nargs=2, default=(1.5, 2.0), metavar=("MIN", "MAX"),
                         help="scene camera distance range in m (default 1.5 2.0, the paper's)")

@@ -1,8 +1,10 @@
-"""`kalm record`: one complete MCAP bag per successful demo, with every topic decodable; no half bags."""
+"""`kalm record`: one complete MCAP bag per successful demo, with every topic decodable; no half bags; an old bag
+replaced (--overwrite) only by a complete new one."""
 
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -98,3 +100,52 @@ def test_existing_bag_is_not_overwritten_by_default(demos: Path, capsys: pytest.
 def test_bad_arguments_are_one_line_errors(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     assert main(["record", "--task", "button-top", "--demos", "0", "--out", str(tmp_path)]) == 2
     assert "--demos must be > 0" in capsys.readouterr().err
+
+
+def _bag_bytes(bag: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(bag.iterdir())}
+
+
+def test_a_recording_that_fails_midway_leaves_the_old_demo_intact(demos: Path, tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "demos"
+    shutil.copytree(demos, out)
+    before = _bag_bytes(out / "button-top_seed0000")
+    calls = {"n": 0}
+    original = recorder.DemoRecorder.__call__
+
+    def fail_midway(self, cell) -> None:
+        calls["n"] += 1
+        if calls["n"] == 500:
+            raise RuntimeError("camera unplugged")
+        original(self, cell)
+
+    monkeypatch.setattr(recorder.DemoRecorder, "__call__", fail_midway)
+    with pytest.raises(RuntimeError, match="camera unplugged"):
+        record(RecordSettings(task="button-top", demos=1, out=out, rate=2.0, overwrite=True), progress=False)
+    assert calls["n"] == 500  # the new recording had started
+    assert sorted(p.name for p in out.iterdir()) == ["button-top_seed0000"]
+    assert _bag_bytes(out / "button-top_seed0000") == before
+
+
+def test_overwrite_replaces_a_demo_once_the_new_one_is_complete(demos: Path, tmp_path: Path) -> None:
+    out = tmp_path / "demos"
+    shutil.copytree(demos, out)
+    before = _bag_bytes(out / "button-top_seed0000")
+    [result] = record(RecordSettings(task="button-top", demos=1, out=out, rate=2.0, overwrite=True), progress=False)
+    assert result.path == out / "button-top_seed0000"
+    assert sorted(p.name for p in out.iterdir()) == ["button-top_seed0000"]  # no .partial, no .previous
+    after = _bag_bytes(result.path)
+    assert after.keys() == before.keys() and after != before  # a new bag (new time stamps), complete
+
+
+def test_an_old_demo_moved_aside_is_put_back_when_its_replacement_never_arrived(tmp_path: Path) -> None:
+    aside = tmp_path / recorder.PREVIOUS / "button-top_seed0003"
+    aside.mkdir(parents=True)
+    (aside / "metadata.yaml").write_text("old")
+    replaced = tmp_path / recorder.PREVIOUS / "button-top_seed0004"  # its new bag did arrive
+    replaced.mkdir()
+    (tmp_path / "button-top_seed0004").mkdir()
+    recorder.restore_replaced(tmp_path)
+    assert (tmp_path / "button-top_seed0003" / "metadata.yaml").read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["button-top_seed0003", "button-top_seed0004"]
