@@ -1,4 +1,6 @@
-"""`kalm distill`: distil task keypoints from recorded demos into a skill directory."""
+"""`kalm distill`: distil task keypoints from recorded demos into a skill directory. A skill already there is
+replaced only with --overwrite (its files are kept as *.bak; a checkpoint trained for the old keypoints then refuses
+to load until `kalm train SKILL --overwrite`)."""
 
 from __future__ import annotations
 
@@ -25,6 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ee-pose-topic", default=None, help="PoseStamped topic; default: forward kinematics")
     parser.add_argument("--base-frame", default=None)
     parser.add_argument("--rounds", type=int, default=4, help="maximum proposal rounds")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a skill already in --out (its files are kept as *.bak)")
 
 
 def _camera_pose(text: str | None):
@@ -52,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     from kalm_perception.demos import DemoError, DemoTopics
     from kalm_perception.pipeline import DistillRequest, distill_skill
+    from kalm_runtime.files import ExistingFileError
 
     overrides = {name: value for name, value in (
         ("color", args.color_topic), ("depth", args.depth_topic), ("camera_info", args.camera_info_topic),
@@ -60,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     request = DistillRequest(task=args.task, demos=list(args.demos), out_dir=Path(args.out), vlm=args.vlm,
                              segmenter=args.segmenter, features=args.features, base_url=args.base_url,
                              topics=replace(DemoTopics(), **overrides), camera_pose=_camera_pose(args.camera_pose),
-                             max_rounds=args.rounds)
+                             max_rounds=args.rounds, overwrite=args.overwrite)
     bar = tqdm(total=100, unit="%", desc="distill", bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}] {postfix}")
 
     def progress(stage: str, value: float, detail: str) -> None:
@@ -70,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         outcome = distill_skill(request, progress)
+    except ExistingFileError as exc:
+        raise CliError(f"{exc}: pass --overwrite to replace the skill (its files are kept as *.bak)") from None
     except (DemoError, ValueError) as exc:
         raise CliError(str(exc)) from None
     finally:

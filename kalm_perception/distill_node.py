@@ -15,6 +15,7 @@ from kalm_perception.demos import DemoError, DemoTopics
 from kalm_perception.distill import Cancelled
 from kalm_perception.pipeline import DistillRequest, distill_skill
 from kalm_runtime import graph_names
+from kalm_runtime.files import ExistingFileError
 from kalm_runtime.node_runtime import declare, run_node
 
 
@@ -23,6 +24,8 @@ class DistillNode(Node):
         super().__init__("kalm_distill")
         p = partial(declare, self, dynamic=True)  # read again for every goal
         p("skills_root", "skills", "where skills go when a goal gives no output_dir")
+        p("overwrite", False, "replace a skill already in a goal's folder (Distill goals have no such field; the "
+                              "previous files are kept as *.bak)")
         p("base_url", "", "OpenAI-compatible endpoint")
         defaults = DemoTopics()  # names inside the demo bags (as recorded), not names on this graph
         p("color_topic", defaults.color, "colour image topic in the demo bags")
@@ -53,7 +56,8 @@ class DistillNode(Node):
         request = DistillRequest(task=goal.task, demos=list(goal.demo_paths), out_dir=out,
                                  vlm=goal.vlm or "offline", segmenter=goal.segmenter or "offline",
                                  features=goal.features or "xfeat",
-                                 base_url=str(self.get_parameter("base_url").value) or None, topics=self._topics())
+                                 base_url=str(self.get_parameter("base_url").value) or None, topics=self._topics(),
+                                 overwrite=bool(self.get_parameter("overwrite").value))
 
         def progress(stage: str, value: float, detail: str) -> None:
             feedback = Distill.Feedback(stage=stage, progress=float(value), detail=detail)
@@ -65,6 +69,11 @@ class DistillNode(Node):
         except Cancelled as exc:
             goal_handle.canceled()
             result.success, result.message = False, str(exc) or "cancelled"
+            return result
+        except ExistingFileError as exc:
+            goal_handle.abort()
+            result.success, result.message = False, (f"{exc}: set {self.get_fully_qualified_name()}'s parameter "
+                                                     "'overwrite' to true to replace it")
             return result
         except (DemoError, ValueError) as exc:
             goal_handle.abort()

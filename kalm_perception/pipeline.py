@@ -1,4 +1,5 @@
-"""distill_skill: demos on disk -> skill directory. Shared by `kalm distill` and the /kalm/distill action."""
+"""distill_skill: demos on disk -> skill directory. Shared by `kalm distill` and the /kalm/distill action, which
+refuse to replace an existing skill's keypoints unless the request says `overwrite` (kalm_perception/skill.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from kalm_perception.distill import DistillationError, DistillConfig, Distiller,
 from kalm_perception.features import FeatureCache, make_descriptor_backend
 from kalm_perception.proposal import Demo, make_proposer
 from kalm_perception.segmentation import make_segmenter
-from kalm_perception.skill import write_report, write_skill
+from kalm_perception.skill import refuse_existing_skill, write_report, write_skill
 
 
 @dataclass
@@ -27,6 +28,7 @@ class DistillRequest:
     topics: DemoTopics = field(default_factory=DemoTopics)
     camera_pose: np.ndarray | None = None
     max_rounds: int = 4
+    overwrite: bool = False  # replace a skill already in out_dir (its files are kept as *.bak)
 
 
 @dataclass
@@ -45,10 +47,12 @@ def make_backends(request: DistillRequest) -> tuple:
 
 
 def distill_skill(request: DistillRequest, progress: Progress | None = None, cancelled=None) -> DistillOutcome:
-    """Read the demos, run Algorithm 1 and write the skill (or, on failure, the report alone)."""
+    """Read the demos, run Algorithm 1 and write the skill (or, on failure, the report alone). A skill already in
+    request.out_dir is an ExistingFileError unless request.overwrite."""
     progress = progress or (lambda stage, value, detail: None)
     if not request.task.strip():
         raise ValueError("the task description is empty")
+    refuse_existing_skill(request.out_dir, request.overwrite)  # before the demos are read: that takes minutes
     backends = make_backends(request)  # first: a bad specification fails before any demo is read
     progress("load_demos", 0.0, f"reading {len(request.demos)} path(s)")
     demos = read_demos(request.demos, request.topics, request.camera_pose,

@@ -6,6 +6,10 @@
                       of the reference view, matches per demo (D,K,3) + found (D,K), reference object cloud
     reference.npz     the seeding RGBD frame (rgb, depth, K, T_world_cam)
     report.md         rounds, kept and rejected candidates with reasons, grid, masks, timings; overlay PNGs
+
+Every file is written atomically (kalm_runtime.files: temporary file + os.replace); the data files and report.md
+keep their previous version as <name>.bak, the overlay PNGs (drawn from them) are replaced without one.
+skill.json is written last. `refuse_existing_skill` is the check before a distillation replaces a skill.
 """
 
 from __future__ import annotations
@@ -24,8 +28,10 @@ from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import KeypointGroups
 from kalm_perception.proposal import Grid, draw_grid, draw_masks
 from kalm_perception.registration.clouds import ObjectCloud
+from kalm_runtime.files import atomic_write, atomic_write_text, refuse_existing
 
 FORMAT_VERSION = 1
+SKILL_FILES = ("keypoints.npz", "skill.json")  # what makes a folder a distilled skill
 
 
 class SkillError(ValueError):
@@ -49,8 +55,23 @@ class Skill:
         return len(self.groups.positions)
 
 
+def refuse_existing_skill(out_dir: Path, overwrite: bool) -> None:
+    """An ExistingFileError naming the skill's keypoint set (or skill.json) when `out_dir` holds a distilled skill
+    and replacing it is not allowed."""
+    for name in SKILL_FILES:
+        refuse_existing(Path(out_dir) / name, overwrite)
+
+
 def _write_png(path: Path, rgb: np.ndarray) -> None:
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    def encode(temporary: Path) -> None:
+        if not cv2.imwrite(str(temporary), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"{path}: the image could not be written")
+
+    atomic_write(path, encode, backup=False)
+
+
+def _write_npz(path: Path, **arrays: np.ndarray) -> None:
+    atomic_write(path, lambda temporary: np.savez_compressed(temporary, **arrays))
 
 
 def _draw_points(rgb: np.ndarray, pixels: np.ndarray, colour: tuple[int, int, int], labels: bool = True) -> np.ndarray:
@@ -78,18 +99,18 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
         for k, match in enumerate(per_demo):
             if match.found:
                 positions[d, k], found[d, k] = match.position, True
-    np.savez_compressed(
+    _write_npz(
         out / "keypoints.npz", positions=result.keypoints, pixels=result.keypoint_pixels, colors=groups.colors,
         neighbours=groups.neighbours, neighbour_colors=groups.neighbour_colors, descriptors=descriptors, fpfh=fpfh,
         match_positions=positions, match_found=found, reference_points=reference.cloud.points,
         reference_colors=reference.cloud.colors, reference_normals=reference.cloud.normals,
         reference_fpfh=reference.cloud.fpfh,
         **({} if reference.cloud.outward is None else {"reference_outward": reference.cloud.outward}))
-    np.savez_compressed(out / "reference.npz", rgb=seed.rgb, depth=seed.depth, K=seed.K, T_world_cam=seed.T_world_cam)
+    _write_npz(out / "reference.npz", rgb=seed.rgb, depth=seed.depth, K=seed.K, T_world_cam=seed.T_world_cam)
     keypoints = [{"id": k, "position": [round(float(x), 5) for x in result.keypoints[k]],
                   "pixel": [int(x) for x in result.keypoint_pixels[k]],
                   "found_in_demos": [bool(x) for x in found[:, k]]} for k in range(len(result.keypoints))]
-    (out / "keypoints.json").write_text(json.dumps({"frame": "world", "keypoints": keypoints}, indent=2))
+    atomic_write_text(out / "keypoints.json", json.dumps({"frame": "world", "keypoints": keypoints}, indent=2))
     metadata = {"format": FORMAT_VERSION, "name": name, "task": result.task,
                 "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "backends": backends,
                 "parameters": parameters, "num_keypoints": len(keypoints), "num_demos": len(frames),
@@ -99,8 +120,8 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
                 "yaw_symmetry": result.yaw_symmetry, "demo_positions": result.demo_positions,
                 "descriptor_dim": int(descriptors.shape[1]),
                 "timings_s": {k: round(v, 3) for k, v in result.timings.items()}, "message": result.message}
-    (out / "skill.json").write_text(json.dumps(metadata, indent=2))
     write_report(out, result, given, grid)
+    atomic_write_text(out / "skill.json", json.dumps(metadata, indent=2))  # last: the skill is complete
     return out
 
 
@@ -139,9 +160,7 @@ def write_report(out: Path, result: DistillResult, frames: list[RGBDFrame], grid
         lines.append("")
     lines += ["## Timings (s)", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {stage} | {seconds:.2f} |" for stage, seconds in result.timings.items()]
-    path = out / "report.md"
-    path.write_text("\n".join(lines) + "\n")
-    return path
+    return atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
 
 
 def _round_lines(out: Path, record: RoundRecord, seed: RGBDFrame, grid: Grid) -> list[str]:

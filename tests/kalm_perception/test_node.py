@@ -268,6 +268,7 @@ def test_distill_action_feedback_result_and_cancel(ros, tmp_path):
         assert progress == sorted(progress) and progress[-1] == pytest.approx(1.0)
 
         feedback.clear()
+        goal.output_dir = str(tmp_path / "skills" / "drawer_again")  # a fresh folder: the first is not replaced
         handle = client.send_goal_and_wait(goal, 30, feedback_callback=lambda f: feedback.append(f.feedback))
         assert handle is not None, "the distill goal was rejected"
         assert wait_for(lambda: any(f.stage == "verify" for f in feedback), 120)
