@@ -5,12 +5,13 @@ from __future__ import annotations
 import itertools
 import time
 
+import numpy as np
 import pytest
 from rclpy.action import ActionServer
 
 from kalm_msgs.action import RunSkill
 from kalm_runtime.action_client import ActionClient
-from tests.ros_harness import RosHarness
+from tests.ros_harness import RosHarness, wait_for
 
 pytestmark = pytest.mark.graph
 
@@ -140,3 +141,43 @@ def test_answered_goals_are_accepted_or_rejected_as_the_server_says(harnesses, a
     assert (handle is not None) == accept
     if accept:
         assert _result(handle).reason == "ran s6"
+
+
+def _heartbeats(server: RosHarness, action: str) -> list[tuple[float, bytes]]:
+    """(receive time, goal id) of every heartbeat on `action`'s heartbeat topic, heard by the server's node."""
+    from unique_identifier_msgs.msg import UUID
+
+    from kalm_runtime.action_client import HEARTBEAT_QOS, heartbeat_topic
+
+    heard: list[tuple[float, bytes]] = []
+    server.node.create_subscription(UUID, heartbeat_topic(action), lambda m: heard.append((time.monotonic(),
+                                                                                              bytes(m.uuid))),
+                                    HEARTBEAT_QOS)
+    return heard
+
+
+def test_a_heartbeat_client_beats_its_goal_id_while_the_goal_runs_and_stops_when_it_ends(harnesses):
+    server, client, action = harnesses
+    _serve(server, action, feedback=True)  # runs 0.4 s
+    heard = _heartbeats(server, action)
+    beating = ActionClient(client.node, RunSkill, action, heartbeat=True)
+    assert beating.wait_for_server(timeout_sec=20)
+    time.sleep(1.0)  # the heartbeat reader and writer match
+    handle = beating.send_goal_and_wait(RunSkill.Goal(skill="s7"), timeout=20.0)
+    assert handle is not None and _result(handle).reason == "ran s7"
+    ended = time.monotonic()
+    assert {goal for _, goal in heard} == {bytes(handle.goal_id.uuid)}
+    stamps = [t for t, _ in heard]
+    assert len(stamps) >= 4 and max(np.diff(stamps)) < 0.25  # 20 Hz, with room for a loaded machine
+    time.sleep(1.0)
+    assert all(t <= ended + 0.5 for t, _ in heard)  # ended with the goal (its terminal status)
+    assert beating._heartbeat.beating == []
+
+
+def test_a_heartbeat_client_stops_beating_a_rejected_goal(harnesses):
+    server, client, action = harnesses
+    _serve(server, action, feedback=False, accept=False)
+    beating = ActionClient(client.node, RunSkill, action, heartbeat=True)
+    assert beating.wait_for_server(timeout_sec=20)
+    assert beating.send_goal_and_wait(RunSkill.Goal(skill="s8"), timeout=20.0) is None
+    assert wait_for(lambda: beating._heartbeat.beating == [], 5)
