@@ -1,10 +1,11 @@
 """kalm_policy: serves kalm/sample_trajectories (kalm_msgs/srv/SampleTrajectories) for a loaded skill.
 
 Loads SKILL_DIR/policy/checkpoint.pt at start (weights only; a missing, unsafe or incompatible checkpoint, or one
-trained for another keypoint set than SKILL_DIR/keypoints.npz, stops the node with one line saying why). A request's keypoints are matched to the skill's by id (ids missing from the request, or sent with
-found = false, are treated as not detected); they must be in `base_frame`, found ones near the cell's workspace box
-(`workspace_lower` / `workspace_upper`, as the planner's), and the candidates come back in it, best first. Bad
-requests are answered with success = false and a message naming the problem.
+trained for another keypoint set than SKILL_DIR/keypoints.npz, stops the node with one line saying why). A
+request's keypoints are matched to the skill's by id (ids missing from the request, or sent with found = false, are
+treated as not detected); they must be in `base_frame`, found ones near the cell's workspace box (`workspace_lower`
+/ `workspace_upper`, as the planner's), and the candidates come back in it, best first. Bad requests are answered
+with success = false and a message naming the problem.
 """
 
 from __future__ import annotations
