@@ -35,5 +35,6 @@ RUN /kalm/.venv/bin/pip install --no-cache-dir --no-deps --no-build-isolation -e
     && . /opt/ros/jazzy/setup.sh && cd ros2_ws && colcon build --event-handlers console_cohesion-
 
 COPY scripts/docker_entrypoint.sh /kalm/entrypoint.sh
+COPY scripts/fastdds.xml /kalm/fastdds.xml
 ENTRYPOINT ["/kalm/entrypoint.sh"]
 CMD ["bash"]

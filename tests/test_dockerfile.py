@@ -41,3 +41,11 @@ def test_copies_every_packaged_python_package():
     copied = {line.split()[1] for line in DOCKERFILE.splitlines() if line.startswith("COPY ")}
     missing = [top for top in packaged_tops() if top not in copied]
     assert not missing, f"pyproject.toml packages {missing}, which the Dockerfile does not copy"
+
+
+def test_the_image_discovers_as_env_sh_does():
+    entrypoint = (ROOT / "scripts" / "docker_entrypoint.sh").read_text()
+    env_sh = (ROOT / "scripts" / "env.sh").read_text()
+    for variable in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE"):
+        assert variable in env_sh and variable in entrypoint, variable
+    assert "COPY scripts/fastdds.xml" in DOCKERFILE
