@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from kalm_cell.graph_watch import GraphWatch, Server
+from kalm_cell.graph_watch import GraphWatch, Server, left, lost_node_in
 from kalm_runtime import graph_names
 from kalm_runtime.action_client import ActionClient
 from kalm_runtime.errors import CliError
@@ -24,6 +24,7 @@ from kalm_runtime.service_call import call_with_resend
 POLL = 0.02
 RESET_TIMEOUT = 60.0  # s for the sim reset (sent again after a third of it without an answer)
 GOAL_TIMEOUT = 30.0  # s for an action server to accept a goal
+REAPPEAR = 5.0  # s a server seen in an earlier trial may take to be discovered again (a node started again)
 # The cell's names whose servers a trial watches: (graph name, is an action). The sim reset only where one runs.
 CELL_NAMES = ((graph_names.RUN_SKILL, True), (graph_names.DETECT_KEYPOINTS, False),
               (graph_names.SAMPLE_TRAJECTORIES, False), (graph_names.CHECK_FEASIBILITY, False),
@@ -72,6 +73,7 @@ class CellClient:
         self._task_state = None
         self.node.create_subscription(TaskState, graph_names.SIM_TASK_STATE, self._on_task_state, 10)
         self.watch = GraphWatch(self.node)
+        self._servers: dict[str, Server] = {}  # the last server seen of each of CELL_NAMES
         self.markers = None  # latest kalm/executive/markers (keypoints, candidates, chosen)
         self.tool_path: list[tuple[float, float, float]] = []  # tool positions during the last trial
         self._subscribe_views()
@@ -117,6 +119,7 @@ class CellClient:
 
     @staticmethod
     def _wait(future, timeout: float, what: str, fault: FaultCheck = lambda: None):
+        """The future's result; a CliError after `timeout` s, `fault()`'s NodeGone meanwhile."""
         deadline = time.monotonic() + timeout
         while not future.done():
             _raise_fault(fault)
@@ -150,9 +153,20 @@ class CellClient:
         return answer["handle"]
 
     def cell_servers(self) -> list[Server]:
-        """The servers of the cell's names (CELL_NAMES) that are on the graph now."""
-        servers = (self.watch.server(self.name(name), action) for name, action in CELL_NAMES)
-        return [server for server in servers if server is not None]
+        """The servers of the cell's names (CELL_NAMES) on the graph now; a `NodeGone` for a name an earlier call saw
+        served that has no server now nor within REAPPEAR s (a node started again may not be discovered yet)."""
+        deadline = time.monotonic() + REAPPEAR
+        while True:
+            found = {name: self.watch.server(self.name(name), action) for name, action in CELL_NAMES}
+            missing = [self._servers[name] for name, server in found.items()
+                       if server is None and name in self._servers]
+            if not missing:
+                break
+            if time.monotonic() > deadline:
+                raise NodeGone(left(missing[0]), node=missing[0].node)
+            time.sleep(0.1)
+        self._servers.update({name: server for name, server in found.items() if server is not None})
+        return [server for server in found.values() if server is not None]
 
     def fault_check(self, also: FaultCheck | None = None) -> FaultCheck:
         """Why the cell lost a node (any of `cell_servers()` now, or `also()`), None while none is lost."""
@@ -212,6 +226,9 @@ class CellClient:
         handle = self._accepted(self.run_skill_client, goal, action, on_feedback, fault)
         try:
             result = self._wait(handle.get_result_async(), timeout, action, fault).result
+            lost = lost_node_in(result.reason)
+            if lost is not None:  # the executive saw the node leave before this client's graph did
+                raise NodeGone(result.reason, node=lost)
         except NodeGone:
             handle.cancel_goal_async()  # the executive, if it is still there, stops the arm
             raise

@@ -8,11 +8,14 @@ participant's lease runs out without an announcement: Fast DDS's default lease i
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 from typing import Any
 
 ACTION_SUFFIX = "/_action/send_goal"  # the service an action server always has
+LEFT = "left the graph: it stopped or crashed"
+LEFT_IN = re.compile(rf"node (\S+) \(serving (?:service|action) \S+\) {re.escape(LEFT)}")
 
 
 @dataclass(frozen=True)
@@ -53,7 +56,7 @@ class GraphWatch:
     def gone(self, server: Server) -> str | None:
         """Why `server` no longer serves, None while it does."""
         if server.node not in self.nodes():
-            return f"node {server.node} (serving {server.kind} {server.name}) left the graph: it stopped or crashed"
+            return left(server)
         if self.node.count_services(server.name + (ACTION_SUFFIX if server.action else "")) == 0:
             return f"{server.kind} {server.name} lost its server {server.node}"
         return None
@@ -81,6 +84,17 @@ class Watcher:
             self._checked = time.monotonic()
             self.lost, self.why = self.watch.first_gone(self.servers) or (None, None)
         return self.why
+
+
+def left(server: Server) -> str:
+    """What `gone` says of a server whose node left the graph (`lost_node_in` reads it back)."""
+    return f"node {server.node} (serving {server.kind} {server.name}) {LEFT}"
+
+
+def lost_node_in(reason: str) -> str | None:
+    """The node a reason built by `left` names (the executive's result passes it on), None in any other reason."""
+    found = LEFT_IN.search(reason)
+    return found.group(1) if found else None
 
 
 def _qualified(name: str, namespace: str) -> str:

@@ -53,3 +53,80 @@ def test_skill_identity_needs_distilled_and_trained_skill(tmp_path):
     (other / "policy" / "checkpoint.pt").write_bytes(b"x")
     with pytest.raises(CliError, match="give --task"):
         skill_identity(other, None)
+
+
+class FakeCell:
+    """The CellClient surface `run_trials` uses: `good` trials, then the policy node is lost."""
+
+    def __init__(self, out, good: int):
+        self.out, self.good, self.trials = out, good, 0
+        self.markers, self.tool_path = None, []
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *_):
+        pass
+
+    def wait_for_graph(self, timeout=120.0, simulator=True):
+        pass
+
+    def reset(self, task, seed, settle=1.0, also=None):
+        pass
+
+    def run_trial(self, skill, seed, dry_run=False, also=None, **_):
+        from kalm_cell.cell_client import NodeGone
+
+        if dry_run:  # the first-frame check
+            return TrialRecord(seed, True, True, "dry run")
+        if self.trials:  # every finished trial is on disk before the next one starts
+            written = json.loads((self.out / "results.json").read_text())["trials"]
+            assert [t["seed"] for t in written] == list(range(1000, 1000 + self.trials))
+        if self.trials == self.good:
+            raise NodeGone("node /kalm_policy (serving service /kalm/sample_trajectories) left the graph: it stopped "
+                           "or crashed", node="/kalm_policy")
+        self.trials += 1
+        return TrialRecord(seed, True, True, "", [0.1, 0.1, 0.1, 1.0], 2.0)
+
+
+def test_a_lost_node_stops_the_run_naming_it_and_keeps_the_finished_trials(tmp_path, monkeypatch):
+    from kalm_cell import cell_client
+    from kalm_cell.run_cli import run_trials
+
+    out = tmp_path / "run"
+    monkeypatch.setattr(cell_client, "CellClient", lambda namespace="": FakeCell(out, good=2))
+    with pytest.raises(CliError, match=r"lost a node: node /kalm_policy .* the 2 finished trial\(s\) are in"):
+        run_trials(tmp_path, "drawer-open", "drawer-open", 5, 1000, False, out, launch=False)
+    results = json.loads((out / "results.json").read_text())
+    assert [t["seed"] for t in results["trials"]] == [1000, 1001] and "/kalm_policy" in results["error"]
+    assert "The run stopped after 2 trial(s):** node /kalm_policy" in (out / "report.md").read_text()
+    assert not [p.name for p in out.iterdir() if ".tmp" in p.name or p.suffix == ".bak"]
+
+
+GRAPH_LOG = """[kalm launch] started kalm_policy (pid 4242) [required]
+[kalm_policy    ] Traceback (most recent call last):
+[kalm_policy    ]   File "kalm_policy/policy.py", line 40, in load
+[kalm_policy    ] RuntimeError: PytorchStreamReader failed reading zip archive: failed finding central directory
+[kalm_planner   ] [INFO] [kalm_planner]: ready
+[kalm launch] kalm_policy exited with code 1
+[kalm launch] required process 'kalm_policy' exited with code 1: stopping all
+"""
+
+
+def test_launch_watch_names_the_exited_node_and_its_error(tmp_path):
+    from kalm_cell.cell_client import NodeGone
+    from kalm_cell.run_cli import LaunchWatch
+
+    log = tmp_path / "graph.log"
+    log.write_text(GRAPH_LOG.split("[kalm launch] kalm_policy exited")[0])
+    watch = LaunchWatch(log, None)
+    assert watch() is None  # still running
+    lost = NodeGone("node /kalm_policy (serving service /kalm/sample_trajectories) left the graph",
+                    node="/kalm_policy")
+    assert watch.explain(lost).endswith("left the graph (kalm_policy logged: RuntimeError: PytorchStreamReader "
+                                        "failed reading zip archive: failed finding central directory)")
+    log.write_text(GRAPH_LOG)
+    fault = watch()
+    assert fault.node == "kalm_policy"
+    assert str(fault) == (f"kalm_policy exited with code 1: RuntimeError: PytorchStreamReader failed reading zip "
+                          f"archive: failed finding central directory (see {log})")
