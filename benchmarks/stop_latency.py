@@ -262,6 +262,8 @@ def franka_bridge_signal(record: Path, domain: int, sig: int, direction: float) 
     try:
         return franka_stop(record, domain, direction, kill=bridge, sig=sig)
     finally:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            bridge.wait(timeout=15.0)  # its own shutdown: a second signal meanwhile would cut it short
         output = stop(bridge)
         if bridge.returncode != 0:
             raise RuntimeError(f"the bridge exited {bridge.returncode} on signal {sig}:\n{output[-4000:]}")
