@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -50,12 +51,14 @@ def launched(tmp_path_factory, ros_module, graph_domain):
         assert process.returncode == 0, output
 
 
-def execute(client, gripper=()) -> ExecuteTrajectory.Result:
+def execute(client, gripper=(), during=None) -> ExecuteTrajectory.Result:
     trajectory = make_trajectory(["a", "b"], np.array([[0.0, 0.0], [0.1, 0.2]]), np.array([0.0, 1.0]))
     goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory), gripper=list(gripper))
     handle = client.send_goal_and_wait(goal, 30)
     assert handle is not None, "the bridge rejected the goal"
     future = handle.get_result_async()
+    if during is not None:
+        during(handle)
     assert wait_for(future.done, timeout=30)
     return future.result().result
 
@@ -77,3 +80,24 @@ def test_a_failure_without_a_reason_still_gets_one(launched):
     result = execute(launched, gripper=[-2.0, -2.0])
     assert not result.success and result.message  # never an empty abort message
     assert "no reason" in result.message
+
+
+def test_the_base_stops_a_goal_whose_client_stops_proving_it_is_alive(launched):
+    def go_silent(handle) -> None:
+        time.sleep(0.5)  # under way
+        launched.end_heartbeat(handle.goal_id)
+
+    started = time.monotonic()
+    result = execute(launched, gripper=[-3.0, -3.0], during=go_silent)
+    assert not result.success
+    assert result.message == "client stopped proving it is alive: no heartbeat for 0.3 s: stopped"
+    assert time.monotonic() - started < 10.0  # not the 30 s the goal asked for
+
+
+def test_the_base_stops_a_cancelled_goal(launched):
+    def cancel(handle) -> None:
+        time.sleep(0.5)
+        handle.cancel_goal_async()
+
+    result = execute(launched, gripper=[-3.0, -3.0], during=cancel)
+    assert not result.success and result.message == "cancelled on request: stopped"
