@@ -210,3 +210,24 @@ def test_killed_executive_leaves_the_sim_arm_at_rest(graph_domain):
         for name, process in running.items():
             output = stop_process(process)
             assert process.returncode in (0, -9), f"{name} exited {process.returncode}:\n{output[-3000:]}"
+
+
+def test_sim_bridge_stopped_mid_motion_brings_the_arm_to_rest_first(graph_domain):
+    from benchmarks.stop_latency import await_line, client_command
+
+    domain = quiet_domain(graph_domain + 19)
+    bridge = start_process(SIM_BRIDGE, domain)
+    client = None
+    try:
+        wait_for_graph(domain, {"sim_bridge": bridge}, [SEND_GOAL])
+        client = start_process(client_command(0, 0.4, 6.0), domain)
+        await_line(client, "EXECUTING")
+        time.sleep(1.0)
+        bridge.send_signal(signal.SIGINT)
+        output, _ = bridge.communicate(timeout=30)
+    finally:
+        for process in (client, bridge):
+            if process is not None:
+                stop_process(process)
+    assert bridge.returncode == 0, output
+    assert "the bridge is shutting down: the arm was brought to rest" in output
