@@ -170,14 +170,15 @@ class LaunchWatch:
         cause = self.cause(self.log.read_text(errors="replace") if self.log.is_file() else "", name)
         return f"{fault}{f' ({name} logged: {cause})' if cause else ''}"
 
-    def cause(self, text: str, name: str) -> str:
-        """The last error-like line node `name` printed (its lines are `[name   ] ...`), or ""."""
-        lines = re.findall(rf"^\[{re.escape(name)}\s*\] (.*)$", text, re.MULTILINE)
-        errors = [line.strip() for line in lines if self.ERROR.fullmatch(line.strip())]
-        return errors[-1] if errors else ""
+    def cause(self, text: str, name: str, or_last: bool = False) -> str:
+        """The last error-like line node `name` printed (its lines are `[name   ] ...`), else its last line if
+        `or_last`, else ""."""
+        lines = [line.strip() for line in re.findall(rf"^\[{re.escape(name)}\s*\] (.*)$", text, re.MULTILINE)]
+        errors = [line for line in lines if self.ERROR.fullmatch(line)]
+        return errors[-1] if errors else lines[-1] if or_last and lines else ""
 
     def _describe(self, text: str, name: str, code: int) -> str:
-        cause = self.cause(text, name)
+        cause = self.cause(text, name, or_last=True)
         return f"{name} exited with code {code}{f': {cause}' if cause else ''} (see {self.log})"
 
 

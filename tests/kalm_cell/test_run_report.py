@@ -130,3 +130,7 @@ def test_launch_watch_names_the_exited_node_and_its_error(tmp_path):
     assert fault.node == "kalm_policy"
     assert str(fault) == (f"kalm_policy exited with code 1: RuntimeError: PytorchStreamReader failed reading zip "
                           f"archive: failed finding central directory (see {log})")
+    log.write_text("[kalm_planner] kalm_planner: parameter planning_time_limit: must be finite, got nan\n"
+                   "[kalm launch] kalm_planner exited with code 2\n")
+    assert str(watch()) == (f"kalm_planner exited with code 2: kalm_planner: parameter planning_time_limit: must be "
+                            f"finite, got nan (see {log})")  # no error-like line: its last one
