@@ -138,7 +138,7 @@ class CellClient:
             try:
                 answer["handle"] = client.send_goal_and_wait(
                     goal, GOAL_TIMEOUT, (lambda f: on_feedback(f.feedback)) if on_feedback else None)
-            except TimeoutError as exc:
+            except Exception as exc:  # TimeoutError; or the node destroyed after a fault ended the wait below
                 answer["error"] = exc
 
         sender = threading.Thread(target=send, name="kalm-cli-goal", daemon=True)
