@@ -129,7 +129,7 @@ class TrajectoryBridge(ABC):
         `heartbeat_wait`)."""
         self.lease = GoalLease(declare(self, "client_lease", 0.3, "s without a heartbeat from the goal's client "
                                        "before its motion is stopped; 0 = no lease (any client, e.g. ros2 action)"))
-        self.heartbeat_wait = declare(self, "heartbeat_wait", 2.0, "s a goal waits for its client's first "
+        self.heartbeat_wait = declare(self, "heartbeat_wait", 5.0, "s a goal waits for its client's first "
                                                                    "heartbeat before it is aborted, unmoved")
         self.heartbeat_topic = self.resolve_topic_name(heartbeat_topic(action_name))
         self.create_subscription(UUID, self.heartbeat_topic, self.lease.heard, HEARTBEAT_QOS,

@@ -70,7 +70,9 @@ def test_a_client_that_stops_its_heartbeat_gets_an_abort_naming_it(sim, ros_modu
     assert client.wait_for_server(timeout_sec=30)
     handle = client.send_goal_and_wait(_slow_goal(sim.latest()[1], delta=-0.4), 30)
     assert handle is not None
-    assert wait_for(lambda: np.abs(sim.latest()[2]).max() > MOVING, 10), "the arm never got under way"
+    result = handle.get_result_async()
+    moving = wait_for(lambda: np.abs(sim.latest()[2]).max() > MOVING or result.done(), 15)
+    assert moving and not result.done(), f"the arm never got under way: {result.done() and result.result()}"
     stopped = time.monotonic()
     client.end_heartbeat(handle.goal_id)
     outcome = _result(handle)

@@ -14,4 +14,4 @@
     camera_calibration_file: ""    # hand-eye calibration YAML (docs/robot.md)
     base_frame: "base"             # robot base frame
     client_lease: 0.3              # s without a heartbeat from a goal's client before its controller goal is cancelled
-    heartbeat_wait: 2.0            # s a goal waits for its client's first heartbeat (then aborted, unmoved)
+    heartbeat_wait: 5.0            # s a goal waits for its client's first heartbeat (then aborted, unmoved)
