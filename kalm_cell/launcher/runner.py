@@ -2,11 +2,14 @@
 
 Shutdown (Ctrl-C / SIGTERM to `kalm launch`, or a required process exiting): SIGINT to every child, then
 SIGTERM after `sigint_timeout`, then SIGKILL after `sigterm_timeout`. A second Ctrl-C skips to the next stage.
+A `kalm launch` that is killed outright (SIGKILL, a test's timeout) takes its children with it: each is started
+with the kernel's parent-death signal set to SIGTERM, so no node outlives its supervisor.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import signal
 import subprocess
@@ -19,6 +22,15 @@ from typing import IO
 from kalm_cell.launcher.description import ProcessSpec
 
 POLL_SECONDS = 0.05
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+_PRCTL = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+
+
+def _die_with_parent() -> None:
+    """In the child between fork and exec: SIGTERM when the supervisor dies. Only a call into libc, looked up
+    before the fork, runs here (anything that takes a lock could deadlock in a child of a threaded parent)."""
+    if _PRCTL is not None:
+        _PRCTL(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 @dataclass
@@ -67,7 +79,7 @@ class Supervisor:
     def _start(self, spec: ProcessSpec, width: int) -> None:
         env = dict(os.environ, PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0")
         process = subprocess.Popen(spec.cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                                   start_new_session=True, text=True, bufsize=1)
+                                   start_new_session=True, text=True, bufsize=1, preexec_fn=_die_with_parent)
         self._processes.append((spec, process))
         self.say(f"started {spec.name} (pid {process.pid}){' [required]' if spec.required else ''}")
         reader = threading.Thread(target=self._relay, args=(spec.name.ljust(width), process), daemon=True)

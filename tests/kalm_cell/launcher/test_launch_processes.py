@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -10,6 +11,8 @@ from pathlib import Path
 
 import pytest
 from rcl_interfaces.srv import GetParameters
+
+from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
 
@@ -113,3 +116,29 @@ def test_process_ignoring_sigint_is_escalated_to_sigterm(tmp_path):
     assert "[stubborn] up" in output
     assert "sending SIGTERM to stubborn" in output and "SIGKILL" not in output
     assert launch.returncode == 0
+
+
+def test_a_killed_launcher_takes_its_children_with_it(tmp_path):
+    pid_file = tmp_path / "child.pid"
+    child = f"import os, time; open('{pid_file}', 'w').write(str(os.getpid())); time.sleep(120)"
+    path = tmp_path / "orphan.launch.yaml"
+    path.write_text(f'launch:\n- executable: {{cmd: "{sys.executable} -c \\"{child}\\"", name: sleeper}}\n')
+    launch = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", str(path)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        assert wait_for(lambda: pid_file.exists() and pid_file.read_text(), timeout=60), "the child never started"
+        pid = int(pid_file.read_text())
+        launch.kill()
+        launch.wait(timeout=10)
+
+        def gone() -> bool:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                return True
+            return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"  # exited, not yet reaped
+
+        assert wait_for(gone, timeout=10), "the child outlived its SIGKILLed launcher"
+    finally:
+        if launch.poll() is None:
+            launch.kill()
