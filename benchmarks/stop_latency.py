@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kalm_runtime.node_runtime import wait_for
+
 ROOT = Path(__file__).resolve().parents[1]
 NODE_BIN = ROOT / "ros2_ws" / "install" / "kalm_bringup" / "lib" / "kalm_bringup"
 ACTION = "/kalm/execute_trajectory"
@@ -94,7 +96,7 @@ class Observer:
             self.states.append((time.monotonic(), np.asarray(msg.position[:7], dtype=float), velocity))
 
     def latest(self, timeout: float = 30.0) -> tuple[float, np.ndarray, np.ndarray]:
-        if not wait(lambda: self.states, timeout):
+        if not wait_for(lambda: self.states, timeout, period=0.02):
             raise RuntimeError(f"no /joint_states within {timeout} s")
         with self._lock:
             return self.states[-1]
@@ -119,15 +121,6 @@ class Observer:
         self._spinner.stop()
         self.node.destroy_node()
         rclpy.shutdown(context=self.context)
-
-
-def wait(predicate, timeout: float, period: float = 0.02) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period)
-    return bool(predicate())
 
 
 def client_command(joint: int, delta: float, duration: float) -> list[str]:
@@ -155,7 +148,7 @@ def run_client(joint: int, delta: float, duration: float) -> int:
     executor = rclpy.executors.MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     SpinThread(executor).start()
-    if not client.wait_for_server(timeout_sec=60) or not wait(lambda: states, 60):
+    if not client.wait_for_server(timeout_sec=60) or not wait_for(lambda: states, 60, period=0.02):
         print("no bridge", flush=True)
         return 1
     index = {n: i for i, n in enumerate(states[-1].name)}
@@ -167,7 +160,7 @@ def run_client(joint: int, delta: float, duration: float) -> int:
     handle = client.send_goal_and_wait(ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory)), 30)
     print("EXECUTING" if handle is not None else "REJECTED", flush=True)
     result = handle.get_result_async() if handle is not None else None
-    wait(lambda: result is not None and result.done(), duration + 30)  # killed long before, normally
+    wait_for(lambda: result is not None and result.done(), duration + 30, period=0.02)  # killed long before, normally
     print(f"RESULT {result.result().result.message if result and result.done() else 'none'}", flush=True)
     return 0
 
@@ -194,7 +187,7 @@ def sim_client_kill(observer: Observer, domain: int, direction: float) -> float:
     client = start(client_command(0, 0.6 * direction, 6.0), domain)
     try:
         await_line(client, "EXECUTING")
-        if not wait(lambda: np.abs(observer.latest()[2]).max() > MOVING, 10):
+        if not wait_for(lambda: np.abs(observer.latest()[2]).max() > MOVING, 10, period=0.02):
             raise RuntimeError("the arm never got under way")
         killed = time.monotonic()
         client.kill()
@@ -224,13 +217,13 @@ def franka_stop(record: Path, domain: int, direction: float, kill: subprocess.Po
     client = start(client_command(0, 0.3 * direction, 6.0), domain)
     try:
         await_line(client, "EXECUTING")
-        if not wait(lambda: any(r["kind"] == "trajectory" for r in records(record)[before:]), 10):
+        if not wait_for(lambda: any(r["kind"] == "trajectory" for r in records(record)[before:]), 10, period=0.02):
             raise RuntimeError("the controller never got the trajectory")
         time.sleep(0.3)
         target = client if kill is None else kill
         sent = time.time()
         target.send_signal(sig)
-        if not wait(lambda: any(r["kind"] == "cancel" for r in records(record)[before:]), 10):
+        if not wait_for(lambda: any(r["kind"] == "cancel" for r in records(record)[before:]), 10, period=0.02):
             raise RuntimeError(f"no cancel reached the controller within 10 s of signal {sig}")
         return next(r["t"] for r in records(record)[before:] if r["kind"] == "cancel") - sent
     finally:

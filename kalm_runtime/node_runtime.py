@@ -157,3 +157,15 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
     if errors:  # surfaced after shutdown
         raise errors[0]
     return 0
+
+
+def wait_for(predicate: Callable[[], Any], timeout: float = 20.0, period: float = 0.05) -> bool:
+    """Poll `predicate` until it is truthy or `timeout` s pass; whether it became truthy."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period)
+    return bool(predicate())

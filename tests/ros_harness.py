@@ -6,7 +6,7 @@ from collections.abc import Iterator
 
 import pytest
 
-from kalm_runtime.node_runtime import SpinThread
+from kalm_runtime.node_runtime import SpinThread, wait_for  # noqa: F401  (wait_for: the tests' poll)
 
 
 class RosHarness:
@@ -113,13 +113,22 @@ def ros_module(graph_domain: int) -> Iterator[RosHarness]:
     harness.close()
 
 
-def wait_for(predicate, timeout: float = 20.0, period: float = 0.05) -> bool:
-    """Poll `predicate` until it is truthy or `timeout` passes; returns whether it became truthy."""
-    import time
+class FakeGoalHandle:
+    """What an execute callback uses of an rclpy ServerGoalHandle, for calling one without a graph."""
 
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(period)
-    return bool(predicate())
+    def __init__(self, request) -> None:
+        self.request = request
+        self.is_cancel_requested = False
+        self.ended = ""
+
+    def publish_feedback(self, _feedback) -> None:
+        pass
+
+    def abort(self) -> None:
+        self.ended = "aborted"
+
+    def succeed(self) -> None:
+        self.ended = "succeeded"
+
+    def canceled(self) -> None:
+        self.ended = "canceled"

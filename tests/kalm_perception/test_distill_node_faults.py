@@ -6,27 +6,7 @@ from __future__ import annotations
 import pytest
 
 from kalm_msgs.action import Distill
-
-
-class FakeGoal:
-    """What the distill node's callback uses of an rclpy ServerGoalHandle."""
-
-    def __init__(self, request) -> None:
-        self.request = request
-        self.is_cancel_requested = False
-        self.ended = ""
-
-    def publish_feedback(self, _feedback) -> None:
-        pass
-
-    def abort(self) -> None:
-        self.ended = "aborted"
-
-    def succeed(self) -> None:
-        self.ended = "succeeded"
-
-    def canceled(self) -> None:
-        self.ended = "canceled"
+from tests.ros_harness import FakeGoalHandle
 
 
 @pytest.fixture
@@ -54,7 +34,7 @@ def test_an_error_during_distillation_aborts_naming_it(distill_node, monkeypatch
         raise error
 
     monkeypatch.setattr(module, "distill_skill", failing)
-    goal = FakeGoal(Distill.Goal(task="open the drawer", demo_paths=[str(tmp_path / "demo")],
+    goal = FakeGoalHandle(Distill.Goal(task="open the drawer", demo_paths=[str(tmp_path / "demo")],
                                  output_dir=str(tmp_path / "skill")))
     result = distill_node._execute(goal)
     assert goal.ended == "aborted" and not result.success

@@ -12,30 +12,10 @@ import pytest
 from kalm_msgs.action import RunSkill
 from kalm_msgs_py.errors import MessageFormatError
 from tests.processes import node_command, start_process, stop_process, wait_for_graph
-from tests.ros_harness import wait_for
+from tests.ros_harness import FakeGoalHandle, wait_for
 
 STANDINS = [sys.executable, "-m", "tests.kalm_cell.executive.standins"]
 
-
-class FakeGoal:
-    """What the executive's callback uses of an rclpy ServerGoalHandle."""
-
-    def __init__(self, request) -> None:
-        self.request = request
-        self.is_cancel_requested = False
-        self.ended = ""
-
-    def publish_feedback(self, _feedback) -> None:
-        pass
-
-    def abort(self) -> None:
-        self.ended = "aborted"
-
-    def succeed(self) -> None:
-        self.ended = "succeeded"
-
-    def canceled(self) -> None:
-        self.ended = "canceled"
 
 
 @pytest.fixture
@@ -58,7 +38,7 @@ def test_an_error_inside_the_callback_aborts_naming_it(executive, monkeypatch):
         raise MessageFormatError("keypoints.keypoints[0].position", "not finite")
 
     monkeypatch.setattr(executive_node.RosBackends, "detect", malformed)
-    goal = FakeGoal(RunSkill.Goal(skill="test-skill", trials=1))
+    goal = FakeGoalHandle(RunSkill.Goal(skill="test-skill", trials=1))
     result = executive._run(goal)
     assert goal.ended == "aborted" and not result.success
     assert result.reason == ("executive error: MessageFormatError: keypoints.keypoints[0].position: not finite")
@@ -69,7 +49,7 @@ def test_a_bug_without_a_message_still_names_its_type(executive, monkeypatch):
     from kalm_cell.executive import node as executive_node
 
     monkeypatch.setattr(executive_node, "run_trial", lambda *_a, **_k: 1 / 0)
-    goal = FakeGoal(RunSkill.Goal(skill="test-skill", trials=1))
+    goal = FakeGoalHandle(RunSkill.Goal(skill="test-skill", trials=1))
     result = executive._run(goal)
     assert goal.ended == "aborted" and result.reason.startswith("executive error: ZeroDivisionError")
 
