@@ -127,7 +127,7 @@ class TrajectoryBridge(ABC):
     def serve_trajectories(self, action_name: str, callback_group: CallbackGroup | None = None) -> ActionServer:
         """Serve ExecuteTrajectory on `action_name` and watch its clients' heartbeats (declares `client_lease` and
         `heartbeat_wait`)."""
-        self.lease = GoalLease(declare(self, "client_lease", 0.3, "s without a heartbeat from the goal's client "
+        self.lease = GoalLease(declare(self, "client_lease", 1.0, "s without a heartbeat from the goal's client "
                                        "before its motion is stopped; 0 = no lease (any client, e.g. ros2 action)"))
         self.heartbeat_wait = declare(self, "heartbeat_wait", 5.0, "s a goal waits for its client's first "
                                                                    "heartbeat before it is aborted, unmoved")
