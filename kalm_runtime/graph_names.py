@@ -15,6 +15,11 @@ COLOR_CAMERA_INFO = "camera/camera/color/camera_info"
 ALIGNED_DEPTH = "camera/camera/aligned_depth_to_color/image_raw"
 ALIGNED_DEPTH_CAMERA_INFO = "camera/camera/aligned_depth_to_color/camera_info"
 CAMERA_POSE = "camera/camera/pose"  # geometry_msgs/PoseStamped: colour optical frame in the robot base frame
+TF_STATIC = "tf_static"  # tf2_msgs/TFMessage (static-TF QoS): BASE_FRAME -> the camera frames below, the same pose
+# the camera frames as realsense2_camera names them (camera_name "camera"; REP 103 optical axes: kalm_msgs_py.frames)
+CAMERA_LINK_FRAME = "camera_link"
+CAMERA_COLOR_OPTICAL_FRAME = "camera_color_optical_frame"  # the frame of CAMERA_POSE, the colour and aligned depth
+CAMERA_DEPTH_OPTICAL_FRAME = "camera_depth_optical_frame"
 WRIST_CAMERA_PREFIX = "wrist_camera/camera"  # the sim bridge's optional wrist camera (same layout, + /pose)
 EXECUTE_TRAJECTORY = "kalm/execute_trajectory"  # kalm_msgs/action/ExecuteTrajectory
 TOOL_POSE = "franka_robot_state_broadcaster/current_pose"  # geometry_msgs/PoseStamped of the tool (franka_ros2)
