@@ -7,6 +7,8 @@ sim:    the kalm_sim_bridge (real time) runs a slow trajectory sent by a client 
 franka: the kalm_franka_bridge (armed) against the fake franka_ros2 (tests/kalm_cell/franka/fake_franka.py);
         seconds from the client's SIGKILL, and from the bridge's own SIGINT and SIGTERM, to the cancel request
         reaching FollowJointTrajectory (the fake records its wall-clock arrival).
+healthy: motions whose client stays alive (camera at 30 Hz, `--load N` busy processes beside): how many run to
+        their end; a lease that stops a live client's motion shows here.
 Prints median and max per case and the load average. The graph tests (tests/graph/test_liveness.py) run one
 repetition of each with generous bounds. Run from the repository root with scripts/env.sh sourced (and, for
 franka, KALM_EXTRA_WORKSPACES=$PWD/tests/fake_franka_ws/install).
@@ -161,7 +163,9 @@ def run_client(joint: int, delta: float, duration: float) -> int:
     print("EXECUTING" if handle is not None else "REJECTED", flush=True)
     result = handle.get_result_async() if handle is not None else None
     wait_for(lambda: result is not None and result.done(), duration + 30, period=0.02)  # killed long before, normally
-    print(f"RESULT {result.result().result.message if result and result.done() else 'none'}", flush=True)
+    answer = result.result().result if result is not None and result.done() else None
+    print(f"RESULT {'succeeded' if answer is not None and answer.success else 'failed'}: "
+          f"{answer.message if answer is not None else 'no result'}", flush=True)
     return 0
 
 
@@ -203,6 +207,35 @@ def sim_bench(domain: int, repetitions: int) -> list[float]:
             return [sim_client_kill(observer, domain, (-1) ** i) for i in range(repetitions)]
         finally:
             observer.close()
+
+
+def busy_load(processes_wanted: int) -> list[subprocess.Popen]:
+    """`processes_wanted` processes that each keep a core busy (Python loops), to load the machine."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(processes_wanted)]
+
+
+def healthy_bench(domain: int, repetitions: int, load: int) -> tuple[int, list[str]]:
+    """Motions whose client stays alive, with the camera at its default 30 Hz and `load` busy processes beside:
+    how many ran to their end, and the messages of those that did not (a false stop says so)."""
+    bridge = SIM_BRIDGE[:-2]  # without "-p camera_rate:=2.0": the default camera
+    loaders = busy_load(load)
+    failures: list[str] = []
+    try:
+        with processes(domain, bridge=bridge):
+            for i in range(repetitions):
+                client = start(client_command(i % 7, 0.2 * (-1) ** i, 3.0), domain)
+                try:
+                    output = client.communicate(timeout=120)[0]
+                finally:
+                    stop(client, signal.SIGKILL)
+                line = next((ln for ln in output.splitlines() if ln.startswith("RESULT")), f"no result:\n{output}")
+                if not line.startswith("RESULT succeeded"):
+                    failures.append(line)
+    finally:
+        for loader in loaders:
+            loader.kill()
+            loader.wait()
+    return repetitions - len(failures), failures
 
 
 def records(path: Path) -> list[dict]:
@@ -270,7 +303,8 @@ def report(name: str, values: list[float]) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repetitions", type=int, default=5)
-    parser.add_argument("--part", choices=("sim", "franka", "all"), default="all")
+    parser.add_argument("--part", choices=("sim", "franka", "healthy", "all"), default="all")
+    parser.add_argument("--load", type=int, default=0, help="busy processes beside the healthy motions")
     parser.add_argument("--domain", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")) % 100 + 101)
     parser.add_argument("--client", nargs=3, type=float, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -285,6 +319,11 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory() as folder:
             for name, values in franka_bench(args.domain, args.repetitions, Path(folder)).items():
                 report(f"franka: {name} -> cancel", values)
+    if args.part in ("healthy", "all"):
+        finished, failures = healthy_bench(args.domain, args.repetitions, args.load)
+        print(f"healthy motions beside {args.load} busy processes: {finished}/{args.repetitions} ran to their end")
+        for failure in failures:
+            print(f"  {failure}")
     print(f"load average after: {os.getloadavg()}")
     return 0
 

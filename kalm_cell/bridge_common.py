@@ -22,7 +22,7 @@ from typing import Any, Literal
 
 import numpy as np
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
-from rclpy.callback_groups import CallbackGroup, MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.callback_groups import CallbackGroup, ReentrantCallbackGroup
 from rclpy.executors import SingleThreadedExecutor
 from unique_identifier_msgs.msg import UUID
 
@@ -30,9 +30,11 @@ from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs_py import MessageFormatError
 from kalm_msgs_py.trajectory import JointTrajectoryData, joint_trajectory_to_data
 from kalm_runtime.action_client import HEARTBEAT_QOS, heartbeat_topic
-from kalm_runtime.node_runtime import declare
+from kalm_runtime.node_runtime import declare, sensor_node
 
 POLL = 0.005  # s between checks while a goal waits for its first heartbeat
+LEASE_TICK = 0.02  # s between judgements of the running goal's lease
+LEASE_CONFIRM = 0.05  # s the heartbeat executor runs past a lease's deadline before the lease is lost
 SHUTDOWN_STOP = 3.0  # s `stop_motions` waits for a running goal to stop (a Franka cancel answer included)
 
 
@@ -71,27 +73,47 @@ class Stop:
 
 class GoalLease:
     """The running goal's lease: it holds while heartbeats carrying the goal's id arrive at most `lease` s apart
-    (`lease` 0: no lease, every goal holds). Thread-safe: heartbeats arrive on the executor, checks come from the
-    goal's thread."""
+    (`lease` 0: no lease, every goal holds).
 
-    def __init__(self, lease: float) -> None:
+    The verdict is reached on the thread that receives the heartbeats (`tick`, from a timer on the same executor),
+    never on the goal's thread: after a stall of the whole bridge process the goal's thread may run before the
+    queued heartbeats are taken, and would read a live client as a dead one. The lease is lost only once the
+    receiving executor has run for `confirm` s past the deadline without a heartbeat. Thread-safe."""
+
+    def __init__(self, lease: float, confirm: float = LEASE_CONFIRM) -> None:
         self.lease = lease
+        self.confirm = confirm
         self._lock = threading.Lock()
         self._goal: bytes | None = None
         self._last: float | None = None  # time.monotonic() of the running goal's latest heartbeat
+        self._overdue_since: float | None = None  # first tick that found the lease past its deadline
+        self._lost = False
 
     def start(self, goal_id: bytes) -> None:
         with self._lock:
-            self._goal, self._last = goal_id, None
+            self._goal, self._last, self._overdue_since, self._lost = goal_id, None, None, False
 
     def end(self) -> None:
         with self._lock:
-            self._goal = self._last = None
+            self._goal = self._last = self._overdue_since = None
+            self._lost = False
 
-    def heard(self, message: UUID) -> None:
+    def heard(self, message: UUID, now: float | None = None) -> None:
         with self._lock:
-            if self._goal is not None and bytes(message.uuid) == self._goal:
-                self._last = time.monotonic()
+            if self._goal is not None and bytes(message.uuid) == self._goal and not self._lost:
+                self._last = time.monotonic() if now is None else now
+                self._overdue_since = None
+
+    def tick(self, now: float | None = None) -> None:
+        """Judge the lease (call periodically from the executor that delivers `heard`)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            if self.lease <= 0 or self._last is None or self._lost or now - self._last <= self.lease:
+                self._overdue_since = None
+                return
+            if self._overdue_since is None:
+                self._overdue_since = now
+            self._lost = now - self._overdue_since >= self.confirm
 
     @property
     def started(self) -> bool:
@@ -102,7 +124,7 @@ class GoalLease:
     def lost(self) -> str | None:
         """Why the lease no longer holds, or None while it does."""
         with self._lock:
-            if self.lease <= 0 or self._last is None or time.monotonic() - self._last <= self.lease:
+            if not self._lost:
                 return None
         return f"client stopped proving it is alive: no heartbeat for {self.lease:.1f} s"
 
@@ -127,13 +149,17 @@ class TrajectoryBridge(ABC):
     def serve_trajectories(self, action_name: str, callback_group: CallbackGroup | None = None) -> ActionServer:
         """Serve ExecuteTrajectory on `action_name` and watch its clients' heartbeats (declares `client_lease` and
         `heartbeat_wait`)."""
-        self.lease = GoalLease(declare(self, "client_lease", 1.0, "s without a heartbeat from the goal's client "
+        self.lease = GoalLease(declare(self, "client_lease", 0.3, "s without a heartbeat from the goal's client "
                                        "before its motion is stopped; 0 = no lease (any client, e.g. ros2 action)"))
         self.heartbeat_wait = declare(self, "heartbeat_wait", 5.0, "s a goal waits for its client's first "
                                                                    "heartbeat before it is aborted, unmoved")
         self.heartbeat_topic = self.resolve_topic_name(heartbeat_topic(action_name))
-        self.create_subscription(UUID, self.heartbeat_topic, self.lease.heard, HEARTBEAT_QOS,
-                                 callback_group=MutuallyExclusiveCallbackGroup())
+        # On a companion node with an executor of its own: a heartbeat must not wait for a free thread of the
+        # executor that runs the execute callback and the goal services (a late heartbeat reads as a dead client).
+        receiver = sensor_node(self)
+        receiver.create_subscription(UUID, self.heartbeat_topic, self.lease.heard, HEARTBEAT_QOS)
+        if self.lease.lease > 0:
+            receiver.create_timer(LEASE_TICK, self.lease.tick)
         self.gate = OneTrajectoryAtATime(self.get_logger())
         return ActionServer(self, ExecuteTrajectory, action_name, execute_callback=self._execute_goal,
                             goal_callback=self.gate.accept, cancel_callback=lambda _: CancelResponse.ACCEPT,

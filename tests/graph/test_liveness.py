@@ -32,7 +32,7 @@ from tests.processes import node_command, start_process, stop_process, wait_for_
 from tests.ros_harness import RosHarness, quiet_domain, wait_for
 
 pytestmark = pytest.mark.graph
-STOPPED_WITHIN = 3.0  # s: the 1 s default lease, plus a margin for loaded cores (benchmarks.stop_latency)
+STOPPED_WITHIN = 2.0  # s: the 0.3 s default lease, plus a wide margin for loaded cores (benchmarks.stop_latency)
 SEND_GOAL = "/kalm/execute_trajectory/_action/send_goal"
 
 
@@ -77,7 +77,7 @@ def test_a_client_that_stops_its_heartbeat_gets_an_abort_naming_it(sim, ros_modu
     client.end_heartbeat(handle.goal_id)
     outcome = _result(handle)
     assert outcome.status == 6  # GoalStatus.ABORTED
-    assert outcome.result.message == ("client stopped proving it is alive: no heartbeat for 1.0 s: the arm was "
+    assert outcome.result.message == ("client stopped proving it is alive: no heartbeat for 0.3 s: the arm was "
                                       "brought to rest")
     assert sim.at_rest_since(stopped) < STOPPED_WITHIN
 

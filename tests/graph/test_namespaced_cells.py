@@ -24,8 +24,8 @@ pytestmark = pytest.mark.graph
 CELLS = ("cell_a", "cell_b")
 # ROS 2's own, shared by every node of a domain whatever its namespace
 GLOBAL_TOPICS = {"/rosout", "/parameter_events"}
-CELL_NODES = {"sim_bridge", "kalm_perception", "kalm_perception_sensors", "kalm_policy", "kalm_planner",
-              "kalm_executive", "kalm_executive_sensors"}
+CELL_NODES = {"sim_bridge", "sim_bridge_sensors", "kalm_perception", "kalm_perception_sensors", "kalm_policy",
+              "kalm_planner", "kalm_executive", "kalm_executive_sensors"}
 CELL_TOPICS = {"/joint_states", "/clock", "/camera/camera/color/image_raw", "/camera/camera/pose",
                "/camera/camera/aligned_depth_to_color/image_raw", "/franka_robot_state_broadcaster/current_pose",
                "/kalm/sim/task_state", "/kalm/perception/markers", "/kalm/executive/markers"}

@@ -90,7 +90,7 @@ def test_the_base_stops_a_goal_whose_client_stops_proving_it_is_alive(launched):
     started = time.monotonic()
     result = execute(launched, gripper=[-3.0, -3.0], during=go_silent)
     assert not result.success
-    assert result.message == "client stopped proving it is alive: no heartbeat for 1.0 s: stopped"
+    assert result.message == "client stopped proving it is alive: no heartbeat for 0.3 s: stopped"
     assert time.monotonic() - started < 10.0  # not the 30 s the goal asked for
 
 

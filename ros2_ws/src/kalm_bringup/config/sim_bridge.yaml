@@ -19,5 +19,5 @@
     base_frame: "base"             # frame of every pose: the robot base (= the sim world)
     camera_frame: "camera_color_optical_frame"
     action_name: "kalm/execute_trajectory"
-    client_lease: 1.0              # s without a heartbeat from a goal's client before the arm is brought to rest
+    client_lease: 0.3              # s without a heartbeat from a goal's client before the arm is brought to rest
     heartbeat_wait: 5.0            # s a goal waits for its client's first heartbeat (then aborted, unmoved)
