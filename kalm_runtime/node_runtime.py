@@ -59,14 +59,17 @@ def _declare_float(node: Any, name: str, default: float, descriptor: Any) -> flo
 
 def sensor_node(owner: Any) -> Any:
     """A companion node `<owner>_sensors` (same namespace) for the owner's high-rate subscriptions; `run_node`
-    spins it on its own SingleThreadedExecutor. It takes no command-line arguments (a `__node:=` remap would give
-    it the owner's name): subscribe it to names the owner resolved (`owner.resolve_topic_name`: the owner's
-    namespace and remaps)."""
+    spins it on its own SingleThreadedExecutor; every call for the same owner returns the same node. It takes no
+    command-line arguments (a `__node:=` remap would give it the owner's name): subscribe it to names the owner
+    resolved (`owner.resolve_topic_name`: the owner's namespace and remaps)."""
     import rclpy
 
+    companions = owner.__dict__.setdefault(SENSOR_NODES, [])
+    if companions:  # one companion per owner: a second would share its name
+        return companions[0]
     node = rclpy.create_node(f"{owner.get_name()}_sensors", namespace=owner.get_namespace(), context=owner.context,
                              use_global_arguments=False, start_parameter_services=False)
-    owner.__dict__.setdefault(SENSOR_NODES, []).append(node)
+    companions.append(node)
     return node
 
 
@@ -114,7 +117,29 @@ class SpinThread:
         return self._thread.is_alive()
 
 
+def wants_help(args: list[str]) -> bool:
+    """Whether the command line asks for help (`-h` / `--help` before any `--ros-args`)."""
+    own = args[1:args.index("--ros-args")] if "--ros-args" in args else args[1:]
+    return "-h" in own or "--help" in own
+
+
+def node_help(make_node: Callable[[], Any], program: str) -> str:
+    """Usage of a node executable: its module's summary and how to pass parameters. Printing it proves the
+    executable's interpreter sees the KALM packages (the node's module is imported by then)."""
+    import os
+
+    module = sys.modules.get(getattr(make_node, "__module__", ""), None)
+    summary = (getattr(module, "__doc__", None) or "a KALM node").strip().split("\n\n")[0]
+    return (f"usage: {os.path.basename(program)} [--ros-args -p NAME:=VALUE ... | --params-file FILE]\n\n{summary}\n\n"
+            "Parameters and their defaults: the node's file in kalm_bringup's share/kalm_bringup/config/, or "
+            "`ros2 param describe <node> <name>` while it runs.")
+
+
 def run_node(make_node: Callable[[], Any], args: list[str] | None = None, threads: int = 4) -> int:
+    argv = sys.argv if args is None else args
+    if wants_help(argv):
+        print(node_help(make_node, argv[0] if argv else "node"))
+        return 0
     import rclpy
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 
@@ -122,7 +147,7 @@ def run_node(make_node: Callable[[], Any], args: list[str] | None = None, thread
 
     configure_blas()
 
-    rclpy.init(args=sys.argv if args is None else args, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+    rclpy.init(args=argv, signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
