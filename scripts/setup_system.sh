@@ -15,6 +15,8 @@ for lib in "${!LIBS[@]}"; do
 done
 command -v cmake >/dev/null || missing+=(cmake)
 command -v g++ >/dev/null || missing+=(g++)
+# tests/test_robot_pc.py builds kalm_bringup with the system interpreter, as apt's colcon does on a robot PC
+/usr/bin/python3 -c "import setuptools" 2>/dev/null || missing+=(python3 python3-setuptools)
 [ ${#missing[@]} -eq 0 ] && exit 0
 echo "setup: installing system packages: ${missing[*]}"
 SUDO=""
