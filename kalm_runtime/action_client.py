@@ -1,4 +1,7 @@
-"""rclpy's ActionClient with the goal/cancel/result race fixed (ros2/rclpy#1123, still present in rclpy 7.1.6).
+"""rclpy's ActionClient with the goal/cancel/result race fixed (ros2/rclpy#1123).
+
+The race is present in the code of the pip wheel ros-jazzy-rclpy 7.1.6, which carries rclpy 7.1.5's action client;
+apt's ros-jazzy-rclpy 7.1.6 includes the upstream fix (ros2/rclpy#1308), and the lock here is then redundant.
 
 rclpy sends a request and only afterwards registers the future that its response completes. When an executor
 spins in another thread (our MultiThreadedExecutor nodes always do), the response can be processed in between:
