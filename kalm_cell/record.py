@@ -13,13 +13,14 @@ a recording that fails or is interrupted leaves the old bag as it was.
 Topics (the names the real cell's drivers use, so the same readers work on both):
 - /camera/camera/color/image_raw (rgb8), /camera/camera/aligned_depth_to_color/image_raw (16UC1 mm), both
   camera_info topics, at --rate Hz (simulation time), the first frame before the arm moves;
-- /camera/camera/pose (PoseStamped, colour optical frame in `base`) with every frame, and /tf_static
-  (base -> camera_color_optical_frame) once;
+- /camera/camera/pose (PoseStamped, colour optical frame in `base`) with every frame, and once on /tf_static the
+  same pose as the sim bridge's tree (base -> camera_link -> ... -> camera_color_optical_frame, realsense2_camera's
+  names: kalm_msgs_py.frames.camera_transforms);
 - /joint_states, /franka_robot_state_broadcaster/current_pose (tool frame), /kalm/demo/gripper (commanded
   opening, std_msgs/Float32, 0 closed .. 1 open) at --joint-rate Hz; /kalm/task (std_msgs/String, task text);
 - evaluation only: /kalm/sim/task_state, /kalm/sim/object_pose, /kalm/sim/keypoints at 10 Hz.
-Messages are built with kalm_msgs_py (rclpy types) and serialised with rclpy; only /tf_static is built with
-rosbags' own types, because tf2_msgs has no pip wheel for rclpy here.
+Messages are built with kalm_msgs_py (rclpy types; tf2_msgs is built in ros2_ws where the distribution lacks it)
+and written with rosbags' serialiser (kalm_msgs_py.bags.serialize_for_bag).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import numpy as np
 from kalm_runtime.errors import CliError
 
 BASE_FRAME = "base"
-CAMERA_FRAME = "camera_color_optical_frame"
+CAMERA_FRAME = "camera_color_optical_frame"  # kalm_runtime.graph_names.CAMERA_COLOR_OPTICAL_FRAME
 COLOR = "/camera/camera/color/image_raw"
 COLOR_INFO = "/camera/camera/color/camera_info"
 DEPTH = "/camera/camera/aligned_depth_to_color/image_raw"
@@ -109,7 +110,7 @@ TOPIC_TYPES: dict[str, tuple[str, bool, int, bool]] = {
 
 
 class DemoBagWriter:
-    """One MCAP rosbag2 with the demo topics; `write` takes rclpy messages, `write_raw` CDR bytes."""
+    """One MCAP rosbag2 with the demo topics; `write` takes rclpy messages."""
 
     def __init__(self, path: Path):
         from rosbags.rosbag2 import StoragePlugin, Writer
@@ -129,9 +130,6 @@ class DemoBagWriter:
         from kalm_msgs_py.bags import serialize_for_bag
 
         self._writer.write(self._connections[topic], stamp_ns, serialize_for_bag(message))
-
-    def write_raw(self, topic: str, data: bytes, stamp_ns: int) -> None:
-        self._writer.write(self._connections[topic], stamp_ns, data)
 
     def close(self) -> None:
         self._writer.close()
@@ -162,9 +160,14 @@ class DemoRecorder:
     def write_once(self) -> None:
         from std_msgs.msg import String
 
-        ns, _ = self.stamp(0.0)
+        from kalm_msgs_py.frames import CameraFrames, camera_transforms
+        from kalm_msgs_py.tf import transforms_to_tf_message
+
+        ns, seconds = self.stamp(0.0)
         self.writer.write(TASK_TEXT, String(data=self.cell.task.text), ns)
-        self.writer.write_raw(TF_STATIC, _tf_static(self.writer.typestore, self.cell.extrinsics("scene"), ns), ns)
+        tree = camera_transforms(self.cell.extrinsics("scene"), BASE_FRAME, CameraFrames.of_color_optical(CAMERA_FRAME),
+                                 seconds)
+        self.writer.write(TF_STATIC, transforms_to_tf_message(tree), ns)
 
     def __call__(self, cell: Any) -> None:
         now = cell.time
@@ -239,25 +242,6 @@ def _pose_stamped(matrix: np.ndarray, stamp: float) -> Any:
     from kalm_msgs_py.stamps import make_header
 
     return PoseStamped(header=make_header(BASE_FRAME, stamp), pose=matrix_to_pose(matrix))
-
-
-def _tf_static(store: Any, camera_pose: np.ndarray, stamp_ns: int) -> bytes:
-    """tf2_msgs/TFMessage base -> camera optical frame, in CDR (rosbags types: no tf2_msgs wheel for rclpy)."""
-    from scipy.spatial.transform import Rotation
-
-    types = store.types
-    Header, Time = types["std_msgs/msg/Header"], types["builtin_interfaces/msg/Time"]
-    x, y, z, w = Rotation.from_matrix(camera_pose[:3, :3]).as_quat()
-    t = camera_pose[:3, 3]
-    transform = types["geometry_msgs/msg/TransformStamped"](
-        header=Header(stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000),
-                      frame_id=BASE_FRAME),
-        child_frame_id=CAMERA_FRAME,
-        transform=types["geometry_msgs/msg/Transform"](
-            translation=types["geometry_msgs/msg/Vector3"](x=float(t[0]), y=float(t[1]), z=float(t[2])),
-            rotation=types["geometry_msgs/msg/Quaternion"](x=float(x), y=float(y), z=float(z), w=float(w))))
-    return bytes(store.serialize_cdr(types["tf2_msgs/msg/TFMessage"](transforms=[transform]),
-                                     "tf2_msgs/msg/TFMessage"))
 
 
 def record_demo(cell: Any, seed: int, partial: Path, settings: RecordSettings) -> DemoResult:

@@ -7,7 +7,7 @@ franka_ros2 names): messages are published as the bag's serialized bytes (no dec
 recorded offset from the bag's first message divided by --rate, on a publisher with the QoS the recording's
 publishers offered (reliable / transient-local only when every recorded publisher offered it, as `ros2 bag
 play` does). Several bags play one after another; --loop repeats them. A topic whose message type has no Python
-package here (e.g. tf2_msgs or franka_msgs under pip ROS) is skipped with a warning naming it.
+package here (e.g. franka_msgs under pip ROS) is skipped with a warning naming it.
 """
 
 from __future__ import annotations

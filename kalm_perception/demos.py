@@ -9,12 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 
-from kalm_perception.geometry import FrameError, RGBDFrame, invert
+from kalm_perception.geometry import FrameError, RGBDFrame
 from kalm_perception.proposal import Demo
 
 FINGER_MAX_WIDTH = 0.08  # Franka Hand, both fingers (m)
@@ -165,33 +164,23 @@ def _ee_path(reader: Any, topics: DemoTopics, bag: Path, franka) -> tuple[np.nda
 
 def _tf_static_pose(reader: Any, topics: DemoTopics, camera_frame: str, bag: Path) -> np.ndarray:
     """base_frame -> camera_frame from the bag's static transforms (any chain through a common root)."""
-    from kalm_msgs_py.poses import pose_to_matrix
+    from kalm_msgs_py.errors import MessageFormatError
+    from kalm_msgs_py.frames import TransformTree
+    from kalm_msgs_py.tf import tf_message_to_transforms
 
     if topics.tf_static not in {c.topic for c in reader.connections}:
         raise DemoError(f"{bag}: no camera extrinsics: the bag has no '{topics.tf_static}' and no camera pose was "
                         f"given (pass the pose of '{camera_frame}' in '{topics.base_frame}')")
-    parents: dict[str, tuple[str, np.ndarray]] = {}
+    tree = TransformTree()
     for _, msg in _messages(reader, topics.tf_static, bag):
-        for transform in msg.transforms:
-            pose = SimpleNamespace(position=transform.transform.translation, orientation=transform.transform.rotation)
-            parents[str(transform.child_frame_id)] = (str(transform.header.frame_id),
-                                                      pose_to_matrix(pose, field=f"{topics.tf_static}.transform"))
-
-    def to_root(frame: str) -> tuple[str, np.ndarray]:
-        T = np.eye(4)
-        seen = set()
-        while frame in parents and frame not in seen:
-            seen.add(frame)
-            parent, T_parent_child = parents[frame]
-            T = T_parent_child @ T
-            frame = parent
-        return frame, T
-
-    root_cam, T_root_cam = to_root(camera_frame)
-    root_base, T_root_base = to_root(topics.base_frame)
-    if root_cam != root_base:
+        try:
+            tree.add(tf_message_to_transforms(msg, topics.tf_static))
+        except MessageFormatError as exc:
+            raise DemoError(f"{bag}: {exc}") from None
+    found = tree.lookup(topics.base_frame, camera_frame)
+    if found is None:
         raise DemoError(f"{bag}: '{topics.tf_static}' has no chain from '{topics.base_frame}' to '{camera_frame}'")
-    return invert(T_root_base) @ T_root_cam
+    return found.matrix
 
 
 def read_demos(specs: list[str | Path], topics: DemoTopics | None = None, camera_pose: np.ndarray | None = None,

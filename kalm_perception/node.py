@@ -2,7 +2,12 @@
 
 Subscribes colour, aligned depth and camera_info (sensor-data QoS) and pairs them by approximate time (nearest
 stamps within `sync_slop`; message_filters is not available from pip). The camera pose comes from the request,
-or from the `camera_pose` parameter when `use_latest` is set (a static, calibrated camera).
+or, when `use_latest` is set, from the graph: from /tf_static when it carries a chain `base_frame` -> `camera_frame`
+(the sim bridge publishes one; realsense2_camera's camera_link -> optical frames plus a base -> camera_link calibration
+make one too), else from the PoseStamped on camera/camera/pose, else from the `camera_pose` parameter (a static,
+calibrated camera that nobody publishes). A PoseStamped newer than the TF chain wins (a camera that just moved, whose
+/tf_static is still on its way). The node logs which source it uses whenever that changes. tf2_ros has no pip wheel,
+so /tf_static is subscribed directly and chains are composed by kalm_msgs_py.frames.TransformTree.
 """
 
 from __future__ import annotations
@@ -21,22 +26,25 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
+from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker, MarkerArray
 
 from kalm_msgs.srv import DetectKeypoints
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError
+from kalm_msgs_py.frames import TransformTree
 from kalm_msgs_py.image import array_to_image, color_to_rgb, depth_to_metres
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg
 from kalm_msgs_py.poses import matrix_to_pose, pose_to_matrix, xyz_quaternion_to_matrix
 from kalm_msgs_py.stamps import time_to_seconds
+from kalm_msgs_py.tf import transform_stamped_to_transform
 from kalm_perception.detect import Detection, KeypointDetector
 from kalm_perception.geometry import FrameError, RGBDFrame
 from kalm_perception.proposal import ProposalError, make_locator
 from kalm_perception.registration.config import RegistrationConfig, WindowConfig
 from kalm_runtime import graph_names
 from kalm_runtime.node_runtime import declare, run_node, sensor_node
-from kalm_runtime.qos import camera_qos
+from kalm_runtime.qos import STATIC_TF_LISTENER, camera_qos
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
@@ -65,6 +73,11 @@ class PerceptionNode(Node):
             "camera_pose_topic", graph_names.CAMERA_POSE,
             "PoseStamped of the optical frame in base_frame (latched; bridges publish it); overrides camera_pose "
             "once received"))
+        self.tf_static_topic = self.resolve_topic_name(p(
+            "tf_static_topic", graph_names.TF_STATIC,
+            "static transforms; a chain base_frame -> camera_frame there is the camera pose (over camera_pose_topic)"))
+        self.camera_frame = p("camera_frame", graph_names.CAMERA_COLOR_OPTICAL_FRAME,
+                              "the colour image's optical frame, looked up in tf_static_topic")
         self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame: frame of the keypoint positions")
         p("sync_slop", 0.05, "max colour/depth stamp difference (s)", dynamic=True)
         p("frame_wait", 10.0, "s a detection waits for the camera's first frames and its pose", dynamic=True)
@@ -90,10 +103,14 @@ class PerceptionNode(Node):
         self._info = None
         self._fixed_camera_pose = (None if fixed_pose is None
                                    else xyz_quaternion_to_matrix(fixed_pose, "parameter camera_pose"))
-        self._camera_pose: np.ndarray | None = None
-        self._camera_pose_stamp = -np.inf
+        self._topic_pose: tuple[np.ndarray, float] | None = None  # (pose, stamp) from camera_pose_topic
+        self._tf_pose: tuple[np.ndarray, float] | None = None  # (pose, stamp) of the chain on tf_static_topic
+        self._tree = TransformTree()
+        self._pose_source = ""  # logged when it changes
         self._waited_for_pose = False
         self.create_subscription(PoseStamped, self.camera_pose_topic, self._on_camera_pose, LATCHED,
+                                 callback_group=ReentrantCallbackGroup())
+        self.create_subscription(TFMessage, self.tf_static_topic, self._on_tf_static, STATIC_TF_LISTENER,
                                  callback_group=ReentrantCallbackGroup())
         images = camera_qos(reliability)
         sensors = sensor_node(self)  # its own executor: frames keep arriving while a detection waits for them
@@ -129,7 +146,40 @@ class PerceptionNode(Node):
     def _on_camera_pose(self, msg: PoseStamped) -> None:
         pose = pose_to_matrix(msg.pose, self.camera_pose_topic)
         with self._lock:
-            self._camera_pose, self._camera_pose_stamp = pose, time_to_seconds(msg.header.stamp)
+            self._topic_pose = pose, time_to_seconds(msg.header.stamp)
+        self._log_pose_source()
+
+    def _on_tf_static(self, msg: TFMessage) -> None:
+        transforms = []
+        for i, stamped in enumerate(msg.transforms):
+            try:
+                transforms.append(transform_stamped_to_transform(stamped, f"{self.tf_static_topic}.transforms[{i}]"))
+            except MessageFormatError as exc:
+                self.get_logger().warning(f"ignored: {exc}")
+        with self._lock:
+            self._tree.add(transforms)
+            found = self._tree.lookup(self.base_frame, self.camera_frame)
+            if found is not None:
+                self._tf_pose = found.matrix, found.stamp
+        self._log_pose_source()
+
+    def _camera_pose(self) -> tuple[np.ndarray, float, str] | None:
+        """(pose, stamp, source) of the camera now: the TF chain unless the PoseStamped is newer; None if neither
+        has come (the caller falls back to the camera_pose parameter). Call with the lock held."""
+        tf, topic = self._tf_pose, self._topic_pose
+        if tf is not None and (topic is None or tf[1] >= topic[1]):
+            return tf[0], tf[1], f"{self.tf_static_topic} ({self.base_frame} -> {self.camera_frame})"
+        if topic is not None:
+            return topic[0], topic[1], f"{self.camera_pose_topic} (PoseStamped)"
+        return None
+
+    def _log_pose_source(self) -> None:
+        with self._lock:
+            current = self._camera_pose()
+        source = "" if current is None else current[2]
+        if source != self._pose_source:
+            self._pose_source = source
+            self.get_logger().info(f"camera pose from {source}")
 
     def _latest_pair(self):
         """(colour, depth, camera pose or None): the newest pair whose colour and depth are both stamped no earlier
@@ -137,14 +187,15 @@ class PerceptionNode(Node):
         to its old pose), or None."""
         slop = float(self.get_parameter("sync_slop").value)
         with self._lock:
-            since = self._camera_pose_stamp
+            current = self._camera_pose()
+            pose, since = (None, -np.inf) if current is None else current[:2]
             depths = [item for item in self._depths if item[0] >= since]
             for stamp, color in reversed(self._colors):
                 if stamp < since:
                     continue
                 depth = nearest(depths, stamp, slop)
                 if depth is not None:
-                    return color, depth[1], self._camera_pose
+                    return color, depth[1], pose
         return None
 
     def _wait_for_frames(self):
@@ -155,8 +206,9 @@ class PerceptionNode(Node):
         while True:
             pair = self._latest_pair()
             # With a fixed camera_pose the topic still wins when it is published: wait for it once only.
-            pose_ready = self._camera_pose is not None or (self._fixed_camera_pose is not None
-                                                            and self._waited_for_pose)
+            with self._lock:
+                posed = self._camera_pose() is not None
+            pose_ready = posed or (self._fixed_camera_pose is not None and self._waited_for_pose)
             if (pair is not None and self._info is not None and pose_ready) or time.monotonic() >= deadline:
                 self._waited_for_pose = True
                 return pair
@@ -200,9 +252,11 @@ class PerceptionNode(Node):
     def _frame(self, request) -> tuple[RGBDFrame, Image, Image, CameraInfo]:
         if request.use_latest:
             pair = self._wait_for_frames()
-            if pair is None and self._colors and np.isfinite(self._camera_pose_stamp):
+            with self._lock:
+                current = self._camera_pose()
+            if pair is None and self._colors and current is not None:
                 raise LookupError(f"no colour + depth frame taken since the camera pose on "
-                                  f"{self.camera_pose_topic} changed (stamp {self._camera_pose_stamp:.3f} s)")
+                                  f"{current[2]} changed (stamp {current[1]:.3f} s)")
             if pair is None or self._info is None:
                 raise LookupError("no synchronised colour + depth + camera_info received yet on "
                                   f"{self.color_topic}, {self.depth_topic}, "
@@ -211,8 +265,9 @@ class PerceptionNode(Node):
             info = self._info
             pose = pose if pose is not None else self._fixed_camera_pose
             if pose is None:
-                raise LookupError(f"no camera pose: nothing received on {self.camera_pose_topic} (a "
-                                  "bridge publishes it, from the hand-eye calibration) and the camera_pose "
+                raise LookupError(f"no camera pose: no {self.base_frame} -> {self.camera_frame} on "
+                                  f"{self.tf_static_topic}, nothing received on {self.camera_pose_topic} (a "
+                                  "bridge publishes both, from the hand-eye calibration) and the camera_pose "
                                   "parameter is not set")
         else:
             color, depth, info = request.color, request.depth, request.camera_info

@@ -1,4 +1,4 @@
-"""QoS of the camera streams, shared by every node that publishes or reads them.
+"""QoS of the camera streams and of static transforms, shared by every node that publishes or reads them.
 
 realsense2_camera publishes images and camera_info with SYSTEM_DEFAULT QoS, which Fast DDS makes reliable. A
 best-effort reader of 640x480 frames (0.6-0.9 MB, sent in many fragments) loses most of them: 9.6 of 30 frames
@@ -9,7 +9,7 @@ match a best-effort writer, and then receives nothing).
 
 from __future__ import annotations
 
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 CAMERA_RELIABILITIES = ("reliable", "best_effort")
 
@@ -20,3 +20,11 @@ def camera_qos(reliability: str = "reliable", depth: int = 2) -> QoSProfile:
         raise ValueError(f"camera reliability '{reliability}': expected one of {', '.join(CAMERA_RELIABILITIES)}")
     policy = ReliabilityPolicy.RELIABLE if reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=policy)
+
+
+# Static transforms (tf2_ros's StaticBroadcasterQoS / StaticListenerQoS): the last message of each publisher stays
+# with it for late joiners; a listener keeps up to 100 so that several publishers' latched messages all arrive.
+STATIC_TF_PUBLISHER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+STATIC_TF_LISTENER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                                durability=DurabilityPolicy.TRANSIENT_LOCAL)

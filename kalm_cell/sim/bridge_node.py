@@ -7,7 +7,9 @@ Publishes (stamps in simulation time, also on /clock):
   /camera/camera/aligned_depth_to_color/image_raw (16UC1 mm) and .../aligned_depth_to_color/camera_info,
   as realsense2_camera does with align_depth.enable:=true (reliable, keep last 2: kalm_runtime.qos);
 - /camera/camera/pose (geometry_msgs/PoseStamped, latched): the colour optical frame in the robot base frame,
-  re-published after every reset (the scene camera only moves on reset);
+  re-published after every reset (the scene camera only moves on reset), and the same pose on /tf_static
+  (tf2_msgs/TFMessage, static-TF QoS): base -> camera_link -> camera_{color,depth}_frame ->
+  camera_{color,depth}_optical_frame, realsense2_camera's tree (kalm_msgs_py.frames.camera_transforms);
 - optionally the wrist camera on /wrist_camera/camera/... (its pose changes every frame, sensor-data QoS);
 - /franka_robot_state_broadcaster/current_pose (PoseStamped, best effort as franka_ros2): the tool frame;
 - evaluation only: /kalm/sim/task_state (kalm_msgs/TaskState; `success` = the task's check has held at some
@@ -32,6 +34,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
+from tf2_msgs.msg import TFMessage
 
 from kalm_cell.bridge_common import Outcome, TrajectoryBridge
 from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
@@ -45,16 +48,18 @@ from kalm_msgs.msg import KeypointSet as KeypointSetMsg
 from kalm_msgs.msg import TaskState
 from kalm_msgs.srv import ResetCell
 from kalm_msgs_py.camera import Intrinsics, intrinsics_to_camera_info
+from kalm_msgs_py.frames import CameraFrames, camera_transforms
 from kalm_msgs_py.image import array_to_image, metres_to_depth_image
 from kalm_msgs_py.joints import data_to_joint_state
 from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg
 from kalm_msgs_py.poses import matrix_to_pose
 from kalm_msgs_py.stamps import make_header, seconds_to_time
+from kalm_msgs_py.tf import transforms_to_tf_message
 from kalm_msgs_py.trajectory import JointTrajectoryData
 from kalm_planner.description import FrankaDescription
 from kalm_runtime import graph_names
 from kalm_runtime.node_runtime import declare, run_node
-from kalm_runtime.qos import camera_qos
+from kalm_runtime.qos import STATIC_TF_PUBLISHER, camera_qos
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 BEST_EFFORT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -110,7 +115,9 @@ class SimBridgeNode(TrajectoryBridge, Node):
             wrist_camera=p("wrist_camera", False, "also render and publish the wrist camera"),
             cell=CellConfig(description=description, randomization=randomization))
         self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame (the sim world): of every pose")
-        camera_frame = p("camera_frame", "camera_color_optical_frame", "scene camera optical frame")
+        camera_frame = p("camera_frame", graph_names.CAMERA_COLOR_OPTICAL_FRAME,
+                         "scene camera colour optical frame, <camera name>_color_optical_frame (names its TF tree)")
+        self.camera_frames = CameraFrames.of_color_optical(camera_frame)
         action_name = p("action_name", graph_names.EXECUTE_TRAJECTORY, "the ExecuteTrajectory action served")
         self.joint_names = list(description.joint_names) + [f"{variant}_finger_joint1", f"{variant}_finger_joint2"]
         self.arm_joint_names = list(description.joint_names)
@@ -123,6 +130,7 @@ class SimBridgeNode(TrajectoryBridge, Node):
         self._tool = self.create_publisher(PoseStamped, graph_names.TOOL_POSE, BEST_EFFORT)
         self._scene = CameraPublishers(self, graph_names.CAMERA_PREFIX, camera_frame)
         self._camera_pose = self.create_publisher(PoseStamped, graph_names.CAMERA_POSE, LATCHED)
+        self._tf_static = self.create_publisher(TFMessage, graph_names.TF_STATIC, STATIC_TF_PUBLISHER)
         self._wrist = CameraPublishers(self, WRIST_PREFIX, "wrist_camera_color_optical_frame")
         self._wrist_pose = self.create_publisher(PoseStamped, f"{WRIST_PREFIX}/pose", qos_profile_sensor_data)
         self._task_state = self.create_publisher(TaskState, graph_names.SIM_TASK_STATE, 10)
@@ -179,6 +187,8 @@ class SimBridgeNode(TrajectoryBridge, Node):
             # reset still sit in the outbox, so a flag set by the reset would send their (old) pose instead.
             extrinsics = out.scene_frame.extrinsics
             if self._published_camera is None or not np.array_equal(extrinsics, self._published_camera):
+                self._tf_static.publish(transforms_to_tf_message(
+                    camera_transforms(extrinsics, self.base_frame, self.camera_frames, stamp), "camera tf"))
                 self._camera_pose.publish(self._pose(extrinsics, stamp, self.base_frame))
                 self._published_camera = extrinsics.copy()
         if out.wrist_frame is not None:

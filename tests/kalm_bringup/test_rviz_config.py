@@ -55,3 +55,14 @@ def test_every_rviz_topic_is_published_by_a_launched_node():
 def test_the_rviz_config_is_installed_with_the_package():
     installed = package_share("kalm_bringup") / "rviz" / RVIZ.name
     assert installed.read_text() == RVIZ.read_text()
+
+
+def test_the_rviz_config_shows_tf_and_the_robot_model():
+    """TF (the bridges' base -> camera frames on /tf_static) and the robot model from /robot_description, which
+    franka_bringup's robot_state_publisher latches (transient local); the sim cell publishes no description."""
+    displays = {d["Class"]: d for d in yaml.safe_load(RVIZ.read_text())["Visualization Manager"]["Displays"]}
+    assert displays["rviz_default_plugins/TF"]["Enabled"]
+    robot = displays["rviz_default_plugins/RobotModel"]
+    assert robot["Description Source"] == "Topic"
+    assert robot["Description Topic"]["Value"] == "/robot_description"
+    assert robot["Description Topic"]["Durability Policy"] == "Transient Local"

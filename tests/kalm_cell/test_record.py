@@ -15,9 +15,11 @@ from kalm_cell.cli import main
 from kalm_cell.record import RecordSettings, record
 from kalm_msgs_py.bags import open_bag
 from kalm_msgs_py.camera import camera_info_to_intrinsics
+from kalm_msgs_py.frames import TransformTree
 from kalm_msgs_py.image import color_to_rgb, depth_to_metres
 from kalm_msgs_py.joints import joint_state_to_data
 from kalm_msgs_py.poses import pose_to_matrix
+from kalm_msgs_py.tf import tf_message_to_transforms
 from kalm_planner.description import FR3_JOINT_NAMES
 
 
@@ -61,10 +63,11 @@ def test_every_topic_decodes_with_consistent_content(demos: Path) -> None:
     gripper = [m.data for _, m in messages[recorder.GRIPPER]]
     assert min(gripper) == 0.0  # the button is pressed with closed fingers
     camera = pose_to_matrix(messages[recorder.CAMERA_POSE][0][1].pose)
-    tf = messages[recorder.TF_STATIC][0][1].transforms[0]
-    assert tf.header.frame_id == "base" and tf.child_frame_id == "camera_color_optical_frame"
-    assert camera[:3, 3] == pytest.approx([tf.transform.translation.x, tf.transform.translation.y,
-                                           tf.transform.translation.z])
+    tf = messages[recorder.TF_STATIC][0][1].transforms  # the sim bridge's tree: base -> camera_link -> ...
+    assert (tf[0].header.frame_id, tf[0].child_frame_id) == ("base", "camera_link")
+    optical = TransformTree(tf_message_to_transforms(messages[recorder.TF_STATIC][0][1])).lookup(
+        "base", "camera_color_optical_frame")
+    assert np.allclose(optical.matrix, camera, atol=1e-6)
 
 
 def test_the_perception_demo_reader_reads_the_bag(demos: Path) -> None:

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from geometry_msgs.msg import PoseStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
@@ -201,6 +202,50 @@ def test_latest_frame_takes_its_pose_from_the_topic_or_the_camera_pose_parameter
         assert_found_near(response, transform_points(pose, keypoints))
     finally:
         stop(process)
+
+
+def test_latest_frame_takes_its_pose_from_tf_static_when_it_carries_the_camera(ros, skill_dir):
+    """The PoseStamped serves while /tf_static has no base -> camera_color_optical_frame; once it has (here, as on a
+    real cell: a calibration's base -> camera_link and realsense2_camera's camera_link -> optical frames, from two
+    publishers), TF wins over a PoseStamped of the same stamp, and the log says which source is used."""
+    import time
+
+    from tf2_msgs.msg import TFMessage
+
+    from kalm_msgs_py.frames import camera_transforms
+    from kalm_msgs_py.stamps import make_header
+    from kalm_msgs_py.tf import transforms_to_tf_message
+    from kalm_runtime.qos import STATIC_TF_PUBLISHER
+
+    directory, keypoints = skill_dir
+    pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
+    publishers = CameraPublishers(ros, request_for(pose, camera))
+    calibration, driver = (ros.node.create_publisher(TFMessage, "/tf_static", STATIC_TF_PUBLISHER) for _ in range(2))
+    latest = DetectKeypoints.Request(skill="drawer", use_latest=True)
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "frame_wait:=5.0")
+    try:
+        assert wait_for(lambda: publishers.subscribed() and calibration.get_subscription_count() > 0, 30)
+        publishers.publish_pose(1.0)
+        publishers.publish_frame(1.5)
+        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", latest, 60, appear_timeout=30)
+        assert response.success, response.message
+        assert np.allclose(pose_to_matrix(response.camera_pose), camera, atol=1e-6)
+
+        wrong = orbit(-100, 40)  # a PoseStamped that disagrees: TF must win the tie
+        publishers.pose.publish(PoseStamped(header=make_header("base", 2.0), pose=matrix_to_pose(wrong)))
+        tree = camera_transforms(camera, "base", stamp=2.0)
+        calibration.publish(transforms_to_tf_message(tree[:1]))  # base -> camera_link
+        driver.publish(transforms_to_tf_message(tree[1:]))  # camera_link -> ... -> optical frames
+        time.sleep(1.0)
+        publishers.publish_frame(3.0)
+        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", latest, 60)
+        assert response.success, response.message
+        assert np.allclose(pose_to_matrix(response.camera_pose), camera, atol=1e-6)
+        assert_found_near(response, transform_points(pose, keypoints))
+    finally:
+        output = stop(process)
+    assert "camera pose from /camera/camera/pose (PoseStamped)" in output
+    assert "camera pose from /tf_static (base -> camera_color_optical_frame)" in output
 
 
 def test_a_malformed_camera_pose_parameter_stops_the_node_naming_it(skill_dir):

@@ -11,6 +11,7 @@
     # camera_pose: [x, y, z, qx, qy, qz, qw]  # optical frame in base_frame, for a fixed camera whose pose no
     #                                        # bridge publishes on camera_pose_topic (unset: wait for the topic)
     base_frame: "base"                # robot base frame: of the keypoint positions
+    camera_frame: "camera_color_optical_frame"  # its pose: base_frame -> it on tf_static, else camera_pose_topic
     sync_slop: 0.05                   # s between colour and depth stamps
     frame_wait: 10.0                  # s a detection waits for the camera's first frames and its pose
     vlm: "offline"                    # or openai:<model>: ask the VLM where the task object is in each view
