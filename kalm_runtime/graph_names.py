@@ -46,7 +46,8 @@ SIM_KEYPOINTS = "kalm/sim/keypoints"  # kalm_msgs/msg/KeypointSet: the object's 
 
 # franka_ros2 (the real cell's controllers)
 FRANKA_ARM_CONTROLLER = "fr3_arm_controller/follow_joint_trajectory"  # control_msgs/action/FollowJointTrajectory
-FRANKA_GRIPPER_PREFIX = "fr3_gripper"  # + /move, /grasp, /homing (franka_msgs/action/*)
+FRANKA_GRIPPER_PREFIX = "franka_gripper"  # the franka_gripper node: + /move, /grasp, /homing (franka_msgs/action/*)
+FRANKA_ERROR_RECOVERY = "action_server/error_recovery"  # franka_msgs/action/ErrorRecovery (franka_hardware)
 
 # the robot base frame: every pose on the graph is in it (every node's `base_frame` parameter defaults to it)
 BASE_FRAME = "base"

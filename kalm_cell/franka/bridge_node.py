@@ -8,6 +8,12 @@ the FollowJointTrajectory controller and the gripper steps to franka_msgs Move /
 client's lost lease (no heartbeat) and this bridge's shutdown (SIGINT / SIGTERM) all cancel the running controller
 or gripper goal and wait, at most `server_timeout` s, for the cancel answer (the arm stops); a controller that
 aborts or is preempted fails our goal with its reason.
+
+An aborted arm goal (on the real robot: a reflex, after which franka_hardware deactivates itself and its
+controllers) faults the bridge. With `error_recovery:=true` it calls franka_ros2's ErrorRecovery action at once and
+says in the failed goal's message what the controller reported and how the recovery went; until a recovery
+succeeds (retried at each new goal) every goal is refused unmoved. With `error_recovery:=false` the fault lasts
+until the bridge is restarted. The bridge never resumes the aborted goal.
 """
 
 from __future__ import annotations
@@ -19,9 +25,10 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from action_msgs.msg import GoalStatus
 from action_msgs.srv import CancelGoal
 from control_msgs.action import FollowJointTrajectory
-from franka_msgs.action import Grasp, Move
+from franka_msgs.action import ErrorRecovery, Grasp, Move
 from geometry_msgs.msg import Point, PoseStamped
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -47,6 +54,7 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability
 JOINT_STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 POLL = 0.01
 GRIPPER_TIMEOUT = 10.0  # s for a gripper move or grasp
+RECOVERY_TIMEOUT = 10.0  # s for franka_ros2's ErrorRecovery (libfranka's automaticErrorRecovery)
 
 
 class StepFailed(Exception):
@@ -63,6 +71,10 @@ class FrankaBridge(TrajectoryBridge, Node):
         self.controller_name = p("arm_controller_action", graph_names.FRANKA_ARM_CONTROLLER,
                                  "FollowJointTrajectory action of the arm controller")
         prefix = p("gripper_prefix", graph_names.FRANKA_GRIPPER_PREFIX, "franka gripper action prefix")
+        self.error_recovery = p("error_recovery", True, "after an aborted arm goal (a reflex) call ErrorRecovery; "
+                                                        "false: refuse every goal until restarted")
+        self.recovery_name = p("error_recovery_action", graph_names.FRANKA_ERROR_RECOVERY,
+                               "franka_ros2's ErrorRecovery action (franka_hardware's action_server)")
         self.finger_joint = p("finger_joint", "fr3_finger_joint1", "finger joint on joint_states (gripper state)")
         joint_topic = self.resolve_topic_name(p("joint_states_topic", graph_names.JOINT_STATES,
                                                 "where franka_ros2 publishes joints (relayed to joint_states)"))
@@ -83,6 +95,7 @@ class FrankaBridge(TrajectoryBridge, Node):
         self._state_lock = threading.Lock()
         self._joint_state: tuple[np.ndarray, float] | None = None  # URDF-order positions, receive time
         self._gripper_open: bool | None = None
+        self._fault: str | None = None  # the arm abort no ErrorRecovery has cleared yet (goals are refused)
         sensor_node(self).create_subscription(JointState, joint_topic, self._on_joint_state, JOINT_STATE_QOS)
         relayed = self.resolve_topic_name(graph_names.JOINT_STATES)
         self._relay = self.create_publisher(JointState, relayed, 10) if joint_topic != relayed else None
@@ -92,6 +105,7 @@ class FrankaBridge(TrajectoryBridge, Node):
         self._controller = ActionClient(self, FollowJointTrajectory, self.controller_name, callback_group=self._group)
         self._move = ActionClient(self, Move, f"{prefix}/move", callback_group=self._group)
         self._grasp = ActionClient(self, Grasp, f"{prefix}/grasp", callback_group=self._group)
+        self._recovery = ActionClient(self, ErrorRecovery, self.recovery_name, callback_group=self._group)
         self._publish_camera_pose(p("camera_calibration_file", "", "YAML hand-eye calibration (see docs)"))
         self.serve_trajectories(action_name, self._group)
         self.get_logger().info(f"{'ARMED: trajectories will move the arm' if self.armed else 'dry run'} "
@@ -148,7 +162,8 @@ class FrankaBridge(TrajectoryBridge, Node):
 
     # --- the action ---------------------------------------------------------------------------------------
     def run_trajectory(self, goal_handle, trajectory: JointTrajectoryData, gripper: np.ndarray) -> Outcome:
-        """kalm_cell.bridge_common.TrajectoryBridge: safety check, then the dry run or the arm and gripper steps."""
+        """kalm_cell.bridge_common.TrajectoryBridge: safety check, then the dry run or (unless an abort is still
+        unrecovered) the arm and gripper steps."""
         q, age = self._await_first_state()
         violations = self.guard.check(trajectory, q, age, gripper)
         if violations and not self.armed and self._dry_run_end is not None:
@@ -163,7 +178,51 @@ class FrankaBridge(TrajectoryBridge, Node):
             self._dry_run_end = np.asarray(trajectory.positions, dtype=float)[-1, order]
             return Outcome("succeeded", "dry run (armed:=false): trajectory checked and published on ~/planned; "
                                         "not sent")
+        if (refusal := self._refusal()) is not None:
+            return Outcome("aborted", refusal)
         return self._run_steps(goal_handle, trajectory, gripper)
+
+    # --- faults -------------------------------------------------------------------------------------------
+    def _refusal(self) -> str | None:
+        """Why a goal may not move the arm now (an unrecovered abort), or None; retries the recovery first."""
+        if self._fault is None:
+            return None
+        if not self.error_recovery:
+            return (f"refused, not sent: the arm has not recovered from an earlier abort ({self._fault}) and "
+                    "error_recovery:=false: clear the robot's error (docs/robot.md) and restart the bridge")
+        recovered, how = self._recover()
+        if not recovered:
+            return f"refused, not sent: the arm has not recovered from an earlier abort ({self._fault}): {how}"
+        self.get_logger().info(f"{how}; the fault ({self._fault}) is cleared")
+        self._fault = None
+        return None
+
+    def _after_abort(self, report: str) -> str:
+        """Fault the bridge after an aborted arm goal, try to recover; the aborted goal's message."""
+        self._fault = report
+        if not self.error_recovery:
+            return f"{report}; error_recovery:=false: further goals are refused until the bridge is restarted"
+        recovered, how = self._recover()
+        if recovered:
+            self._fault = None
+            return f"{report}; {how}"
+        return f"{report}; {how}: further goals are refused until an error recovery succeeds"
+
+    def _recover(self) -> tuple[bool, str]:
+        """Call franka_ros2's ErrorRecovery (it clears the robot's error, it never moves the arm)."""
+        name = f"error recovery {self.recovery_name}"
+        if not self._recovery.wait_for_server(timeout_sec=self.server_timeout):
+            return False, f"{name} is not available"
+        try:
+            handle = self._wait(self._recovery.send_goal_async(ErrorRecovery.Goal()), self.server_timeout, name)
+            if not handle.accepted:
+                return False, f"{name} rejected the goal"
+            outcome = self._wait(handle.get_result_async(), RECOVERY_TIMEOUT, name)
+        except StepFailed as exc:
+            return False, str(exc)
+        if outcome.status != GoalStatus.STATUS_SUCCEEDED:
+            return False, f"{name} failed (status {outcome.status}; franka_hardware's log says why)"
+        return True, f"{name} succeeded (the arm controller must be active again before it moves: docs/robot.md)"
 
     def _run_steps(self, goal_handle, trajectory: JointTrajectoryData, gripper: np.ndarray) -> Outcome:
         executed = 0
@@ -249,11 +308,15 @@ class FrankaBridge(TrajectoryBridge, Node):
         duration = float(step.trajectory.times[-1]) + self.execution_margin
         outcome = self._result(goal_handle, handle, duration, "arm controller")
         code, text = outcome.result.error_code, outcome.result.error_string
+        report = f"(error_code {code}: {text or 'no reason'})"
+        if outcome.status == GoalStatus.STATUS_ABORTED:  # a reflex, or another client's goal preempting ours
+            raise StepFailed(self._after_abort(f"arm controller aborted the trajectory {report}"))
         if (stop := self.stop_requested(goal_handle)) is not None:
             raise StepFailed(f"{stop.reason}: the arm had stopped")
-        if outcome.status != 4 or code != FollowJointTrajectory.Result.SUCCESSFUL:  # 4 = GoalStatus.SUCCEEDED
-            state = {5: "cancelled or preempted", 6: "aborted"}.get(outcome.status, f"status {outcome.status}")
-            raise StepFailed(f"arm controller {state} the trajectory (error_code {code}: {text or 'no reason'})")
+        if outcome.status != GoalStatus.STATUS_SUCCEEDED or code != FollowJointTrajectory.Result.SUCCESSFUL:
+            canceled = outcome.status == GoalStatus.STATUS_CANCELED
+            state = "cancelled or preempted" if canceled else f"status {outcome.status}"
+            raise StepFailed(f"arm controller {state} the trajectory {report}")
 
     def _run_gripper(self, goal_handle, step: GripperStep) -> None:
         s = self.gripper_settings

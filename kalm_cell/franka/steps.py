@@ -2,7 +2,9 @@
 
 The arm controller (FollowJointTrajectory) knows nothing of the gripper, so the trajectory is cut at every waypoint
 where the gripper value crosses `threshold`: move the arm to that waypoint, run the gripper action (Move to open,
-Grasp to close), continue from the same waypoint.
+Grasp to close), continue from the same waypoint. The arm rests at every cut, so each segment ends (and a segment
+after a cut starts) with zero velocities and accelerations where the goal gives them: a JointTrajectoryController
+with `allow_nonzero_velocity_at_trajectory_end: false` (its default) rejects a trajectory that ends in motion.
 """
 
 from __future__ import annotations
@@ -59,7 +61,22 @@ def execution_steps(trajectory: JointTrajectoryData, gripper: np.ndarray | None,
 
 
 def _segment(trajectory: JointTrajectoryData, first: int, last: int) -> ArmStep:
-    times = trajectory.times[first:last + 1] - trajectory.times[first]
-    velocities = None if trajectory.velocities is None else trajectory.velocities[first:last + 1]
-    part = JointTrajectoryData(trajectory.names, trajectory.positions[first:last + 1], times, velocities)
+    """Points first..last, times re-based to 0, at rest at the end (and at the start unless it is the goal's first
+    point, which the goal leaves to the arm's state)."""
+    points = slice(first, last + 1)
+    times = trajectory.times[points] - trajectory.times[first]
+    part = JointTrajectoryData(trajectory.names, trajectory.positions[points], times,
+                               _at_rest(trajectory.velocities, points, first > 0),
+                               _at_rest(trajectory.accelerations, points, first > 0))
     return ArmStep(trajectory=part, first_point=first)
+
+
+def _at_rest(values: np.ndarray | None, points: slice, at_start: bool) -> np.ndarray | None:
+    """A copy of `values[points]` with its last row (and its first, if `at_start`) zeroed; None stays None."""
+    if values is None:
+        return None
+    part = np.array(values[points], dtype=float)
+    part[-1] = 0.0
+    if at_start:
+        part[0] = 0.0
+    return part

@@ -25,6 +25,7 @@ def test_robot_cell_launch_and_config_default_to_dry_run():
     assert armed_arg["default"] == "false"
     config = yaml.safe_load((BRINGUP / "config" / "franka_bridge.yaml").read_text())
     assert config["/**/franka_bridge"]["ros__parameters"]["armed"] is False
+    assert config["/**/franka_bridge"]["ros__parameters"]["gripper_prefix"] == "franka_gripper"  # franka_ros2 Jazzy
 
 
 def test_robot_cell_launch_gives_the_bridge_armed_false_unless_asked():
@@ -71,9 +72,9 @@ def test_setting_armed_from_another_process_is_refused_and_the_bridge_stays_in_d
     from tests.ros_harness import wait_for
 
     ros = ros_module
-    [descriptor] = ros.call(DescribeParameters, "/franka_bridge/describe_parameters",
-                            DescribeParameters.Request(names=["armed"])).descriptors
-    assert descriptor.read_only
+    descriptors = ros.call(DescribeParameters, "/franka_bridge/describe_parameters",
+                           DescribeParameters.Request(names=["armed", "error_recovery"])).descriptors
+    assert [(d.name, d.read_only) for d in descriptors] == [("armed", True), ("error_recovery", True)]
     assert _armed(ros) is False
     arm = Parameter(name="armed", value=ParameterValue(type=ParameterType.PARAMETER_BOOL, bool_value=True))
     [result] = ros.call(SetParameters, "/franka_bridge/set_parameters",

@@ -15,7 +15,12 @@ from std_srvs.srv import SetBool  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory  # noqa: E402
 
 from kalm_msgs.action import ExecuteTrajectory  # noqa: E402
-from kalm_msgs_py.trajectory import data_to_joint_trajectory, joint_trajectory_to_data, make_trajectory  # noqa: E402
+from kalm_msgs_py.trajectory import (  # noqa: E402
+    JointTrajectoryData,
+    data_to_joint_trajectory,
+    joint_trajectory_to_data,
+    make_trajectory,
+)
 from kalm_planner.description import FR3_JOINT_NAMES, READY_POSE  # noqa: E402
 from tests.processes import node_command, read_records, start_process, stop_process, wait_for_graph  # noqa: E402
 from tests.ros_harness import wait_for  # noqa: E402
@@ -184,6 +189,7 @@ def test_preemption_by_another_controller_client_fails_the_goal(cell, ros_module
     assert accepted
     assert not outcome.result.success
     assert "aborted the trajectory" in outcome.result.message and "preempted" in outcome.result.message
+    assert "error recovery action_server/error_recovery succeeded" in outcome.result.message  # an abort is a fault
 
 
 def test_stalled_controller_times_out_and_is_cancelled(cell, ros_module):
@@ -244,3 +250,117 @@ def test_dry_run_checks_a_follow_up_from_where_the_previous_dry_run_ended(cell, 
     outcome, _ = _send(ros, elsewhere, action="/dry/execute_trajectory")
     assert not outcome.result.success and "rejected by the safety layer" in outcome.result.message
     assert read_records(cell)[before:] == []
+
+
+def test_each_arm_segment_reaches_the_controller_at_rest(cell, ros_module):
+    """The fake controller, like joint_trajectory_controller by default, rejects a trajectory that ends moving."""
+    ros = ros_module
+    _at_rest_at_start(ros, cell)
+    plain = _trajectory()
+    moving = JointTrajectoryData(plain.names, plain.positions, plain.times, np.full((21, 7), 0.05),
+                                 np.full((21, 7), 0.01))
+    before = len(read_records(cell))
+    outcome, _ = _send(ros, moving, np.where(np.arange(21) < 10, 1.0, 0.0))
+    assert outcome.result.success, outcome.result.message
+    sent = read_records(cell)[before:]
+    assert [r["kind"] for r in sent if r["kind"] != "move"] == ["trajectory", "grasp", "trajectory"]  # move: opens
+    first, second = [r for r in sent if r["kind"] == "trajectory"]
+    for segment in (first, second):
+        for values in (np.array(segment["velocities"]), np.array(segment["accelerations"])):
+            np.testing.assert_array_equal(values[-1], 0.0)
+    np.testing.assert_array_equal(np.array(second["velocities"])[0], 0.0)  # it starts where the arm rested
+    np.testing.assert_array_equal(np.array(first["velocities"])[:-1], 0.05)  # between the cuts, as the goal gave
+
+
+def _from_here_to_ready(ros):
+    current = _settled_joint_state(ros)
+    return make_trajectory(FR3_JOINT_NAMES, np.linspace(current, READY_POSE, 11), np.linspace(0.0, 1.5, 11))
+
+
+def test_a_reflex_fails_the_goal_the_bridge_recovers_and_the_next_goal_runs(cell, ros_module):
+    from tests.kalm_cell.franka.fake_franka import REFLEX_ERROR
+
+    ros = ros_module
+    _at_rest_at_start(ros, cell)
+    _set(ros, "reflex", True)  # the fake's next arm goal aborts part-way
+    before = len(read_records(cell))
+    outcome, _ = _send(ros, _trajectory(delta=0.3, duration=2.0))
+    message = outcome.result.message
+    assert outcome.status == 6 and not outcome.result.success  # GoalStatus.ABORTED
+    assert f"arm controller aborted the trajectory (error_code -1: {REFLEX_ERROR})" in message
+    assert "error recovery action_server/error_recovery succeeded" in message
+    sent = read_records(cell)[before:]
+    assert [r["kind"] for r in sent] == ["trajectory", "error_recovery"] and sent[1]["succeeded"]
+    assert np.abs(_settled_joint_state(ros) - READY_POSE).max() < 0.2  # stopped part-way, not resumed
+    before = len(read_records(cell))
+    outcome, _ = _send(ros, _from_here_to_ready(ros))  # recovered: the next goal runs, no further recovery
+    assert outcome.result.success, outcome.result.message
+    assert [r["kind"] for r in read_records(cell)[before:]] == ["trajectory"]
+
+
+def test_a_failed_recovery_refuses_goals_until_a_recovery_succeeds(cell, ros_module):
+    ros = ros_module
+    _at_rest_at_start(ros, cell)
+    _set(ros, "recovery_fails", True)
+    try:
+        _set(ros, "reflex", True)
+        before = len(read_records(cell))
+        outcome, _ = _send(ros, _trajectory(delta=0.3, duration=2.0))
+        assert "aborted the trajectory" in outcome.result.message
+        assert "error recovery action_server/error_recovery failed" in outcome.result.message
+        assert "further goals are refused until an error recovery succeeds" in outcome.result.message
+        assert [(r["kind"], r.get("succeeded")) for r in read_records(cell)[before:]] == [
+            ("trajectory", None), ("error_recovery", False)]
+        stopped = _settled_joint_state(ros)
+        before = len(read_records(cell))
+        outcome, _ = _send(ros, _from_here_to_ready(ros))
+        assert not outcome.result.success
+        assert outcome.result.message.startswith("refused, not sent: the arm has not recovered from an earlier "
+                                                 "abort (arm controller aborted the trajectory")
+        assert [r["kind"] for r in read_records(cell)[before:]] == ["error_recovery"]  # retried; nothing sent
+        np.testing.assert_allclose(_settled_joint_state(ros), stopped, atol=1e-9)
+    finally:
+        _set(ros, "recovery_fails", False)
+    before = len(read_records(cell))
+    outcome, _ = _send(ros, _from_here_to_ready(ros))
+    assert outcome.result.success, outcome.result.message
+    assert [(r["kind"], r.get("succeeded")) for r in read_records(cell)[before:]] == [
+        ("error_recovery", True), ("trajectory", None)]
+
+
+def _recover_the_fake(ros) -> None:
+    from franka_msgs.action import ErrorRecovery
+
+    client = ros.action_client(ErrorRecovery, "/action_server/error_recovery")
+    assert client.wait_for_server(timeout_sec=30)
+    handle = client.send_goal_and_wait(ErrorRecovery.Goal(), 30)
+    assert handle is not None and handle.accepted
+    result = handle.get_result_async()
+    assert wait_for(result.done, 30) and result.result().status == 4
+
+
+def test_without_error_recovery_an_abort_refuses_every_goal_until_restart(cell, ros_module, graph_domain):
+    ros = ros_module
+    _at_rest_at_start(ros, cell)
+    bridge = start_process(node_command("kalm_franka_bridge", "-r", "__node:=no_recovery_bridge",
+                                        "-p", "armed:=true", "-p", "error_recovery:=false",
+                                        "-p", "action_name:=/no_recovery/execute_trajectory",
+                                        "-p", "execution_margin:=1.5", "-p", "server_timeout:=5.0"), graph_domain)
+    try:
+        wait_for_graph(graph_domain, {"bridge": bridge}, ["/no_recovery/execute_trajectory/_action/send_goal"])
+        _set(ros, "reflex", True)
+        before = len(read_records(cell))
+        outcome, _ = _send(ros, _trajectory(delta=0.3, duration=2.0), action="/no_recovery/execute_trajectory")
+        assert "aborted the trajectory" in outcome.result.message
+        assert "error_recovery:=false: further goals are refused until the bridge is restarted" in \
+            outcome.result.message
+        assert [r["kind"] for r in read_records(cell)[before:]] == ["trajectory"]  # no recovery called
+        _recover_the_fake(ros)  # by hand, as an operator would
+        before = len(read_records(cell))
+        outcome, _ = _send(ros, _from_here_to_ready(ros), action="/no_recovery/execute_trajectory")
+        assert not outcome.result.success and outcome.result.message.startswith("refused, not sent")
+        assert "restart the bridge" in outcome.result.message
+        assert read_records(cell)[before:] == []  # no recovery tried, nothing sent
+    finally:
+        output = stop_process(bridge)
+    assert bridge.returncode == 0, output

@@ -5,7 +5,14 @@
     armed: false                   # dry run until started with armed:=true
     robot_variant: "fr3"
     arm_controller_action: "fr3_arm_controller/follow_joint_trajectory"
-    gripper_prefix: "fr3_gripper"
+    gripper_prefix: "franka_gripper"  # franka_ros2's franka_gripper node: + /move, /grasp, /homing
+    # After an aborted arm goal (a reflex: franka_hardware deactivates itself and its controllers) call
+    # franka_ros2's ErrorRecovery. true is safe: the recovery only clears the robot's error, it never moves the
+    # arm; the aborted goal is never resumed; and (franka_ros2 v3.3.0+) the arm moves again only once its
+    # controllers are re-activated (docs/robot.md). Until a recovery succeeds (retried at each new goal) every
+    # goal is refused unmoved. false: after an abort every goal is refused until the bridge is restarted.
+    error_recovery: true
+    error_recovery_action: "action_server/error_recovery"  # franka_msgs/action/ErrorRecovery (franka_hardware)
     joint_states_topic: "joint_states"
     max_joint_state_age: 0.5       # s: older joint states block motion
     max_tool_speed: 1.0            # m/s

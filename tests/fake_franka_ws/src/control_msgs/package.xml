@@ -1,8 +1,8 @@
 <?xml version="1.0"?>
 <package format="3">
   <name>control_msgs</name>
-  <version>5.3.0</version>
-  <description>TEST ONLY: wire-compatible subset of ros-controls control_msgs for the KALM cell's bridge tests.</description>
+  <version>5.8.0</version>
+  <description>TEST ONLY: whole-file copies of five control_msgs 5.8.0 (Jazzy) interfaces for the KALM cell's bridge tests.</description>
   <maintainer email="maintainers@kalm-cell.org">KALM cell maintainers</maintainer>
   <license>Apache-2.0</license>
   <buildtool_depend>ament_cmake</buildtool_depend>

@@ -1,8 +1,8 @@
 <?xml version="1.0"?>
 <package format="3">
   <name>franka_msgs</name>
-  <version>1.0.0</version>
-  <description>TEST ONLY: wire-compatible subset of franka_ros2's franka_msgs (gripper actions) for bridge tests.</description>
+  <version>3.4.0</version>
+  <description>TEST ONLY: whole-file copies of five franka_msgs interfaces of franka_ros2 v3.4.0 (gripper actions, ErrorRecovery) for bridge tests.</description>
   <maintainer email="maintainers@kalm-cell.org">KALM cell maintainers</maintainer>
   <license>Apache-2.0</license>
   <buildtool_depend>ament_cmake</buildtool_depend>
