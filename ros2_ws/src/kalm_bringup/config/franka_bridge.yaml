@@ -20,5 +20,5 @@
     grasp_force: 30.0              # N
     camera_calibration_file: ""    # hand-eye calibration YAML (docs/robot.md)
     base_frame: "base"             # robot base frame
-    client_lease: 1.0              # s without a heartbeat from a goal's client before its controller goal is cancelled
+    client_lease: 0.3              # s without a heartbeat from a goal's client before its controller goal is cancelled
     heartbeat_wait: 5.0            # s a goal waits for its client's first heartbeat (then aborted, unmoved)
