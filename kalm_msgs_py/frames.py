@@ -100,6 +100,22 @@ def camera_transforms(color_optical_in_base: np.ndarray, base_frame: str, frames
             Transform(frames.depth, frames.depth_optical, OPTICAL_IN_BODY.copy(), stamp)]
 
 
+def calibration_transforms(color_optical_in_base: np.ndarray, base_frame: str, frames: CameraFrames,
+                           driver_tree: TransformTree | None, stamp: float = 0.0) -> list[Transform] | None:
+    """What a real cell puts on /tf_static for a hand-eye calibration of the colour optical frame.
+
+    With the camera driver's own tree (`driver_tree`: realsense2_camera's camera_link -> ... -> colour optical
+    frame, its factory extrinsics), only base -> camera_link: a second parent for a frame the driver publishes
+    would break the tree. None while the driver's chain is not (yet) known. Without a driver tree at all
+    (`driver_tree` None: a driver that publishes no TF), the whole tree with nominal extrinsics."""
+    if driver_tree is None:
+        return camera_transforms(color_optical_in_base, base_frame, frames, stamp)
+    optical_in_link = driver_tree.lookup(frames.link, frames.color_optical)
+    if optical_in_link is None:
+        return None
+    return [Transform(base_frame, frames.link, link_in_base(color_optical_in_base, optical_in_link.matrix), stamp)]
+
+
 class TransformTree:
     """Static transforms by child frame; `lookup` composes the chain between two frames of one tree."""
 

@@ -20,9 +20,11 @@ def test_every_copied_path_exists():
 
 
 def test_installs_from_the_same_lock_as_make_setup():
-    assert "requirements/lock.txt" in DOCKERFILE
+    robot_pc = (ROOT / "scripts" / "robot_pc.sh").read_text()  # the image's install steps (tests/test_robot_pc.py)
+    assert "COPY requirements/lock.txt requirements/lock.txt" in DOCKERFILE
+    assert "requirements/lock.txt" in robot_pc and "scripts/docker_requirements.py" in robot_pc
     assert "requirements/lock.txt" in (ROOT / "scripts" / "setup_venv.sh").read_text()
-    assert re.search(r"pip install .*--no-deps", DOCKERFILE, re.S)
+    assert re.search(r"pip\" install .*--no-deps", robot_pc)
 
 
 def test_docker_requirements_drop_only_what_apt_ros_provides():

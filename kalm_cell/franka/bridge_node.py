@@ -34,6 +34,7 @@ from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
+from tf2_msgs.msg import TFMessage
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -41,15 +42,73 @@ from kalm_cell.bridge_common import Outcome, TrajectoryBridge
 from kalm_cell.franka.steps import ArmStep, GripperSettings, GripperStep, execution_steps
 from kalm_cell.safety import SafetyGuard, SafetySettings
 from kalm_msgs.action import ExecuteTrajectory
+from kalm_msgs_py.frames import CameraFrames, Transform, TransformTree, calibration_transforms
 from kalm_msgs_py.joints import data_to_joint_state
 from kalm_msgs_py.poses import matrix_to_pose
+from kalm_msgs_py.stamps import time_to_seconds
+from kalm_msgs_py.tf import tf_message_to_transforms, transforms_to_tf_message
 from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory
 from kalm_planner.description import FrankaDescription, load_franka
 from kalm_runtime import graph_names
 from kalm_runtime.action_client import ActionClient
 from kalm_runtime.node_runtime import declare, run_node, sensor_node
+from kalm_runtime.qos import STATIC_TF_LISTENER, STATIC_TF_PUBLISHER
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CAMERA_TF_MODES = {"driver", "tree", "off"}
+DRIVER_TF_WARNING = 10.0  # s without the camera driver's chain on tf_static before the bridge says so
+
+
+class CameraTf:
+    """Puts a hand-eye calibration on tf_static (kalm_msgs_py.frames.calibration_transforms): with
+    `from_driver`, base -> camera_link once (and whenever) the camera driver's camera_link -> colour optical
+    chain arrives on tf_static; else at once the whole camera tree."""
+
+    def __init__(self, node: Node, calibration: np.ndarray, base_frame: str, frames: CameraFrames, stamp: float,
+                 from_driver: bool) -> None:
+        self.node, self.calibration, self.base_frame, self.frames, self.stamp = node, calibration, base_frame, \
+            frames, stamp
+        topic = node.resolve_topic_name(graph_names.TF_STATIC)
+        self.publisher = node.create_publisher(TFMessage, topic, STATIC_TF_PUBLISHER)
+        self.published: list[Transform] | None = None
+        if not from_driver:
+            self._publish(calibration_transforms(calibration, base_frame, frames, None, stamp))
+            return
+        self.driver_tree = TransformTree()
+        node.create_subscription(TFMessage, topic, self._on_tf_static, STATIC_TF_LISTENER)
+        self.warning = node.create_timer(DRIVER_TF_WARNING, self._warn_once)
+
+    def _on_tf_static(self, msg: TFMessage) -> None:
+        try:
+            received = tf_message_to_transforms(msg, "tf_static")
+        except ValueError as exc:
+            self.node.get_logger().warning(f"tf_static: {exc}", throttle_duration_sec=10.0)
+            return
+        self.driver_tree.add(t for t in received if t.parent != self.base_frame)  # not our own base -> link
+        transforms = calibration_transforms(self.calibration, self.base_frame, self.frames, self.driver_tree,
+                                            self.stamp)
+        if transforms is not None and not _same(transforms, self.published):
+            self._publish(transforms)
+
+    def _publish(self, transforms: list[Transform]) -> None:
+        self.publisher.publish(transforms_to_tf_message(transforms, "camera tf"))
+        self.published = transforms
+        self.node.get_logger().info(f"camera calibration on tf_static: "
+                                    f"{', '.join(f'{t.parent} -> {t.child}' for t in transforms)}")
+
+    def _warn_once(self) -> None:
+        self.warning.cancel()
+        if self.published is None:
+            self.node.get_logger().warning(
+                f"no {self.frames.link} -> {self.frames.color_optical} from the camera driver on tf_static after "
+                f"{DRIVER_TF_WARNING:.0f} s: base -> {self.frames.link} is not published yet (a driver without "
+                "TF: camera_tf:=tree)")
+
+
+def _same(transforms: list[Transform], published: list[Transform] | None) -> bool:
+    return published is not None and len(transforms) == len(published) and all(
+        a.parent == b.parent and a.child == b.child and np.allclose(a.matrix, b.matrix, atol=1e-9)
+        for a, b in zip(transforms, published, strict=True))
 # franka_ros2's joint_state_broadcaster publishes reliable; a best-effort subscriber also matches best-effort ones.
 JOINT_STATE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
 POLL = 0.01
@@ -106,7 +165,12 @@ class FrankaBridge(TrajectoryBridge, Node):
         self._move = ActionClient(self, Move, f"{prefix}/move", callback_group=self._group)
         self._grasp = ActionClient(self, Grasp, f"{prefix}/grasp", callback_group=self._group)
         self._recovery = ActionClient(self, ErrorRecovery, self.recovery_name, callback_group=self._group)
-        self._publish_camera_pose(p("camera_calibration_file", "", "YAML hand-eye calibration (see docs)"))
+        self._publish_camera_pose(
+            p("camera_calibration_file", "", "YAML hand-eye calibration (see docs)"),
+            p("camera_tf", "driver", "the calibration on tf_static: driver = base -> camera_link, once the camera "
+                                     "driver's camera_link -> optical chain is there; tree = the whole camera "
+                                     "tree (a driver without TF); off = none"),
+            p("camera_frame", graph_names.CAMERA_COLOR_OPTICAL_FRAME, "the calibrated colour optical frame"))
         self.serve_trajectories(action_name, self._group)
         self.get_logger().info(f"{'ARMED: trajectories will move the arm' if self.armed else 'dry run'} "
                                f"(controller {self.controller_name}, joints {list(self.guard.joint_names)})")
@@ -146,19 +210,27 @@ class FrankaBridge(TrajectoryBridge, Node):
             q, age = self._current_state()
         return q, age
 
-    def _publish_camera_pose(self, calibration_file: str) -> None:
-        """Hand-eye calibration: YAML with `frame_id` and a 4x4 `camera_in_base` (colour optical frame)."""
+    def _publish_camera_pose(self, calibration_file: str, camera_tf: str, camera_frame: str) -> None:
+        """Hand-eye calibration: YAML with `frame_id` and a 4x4 `camera_in_base` (colour optical frame), latched
+        on camera/camera/pose and on tf_static as `camera_tf` says (kalm_msgs_py.frames.calibration_transforms)."""
         if not calibration_file:
             return
         try:
             data = yaml.safe_load(Path(calibration_file).read_text())
-            pose = matrix_to_pose(np.asarray(data["camera_in_base"], dtype=float), "camera_in_base")
+            matrix = np.asarray(data["camera_in_base"], dtype=float)
+            pose = matrix_to_pose(matrix, "camera_in_base")
         except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError) as exc:
             raise ValueError(f"camera_calibration_file '{calibration_file}': {exc}") from None
+        if camera_tf not in CAMERA_TF_MODES:
+            raise ValueError(f"parameter camera_tf: '{camera_tf}' is not one of {sorted(CAMERA_TF_MODES)}")
         publisher = self.create_publisher(PoseStamped, graph_names.CAMERA_POSE, LATCHED)
         message = PoseStamped(pose=pose)
         message.header.frame_id = str(data.get("frame_id", self.base_frame))
+        message.header.stamp = self.get_clock().now().to_msg()
         publisher.publish(message)
+        if camera_tf != "off":
+            self._camera_tf = CameraTf(self, matrix, message.header.frame_id, CameraFrames.of_color_optical(
+                camera_frame), time_to_seconds(message.header.stamp), from_driver=camera_tf == "driver")
 
     # --- the action ---------------------------------------------------------------------------------------
     def run_trajectory(self, goal_handle, trajectory: JointTrajectoryData, gripper: np.ndarray) -> Outcome:

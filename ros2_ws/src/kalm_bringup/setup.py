@@ -21,6 +21,7 @@ setup(
         (f"share/{package}", ["package.xml"]),
         data("launch"),
         data("config"),
+        data("config/franka_ros2"),
         data("rviz"),
     ],
     install_requires=["setuptools"],

@@ -19,6 +19,8 @@
     velocity_fraction: 0.9         # of the FR3 joint velocity limits
     grasp_force: 30.0              # N
     camera_calibration_file: ""    # hand-eye calibration YAML (docs/robot.md)
+    camera_tf: "driver"            # calibration on tf_static: base -> camera_link from the driver's tree; tree; off
+    camera_frame: "camera_color_optical_frame"  # the calibrated frame (realsense2_camera's name)
     base_frame: "base"             # robot base frame
     client_lease: 0.3              # s without a heartbeat from a goal's client before its controller goal is cancelled
     heartbeat_wait: 5.0            # s a goal waits for its client's first heartbeat (then aborted, unmoved)
