@@ -47,7 +47,7 @@ class TrialRecord:
     seed: int
     success: bool  # the simulator's task check (or the executive's result without a simulator)
     executive_success: bool
-    reason: str
+    reason: str  # never empty: the failed stage and why, the task's success condition and by how much it was missed
     stage_times: list[float] = field(default_factory=list)  # detect, sample, feasibility, motion
     seconds: float = 0.0
 
@@ -235,7 +235,11 @@ class CellClient:
         state = self._task_state
         simulated = state is not None and state.seed == seed
         success = bool(state.success) if simulated and not dry_run else bool(result.success)
-        return TrialRecord(seed=seed, success=success, executive_success=bool(result.success), reason=result.reason,
+        from kalm_cell.report import trial_reason  # never empty; a missed success condition says by how much
+
+        reason = trial_reason(bool(result.success), result.reason, state.summary if simulated and not dry_run else None,
+                              success)
+        return TrialRecord(seed=seed, success=success, executive_success=bool(result.success), reason=reason,
                            stage_times=list(result.stage_times), seconds=time.monotonic() - started)
 
     def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None):

@@ -222,7 +222,8 @@ class DemoRecorder:
         status = cell.task_status()
         self.writer.write(TASK_STATE, TaskState(header=make_header(BASE_FRAME, stamp), task=cell.task.name,
                                                 seed=cell.sample.seed, success=status.success,
-                                                progress=status.progress), ns)
+                                                progress=status.progress, quantity=status.quantity,
+                                                summary=status.summary), ns)
         self.writer.write(OBJECT_POSE, _pose_stamped(cell.object_pose(), stamp), ns)
         keypoints = [Keypoint(id=i, position=p) for i, p in enumerate(cell.keypoints().values())]
         self.writer.write(KEYPOINTS, keypoint_set_to_msg(KeypointSet(skill=cell.task.name, keypoints=keypoints,

@@ -13,7 +13,9 @@ Publishes (stamps in simulation time, also on /clock):
 - optionally the wrist camera on /wrist_camera/camera/... (its pose changes every frame, sensor-data QoS);
 - /franka_robot_state_broadcaster/current_pose (PoseStamped, best effort as franka_ros2): the tool frame;
 - evaluation only: /kalm/sim/task_state (kalm_msgs/TaskState; `success` = the task's check has held at some
-  time since the reset, Meta-World's episode success), /kalm/sim/object_pose (PoseStamped),
+  time since the reset, Meta-World's episode success; `summary` = where the task's measure stands against that
+  check and by how much it misses it, the tool's closest approach to the keypoint site), /kalm/sim/object_pose
+  (PoseStamped),
   /kalm/sim/keypoints (kalm_msgs/KeypointSet: the object's oracle keypoints in the base frame).
 Serves /kalm/execute_trajectory (kalm_msgs/ExecuteTrajectory; every goal re-checked by the shared safety layer,
 a rejection names the limit and waypoint and nothing moves; the arm is brought to rest on a cancel, when the goal's
@@ -198,7 +200,8 @@ class SimBridgeNode(TrajectoryBridge, Node):
             truth = out.truth
             self._task_state.publish(TaskState(header=make_header(self.base_frame, stamp), task=truth.task,
                                                seed=truth.seed, success=truth.status.success,
-                                               progress=truth.status.progress))
+                                               progress=truth.status.progress, quantity=truth.status.quantity,
+                                               summary=truth.status.summary))
             self._object_pose.publish(self._pose(truth.object_pose, stamp, self.base_frame))
             keypoints = [Keypoint(id=i, position=position) for i, position in enumerate(truth.keypoints.values())]
             self._keypoints.publish(keypoint_set_to_msg(KeypointSet(

@@ -71,6 +71,9 @@ class TaskStatus:
     holds_now: bool  # the success check holds in the current state
     progress: float  # [0, 1]
     quantity: float  # drawer opening (m), button depth (m) or lever angle (rad)
+    nearest: float = float("nan")  # the quantity nearest success since the reset
+    approach: float = float("nan")  # m: the tool's closest approach to the task's keypoint site since the reset
+    summary: str = ""  # the success condition against the quantity (TaskSpec.describe) and the tool's approach
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,9 @@ class SimCell:
         self._checker: TrajectoryChecker | None = None
         self._frame_index = 0
         self._achieved = False
+        self._nearest = float("nan")  # since the reset: the quantity nearest success
+        self._approach = float("inf")  # since the reset: the tool's closest approach to the keypoint site (m)
+        self._tracking = False  # whether step() keeps the two above (not while a reset settles the scene)
         self._load_model()
 
     # -- model and reset -------------------------------------------------------------------------------------
@@ -164,12 +170,17 @@ class SimCell:
         self._execution = None
         self._frame_index = 0
         self._achieved = False
+        self._tracking = False
         mujoco.mj_resetData(self.model, self.data)
         sample = draw_scene(self.task, seed, self.config.randomization, self._place_and_check_view)
         self._apply(sample)
         self.step_for(SETTLE_AFTER_RESET)
         self.data.time = 0.0
         self._achieved = False
+        self._keypoint_site = self.model.site(self.task.keypoint_site).id
+        self._nearest, self._approach = self.task.progress_quantity(self.articulation()), float("inf")
+        self._tracking = True
+        self._track()
         self.sample = sample
         return sample
 
@@ -240,6 +251,17 @@ class SimCell:
             mujoco.mj_step(self.model, self.data)
             if not self._achieved and self.task.success(float(self.data.qpos[self._object_joint_qpos])):
                 self._achieved = True
+        if self._tracking:
+            self._track()
+
+    def _track(self) -> None:
+        """Keep the quantity nearest success and the tool's closest approach to the keypoint site (per step call:
+        the bridge's control tick)."""
+        quantity = self.task.progress_quantity(self.articulation())
+        if self.task.shortfall(quantity) < self.task.shortfall(self._nearest):
+            self._nearest = quantity
+        offset = self.data.site_xpos[self._tool_site] - self.data.site_xpos[self._keypoint_site]
+        self._approach = min(self._approach, float(np.sqrt(offset @ offset)))
 
     def step_for(self, seconds: float) -> None:
         self.step(max(0, int(round(seconds / self.timestep))))
@@ -339,8 +361,14 @@ class SimCell:
     def task_status(self) -> TaskStatus:
         joint = self.articulation()
         holds = self.task.success(joint)
+        quantity = self.task.progress_quantity(joint)
+        summary = self.task.describe(quantity, self._nearest)
+        if self._achieved and not holds:
+            summary += f"; success held earlier (at {self.task.format(self._nearest)})"
+        if np.isfinite(self._approach):
+            summary += f"; the tool came within {self._approach:.3f} m of the {self.task.keypoint_site}"
         return TaskStatus(success=self._achieved or holds, holds_now=holds, progress=self.task.progress(joint),
-                          quantity=self.task.progress_quantity(joint))
+                          quantity=quantity, nearest=self._nearest, approach=self._approach, summary=summary)
 
     # -- cameras -----------------------------------------------------------------------------------------------
     def intrinsics(self, camera: str = "scene") -> PinholeIntrinsics:

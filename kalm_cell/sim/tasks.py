@@ -16,6 +16,7 @@ directly; Meta-World's own joint limits are soft enough that its objects travel 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -66,7 +67,8 @@ class TaskSpec:
 
     Success and progress are read on the articulation measure q = `progress_quantity(joint)`: success when q is
     within `tolerance` of `goal`, or past it (away from the start) when `past_goal_succeeds`; progress runs
-    linearly from q at reset (0) to `goal` (1).
+    linearly from q at reset (0) to `goal` (1). `describe(q)` says, in the task's own `measure` and `unit`, where
+    q stands against that condition and by how much it misses it (a failed trial's reason).
     """
 
     name: str
@@ -83,6 +85,8 @@ class TaskSpec:
     initial_joint: float = 0.0  # articulation at reset
     keypoint_site: str = "handle"  # the oracle keypoint the camera must see (occlusion check)
     camera_target_height: float = 0.1  # the scene camera looks at O + this height
+    measure: str = "articulation"  # what q is, for people: "drawer opening", "lever angle"
+    unit: str = "m"  # q's unit: "m", or "deg" for a q in radians shown in degrees
 
     def progress_quantity(self, joint_position: float) -> float:
         """The task's articulation measure q: drawer opening (m), button depth (m) or lever angle (rad)."""
@@ -93,13 +97,46 @@ class TaskSpec:
         """q at reset."""
         return self.progress_quantity(self.initial_joint)
 
-    def success(self, joint_position: float) -> bool:
-        quantity = self.progress_quantity(joint_position)
+    def success_range(self) -> tuple[float, float]:
+        """The interval of q that counts as success (one end infinite when `past_goal_succeeds`)."""
+        low, high = self.goal - self.tolerance, self.goal + self.tolerance
         if not self.past_goal_succeeds:
-            return abs(quantity - self.goal) <= self.tolerance
-        if self.goal >= self.start:
-            return quantity >= self.goal - self.tolerance
-        return quantity <= self.goal + self.tolerance
+            return low, high
+        return (low, math.inf) if self.goal >= self.start else (-math.inf, high)
+
+    def success(self, joint_position: float) -> bool:
+        low, high = self.success_range()
+        return low <= self.progress_quantity(joint_position) <= high
+
+    def shortfall(self, quantity: float) -> float:
+        """How far q is from the success range, in q's units; 0 inside it."""
+        low, high = self.success_range()
+        return max(low - quantity, quantity - high, 0.0)
+
+    def format(self, quantity: float) -> str:
+        """q in the task's unit, e.g. '0.040 m', '82.5 deg'."""
+        if self.unit == "deg":
+            return f"{round(math.degrees(quantity), 1) + 0.0:.1f} deg"  # + 0.0: no "-0.0"
+        return f"{round(quantity, 3) + 0.0:.3f} {self.unit}"
+
+    def describe(self, quantity: float, best: float | None = None) -> str:
+        """Where q stands against the success condition, e.g. 'drawer opening 0.040 m; success needs >= 0.130 m
+        (goal 0.160 m +- 0.030 m): 0.090 m short'; `best`: the q nearest success reached earlier, said when it
+        was nearer than q is now by more than 1% of the travel from the start to the goal."""
+        low, high = self.success_range()
+        needs = (f"{self.format(low)} to {self.format(high)}" if math.isfinite(low) and math.isfinite(high) else
+                 f">= {self.format(low)}" if math.isfinite(low) else f"<= {self.format(high)}")
+        text = (f"{self.measure} {self.format(quantity)}; success needs {needs} (goal {self.format(self.goal)} "
+                f"+- {self.format(self.tolerance)})")
+        gap = self.shortfall(quantity)
+        if gap == 0.0:
+            text += ": met"
+        else:
+            beyond = (quantity - self.goal) * math.copysign(1.0, self.goal - self.start) > 0
+            text += f": {self.format(gap)} {'past the goal' if beyond else 'short'}"
+        if best is not None and self.shortfall(best) < gap - 0.01 * abs(self.goal - self.start):
+            text += f" (nearest earlier: {self.format(best)})"
+        return text
 
     def progress(self, joint_position: float) -> float:
         """Articulation progress in [0, 1] from the start towards the goal."""
@@ -134,20 +171,22 @@ def task_spec(name: str) -> TaskSpec:
 
 # Meta-World drawer-open-v3: handle within 3 cm of fully open.
 register_task(TaskSpec(name="drawer-open", text="open the drawer", object=DRAWER, expert=drawer_open,
-                       nominal_xy=(0.82, 0.0), xy_range=(0.05, 0.12), goal=DRAWER_TRAVEL, tolerance=0.03))
+                       nominal_xy=(0.82, 0.0), xy_range=(0.05, 0.12), goal=DRAWER_TRAVEL, tolerance=0.03,
+                       measure="drawer opening"))
 # Meta-World drawer-close-v3: starts 0.15 m open; success when within ~3 cm of closed.
 register_task(TaskSpec(name="drawer-close", text="close the drawer", object=DRAWER, expert=drawer_close,
                        nominal_xy=(0.74, 0.0), xy_range=(0.06, 0.12), initial_joint=-0.15, goal=0.0,
-                       tolerance=0.03))
+                       tolerance=0.03, measure="drawer opening"))
 # Meta-World button-press-v3 (the paper's ButtonSide): button pressed to within 2 cm of its stop.
 register_task(TaskSpec(name="button-side", text="press the button from the side", object=BUTTON_SIDE,
                        expert=button_side, nominal_xy=(0.78, 0.0), keypoint_site="button",
-                       goal=BUTTON_TRAVEL, tolerance=0.02, camera_target_height=0.12))
+                       goal=BUTTON_TRAVEL, tolerance=0.02, camera_target_height=0.12, measure="button depth"))
 # Meta-World button-press-topdown-v3: the same, pressing down.
 register_task(TaskSpec(name="button-top", text="press the button from the top", object=BUTTON_TOP,
                        expert=button_top, nominal_xy=(0.56, 0.0), keypoint_site="button",
-                       goal=BUTTON_TRAVEL, tolerance=0.02, camera_target_height=0.2))
+                       goal=BUTTON_TRAVEL, tolerance=0.02, camera_target_height=0.2, measure="button depth"))
 # Meta-World lever-pull-v3: lever within pi/24 of vertical.
 register_task(TaskSpec(name="lever-pull", text="pull the lever up", object=LEVER, expert=lever_pull,
                        nominal_xy=(0.78, 0.10), xy_range=(0.05, 0.12), goal=LEVER_TRAVEL, tolerance=np.pi / 24,
-                       past_goal_succeeds=False, camera_target_height=0.25))
+                       past_goal_succeeds=False, camera_target_height=0.25, measure="lever angle",
+                       unit="deg"))
