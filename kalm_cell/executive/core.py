@@ -80,7 +80,7 @@ class ExecutiveSettings:
 @dataclass
 class TrialOutcome:
     success: bool
-    reason: str = ""
+    reason: str = ""  # what happened, never empty once run_trial returns: the failed stage and why, or what ran
     failed_stage: Stage | None = None
     stage_times: dict[Stage, float] = field(default_factory=dict)
     keypoints: KeypointSet | None = None
@@ -94,7 +94,8 @@ StageCallback = Callable[[Stage, str], None]
 
 def run_trial(backends: Backends, skill: str, settings: ExecutiveSettings, seed: int = -1, dry_run: bool = False,
               on_stage: StageCallback | None = None) -> TrialOutcome:
-    """Run one trial; never raises for a stage failure (the outcome says which stage failed and why)."""
+    """Run one trial; never raises for a stage failure (the outcome says which stage failed and why; a successful
+    one says which candidate ran)."""
     outcome = TrialOutcome(success=False)
     report = on_stage or (lambda stage, detail: None)
     try:
@@ -105,12 +106,15 @@ def run_trial(backends: Backends, skill: str, settings: ExecutiveSettings, seed:
             raise StageFailed(Stage.SAMPLE, "the policy returned no candidates")
         outcome.plan = _timed(backends, outcome, Stage.FEASIBILITY, report, lambda: backends.plan(
             outcome.candidates, outcome.keypoints, settings.feasibility_timeout))
+        chosen = f"candidate {outcome.plan.chosen_index} of {len(outcome.candidates)}"
         if dry_run:
-            report(Stage.DONE, f"dry run: candidate {outcome.plan.chosen_index} is feasible; nothing moved")
+            outcome.reason = f"dry run: {chosen} is feasible; nothing moved"
+            report(Stage.DONE, outcome.reason)
             outcome.success = True
             return outcome
         _move(backends, outcome, settings, report)
-        report(Stage.DONE, "skill executed")
+        outcome.reason = f"skill executed: {chosen}, to the end of its trajectory"
+        report(Stage.DONE, outcome.reason)
         outcome.success = True
     except StageFailed as failure:
         outcome.failed_stage = failure.stage

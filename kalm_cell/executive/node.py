@@ -298,14 +298,16 @@ class ExecutiveNode(Node):
                 self.get_logger().warning(f"trial {trial}: {outcome.reason}")
             if self.stopping.is_set():
                 goal_handle.abort()
-                result.reason = result.reason or "the executive is stopping"
+                result.reason = "the executive is stopping" + (f": {result.reason}" if result.reason else "")
                 return result
             if goal_handle.is_cancel_requested:
                 goal_handle.canceled()
                 result.reason = result.reason or "cancelled"
                 return result
         result.success = result.trials_succeeded == result.trials_run
-        if result.success:
+        if result.success:  # a reason here too: a result never has an empty one (what ran, on success)
+            result.reason = outcome.reason if result.trials_run == 1 else \
+                f"{result.trials_run}/{result.trials_run} trials ran; the last: {outcome.reason}"
             goal_handle.succeed()
         else:
             goal_handle.abort()

@@ -87,3 +87,21 @@ def test_cancel_between_stages_stops_before_motion():
     outcome = run_trial(backends, "drawer-open", ExecutiveSettings())
     assert outcome.failed_stage == Stage.APPROACH and "cancelled" in outcome.reason
     assert backends.moves == [] and not outcome.moved
+
+
+@pytest.mark.parametrize("backends, dry_run", [
+    (FakeBackends(), False), (FakeBackends(), True), (FakeBackends(fail=Stage.DETECT), False),
+    (FakeBackends(fail=Stage.SAMPLE), False), (FakeBackends(fail=Stage.FEASIBILITY), False),
+    (FakeBackends(fail=Stage.APPROACH), False), (FakeBackends(fail=Stage.EXECUTE), False),
+    (FakeBackends(found=2), False), (FakeBackends(candidates=0), False), (FakeBackends(skill="other"), False),
+    (FakeBackends(cancel_after=0), False), (FakeBackends(cancel_after=4), False),
+])
+def test_every_trial_ends_with_a_reason_naming_its_failed_stage_or_what_ran(backends, dry_run):
+    outcome = run_trial(backends, "drawer-open", ExecutiveSettings(), dry_run=dry_run)
+    assert outcome.reason
+    if outcome.success:
+        assert outcome.failed_stage is None
+        assert outcome.reason == ("dry run: candidate 1 of 3 is feasible; nothing moved" if dry_run else
+                                  "skill executed: candidate 1 of 3, to the end of its trajectory")
+    else:
+        assert outcome.reason.startswith(f"{outcome.failed_stage.value}: ")

@@ -1,0 +1,80 @@
+"""A real trial that runs to its end but misses the task's success condition says which condition and by how much.
+
+The graph: the MuJoCo sim bridge (drawer-open), the stand-in perception and policy (four keypoints around
+(0.5, 0, 0.2) and straight descents onto them: well clear of the drawer), the real planner and executive, every
+node its own process. The trial goes through the `CellClient` path `kalm run` uses: reset, /kalm/run_skill, the
+simulator's task state. The executive reports success (the skill ran to its end); the drawer never moved, so the
+trial fails and its reason is the drawer-open task's own measure against its goal."""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.processes import node_command, start_process, stop_process, wait_for_graph
+
+pytestmark = pytest.mark.graph
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "ros2_ws" / "src" / "kalm_bringup" / "config"
+STANDINS = [sys.executable, "-m", "tests.kalm_cell.executive.standins"]
+SERVICES = ["/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/check_feasibility", "/kalm/sim/reset",
+            "/kalm/execute_trajectory/_action/send_goal", "/kalm/run_skill/_action/send_goal"]
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def cell(graph_domain):
+    from kalm_cell.cell_client import CellClient
+
+    commands = {
+        # real time (a sim run flat out takes a core), few camera frames: nothing here reads them
+        "sim_bridge": node_command("kalm_sim_bridge", "--params-file", CONFIG / "sim_bridge.yaml",
+                                   "-p", "task:=drawer-open", "-p", f"seed:={SEED}", "-p", "camera_rate:=1.0"),
+        "perception": [*STANDINS, "perception"],
+        "policy": [*STANDINS, "policy"],
+        "planner": node_command("kalm_planner", "--params-file", CONFIG / "planner.yaml",
+                                "-p", "request_time_limit:=5.0"),
+        "executive": node_command("kalm_executive", "--params-file", CONFIG / "executive.yaml",
+                                  "-p", "candidates:=4", "-p", "feasibility_timeout:=30.0"),
+    }
+    processes = {name: start_process(command, graph_domain) for name, command in commands.items()}
+    previous = os.environ.get("ROS_DOMAIN_ID")
+    os.environ["ROS_DOMAIN_ID"] = str(graph_domain)  # the client's context reads it
+    try:
+        wait_for_graph(graph_domain, processes, services=SERVICES, timeout=120.0)
+        with CellClient("trial_reason_cli") as client:
+            client.wait_for_graph(timeout=60.0)
+            yield client, processes
+    finally:
+        os.environ["ROS_DOMAIN_ID"] = previous or ""
+        for name, process in processes.items():
+            output = stop_process(process, timeout=20.0)
+            assert process.returncode in (0, -9), f"{name} exited {process.returncode}:\n{output[-3000:]}"
+
+
+def test_an_executed_trial_that_misses_the_goal_says_by_how_much(cell):
+    client, processes = cell
+    client.reset("drawer-open", SEED)
+    record = client.run_trial("test-skill", SEED, timeout=180.0)
+    print(f"\ntrial reason: {record.reason}")  # pytest -s
+    assert record.executive_success, f"the stand-in skill should run to its end: {record.reason}"
+    assert not record.success, record
+    assert record.reason.startswith("task not achieved: drawer opening "), record.reason
+    found = re.search(r"drawer opening (-?[\d.]+) m; success needs >= 0\.130 m \(goal 0\.160 m \+- 0\.030 m\): "
+                      r"([\d.]+) m short; the tool came within ([\d.]+) m of the handle", record.reason)
+    assert found, record.reason
+    opening, short, approach = (float(v) for v in found.groups())
+    assert abs(opening) < 0.01 and short == pytest.approx(0.130 - opening, abs=0.0015)
+    assert approach > 0.1  # the descents end at x = 0.5 m, the drawer's handle is beyond 0.6 m
+    assert record.stage_times[3] > 0  # it moved: the motion stage ran
+
+
+def test_a_dry_run_is_judged_by_the_executive_and_says_what_it_planned(cell):
+    client, _ = cell
+    client.reset("drawer-open", SEED)
+    record = client.run_trial("test-skill", SEED, dry_run=True, timeout=120.0)
+    assert record.success and record.reason.startswith("dry run: candidate "), record
