@@ -2,7 +2,9 @@
 
 Everything is one Pinocchio GeometryModel (robot geometries + obstacles on the universe joint), so a check is one
 `pinocchio.computeCollisions` call. Robot-vs-obstacle pairs get `padding` as coal's security margin (a clearance
-the path must keep); self-collision pairs use no margin.
+the path must keep); self-collision pairs use no margin. Optionally a configuration is also valid only with the
+tool inside a workspace box (`workspace`), and the padding can be relaxed near a start configuration that lies
+inside it (`relax_near`: an arm next to an object, as after a grasp, may move away from it).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 import pinocchio as pin
 
 from kalm_planner.description import FrankaModel
+from kalm_planner.workspace import Workspace
 
 # Geometries on these joints (panda_link0 on the universe, panda_link1 spinning about the base's vertical axis)
 # sit on the support surface by construction, so they are not checked against boxes marked `support`.
@@ -57,16 +60,24 @@ class Collision:
 class CollisionWorld:
     """Validity of arm configurations (URDF joint order) against itself, boxes and an optional point scene.
 
-    scene_points: (N, 3) occupied points in the base frame, turned into a coal octree of `scene_resolution`.
+    scene_points: (N, 3) finite occupied points in the base frame, turned into a coal octree of `scene_resolution`.
+    workspace: when given, a configuration whose tool frame lies outside this box is invalid too.
     Not thread-safe (one GeometryData): build one world per request or per thread.
     """
 
     def __init__(self, franka: FrankaModel, boxes: Sequence[Box] = (), scene_points: np.ndarray | None = None,
-                 scene_resolution: float = 0.02, padding: float = 0.0, self_collision: bool = True):
+                 scene_resolution: float = 0.02, padding: float = 0.0, self_collision: bool = True,
+                 workspace: Workspace | None = None):
         if scene_resolution <= 0:
             raise ValueError(f"scene_resolution must be > 0, got {scene_resolution}")
         if padding < 0:
             raise ValueError(f"padding must be >= 0, got {padding}")
+        self.workspace = workspace
+        if workspace is not None:
+            self._workspace_lower, self._workspace_upper = np.asarray(workspace.lower), np.asarray(workspace.upper)
+        self._relaxed: pin.GeometryData | None = None  # zero-margin data for the start's escape zone
+        self._escape_origins = np.zeros((0, 3))
+        self._escape_distance = 0.0
         self.franka = franka
         self.model = franka.model
         self.data = self.model.createData()
@@ -85,6 +96,10 @@ class CollisionWorld:
         self.scene_point_count = 0
         if scene_points is not None and len(scene_points):
             points = np.ascontiguousarray(np.asarray(scene_points, dtype=float).reshape(-1, 3))
+            bad = ~np.isfinite(points).all(axis=1)
+            if bad.any():
+                raise ValueError(f"scene_points: {int(bad.sum())} of {len(points)} points are not finite "
+                                 f"(the first is point {int(np.argmax(bad))})")
             octree = coal.makeOctree(points, scene_resolution)
             self.scene_point_count = len(points)
             obstacle = self.geometry.addGeometryObject(
@@ -105,16 +120,72 @@ class CollisionWorld:
 
     def is_valid(self, q: np.ndarray) -> bool:
         self.checks += 1
-        return not pin.computeCollisions(self.model, self.data, self.geometry, self.geometry_data,
+        colliding = pin.computeCollisions(self.model, self.data, self.geometry, self.geometry_data,
+                                          np.asarray(q, dtype=float), True)
+        if colliding and self._relaxed is not None and self._in_escape_zone():
+            colliding = self._relaxed_collides(True)
+        if colliding:
+            return False
+        return self.workspace is None or self._tool_inside()
+
+    def _tool_inside(self) -> bool:
+        """Whether the tool of the configuration last checked (its kinematics are in self.data) is in the box."""
+        tool = pin.updateFramePlacement(self.model, self.data, self.franka.tool_frame_id).translation
+        return bool(np.all(tool >= self._workspace_lower) and np.all(tool <= self._workspace_upper))
+
+    def _link_origins(self) -> np.ndarray:
+        """(8, 3): the 7 arm joints' frames and the tool of the configuration last checked."""
+        tool = pin.updateFramePlacement(self.model, self.data, self.franka.tool_frame_id).translation
+        return np.array([self.data.oMi[j].translation for j in range(1, 8)] + [tool])
+
+    def _in_escape_zone(self) -> bool:
+        moved = np.linalg.norm(self._link_origins() - self._escape_origins, axis=1).max()
+        return bool(moved <= self._escape_distance)
+
+    def _relaxed_collides(self, stop_at_first: bool) -> bool:
+        """The unpadded check of the configuration last checked (its kinematics are in self.data)."""
+        pin.updateGeometryPlacements(self.model, self.data, self.geometry, self._relaxed)
+        return pin.computeCollisions(self.geometry, self._relaxed, stop_at_first)
+
+    def _unpadded_data(self) -> pin.GeometryData:
+        data = pin.GeometryData(self.geometry)
+        for index in range(self._world_pairs_start, len(self.geometry.collisionPairs)):
+            data.collisionRequests[index].security_margin = 0.0
+        return data
+
+    def unpadded_valid(self, q: np.ndarray) -> bool:
+        """Whether q is free of every collision without the padding (the workspace is not checked)."""
+        return not pin.computeCollisions(self.model, self.data, self.geometry, self._unpadded_data(),
                                          np.asarray(q, dtype=float), True)
+
+    def relax_near(self, q_start: np.ndarray, distance: float) -> bool:
+        """Check obstacles without the padding wherever no joint frame and not the tool has moved more than
+        `distance` m from where it is at q_start, so that a start inside the padding (an arm next to an object)
+        can plan out of it. Only when q_start is collision-free without the padding; returns whether it is."""
+        if self.padding == 0 or distance <= 0 or not self.unpadded_valid(q_start):
+            return False
+        self._relaxed = self._unpadded_data()
+        pin.computeCollisions(self.model, self.data, self.geometry, self.geometry_data,
+                              np.asarray(q_start, dtype=float), True)  # leaves q_start's kinematics in self.data
+        self._escape_origins = self._link_origins()
+        self._escape_distance = float(distance)
+        return True
+
+    @property
+    def relaxed(self) -> bool:
+        return self._relaxed is not None
 
     def collisions(self, q: np.ndarray) -> list[Collision]:
         """Every colliding pair at q (for messages; slower than `is_valid`)."""
         pin.computeCollisions(self.model, self.data, self.geometry, self.geometry_data, np.asarray(q, dtype=float),
                               False)
+        data = self.geometry_data
+        if self._relaxed is not None and self._in_escape_zone():
+            data = self._relaxed
+            self._relaxed_collides(False)
         names = [g.name for g in self.geometry.geometryObjects]
         found = []
-        for index, result in enumerate(self.geometry_data.collisionResults):
+        for index, result in enumerate(data.collisionResults):
             if result.isCollision():
                 pair = self.geometry.collisionPairs[index]
                 found.append(Collision(names[pair.first], names[pair.second]))
@@ -135,7 +206,13 @@ class CollisionWorld:
 
     def describe(self, q: np.ndarray) -> str:
         found = self.collisions(q)
-        return ", ".join(str(c) for c in found[:3]) + (f" (+{len(found) - 3} more)" if len(found) > 3 else "")
+        text = ", ".join(str(c) for c in found[:3]) + (f" (+{len(found) - 3} more)" if len(found) > 3 else "")
+        if self.workspace is not None and not self._tool_inside():  # collisions() left q's kinematics in data
+            tool = self.data.oMf[self.franka.tool_frame_id].translation
+            outside = (f"tool at {np.round(tool, 3).tolist()} outside the workspace {list(self.workspace.lower)}.."
+                       f"{list(self.workspace.upper)}")
+            text = f"{text}, {outside}" if text else outside
+        return text
 
 
 def interpolate(path: np.ndarray, max_step: float) -> tuple[np.ndarray, np.ndarray]:

@@ -212,6 +212,14 @@ class FrankaModel:
         data = self.model.createData()
         return np.array([self.tool_pose(q, data)[:3, 3] for q in np.asarray(q_path, dtype=float)]).reshape(-1, 3)
 
+    def tool_linear_jacobian(self, q: np.ndarray, data: pin.Data | None = None) -> np.ndarray:
+        """(3, 7): the tool frame origin's velocity in the base frame per joint velocity, at q."""
+        import pinocchio as pin
+
+        data = self.model.createData() if data is None else data
+        return pin.computeFrameJacobian(self.model, data, np.asarray(q, dtype=float), self.tool_frame_id,
+                                        pin.LOCAL_WORLD_ALIGNED)[:3]
+
     def frame_pose(self, frame: str, q: np.ndarray) -> np.ndarray:
         import pinocchio as pin
 

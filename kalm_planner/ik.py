@@ -5,6 +5,8 @@ dq = J^T (J J^T + lambda I)^-1 e + (I - J^+ J) k (q_rest - q), clamped to a maxi
 joint limits. `IkSolver.solve` tries several seeds (the caller's, the rest posture, then random configurations);
 `IkSolver.solve_trajectory` follows a sequence of poses continuously, seeding each pose with the previous solution
 and rejecting a solution whose joints jump (a branch flip), retrying from other solutions of the first pose.
+`BranchSearch` does the same over an unbounded stream of seeds, as far as its caller asks (the feasibility
+checker's anytime rounds).
 
 Pinocchio has no ready-made IK solver; this loop is the one its documentation shows (examples/inverse-kinematics),
 plus the limits and the null-space term.
@@ -12,6 +14,9 @@ plus the limits and the null-space term.
 
 from __future__ import annotations
 
+import dataclasses
+import re
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import Enum
@@ -233,37 +238,25 @@ class IkSolver:
             path[index] = result.q
         return path, -1, ""
 
+    def seed_stream(self, seed: np.ndarray | None = None) -> Iterator[np.ndarray]:
+        """`seeds(seed)`, then further uniform random configurations without end (the same on every call)."""
+        yield from self.seeds(seed)
+        rng = np.random.default_rng([self.settings.rng_seed, 1])
+        while True:
+            yield from rng.uniform(self.lower, self.upper, size=(64, 7))
+
     def trajectory_branches(self, poses: np.ndarray, seed: np.ndarray | None = None
                             ) -> Iterator[np.ndarray | TrajectoryIkResult]:
         """Joint paths (H, 7) that follow the (H, 4, 4) tool poses continuously within the joint limits, one per
-        distinct IK solution of the first pose (the one reached from `seed` first), computed lazily. When no
-        branch works, the last item is a failed TrajectoryIkResult that says why."""
-        poses = validate_poses(poses)
-        attempts, failed_indices, found, any_first = [], [], False, False
-        for solution in self.solutions(poses[0], seed):
-            any_first = True
-            path, failed_index, reason = self._follow(poses, solution.q)
-            if path is not None:
-                found = True
-                yield path
-                continue
-            attempts.append(f"pose {failed_index}: {reason}")
-            failed_indices.append(failed_index)
-        if found:
-            return
-        if not any_first:
-            yield self._classify_failure(poses[0], 0, seed)
-            return
-        # Every branch failed somewhere; report the pose that the most persistent branch could not reach.
-        failed_index = max(failed_indices)
-        independent = self.solve(poses[failed_index], seed)
-        if not independent.success:
-            yield self._classify_failure(poses[failed_index], failed_index, seed, attempts)
-            return
-        yield TrajectoryIkResult(q=None, success=False, failure=TrajectoryIkFailure.DISCONTINUOUS,
-                                 failed_index=failed_index, attempts=attempts,
-                                 message=f"pose {failed_index} is reachable but no continuous joint path from "
-                                         f"pose 0 reaches it ({attempts[-1]})")
+        distinct IK solution of the first pose (the one reached from `seed` first) from `seeds(seed)`, computed
+        lazily. When no branch works, the last item is a failed TrajectoryIkResult that says why.
+        `BranchSearch` searches further (more seeds) on demand."""
+        search = BranchSearch(self, poses, seed)
+        seeds = len(self.seeds(seed))
+        while (branch := search.next_branch(seeds)) is not None:
+            yield branch
+        if not search.branches:
+            yield search.failure()
 
     def solve_trajectory(self, poses: np.ndarray, seed: np.ndarray | None = None) -> TrajectoryIkResult:
         """The first branch of `trajectory_branches`, or why there is none."""
@@ -273,7 +266,7 @@ class IkSolver:
         return TrajectoryIkResult(q=first, success=True)
 
     def _classify_failure(self, pose: np.ndarray, index: int, seed: np.ndarray | None,
-                          attempts: list[str] | None = None) -> TrajectoryIkResult:
+                          attempts: list[str] | None = None, seeds_tried: int | None = None) -> TrajectoryIkResult:
         """Tell an out-of-reach pose from one that needs a joint beyond its limit."""
         excess = self.reach_excess(pose)
         if excess > 0:
@@ -290,7 +283,7 @@ class IkSolver:
                 return TrajectoryIkResult(q=None, success=False, failure=TrajectoryIkFailure.UNREACHABLE,
                                           failed_index=index, attempts=attempts or [],
                                           message=f"pose {index}: no IK solution found within the joint limits "
-                                                  f"from {len(self.seeds(seed))} seeds")
+                                                  f"from {seeds_tried or len(self.seeds(seed))} seeds")
             joints = ", ".join(f"joint{j + 1}={unlimited_q[j]:.2f} rad" for j in outside)
             return TrajectoryIkResult(q=None, success=False, failure=TrajectoryIkFailure.JOINT_LIMITS,
                                       failed_index=index, attempts=attempts or [],
@@ -300,3 +293,73 @@ class IkSolver:
                                   message=f"pose {index} is out of reach (best tool error "
                                           f"{unlimited.position_error * 100:.1f} cm, "
                                           f"{np.degrees(unlimited.rotation_error):.1f} deg)")
+
+
+class BranchSearch:
+    """The joint paths that follow one pose sequence, searched lazily over `IkSolver.seed_stream`: each seed whose
+    DLS run reaches the first pose at a solution distinct from the ones before starts a branch, which is followed
+    pose by pose (`IkSolver._follow`). The caller says how many seeds it may have tried so far, so that it can
+    spread a time budget over several searches and come back for more."""
+
+    def __init__(self, solver: IkSolver, poses: np.ndarray, seed: np.ndarray | None = None,
+                 min_separation: float = 0.1):
+        self.solver, self.seed, self.min_separation = solver, seed, min_separation
+        self.poses = validate_poses(poses)
+        self.seeds_tried = 0
+        self.branches = 0  # branches yielded
+        self.firsts: list[np.ndarray] = []  # distinct solutions of the first pose
+        self.attempts: list[str] = []  # why each failed branch failed
+        self._failed_indices: list[int] = []
+        self._seeds = solver.seed_stream(seed)
+        self.out_of_reach = solver.reach_excess(self.poses[0]) > 0  # no seed can help
+        self._failure: TrajectoryIkResult | None = None
+        self._failure_firsts = 0  # len(firsts) when _failure was classified
+
+    def next_branch(self, max_seeds: int, deadline: float | None = None) -> np.ndarray | None:
+        """The next branch among the first `max_seeds` seeds of the stream, or None when those hold no more (or
+        `deadline`, a time.perf_counter() value, has passed)."""
+        if self.out_of_reach:
+            return None
+        solver = self.solver
+        while self.seeds_tried < max_seeds:
+            if deadline is not None and time.perf_counter() > deadline:
+                return None
+            start = next(self._seeds)
+            self.seeds_tried += 1
+            result = solver.solve_from(self.poses[0], start)
+            if not result.success or any(np.abs(result.q - other).max() <= self.min_separation
+                                         for other in self.firsts):
+                continue
+            self.firsts.append(result.q)
+            path, failed_index, reason = solver._follow(self.poses, result.q)
+            if path is not None:
+                self.branches += 1
+                return path
+            self.attempts.append(f"pose {failed_index}: {reason}")
+            self._failed_indices.append(failed_index)
+        return None
+
+    def failure(self) -> TrajectoryIkResult:
+        """Why no branch was found among the seeds tried so far. Classifying costs IK runs, so it is redone only
+        when a new first-pose solution was found since; otherwise only its seed count is brought up to date."""
+        if self._failure is None or self._failure_firsts != len(self.firsts):
+            self._failure = self._classify()
+            self._failure_firsts = len(self.firsts)
+        elif not self.firsts:
+            self._failure = dataclasses.replace(self._failure, message=re.sub(
+                r"from \d+ seeds", f"from {self.seeds_tried} seeds", self._failure.message))
+        return self._failure
+
+    def _classify(self) -> TrajectoryIkResult:
+        solver, poses, seed = self.solver, self.poses, self.seed
+        if not self.firsts:
+            return solver._classify_failure(poses[0], 0, seed, seeds_tried=self.seeds_tried)
+        # Every branch failed somewhere; report the pose that the most persistent branch could not reach.
+        failed_index = max(self._failed_indices)
+        if not solver.solve(poses[failed_index], seed).success:
+            return solver._classify_failure(poses[failed_index], failed_index, seed, list(self.attempts),
+                                            self.seeds_tried)
+        return TrajectoryIkResult(q=None, success=False, failure=TrajectoryIkFailure.DISCONTINUOUS,
+                                  failed_index=failed_index, attempts=list(self.attempts),
+                                  message=f"pose {failed_index} is reachable but no continuous joint path from "
+                                          f"pose 0 reaches it ({self.attempts[-1]})")

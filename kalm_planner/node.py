@@ -4,7 +4,10 @@ It decodes the request with kalm_msgs_py, asks `kalm_planner.feasibility.Feasibi
 feasible candidate, encodes the approach and execution trajectories, and publishes the chosen approach and
 execution tool paths as a visualization_msgs/MarkerArray on kalm/planner/markers (transient local, for a late
 RViz).
-Requests are served one at a time (the node's default mutually exclusive callback group).
+Requests are served one at a time (the node's default mutually exclusive callback group). Every request is
+planned with OMPL seeded by `planning_seed` (logged with each answer), so a request replays alike; the bridges'
+limits the answers must pass (`max_tool_speed`, `velocity_fraction`) are parameters of the same names as the
+Franka bridge's, and are to be set alike.
 """
 
 from __future__ import annotations
@@ -42,7 +45,8 @@ from kalm_planner.feasibility import (
     Reason,
     check_time_limit,
 )
-from kalm_planner.planning import PlannerSettings
+from kalm_planner.planning import PlannerSettings, check_seed
+from kalm_planner.safety import SafetySettings
 from kalm_planner.scene import SceneSettings
 from kalm_planner.timing import TimedPath, TimingSettings
 from kalm_planner.workspace import workspace_parameters
@@ -92,14 +96,26 @@ class PlannerNode(Node):
     def _settings(p: Callable[..., Any]) -> FeasibilitySettings:
         """The checker's settings from the node's parameters (`p`: declare on this node)."""
         # Checked here, before PlannerSettings, so that a bad value is refused under its parameter's name.
+        seed = p("planning_seed", PlannerSettings.seed, "OMPL's seed, the same for every request (so that a request "
+                                                        "replays alike; logged with each answer), in [1, 2^32 - 1]")
         planner = PlannerSettings(time_limit=_time_limit(p, "planning_time_limit", 0.2,
                                                          "seconds of RRT-Connect per candidate when the request "
-                                                         "gives 0"))
+                                                         "gives 0"),
+                                  seed=check_seed("parameter planning_seed", seed))
         request_time_limit = _time_limit(p, "request_time_limit", 1.0,
                                          "seconds for all candidates of one request; later candidates are not "
                                          "planned")
         approach_padding = p("approach_padding", 0.01,
                              "metres of clearance the approach keeps from the table, boxes and the depth scene")
+        escape = p("start_escape_distance", FeasibilitySettings.start_escape_distance,
+                   "a start inside approach_padding (but collision-free) plans out with the padding relaxed until "
+                   "no joint frame nor the tool moved farther than this (m)")
+        # what the bridges accept: set these as the bridges' parameters of the same names are set
+        bridge = SafetySettings(
+            max_tool_speed=p("max_tool_speed", SafetySettings.max_tool_speed,
+                             "m/s cap on the tool frame (the bridges' max_tool_speed)"),
+            velocity_fraction=p("velocity_fraction", SafetySettings.velocity_fraction,
+                                "fraction of the joint velocity limits the bridges allow (their velocity_fraction)"))
         scene = SceneSettings(
             keypoint_margin=p("keypoint_margin", 0.08,
                               "radius (m) around each keypoint removed from the scene for the approach check"),
@@ -119,8 +135,8 @@ class PlannerNode(Node):
         extra = np.asarray(p("obstacle_boxes", [0.0], "extra fixed boxes, 6 numbers each: centre x y z, size x y z "
                                                        "([0.0] = none)"), dtype=float)
         return FeasibilitySettings(planner=planner, timing=timing, scene=scene, boxes=(table, *obstacle_boxes(extra)),
-                                   workspace=workspace, approach_padding=approach_padding,
-                                   request_time_limit=request_time_limit)
+                                   workspace=workspace, safety=bridge, approach_padding=approach_padding,
+                                   start_escape_distance=escape, request_time_limit=request_time_limit)
 
     def _serve(self, request: Any, response: Any) -> Any:
         count = len(request.candidates.candidates)
@@ -139,7 +155,7 @@ class PlannerNode(Node):
         self._fill(response, result)
         stages = {"scene": scened - started, "decode": decoded - scened, **result.seconds,
                   "served": time.perf_counter() - started}
-        self.get_logger().info(f"{result.message} (ms: "
+        self.get_logger().info(f"{result.message} (seed {result.seed}; ms: "
                                + ", ".join(f"{name} {seconds * 1e3:.0f}" for name, seconds in stages.items()) + ")")
         if result.success:
             self._publish_markers(result)

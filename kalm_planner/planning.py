@@ -6,6 +6,11 @@ pads obstacles by the feasibility settings' `approach_padding`); when the rechec
 RRT-Connect's own checks, planning restarts at half the check resolution. Discrete checks are not a proof:
 benchmarks/planner_bench.py rechecks every returned path at 0.002 rad without padding, against MuJoCo's ground
 truth (see docs/benchmarks.md).
+
+Start and goal must lie within the joint limits (a state beyond one is refused naming the joint, never clipped).
+OMPL's random numbers are seeded from `seed` before each RRT-Connect run, so the same problem and seed replay
+the same sampling (OMPL seeds one generator per sampler from a global seed generator, which `RNG.setSeed` resets;
+the simplifier's time limit can still cut a replay differently on a loaded machine).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
+import pinocchio as pin
 from ompl import base as ob
 from ompl import geometric as og
 from ompl import util as ou
@@ -31,12 +37,57 @@ class PlannerSettings:
     recheck_step: float = 0.01  # rad, largest per-joint step of the dense recheck
     recheck_retries: int = 2  # re-plans at half the check resolution when the dense recheck fails
     simplify_time: float = 0.05  # seconds for OMPL's path simplifier
-    limit_margin: float = 1e-3  # rad kept from the position limits by sampled states
+    # rad kept from the position limits by sampled states (the feasibility checker raises it to the bridges' margin)
+    limit_margin: float = 1e-3
+    seed: int = 1  # OMPL's seed when the caller gives none (> 0)
 
     def __post_init__(self) -> None:
         for name in ("time_limit", "check_resolution", "recheck_step"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"planner {name} must be > 0, got {getattr(self, name)}")
+        check_seed("planner seed", self.seed)
+
+
+MAX_SEED = 2 ** 32 - 1
+
+
+def check_seed(name: str, seed: int) -> int:
+    """`seed` when it is an integer in [1, 2^32 - 1] (OMPL's seeds are 32-bit and 0 is not one), else a
+    ValueError naming `name`."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 1 <= seed <= MAX_SEED:
+        raise ValueError(f"{name} must be an integer in [1, {MAX_SEED}], got {seed!r}")
+    return int(seed)
+
+
+def derived_seed(seed: int, *keys: int) -> int:
+    """A seed in [1, 2^32 - 1] for the sub-problem `keys` of a request seeded with `seed` (numpy's SeedSequence),
+    so that each sub-problem replays alike whatever ran before it."""
+    return int(np.random.SeedSequence([seed, *keys]).generate_state(1)[0]) % MAX_SEED + 1
+
+
+def seed_ompl(seed: int) -> None:
+    """Reset OMPL's seed generator: every sampler created after this draws the same numbers for the same seed.
+    OMPL logs an error when this happens after sampling began (it still reseeds), so its log is silenced here."""
+    ou.setLogLevel(ou.LOG_NONE)
+    try:
+        ou.RNG.setSeed(check_seed("OMPL seed", seed))
+    finally:
+        ou.setLogLevel(ou.LOG_WARN)
+
+
+def limits_problem(model: pin.Model, q: np.ndarray, name: str) -> str:
+    """'' when q has 7 finite positions within the model's position limits, else a message naming the first
+    joint that is not."""
+    q = np.asarray(q, dtype=float)
+    if q.shape != (model.nq,) or not np.all(np.isfinite(q)):
+        return f"{name}: expected {model.nq} finite joint positions, got {q.tolist()}"
+    lower, upper = model.lowerPositionLimit, model.upperPositionLimit
+    outside = np.flatnonzero((q < lower) | (q > upper))
+    if not len(outside):
+        return ""
+    joint = int(outside[0])
+    return (f"{name}: joint{joint + 1} = {q[joint]:.4f} rad is outside its limits [{lower[joint]:.4f}, "
+            f"{upper[joint]:.4f}]")
 
 
 class PlanStatus(Enum):
@@ -97,12 +148,20 @@ def _rrt_connect(world: CollisionWorld, q_start: np.ndarray, q_goal: np.ndarray,
 
 
 def plan_joint_path(world: CollisionWorld, q_start: np.ndarray, q_goal: np.ndarray,
-                    settings: PlannerSettings | None = None, time_limit: float | None = None) -> PlanResult:
-    """A collision-free joint path from q_start to q_goal (both within the model's position limits)."""
+                    settings: PlannerSettings | None = None, time_limit: float | None = None,
+                    seed: int | None = None) -> PlanResult:
+    """A collision-free joint path from q_start to q_goal (both within the model's position limits; otherwise
+    INVALID_START / INVALID_GOAL naming the joint). seed: OMPL's (None: the settings' seed)."""
     settings = settings or PlannerSettings()
     time_limit = settings.time_limit if time_limit is None or time_limit <= 0 else time_limit
+    seed = settings.seed if seed is None else check_seed("seed", seed)
     began = time.perf_counter()
     q_start, q_goal = np.asarray(q_start, dtype=float), np.asarray(q_goal, dtype=float)
+    for status, q, name in ((PlanStatus.INVALID_START, q_start, "start state"),
+                            (PlanStatus.INVALID_GOAL, q_goal, "goal state")):
+        problem = limits_problem(world.model, q, name)
+        if problem:
+            return PlanResult(status, None, problem)
     if not world.is_valid(q_start):
         return PlanResult(PlanStatus.INVALID_START, None, f"start state in collision: {world.describe(q_start)}")
     if not world.is_valid(q_goal):
@@ -116,7 +175,8 @@ def plan_joint_path(world: CollisionWorld, q_start: np.ndarray, q_goal: np.ndarr
     upper = np.maximum(model.upperPositionLimit - settings.limit_margin, np.maximum(q_start, q_goal))
     resolution = settings.check_resolution
     message = ""
-    for _ in range(settings.recheck_retries + 1):
+    for attempt in range(settings.recheck_retries + 1):
+        seed_ompl(derived_seed(seed, attempt))
         remaining = time_limit - (time.perf_counter() - began)
         if remaining <= 0:
             note = f" (the last path failed the dense recheck: {message})" if message else ""

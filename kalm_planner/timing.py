@@ -9,15 +9,19 @@ Two path shapes:
   rest; the output has one point per waypoint, so per-waypoint data (the gripper) stays aligned.
 - `retime_segments`: each straight segment of a planner path from rest to rest, so the motion follows exactly the
   segments that were collision-checked; sampled every `sample_period` seconds.
+Both can also cap the tool's Cartesian speed (`ToolSpeed`, the bridges' `max_tool_speed`): a toppra constraint on
+the path velocity from the tool's linear Jacobian, |J(q) dq/ds| ds/dt <= cap, at every grid point.
 Jerk is not limited (toppra's constant-acceleration parameterisation); the Franka's controller smooths it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import toppra as ta
+from toppra.constraint import LinearConstraint
 
 from kalm_planner.description import JointLimits
 
@@ -46,6 +50,48 @@ class TimingSettings:
         for name in ("sample_period", "grid_step", "dwell_time"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"timing {name} must be > 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class ToolSpeed:
+    """A cap on the tool frame's speed: `jacobian(q)` is its (3, 7) linear Jacobian, `max_speed` in m/s."""
+
+    jacobian: Callable[[np.ndarray], np.ndarray]
+    max_speed: float
+
+    def __post_init__(self) -> None:
+        if not self.max_speed > 0:
+            raise ValueError(f"tool max_speed must be > 0, got {self.max_speed}")
+
+
+class ToolSpeedConstraint(LinearConstraint):
+    """toppra constraint: tool speed |J(q(s)) q'(s)| * s_dot <= cap, i.e. s_dot^2 <= (cap / |J q'|)^2.
+
+    toppra bounds s_dot at its grid points only. Between two of them its constant path acceleration makes s_dot^2
+    linear in s, so s_dot stays below the larger of its two ends; each grid point's bound therefore uses the
+    largest |J q'| sampled (at most `sample_step` of path apart) over both intervals beside it, which keeps the
+    cap between grid points too (up to the sampling, which LIMIT_SAFETY covers).
+    """
+
+    def __init__(self, tool: ToolSpeed, dof: int, cap: float, sample_step: float):
+        super().__init__()
+        self.tool, self.dof, self.cap, self.sample_step = tool, dof, cap, sample_step
+        self._format_string = f"    Tool speed limit: {cap} m/s\n"
+
+    def compute_constraint_params(self, path, gridpoints):
+        gridpoints = np.asarray(gridpoints, dtype=float)
+        per_interval = max(2, int(np.ceil(np.diff(gridpoints).max() / self.sample_step)) + 1)
+        fractions = np.linspace(0.0, 1.0, per_interval)
+        samples = (gridpoints[:-1, None] + np.diff(gridpoints)[:, None] * fractions[None, :]).ravel()
+        positions, tangents = path(samples), path(samples, 1)
+        jacobians = np.array([self.tool.jacobian(q) for q in positions])
+        per_unit = np.linalg.norm(np.einsum("nij,nj->ni", jacobians, tangents), axis=1)
+        largest_in = per_unit.reshape(len(gridpoints) - 1, per_interval).max(axis=1)
+        per_point = np.maximum(np.r_[largest_in, largest_in[-1]], np.r_[largest_in[0], largest_in])
+        largest = np.full(len(gridpoints), 1e16)  # toppra's own stand-in for "unbounded"
+        moving = per_point > 1e-9
+        largest[moving] = np.minimum((self.cap / per_point[moving]) ** 2, 1e16)
+        return None, None, None, None, None, None, np.stack([np.zeros(len(gridpoints)), largest], axis=1)
 
 
 @dataclass(frozen=True)
@@ -90,7 +136,7 @@ def _constraints(limits: JointLimits, settings: TimingSettings) -> list:
 
 
 def _parameterise(path: ta.SplineInterpolator, knots: np.ndarray, limits: JointLimits,
-                  settings: TimingSettings, grid_points: int | None = None
+                  settings: TimingSettings, grid_points: int | None = None, tool: ToolSpeed | None = None
                   ) -> tuple[np.ndarray, ta.parametrizer.ParametrizeConstAccel]:
     """Times of the path parameters `knots` and the time-parameterised trajectory (toppra's grid: one point
     per `grid_step`, or `grid_points` uniform points)."""
@@ -100,8 +146,11 @@ def _parameterise(path: ta.SplineInterpolator, knots: np.ndarray, limits: JointL
     # knots plus the uniform points not crowding a knot (near-coincident grid points make toppra stall)
     distance_to_knot = np.abs(uniform[:, None] - knots[None, :]).min(axis=1)
     grid = np.unique(np.concatenate([uniform[distance_to_knot > settings.grid_step / 4], knots]))
-    algorithm = ta.algorithm.TOPPRA(_constraints(limits, settings), path, gridpoints=grid,
-                                    parametrizer="ParametrizeConstAccel")
+    constraints = _constraints(limits, settings)
+    if tool is not None:
+        constraints = [*constraints, ToolSpeedConstraint(tool, len(limits.velocity), tool.max_speed * LIMIT_SAFETY,
+                                                         2 * settings.grid_step)]
+    algorithm = ta.algorithm.TOPPRA(constraints, path, gridpoints=grid, parametrizer="ParametrizeConstAccel")
     _, path_velocity, _ = algorithm.compute_parameterization(0.0, 0.0)
     if path_velocity is None or not np.all(np.isfinite(path_velocity)):
         raise TimingError("toppra found no parameterisation within the velocity/acceleration limits")
@@ -116,8 +165,8 @@ def _evaluate(trajectory: ta.parametrizer.ParametrizeConstAccel, times: np.ndarr
     return trajectory(times, 0), trajectory(times, 1), trajectory(times, 2)
 
 
-def retime_smooth(waypoints: np.ndarray, limits: JointLimits, settings: TimingSettings | None = None
-                  ) -> TimedPath:
+def retime_smooth(waypoints: np.ndarray, limits: JointLimits, settings: TimingSettings | None = None,
+                  tool: ToolSpeed | None = None) -> TimedPath:
     """Rest-to-rest cubic spline through every waypoint; one output point per waypoint.
 
     Where a waypoint repeats the previous one (the arm holds while the gripper acts), the arm comes to rest
@@ -129,7 +178,7 @@ def retime_smooth(waypoints: np.ndarray, limits: JointLimits, settings: TimingSe
     breaks = np.flatnonzero(steps < 1e-9) + 1
     timed: TimedPath | None = None
     for stretch in np.split(waypoints, breaks):
-        part = _retime_stretch(stretch, limits, settings)
+        part = _retime_stretch(stretch, limits, settings, tool)
         if timed is None:
             timed = part
         else:
@@ -141,22 +190,23 @@ def retime_smooth(waypoints: np.ndarray, limits: JointLimits, settings: TimingSe
     return _validated(timed, limits, settings)
 
 
-def _retime_stretch(waypoints: np.ndarray, limits: JointLimits, settings: TimingSettings) -> TimedPath:
+def _retime_stretch(waypoints: np.ndarray, limits: JointLimits, settings: TimingSettings,
+                    tool: ToolSpeed | None) -> TimedPath:
     """Rest-to-rest spline through distinct consecutive waypoints."""
     if len(waypoints) == 1:
         return at_rest(waypoints[0])
     knots = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1))])
     # not-a-knot ends: a clamped (zero-slope) end is a singular point where toppra stalls to a crawl
     path = ta.SplineInterpolator(knots, waypoints, bc_type="not-a-knot")
-    knot_times, trajectory = _parameterise(path, knots, limits, settings)
+    knot_times, trajectory = _parameterise(path, knots, limits, settings, tool=tool)
     positions, velocities, accelerations = _evaluate(trajectory, knot_times)
     positions[:] = waypoints  # exact, not the spline's rounding
     velocities[[0, -1]] = 0.0
     return TimedPath(positions, velocities, accelerations, knot_times)
 
 
-def retime_segments(waypoints: np.ndarray, limits: JointLimits, settings: TimingSettings | None = None
-                    ) -> TimedPath:
+def retime_segments(waypoints: np.ndarray, limits: JointLimits, settings: TimingSettings | None = None,
+                    tool: ToolSpeed | None = None) -> TimedPath:
     """Each straight segment from rest to rest, sampled every `sample_period` seconds (and at its ends)."""
     settings = settings or TimingSettings()
     waypoints = np.asarray(waypoints, dtype=float)
@@ -167,8 +217,11 @@ def retime_segments(waypoints: np.ndarray, limits: JointLimits, settings: Timing
             continue
         # two knots with natural end conditions: the straight line a -> b at constant dq/ds
         path = ta.SplineInterpolator([0.0, length], np.stack([a, b]), bc_type="natural")
-        # dq/ds is constant on a line, so the constraints do not vary along it and a coarse grid is exact
-        knot_times, trajectory = _parameterise(path, np.array([0.0, length]), limits, settings, grid_points=8)
+        # dq/ds is constant on a line, so the joint constraints do not vary along it and a coarse grid is exact;
+        # the tool's speed per unit of path varies with the Jacobian: with a tool cap, a grid point per 0.1 rad
+        # (the constraint samples between them)
+        points = 8 if tool is None else max(8, int(np.ceil(length / 0.1)) + 1)
+        knot_times, trajectory = _parameterise(path, np.array([0.0, length]), limits, settings, points, tool)
         duration = float(knot_times[-1])
         count = max(2, int(np.ceil(duration / settings.sample_period)) + 1)
         times = np.linspace(0.0, duration, count)

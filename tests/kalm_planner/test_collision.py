@@ -82,3 +82,46 @@ def test_interpolation_keeps_every_joint_step_small_and_visits_every_sample():
     assert segments[0] == 0 and segments[-1] == 1 and len(samples) == 1 + 10 + 30
     for count in (1, 2, 17, 100):
         assert sorted(coarse_to_fine(count).tolist()) == list(range(count))
+
+
+def test_workspace_makes_a_tool_outside_the_box_invalid_and_says_so(franka):
+    from kalm_planner.workspace import Workspace
+
+    low = Workspace(lower=(-0.3, -0.8, 0.7), upper=(1.0, 0.8, 1.2))  # the ready pose's tool is at z ~ 0.48
+    world = CollisionWorld(franka, [default_table()], workspace=low)
+    assert not world.is_valid(READY_POSE)
+    assert "outside the workspace [-0.3, -0.8, 0.7]..[1.0, 0.8, 1.2]" in world.describe(READY_POSE)
+    assert CollisionWorld(franka, [default_table()], workspace=Workspace()).is_valid(READY_POSE)
+
+
+def _box_below(franka, q, gap):
+    """A 10 cm cube under the hand at q whose top lies `gap` m below where it would touch the arm."""
+    tool = franka.tool_pose(q)[:3, 3]
+
+    def box(top):
+        return Box("below", np.r_[tool[:2], top - 0.05], np.full(3, 0.1))
+
+    free, touching = tool[2] - 0.2, tool[2] + 0.05
+    for _ in range(30):
+        middle = (free + touching) / 2
+        free, touching = (middle, touching) if CollisionWorld(franka, [box(middle)]).is_valid(q) else (free, middle)
+    return box(free - gap)
+
+
+def test_padding_is_relaxed_only_near_a_start_inside_it(franka):
+    q = _q_with_tool_at(franka, [0.5, 0.0, 0.2])
+    box = _box_below(franka, q, 0.005)
+    world = CollisionWorld(franka, [box], padding=0.01)
+    assert not world.is_valid(q) and world.unpadded_valid(q)
+    assert world.relax_near(q, 0.03) and world.relaxed and world.is_valid(q)
+    solver = IkSolver(franka)
+    tool = franka.tool_pose(q)
+    lower, into, aside = tool.copy(), tool.copy(), tool.copy()
+    lower[2, 3] -= 0.003  # 2 mm above the box: inside the padding, near the start
+    into[2, 3] -= 0.01  # through the box top
+    aside[1, 3] += 0.04  # 4 cm aside at the same height: still over the box, farther than 3 cm from the start
+    q_lower, q_into, q_aside = (solver.solve_from(target, q).q for target in (lower, into, aside))
+    assert world.is_valid(q_lower) and not world.is_valid(q_into) and not world.is_valid(q_aside)
+    assert CollisionWorld(franka, [box]).is_valid(q_aside)  # only the padding rejects it
+    touching = CollisionWorld(franka, [_box_below(franka, q, -0.002)], padding=0.01)
+    assert not touching.relax_near(q, 0.03) and not touching.relaxed and not touching.is_valid(q)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -110,8 +112,9 @@ def test_execution_into_a_fixed_obstacle_is_a_collision(franka):
 
 
 def test_planner_timeout_is_its_own_reason(franka):
+    # one IK seed (the start): the one branch whose approach the wall blocks, with no time to plan around it
     settings = FeasibilitySettings(boxes=(default_table(), WALL), planner=PlannerSettings(time_limit=1e-4),
-                                   request_time_limit=5.0)
+                                   request_time_limit=5.0, max_ik_seeds=1)
     checker = FeasibilityChecker(franka, settings)
     q_left = checker.ik.solve(line_candidate([0.5, -0.3, 0.15], [0.5, -0.3, 0.15], 1).poses[0], READY_POSE).q
     result = checker.check([REACHABLE], q_left)
@@ -221,3 +224,120 @@ def test_keypoints_far_outside_the_workspace_are_refused_by_index(checker):
     with pytest.raises(InvalidRequestError, match="keypoint 0 at"):
         checker.scene_points(np.ones((48, 64), np.float32), Intrinsics(), looking_down(1.0), READY_POSE,
                              keypoints=np.array([[0.5, 0.3, -5.0]]))
+
+
+def test_a_later_ik_round_finds_the_branch_the_first_round_misses(franka):
+    """A goal that the first round's seeds (start, rest posture, 8 random) cannot follow continuously: the
+    anytime rounds try more seeds within the request's budget."""
+    from benchmarks.planner_problems import Candidate as ProblemCandidate
+    from benchmarks.planner_problems import Generator, planner_settings
+
+    problem = Generator(franka).problem("elbow", np.random.default_rng([11, 13]))
+    candidate = ProblemCandidate(problem.poses, problem.gripper)
+    settings = planner_settings(problem)
+    shallow = FeasibilityChecker(franka, dataclasses.replace(settings, max_ik_seeds=10)).check([candidate],
+                                                                                              problem.start)
+    assert not shallow.success and shallow.verdicts[0].reason == Reason.NO_IK
+    deep = FeasibilityChecker(franka, settings).check([candidate], problem.start)
+    assert deep.success, deep.verdicts
+    assert deep.seconds["total"] < settings.request_time_limit + 0.5
+
+
+def test_start_next_to_a_box_plans_out_with_the_padding_relaxed(franka):
+    from benchmarks.planner_problems import Candidate as ProblemCandidate
+    from benchmarks.planner_problems import Generator, planner_settings
+
+    problem = Generator(franka).problem("start_near", np.random.default_rng([5, 0]))
+    assert CollisionWorld(franka, problem.boxes).is_valid(problem.start)
+    assert not CollisionWorld(franka, problem.boxes, padding=0.01).is_valid(problem.start)
+    candidate = ProblemCandidate(problem.poses, problem.gripper)
+    result = FeasibilityChecker(franka, planner_settings(problem)).check([candidate], problem.start)
+    assert result.success, result.verdicts
+    assert result.start_relaxed and "start inside the 0.01 m approach padding: relaxed within 0.03 m" in result.message
+    unpadded = CollisionWorld(franka, problem.boxes)
+    assert unpadded.first_invalid(result.approach.positions, max_step=0.002) is None
+    strict = dataclasses.replace(planner_settings(problem), start_escape_distance=0.0)
+    refused = FeasibilityChecker(franka, strict).check([candidate], problem.start)
+    assert not refused.success and "start state in collision: " in refused.verdicts[0].message
+
+
+def test_start_beyond_a_limit_or_inside_the_bridges_margin_is_refused_not_clipped(checker):
+    upper = checker.limits.upper[3]
+    with pytest.raises(InvalidRequestError, match=r"joint4 = -0.1513 rad is outside its limits \[-3.0421, -0.1518\]"):
+        checker.check([REACHABLE], np.r_[READY_POSE[:3], upper + 0.0005, READY_POSE[4:]])
+    with pytest.raises(InvalidRequestError, match=r"joint4 = -0.1568 rad is within the bridges' 0.01 rad margin"):
+        checker.check([REACHABLE], np.r_[READY_POSE[:3], upper - 0.005, READY_POSE[4:]])
+
+
+def test_non_finite_scene_points_are_dropped_and_counted_and_all_of_them_refused(checker):
+    far = np.array([[0.9, -0.7, 1.0], [0.9, -0.7, 1.05], [np.nan, 0.0, 0.0], [0.1, np.inf, 0.2]])
+    result = checker.check([REACHABLE], READY_POSE, far)
+    assert result.success and result.dropped_scene_points == 2
+    assert "(2 non-finite scene points dropped)" in result.message
+    with pytest.raises(InvalidRequestError, match="scene_points: all 3 points are NaN or inf"):
+        checker.check([REACHABLE], READY_POSE, np.full((3, 3), np.nan))
+    with pytest.raises(ValueError, match="scene_points: 1 of 2 points are not finite"):
+        CollisionWorld(checker.franka, scene_points=far[1:3])
+
+
+def test_the_same_seed_replays_the_same_approach(wall_checker, q_left):
+    first = wall_checker.check([REACHABLE], q_left, seed=5)
+    again = wall_checker.check([REACHABLE], q_left, seed=5)
+    assert first.success and first.seed == 5
+    np.testing.assert_array_equal(first.approach.positions, again.approach.positions)
+    others = [wall_checker.check([REACHABLE], q_left, seed=seed).approach.positions for seed in (6, 7, 8)]
+    assert any(o.shape != first.approach.positions.shape or not np.allclose(o, first.approach.positions)
+               for o in others)
+    assert wall_checker.check([REACHABLE], q_left).seed == PlannerSettings().seed
+    with pytest.raises(InvalidRequestError, match=r"request seed must be an integer in \[1, 4294967295\]"):
+        wall_checker.check([REACHABLE], q_left, seed=-3)
+
+
+def test_a_branch_the_bridges_would_refuse_is_not_returned(franka, monkeypatch):
+    from kalm_planner.safety import Violation
+
+    checker = FeasibilityChecker(franka)
+    refuse = [Violation("tool speed", 3, "1.200 m/s > 1.0 m/s")]
+    calls = []
+
+    def refuse_once(*args, **kwargs):
+        calls.append(1)
+        return refuse if len(calls) == 1 else []
+
+    monkeypatch.setattr(checker.guard, "check_positions", refuse_once)
+    result = checker.check([REACHABLE], READY_POSE)
+    assert result.success and len(calls) >= 2  # retimed more slowly, then accepted
+    monkeypatch.setattr(checker.guard, "check_positions", lambda *a, **k: [Violation("collision", 2, "x vs y")])
+    result = checker.check([REACHABLE], READY_POSE)
+    assert not result.success and result.verdicts[0].reason == Reason.COLLISION
+    assert "the bridges would refuse it: collision at waypoint 2: x vs y" in result.verdicts[0].message
+
+
+def test_settings_beyond_what_the_bridges_accept_are_refused():
+    from kalm_planner.ik import IkSettings
+    from kalm_planner.timing import TimingSettings
+
+    with pytest.raises(ValueError, match="timing velocity_scale 0.95 exceeds the bridges' velocity_fraction 0.9"):
+        FeasibilitySettings(timing=TimingSettings(velocity_scale=0.95))
+    with pytest.raises(ValueError, match="ik limit_margin 0.005 rad must exceed the bridges' position_margin"):
+        FeasibilitySettings(ik=IkSettings(limit_margin=0.005))
+
+
+def test_returned_trajectories_keep_the_tool_under_the_bridges_speed_cap(checker, franka):
+    """Long swings from the robot's right to its left: at the timing's joint limits alone the tool would move at
+    1.3 m/s; toppra's tool-speed constraint keeps it under the bridges' 1 m/s."""
+    from kalm_planner.timing import retime_segments
+
+    cap = checker.settings.safety.max_tool_speed
+
+    def top_speed(timed):
+        tool = franka.tool_positions(timed.positions)
+        return (np.linalg.norm(np.diff(tool, axis=0), axis=1) / np.diff(timed.times)).max()
+
+    for start in ([0.3, -0.5, 0.5], [0.2, -0.6, 0.3]):
+        far_start = checker.ik.solve(line_candidate(start, start, 1).poses[0], READY_POSE).q
+        result = checker.check([REACHABLE], far_start)
+        assert result.success, result.verdicts
+        assert top_speed(result.approach) <= cap and top_speed(result.execution) <= cap
+        ends = result.approach.positions[[0, -1]]
+        assert top_speed(retime_segments(ends, checker.limits, checker.settings.timing)) > 1.2 * cap

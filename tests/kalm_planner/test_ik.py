@@ -104,3 +104,27 @@ def test_bad_poses_raise_errors_that_name_the_pose(solver):
         solver.solve_trajectory(skewed)
     with pytest.raises(ValueError, match=r"expected \(H, 4, 4\)"):
         solver.solve_trajectory(np.zeros((3, 3, 3)))
+
+
+def test_branch_search_goes_on_with_more_seeds_on_demand(franka, solver):
+    from kalm_planner.ik import BranchSearch
+
+    seeds = solver.seeds(READY_POSE)
+    stream = solver.seed_stream(READY_POSE)
+    first = [next(stream) for _ in range(len(seeds) + 5)]
+    for a, b in zip(first, seeds, strict=False):
+        np.testing.assert_array_equal(a, b)
+    poses = np.stack([tool_pose(p) for p in np.linspace([0.5, 0.2, 0.3], [0.5, 0.2, 0.2], 12)])
+    search = BranchSearch(solver, poses, READY_POSE)
+    few = []
+    while (branch := search.next_branch(len(seeds))) is not None:
+        few.append(branch)
+    assert search.seeds_tried == len(seeds) and few
+    while (branch := search.next_branch(60)) is not None:
+        few.append(branch)
+    assert search.seeds_tried == 60 and len(few) > len(seeds) // 3
+    for branch in few:  # distinct first-pose solutions, each a continuous path
+        assert np.abs(np.diff(branch, axis=0)).max() <= solver.settings.max_joint_jump
+    unreachable = BranchSearch(solver, np.stack([tool_pose([1.6, 0.0, 0.3])] * 3), READY_POSE)
+    assert unreachable.out_of_reach and unreachable.next_branch(400) is None
+    assert "out of reach" in unreachable.failure().message

@@ -156,3 +156,13 @@ def test_keypoint_far_outside_the_workspace_is_refused_naming_it(call):
     response = call(request)
     assert not response.success
     assert "keypoint_positions: keypoint 1 at (1e+06, 0, 0) m is outside the workspace" in response.message
+
+
+@pytest.mark.parametrize(("parameter", "value", "message"), [
+    ("planning_seed", "0", "parameter planning_seed must be an integer in [1, 4294967295], got 0"),
+    ("velocity_scale", "0.95", "timing velocity_scale 0.95 exceeds the bridges' velocity_fraction 0.9")])
+def test_a_seed_or_limits_the_bridges_would_not_accept_stop_the_node_with_one_line(parameter, value, message):
+    result = subprocess.run([sys.executable, "-m", "kalm_planner.node", "--ros-args", "-p", f"{parameter}:={value}"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert result.stderr.count("\n") == 1 and message in result.stderr

@@ -75,3 +75,26 @@ def test_disconnected_goal_times_out(franka, left_right):
     assert result.status == PlanStatus.TIMEOUT and result.path is None
     assert "no path in 0.200 s" in result.message
     assert 0.2 <= result.planning_time < 1.0
+
+
+def test_start_or_goal_beyond_a_joint_limit_is_refused_naming_the_joint(franka, left_right):
+    q_left, q_right = left_right
+    world = CollisionWorld(franka, [default_table()])
+    beyond = q_right.copy()
+    beyond[3] = franka.description.limits.upper[3] + 0.3
+    goal = plan_joint_path(world, q_left, beyond)
+    assert goal.status == PlanStatus.INVALID_GOAL and goal.path is None
+    assert "goal state: joint4 = 0.1482 rad is outside its limits [-3.0421, -0.1518]" in goal.message
+    start = plan_joint_path(world, beyond, q_left)
+    assert start.status == PlanStatus.INVALID_START and "start state: joint4" in start.message
+
+
+def test_the_same_seed_replays_the_same_rrt_path(franka, left_right):
+    q_left, q_right = left_right
+    world = CollisionWorld(franka, [default_table(), WALL], padding=0.01)
+    settings = PlannerSettings(time_limit=2.0)
+    paths = [plan_joint_path(world, q_left, q_right, settings, seed=seed).path for seed in (3, 3, 4)]
+    np.testing.assert_array_equal(paths[0], paths[1])
+    assert paths[0].shape != paths[2].shape or not np.allclose(paths[0], paths[2])
+    with pytest.raises(ValueError, match=r"seed must be an integer in \[1, 4294967295\], got 0"):
+        plan_joint_path(world, q_left, q_right, settings, seed=0)

@@ -77,3 +77,25 @@ def test_limit_violation_names_joint_point_and_value():
     assert message.startswith("joint3 mean velocity between points 10.000 at point 0 exceeds the limit 2.620")
     outside = TimedPath(np.array([[3.0, 0, 0, -1.0, 0, 1.0, 0]]), np.zeros((1, 7)), np.zeros((1, 7)), np.zeros(1))
     assert "joint1 position 3.0000 rad at point 0 is outside [-2.7437, 2.7437]" in limit_violation(outside, FR3_LIMITS)
+
+
+def test_tool_speed_cap_holds_on_both_path_shapes(franka):
+    from kalm_planner.timing import ToolSpeed
+
+    data = franka.model.createData()
+    tool = ToolSpeed(lambda q: franka.tool_linear_jacobian(q, data), max_speed=0.2)
+    settings = TimingSettings(sample_period=0.01)
+    swing = READY_POSE + np.r_[1.2, 0.3, 0.0, 0.4, 0.0, -0.3, 0.0]
+
+    def top_speed(timed):
+        positions = franka.tool_positions(timed.positions)
+        return (np.linalg.norm(np.diff(positions, axis=0), axis=1) / np.diff(timed.times)).max()
+
+    for retime, waypoints in ((retime_segments, np.stack([READY_POSE, swing, READY_POSE])),
+                              (retime_smooth, np.linspace(READY_POSE, swing, 48))):
+        free, capped = retime(waypoints, FR3_LIMITS, settings), retime(waypoints, FR3_LIMITS, settings, tool)
+        assert top_speed(free) > 0.35
+        assert top_speed(capped) <= 0.2 and capped.duration > free.duration
+        assert limit_violation(capped, FR3_LIMITS, settings.velocity_scale, settings.acceleration_scale) == ""
+    with pytest.raises(ValueError, match="tool max_speed must be > 0"):
+        ToolSpeed(lambda q: np.zeros((3, 7)), 0.0)
