@@ -188,7 +188,7 @@ def skill_pictures(skill_dir: Path) -> list[tuple[str, Path]]:
     pictures, matches = [], 0
     keypoints = skill_dir / "keypoints.png"
     seen = keypoints.read_bytes() if keypoints.is_file() else None
-    for caption, name in re.findall(r"!\[([^\]]*)\]\(((?:keypoints|matches_[^)]*)\.png)\)", text):
+    for caption, name in re.findall(r"!\[([^\]]*)\]\((keypoints|matches_[^)]*?)\.png\)", text):
         path = skill_dir / f"{name}.png"
         if not path.is_file() or (name != "keypoints" and path.read_bytes() == seen):
             continue
