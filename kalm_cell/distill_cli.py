@@ -5,6 +5,7 @@ to load until `kalm train SKILL --overwrite`)."""
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from kalm_cell.cli import CliError
@@ -66,11 +67,19 @@ def run(args: argparse.Namespace) -> int:
                              segmenter=args.segmenter, features=args.features, base_url=args.base_url,
                              topics=replace(DemoTopics(), **overrides), camera_pose=_camera_pose(args.camera_pose),
                              max_rounds=args.rounds, overwrite=args.overwrite)
-    bar = tqdm(total=100, unit="%", desc="distill", bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}] {postfix}")
+    bar = tqdm(total=100, unit="%", desc="distill", bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}] {postfix}",
+               dynamic_ncols=True)
+    last = [""]
 
     def progress(stage: str, value: float, detail: str) -> None:
+        """Each stage's start as a line of its own (what it works on); the bar: the round, its stage and the
+        time left (kalm_perception.distill: '... [round 1 of up to 4, stage 4/5 verify, ...]')."""
+        what, _, where = detail.partition(" [")
+        if stage != last[0]:
+            tqdm.write(f"distill: {stage}: {what}", file=sys.stderr)
+            last[0] = stage
         bar.n = round(100 * value, 1)
-        bar.set_postfix_str(f"{stage}: {detail}"[:70])
+        bar.set_postfix_str(where.rstrip("]") or f"{stage}: {what}")
         bar.refresh()
 
     try:

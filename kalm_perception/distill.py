@@ -42,6 +42,27 @@ from kalm_perception.registration.yaw import position_window, yaw_of, yaw_window
 from kalm_perception.segmentation import ScoredMask, filter_masks
 
 Progress = Callable[[str, float, str], None]  # (stage, overall progress in [0, 1], detail)
+ROUND_STAGES = ("propose", "segment", "sample", "verify", "write")  # the stages a round reports, in order
+# A round is given this share of the progress still ahead (the last round all of it): most distillations pass in
+# their first round, whose bar then runs to 85% instead of stopping at 1/max_rounds and jumping to the end.
+ROUND_SHARE = 0.85
+
+
+def round_spans(max_rounds: int) -> list[tuple[float, float]]:
+    """(base, span) of each round's share of the overall progress [0, 1]: each takes ROUND_SHARE of what is left,
+    the last one the rest, so the bar never goes back and ends at 1 whichever round passes."""
+    spans, base = [], 0.0
+    for index in range(max_rounds):
+        span = (1.0 - base) * (1.0 if index == max_rounds - 1 else ROUND_SHARE)
+        spans.append((base, span))
+        base += span
+    return spans
+
+
+def clock(seconds: float) -> str:
+    """'m:ss' (or 'h:mm:ss')."""
+    minutes, secs = divmod(int(round(max(0.0, seconds))), 60)
+    return f"{minutes // 60}:{minutes % 60:02d}:{secs:02d}" if minutes >= 60 else f"{minutes}:{secs:02d}"
 
 
 class DistillationError(RuntimeError):
@@ -206,11 +227,31 @@ class Distiller:
         self._progress = progress or (lambda stage, value, detail: None)
         self._cancelled = cancelled or (lambda: False)
         self.timings: dict[str, float] = {}
+        self._current: _Round | None = None  # the round running, for its progress line
+        self._round_started = 0.0
+        self._round_seconds: list[float] = []  # of the rounds that ran to verification
 
     def _stage(self, stage: str, value: float, detail: str) -> None:
         if self._cancelled():
             raise Cancelled(f"cancelled during {stage}")
-        self._progress(stage, value, detail)
+        self._progress(stage, value, f"{detail} [{self._where(stage, value)}]" if self._current else detail)
+
+    def _where(self, stage: str, value: float) -> str:
+        """'round 1 of up to 4, stage 4/5 verify, 0:42 in the round, about 0:30 left if it passes': the estimate
+        from the rounds that ended (a round's time varies little), else from this round's own pace."""
+        this = self._current
+        elapsed = time.monotonic() - self._round_started
+        fraction = min(1.0, max(0.0, (value - this.base) / this.span)) if this.span > 0 else 1.0
+        step = f"stage {ROUND_STAGES.index(stage) + 1}/{len(ROUND_STAGES)} {stage}" if stage in ROUND_STAGES \
+            else stage
+        text = f"round {this.record.index + 1} of up to {self.config.max_rounds}, {step}, {clock(elapsed)} in the round"
+        if self._round_seconds:
+            left = max(0.0, float(np.mean(self._round_seconds)) - elapsed)
+        elif fraction >= 0.1:
+            left = elapsed * (1.0 - fraction) / fraction
+        else:
+            return text + ", estimating the time left"
+        return text + f", about {clock(left)} left if it passes"
 
     def _timed(self, stage: str, function, *args, **kwargs):
         start = time.perf_counter()
@@ -232,14 +273,14 @@ class Distiller:
         rng = np.random.default_rng(self.config.seed)
         rounds: list[RoundRecord] = []
         feedback = ""
+        spans = round_spans(self.config.max_rounds)
         for index in range(self.config.max_rounds):
-            base = index / self.config.max_rounds
             seed = seeds[index % len(seeds)]
             order = [seed] + [i for i in range(len(demos)) if i != seed]
             record = RoundRecord(index, seed)
             rounds.append(record)
             result = self._round([demos[i] for i in order], [contacts[i] for i in order], task, record, feedback,
-                                 rng, base, index // len(seeds))
+                                 rng, spans[index], index // len(seeds))
             if result is not None:
                 result.rounds, result.demo_order = rounds, order
                 result.timings = dict(self.timings)
@@ -251,10 +292,20 @@ class Distiller:
         raise DistillationError(result.message, result)
 
     def _round(self, demos: list[Demo], contacts: list[np.ndarray | None], task: str, record: RoundRecord,
-               feedback: str, rng: np.random.Generator, base: float, proposal_round: int) -> DistillResult | None:
-        """One round with demos[0] as the seed (`proposal_round`: how many rounds this seed had before); None
-        when a stage fails (`record.failure` says why)."""
-        this = _Round(demos, contacts, task, record, rng, base, 1.0 / self.config.max_rounds)
+               feedback: str, rng: np.random.Generator, share: tuple[float, float],
+               proposal_round: int) -> DistillResult | None:
+        """One round with demos[0] as the seed (`proposal_round`: how many rounds this seed had before; `share`:
+        its (base, span) of the overall progress); None when a stage fails (`record.failure` says why)."""
+        self._current, self._round_started = _Round(demos, contacts, task, record, rng, *share), time.monotonic()
+        try:
+            return self._round_stages(self._current, feedback, proposal_round)
+        finally:
+            if record.kept is not None:  # it ran to verification: a round's time (one ended earlier is no guide)
+                self._round_seconds.append(time.monotonic() - self._round_started)
+            self._current = None
+
+    def _round_stages(self, this: _Round, feedback: str, proposal_round: int) -> DistillResult | None:
+        record = this.record
         if not self._propose_cells(this, feedback, proposal_round):
             return None
         segmented = self._segment(this)

@@ -5,7 +5,8 @@
     keypoints.npz     positions (K,3), pixels (K,2), colours, group neighbours, descriptors (K,C) + fpfh (K,33)
                       of the reference view, matches per demo (D,K,3) + found (D,K), reference object cloud
     reference.npz     the seeding RGBD frame (rgb, depth, K, T_world_cam)
-    report.md         rounds, kept and rejected candidates with reasons, grid, masks, timings; overlay PNGs
+    report.md         rounds, kept and rejected candidates with reasons, grid, masks, timings; overlay PNGs:
+                      keypoints.png (the seed demo), matches_<demo>.png (each verifying demo's matches, by id)
 
 Every file is written atomically (kalm_runtime.files: temporary file + os.replace); the data files and report.md
 keep their previous version as <name>.bak, the overlay PNGs (drawn from them) are replaced without one.
@@ -15,6 +16,7 @@ skill.json is written last. `refuse_existing_skill` is the check before a distil
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -74,13 +76,16 @@ def _write_npz(path: Path, **arrays: np.ndarray) -> None:
     atomic_write(path, lambda temporary: np.savez_compressed(temporary, **arrays))
 
 
-def _draw_points(rgb: np.ndarray, pixels: np.ndarray, colour: tuple[int, int, int], labels: bool = True) -> np.ndarray:
+def _draw_points(rgb: np.ndarray, pixels: np.ndarray, colour: tuple[int, int, int], labels: bool = True,
+                 ids=None) -> np.ndarray:
+    """Dots at `pixels`, labelled with `ids` (default their index) unless not `labels`."""
     out = rgb.copy()
     for k, (u, v) in enumerate(np.asarray(pixels, dtype=int)):
         cv2.circle(out, (int(u), int(v)), 4, colour, -1)
         cv2.circle(out, (int(u), int(v)), 4, (0, 0, 0), 1)
         if labels:
-            cv2.putText(out, str(k), (int(u) + 5, int(v) - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35, colour, 1)
+            label = str(k if ids is None else ids[k])
+            cv2.putText(out, label, (int(u) + 5, int(v) - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.35, colour, 1)
     return out
 
 
@@ -146,21 +151,40 @@ def write_report(out: Path, result: DistillResult, frames: list[RGBDFrame], grid
         _write_png(out / "keypoints.png", _draw_points(seed.rgb, result.keypoint_pixels, (0, 255, 0)))
         lines += ["## Keypoints", "", f"Yaw symmetry of the registered object: {result.yaw_symmetry} (a symmetric "
                   "object is registered at the symmetric turn nearest the seed's yaw).", "",
-                  "![keypoints](keypoints.png)", "",
+                  f"![keypoints in the seed demo {seed.name}](keypoints.png)", "",
                   "| id | x | y | z | found in demos |", "|---|---|---|---|---|"]
         for k, p in enumerate(result.keypoints):
             hits = sum(per_demo[k].found for per_demo in result.matches)
             lines.append(f"| {k} | {p[0]:.3f} | {p[1]:.3f} | {p[2]:.3f} | {hits}/{len(result.matches)} |")
         lines.append("")
-        for d, (frame, per_demo) in enumerate(zip(frames, result.matches, strict=True)):
-            pixels = [m.pixel for m in per_demo if m.found and m.pixel is not None]
-            if pixels:
-                _write_png(out / f"matches_demo{d}.png", _draw_points(frame.rgb, np.array(pixels), (0, 255, 0)))
-                lines.append(f"![demo {d}](matches_demo{d}.png)")
-        lines.append("")
+        lines += _match_lines(out, frames[1:], result.matches[1:])
     lines += ["## Timings (s)", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {stage} | {seconds:.2f} |" for stage, seconds in result.timings.items()]
     return atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+
+
+def match_picture(demo_name: str) -> str:
+    """The file name of a verifying demo's match picture: matches_<demo name>.png."""
+    return f"matches_{re.sub(r'[^A-Za-z0-9_.-]', '_', demo_name)}.png"
+
+
+def _match_lines(out: Path, frames: list[RGBDFrame], matches: list[list]) -> list[str]:
+    """Per verifying demo (the seed's picture is keypoints.png): its image with the keypoints it matched, each
+    labelled with its keypoint id, the count found and the ids not found with why."""
+    lines = ["### Matches in the other demos", "",
+             "Each verifying demo's image with the keypoints found in it (green, labelled with the keypoint id).", ""]
+    for frame, per_demo in zip(frames, matches, strict=True):
+        found = [(k, m.pixel) for k, m in enumerate(per_demo) if m.found and m.pixel is not None]
+        missing = [f"{k} ({m.reason or 'not found'})" for k, m in enumerate(per_demo) if not m.found]
+        caption = f"{frame.name}: {len(found)}/{len(per_demo)} keypoints found"
+        lines.append(f"**{caption}**" + (f"; not found: {', '.join(missing)}" if missing else ""))
+        if found:
+            name = match_picture(frame.name)
+            ids, pixels = zip(*found, strict=True)
+            _write_png(out / name, _draw_points(frame.rgb, np.array(pixels), (0, 255, 0), ids=ids))
+            lines += ["", f"![{caption}]({name})"]
+        lines.append("")
+    return lines
 
 
 def _round_lines(out: Path, record: RoundRecord, seed: RGBDFrame, grid: Grid) -> list[str]:

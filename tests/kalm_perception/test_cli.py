@@ -2,6 +2,7 @@
 --overwrite."""
 
 import json
+import re
 
 import pytest
 
@@ -33,6 +34,10 @@ def test_distill_writes_a_skill_from_bags(bags, tmp_path, capsys):
     assert metadata["backends"] == {"vlm": "offline", "segmenter": "offline", "features": "xfeat"}
     assert set(metadata["timings_s"]) >= {"propose", "segment", "sample", "reference", "verify"}
     assert "distill" in printed.err  # the tqdm progress bar
+    # each stage's start on a line of its own, and the bar says the round, its stage and the time left
+    assert "distill: propose: round 1 (seed " in printed.err and "distill: verify: fusing demo " in printed.err
+    assert re.search(r"round 1 of up to 4, stage 4/5 verify, \d+:\d\d in the round, (about \d+:\d\d left if it "
+                     r"passes|estimating the time left)", printed.err), printed.err[-2000:]
 
 
 @pytest.mark.parametrize("extra, message", [

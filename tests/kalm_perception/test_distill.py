@@ -1,12 +1,14 @@
 """Algorithm 1 end to end on synthetic demos: a failed round is re-proposed, the skill is written and loads."""
 
 import json
+import re
 
+import cv2
 import numpy as np
 import pytest
 
 from kalm_perception.detect import KeypointDetector
-from kalm_perception.distill import DistillationError, DistillConfig, Distiller
+from kalm_perception.distill import ROUND_SHARE, ROUND_STAGES, DistillationError, DistillConfig, Distiller, round_spans
 from kalm_perception.geometry import transform_points
 from kalm_perception.proposal import CellProposal, Demo, Grid, MaskChoice, OpenAIProposer, ProposalError
 from kalm_perception.registration.config import CloudConfig, ClusterConfig, RegistrationConfig, SupportConfig
@@ -64,7 +66,7 @@ def distilled():
     stages = []
     distiller = Distiller(proposer, OfflineSegmenter(), DistillConfig(num_candidates=16, num_keypoints=4,
                                                                        min_keypoints=4, max_rounds=3),
-                          registration_config=REGISTRATION, progress=lambda s, p, d: stages.append((s, p)))
+                          registration_config=REGISTRATION, progress=lambda s, p, d: stages.append((s, p, d)))
     return demos, proposer, distiller.run(demos, "open the drawer"), stages
 
 
@@ -76,8 +78,38 @@ def test_loop_reproposes_after_a_failed_round(distilled):
     assert first.kept is not None and first.kept.mean() < 0.5
     assert "candidates verified" in proposer.rounds[1][1]  # the failure is fed back to the proposer
     assert len(result.keypoints) == 4
-    values = [p for _, p in stages]
-    assert values == sorted(values) and {"propose", "segment", "sample", "verify", "write"} <= {s for s, _ in stages}
+    values = [p for _, p, _ in stages]
+    assert values == sorted(values) and {"propose", "segment", "sample", "verify", "write"} <= {s for s, _, _ in stages}
+
+
+def test_progress_names_the_round_and_its_stage_with_the_time_left_and_runs_on_to_the_passing_round(distilled):
+    """Round 1 fails, round 2 passes: each report names its round and stage; the time left is estimated from the
+    round's own pace, then from the round that ran before; the bar is not held back for rounds that never ran."""
+    _, _, result, stages = distilled
+    where = [re.search(r" \[round (\d) of up to 3, stage (\d)/5 (\w+), (\d+:\d\d) in the round, (.*)\]$", d)
+             for _, _, d in stages]
+    assert all(where), [d for (_, _, d), w in zip(stages, where, strict=True) if not w]
+    for (stage, _, _), found in zip(stages, where, strict=True):
+        assert found.group(3) == stage and int(found.group(2)) == ROUND_STAGES.index(stage) + 1
+    rounds = [int(w.group(1)) for w in where]
+    assert rounds == sorted(rounds) and set(rounds) == {1, 2}
+    assert where[0].group(5) == "estimating the time left"  # nothing to go on yet
+    second = [w for w in where if w.group(1) == "2"]
+    assert all(re.fullmatch(r"about \d+:\d\d left if it passes", w.group(5)) for w in second)  # round 1's time
+    values = [p for _, p, _ in stages]
+    first_round = [p for p, r in zip(values, rounds, strict=True) if r == 1]
+    assert max(first_round) < ROUND_SHARE and min(p for p, r in zip(values, rounds, strict=True) if r == 2) == \
+        pytest.approx(ROUND_SHARE)
+    assert values[-1] == pytest.approx(ROUND_SHARE + (1 - ROUND_SHARE) * ROUND_SHARE)  # round 2 of 3 done
+
+
+@pytest.mark.parametrize("max_rounds", [1, 2, 4])
+def test_round_spans_give_each_round_most_of_what_is_left_and_end_at_one(max_rounds):
+    spans = round_spans(max_rounds)
+    assert spans[0] == (0.0, pytest.approx(ROUND_SHARE if max_rounds > 1 else 1.0))
+    for (base, span), (next_base, _) in zip(spans, spans[1:], strict=False):
+        assert next_base == pytest.approx(base + span)
+    assert spans[-1][0] + spans[-1][1] == pytest.approx(1.0)
 
 
 def test_matches_in_every_demo_are_near_the_truth(distilled):
@@ -94,6 +126,30 @@ def written(distilled, tmp_path):
                        np.zeros((4, 64), np.float32), np.zeros((4, 33), np.float32), {"vlm": "scripted"}, {})
 
 
+def _match_pictures_are_what_they_say(out, report, distilled):
+    """One picture per verifying demo, named after it, showing the keypoints found in it at their pixels, with
+    its count and the ids not found; the seed has keypoints.png and no match picture of its own."""
+    demos, _, result, _ = distilled
+    names = [demos[i].name for i in result.demo_order]
+    assert f"![keypoints in the seed demo {names[0]}](keypoints.png)" in report
+    assert not (out / f"matches_{names[0]}.png").exists()
+    assert {p.name for p in out.glob("matches_*.png")} <= {f"matches_{n}.png" for n in names[1:]}  # none other
+    keypoints_png = (out / "keypoints.png").read_bytes()
+    for name, per_demo in zip(names[1:], result.matches[1:], strict=True):
+        found = [(k, m.pixel) for k, m in enumerate(per_demo) if m.found]
+        caption = f"{name}: {len(found)}/{len(per_demo)} keypoints found"
+        assert f"**{caption}**" in report, caption
+        missing = [k for k, m in enumerate(per_demo) if not m.found]
+        if missing:
+            assert f"**{caption}**; not found: {missing[0]} (" in report
+        picture = out / f"matches_{name}.png"
+        assert picture.read_bytes() != keypoints_png and f"![{caption}](matches_{name}.png)" in report
+        image = cv2.imread(str(picture))  # BGR
+        demo = demos[result.demo_order[names.index(name)]]
+        for _, (u, v) in found:
+            assert tuple(image[v, u]) == (0, 255, 0) and tuple(demo.frame.rgb[v, u]) != (0, 255, 0)
+
+
 def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
     _, _, result, _ = distilled
     out = written(distilled, tmp_path)
@@ -102,6 +158,7 @@ def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
         assert (out / name).is_file(), name
     report = (out / "report.md").read_text()
     assert "Round 1" in report and "Round failed" in report and "Rejection reasons" in report
+    _match_pictures_are_what_they_say(out, report, distilled)
     assert json.loads((out / "keypoints.json").read_text())["keypoints"][0]["id"] == 0
     skill = load_skill(out)
     assert skill.num_keypoints == 4
