@@ -2,10 +2,10 @@
 another of kalm_policy.registry) from SKILL_DIR/demos/*.npz.
 
 Writes SKILL_DIR/policy/checkpoint.pt (policy type + weights + normaliser + config + code version + the hash of
-the keypoint set in SKILL_DIR/keypoints.npz it was trained for), loss_curve.png (for a policy that learns) and
-train_log.json. An existing checkpoint is replaced only with --overwrite, and kept as checkpoint.pt.bak. Settings
-come from SKILL_DIR/policy.yaml when present (kalm_policy.config.PolicyConfig), then from the flags. The demo
-format is described in kalm_policy/skill.py.
+the keypoint set in SKILL_DIR/keypoints.npz it was trained for), loss.json and loss_curve.png (for a policy that
+learns; `kalm run`'s report shows the curve) and train_log.json. An existing checkpoint is replaced only with
+--overwrite, and kept as checkpoint.pt.bak. Settings come from SKILL_DIR/policy.yaml when present
+(kalm_policy.config.PolicyConfig), then from the flags. The demo format is described in kalm_policy/skill.py.
 """
 
 from __future__ import annotations

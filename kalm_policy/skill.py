@@ -13,6 +13,7 @@ SKILL_DIR/
                            split_index ()            optional int: start of the execution segment
   policy.yaml            optional PolicyConfig overrides for `kalm train`
   policy/checkpoint.pt   written by `kalm train` (policy type + its state + config + code version; base.py)
+  policy/loss.json       every training step's loss, its running mean and the final loss (a policy that learns)
   policy/loss_curve.png, policy/train_log.json
 ```
 """

@@ -94,13 +94,14 @@ def learning_rate_factor(step: int, total: int) -> float:
 
 
 def write_training_outputs(result: TrainResult, out_dir: Path) -> dict[str, Path]:
-    """checkpoint.pt, loss_curve.png (for a policy that learns) and train_log.json in `out_dir`, each written
-    atomically with the previous version kept as <name>.bak (kalm_runtime.files)."""
+    """checkpoint.pt, loss.json and loss_curve.png (for a policy that learns) and train_log.json in `out_dir`, each
+    written atomically with the previous version kept as <name>.bak (kalm_runtime.files)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {"checkpoint": out_dir / "checkpoint.pt"}
     result.policy.save(paths["checkpoint"])
     if len(result.losses):
+        paths["loss"] = atomic_write_text(out_dir / "loss.json", json.dumps(loss_history(result.losses)))
         paths["loss_curve"] = atomic_write(out_dir / "loss_curve.png",
                                            lambda temporary: plot_losses(result.losses, temporary))
     log = result.policy.metadata | {"policy": result.policy.name, "config": result.policy.config.to_dict(),
@@ -109,13 +110,28 @@ def write_training_outputs(result: TrainResult, out_dir: Path) -> dict[str, Path
     return paths
 
 
+def smoothing_window(steps: int) -> int:
+    return max(1, steps // 100)
+
+
+def loss_history(losses: np.ndarray) -> dict:
+    """What loss.json holds: the loss of every step, its running mean (the curve loss_curve.png draws) and the
+    final loss (the mean of the last 100 steps, as the checkpoint's metadata)."""
+    losses = np.asarray(losses, dtype=float)
+    window = smoothing_window(len(losses))
+    smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
+    return {"steps": len(losses), "loss": [round(float(v), 6) for v in losses], "window": window,
+            "mean": [round(float(v), 6) for v in smooth], "first_step_of_mean": window - 1,
+            "final_loss": float(losses[-min(100, len(losses)):].mean())}
+
+
 def plot_losses(losses: np.ndarray, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    window = max(1, len(losses) // 100)
+    window = smoothing_window(len(losses))
     smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
     figure, axis = plt.subplots(figsize=(6, 3.5), dpi=100)
     axis.plot(losses, color="0.8", linewidth=0.5, label="per step")

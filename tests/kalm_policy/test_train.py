@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -86,6 +87,13 @@ def test_checkpoint_round_trip_samples_the_same(tiny_run, tmp_path):
     b = loaded.sample(demos[0].keypoints, count=3, seed=5)
     np.testing.assert_allclose(a.poses, b.poses, atol=1e-6)
     assert (tmp_path / "policy" / "loss_curve.png").stat().st_size > 1000
+    history = json.loads((tmp_path / "policy" / "loss.json").read_text())  # beside the checkpoint, for reports
+    steps = len(result.losses)
+    assert history["steps"] == steps and history["loss"] == pytest.approx(list(result.losses), abs=1e-6)
+    assert history["final_loss"] == pytest.approx(result.policy.metadata["final_loss"])
+    window = history["window"]
+    assert len(history["mean"]) == steps - window + 1
+    assert history["mean"][-1] == pytest.approx(float(np.mean(result.losses[-window:])), abs=1e-6)
 
 
 def test_skill_dir_without_checkpoint_is_a_clear_error(tmp_path):
