@@ -276,7 +276,7 @@ class OracleWorld:
         if self.padded.is_valid(q):
             return True
         moved = np.linalg.norm(origins - self.start_origins, axis=1).max()
-        return self.near_start and moved <= ESCAPE and self.plain.is_valid(q)
+        return bool(self.near_start and moved <= ESCAPE and self.plain.is_valid(q))
 
     def path_free(self, path: np.ndarray) -> bool:
         return all(self.valid(q) for q in dense(path))
