@@ -1,10 +1,23 @@
-"""A client of the running cell graph for CLIs (`kalm run`, `kalm demo`, `kalm bench cell`).
+"""A client of the running cell graph: the Python API behind `kalm call`, `kalm run`, `kalm demo`, `kalm bench cell`.
+
+    from kalm_cell.cell_client import CellClient
+    from kalm_msgs.action import Distill
+
+    with CellClient(namespace="") as cell:                      # a node of its own, spun in a background thread
+        result = cell.distill(Distill.Goal(task="open the top drawer", demo_paths=["/abs/demos/drawer-open"],
+                                           output_dir="/abs/skills/drawer-open"), on_feedback=print)
+        result = cell.run_skill("drawer-open", trials=1, on_feedback=print)   # kalm_msgs/action/RunSkill.Result
+        response = cell.detect()                   # kalm_msgs/srv/DetectKeypoints.Response, the latest frame
 
 Holds one rclpy node spun in a background thread, with the simulator's reset service and task state (when a sim
-bridge runs), kalm/run_skill, and kalm/distill. The node sits in the cell's namespace (`namespace`, default none),
-so every name resolves as the cell's nodes resolve it. Every wait is bounded; errors name the service or action.
-A trial's waits also watch the nodes serving the cell (kalm_cell.graph_watch): one that leaves the graph ends the
-wait at once with a `NodeGone` naming it.
+bridge runs), kalm/run_skill, kalm/distill and kalm/detect_keypoints. The node sits in the cell's namespace
+(`namespace`, default none), so every name resolves as the cell's nodes resolve it. Every wait is bounded; errors
+(CliError) name the service or action and what to start when nothing serves it. A goal this client sent is
+cancelled when its wait ends early: a Ctrl-C (then `GoalCancelled`, a KeyboardInterrupt saying how the server
+answered the cancel), its time limit, or a lost node. A trial's waits also watch the nodes serving the cell
+(kalm_cell.graph_watch): one that leaves the graph ends the wait at once with a `NodeGone` naming it.
+`running_cell()` says which of the cell's names are served, and by which nodes (`kalm run` uses a running cell
+instead of launching a second one on the same names).
 """
 
 from __future__ import annotations
@@ -22,6 +35,13 @@ from kalm_runtime.node_runtime import SpinThread
 from kalm_runtime.service_call import call_with_resend
 
 POLL = 0.02
+CANCEL_TIMEOUT = 10.0  # s for the server to answer a cancel, and again for the cancelled goal's result
+DISCOVERY = 2.5  # s a new client gives the graph to show the servers already running
+PARTIAL_DISCOVERY = 10.0  # s it waits for the rest once some of a cell's servers showed
+SERVER_WAIT = 10.0  # s `kalm call` waits for a server to appear
+# what starts the servers a `kalm call` needs (for the message when none runs)
+START_CELL = "kalm launch kalm_bringup sim_cell.launch.yaml skill_dir:=SKILL_DIR"
+START_DISTILL = "kalm launch kalm_bringup distill.launch.yaml"
 RESET_TIMEOUT = 60.0  # s for the sim reset (sent again after a third of it without an answer)
 GOAL_TIMEOUT = 30.0  # s for an action server to accept a goal
 REAPPEAR = 5.0  # s a server seen in an earlier trial may take to be discovered again (a node started again)
@@ -39,6 +59,10 @@ class NodeGone(CliError):
         super().__init__(message)
 
 
+class GoalCancelled(KeyboardInterrupt):
+    """A wait interrupted by Ctrl-C, after the goal was cancelled; the message says how the server answered."""
+
+
 FaultCheck = Callable[[], NodeGone | None]  # why the cell cannot go on, None while it can
 
 
@@ -53,13 +77,15 @@ class TrialRecord:
 
 
 class CellClient:
-    def __init__(self, name: str = "kalm_cli", namespace: str = "") -> None:
+    """`views`: also follow the executive's markers and the tool pose (what `kalm run`'s report draws)."""
+
+    def __init__(self, name: str = "kalm_cli", namespace: str = "", views: bool = True) -> None:
         import rclpy
         from rclpy.executors import MultiThreadedExecutor
 
         from kalm_msgs.action import Distill, RunSkill
         from kalm_msgs.msg import TaskState
-        from kalm_msgs.srv import ResetCell
+        from kalm_msgs.srv import DetectKeypoints, ResetCell
 
         self._context = rclpy.Context()
         rclpy.init(context=self._context)
@@ -70,13 +96,15 @@ class CellClient:
         self.run_skill_client = ActionClient(self.node, RunSkill, graph_names.RUN_SKILL)
         self.distill_client = ActionClient(self.node, Distill, graph_names.DISTILL)
         self.reset_client = self.node.create_client(ResetCell, graph_names.SIM_RESET)
+        self.detect_client = self.node.create_client(DetectKeypoints, graph_names.DETECT_KEYPOINTS)
         self._task_state = None
         self.node.create_subscription(TaskState, graph_names.SIM_TASK_STATE, self._on_task_state, 10)
         self.watch = GraphWatch(self.node)
         self._servers: dict[str, Server] = {}  # the last server seen of each of CELL_NAMES
         self.markers = None  # latest kalm/executive/markers (keypoints, candidates, chosen)
         self.tool_path: list[tuple[float, float, float]] = []  # tool positions during the last trial
-        self._subscribe_views()
+        if views:
+            self._subscribe_views()
 
     def close(self) -> None:
         import rclpy
@@ -130,9 +158,10 @@ class CellClient:
 
     @staticmethod
     def _accepted(client: ActionClient, goal, what: str, on_feedback: Callable[[object], None] | None,
-                  fault: FaultCheck = lambda: None):
-        """The goal's handle once accepted, sent from a worker thread so that `fault` is watched meanwhile."""
-        answer: dict[str, object] = {}
+                  fault: FaultCheck = lambda: None, answer: dict[str, object] | None = None):
+        """The goal's handle once accepted, sent from a worker thread so that `fault` is watched meanwhile (and
+        a Ctrl-C can end the wait: `answer` then gets the handle, or the error, when the send ends)."""
+        answer = {} if answer is None else answer
 
         def send() -> None:
             try:
@@ -151,6 +180,130 @@ class CellClient:
         if answer.get("handle") is None:
             raise CliError(f"{what} rejected the goal")
         return answer["handle"]
+
+    def _run_goal(self, client: ActionClient, goal, what: str, timeout: float,
+                  on_feedback: Callable[[object], None] | None = None, fault: FaultCheck = lambda: None):
+        """The goal's result (the action's Result message), cancelling the goal if the wait ends early: Ctrl-C
+        (`GoalCancelled`), no result within `timeout` s (CliError), `fault()` (its NodeGone)."""
+        answer: dict[str, object] = {}
+        try:
+            handle = self._accepted(client, goal, what, on_feedback, fault, answer)
+        except KeyboardInterrupt:  # the goal may be accepted meanwhile: cancel it once its handle comes
+            deadline = time.monotonic() + CANCEL_TIMEOUT
+            while "handle" not in answer and "error" not in answer and time.monotonic() < deadline:
+                time.sleep(POLL)
+            handle = answer.get("handle")
+            raise GoalCancelled(self.cancel(handle, what) if handle is not None else
+                                f"{what}: interrupted before the server accepted the goal") from None
+        result = handle.get_result_async()
+        try:
+            return self._wait(result, timeout, what, fault).result
+        except KeyboardInterrupt:
+            raise GoalCancelled(self.cancel(handle, what, result)) from None
+        except NodeGone:
+            handle.cancel_goal_async()  # the server, if it is still there, stops (the executive: the arm)
+            raise
+        except CliError as exc:  # no result in time: the goal is given up on, so it must not run on
+            raise CliError(f"{exc}; {self.cancel(handle, what, result)}") from None
+
+    def cancel(self, handle, what: str, result=None, timeout: float = CANCEL_TIMEOUT) -> str:
+        """Cancel an accepted goal and wait (at most `timeout` s for the answer, as long again for the goal's
+        result); what the server said, in one line."""
+        from action_msgs.msg import GoalStatus
+        from action_msgs.srv import CancelGoal
+
+        answer = handle.cancel_goal_async()
+        deadline = time.monotonic() + timeout
+        while not answer.done() and time.monotonic() < deadline:
+            time.sleep(POLL)
+        if not answer.done():
+            return f"{what}: the server did not answer the cancel within {timeout:.0f} s (the goal may still run)"
+        response = answer.result()
+        if response.return_code != CancelGoal.Response.ERROR_NONE or not response.goals_canceling:
+            codes = {CancelGoal.Response.ERROR_REJECTED: "rejected",
+                     CancelGoal.Response.ERROR_UNKNOWN_GOAL_ID: "unknown goal",
+                     CancelGoal.Response.ERROR_GOAL_TERMINATED: "the goal had already ended"}
+            return f"{what}: the server refused the cancel ({codes.get(response.return_code, response.return_code)})"
+        result = result if result is not None else handle.get_result_async()
+        deadline = time.monotonic() + timeout
+        while not result.done() and time.monotonic() < deadline:
+            time.sleep(POLL)
+        if not result.done():
+            return f"{what}: cancel accepted; no result within {timeout:.0f} s (the goal is still stopping)"
+        ended = result.result()
+        states = {GoalStatus.STATUS_CANCELED: "cancelled", GoalStatus.STATUS_SUCCEEDED: "succeeded before the cancel",
+                  GoalStatus.STATUS_ABORTED: "aborted"}
+        said = getattr(ended.result, "reason", "") or getattr(ended.result, "message", "")
+        return f"{what}: goal {states.get(ended.status, f'ended with status {ended.status}')}" + \
+            (f" ({said})" if said else "")
+
+    def wait_for_action(self, client: ActionClient, action: str, timeout: float, start: str) -> None:
+        """Until `client`'s server is up; a CliError naming the action and the command `start` that serves it."""
+        if not client.wait_for_server(timeout_sec=timeout):
+            raise CliError(f"action {action} has no server (waited {timeout:.0f} s): start it with "
+                           f"`{start}`{self._namespace_argument()}")
+
+    def _namespace_argument(self) -> str:
+        namespace = self.node.get_namespace().strip("/")
+        return f" (and namespace:={namespace})" if namespace else ""
+
+    def run_skill(self, skill: str = "", trials: int = 1, dry_run: bool = False, timeout: float = 600.0,
+                  on_feedback: Callable[[object], None] | None = None, server_wait: float = SERVER_WAIT):
+        """kalm/run_skill's result (RunSkill.Result) for `trials` trials of `skill` ("" = the loaded skill),
+        as `ros2 action send_goal /kalm/run_skill ...` gives it; no simulator needed (a real cell runs it too)."""
+        from kalm_msgs.action import RunSkill
+
+        action = self.name(graph_names.RUN_SKILL)
+        self.wait_for_action(self.run_skill_client, action, server_wait, START_CELL)
+        goal = RunSkill.Goal(skill=skill, trials=max(1, trials), dry_run=dry_run)
+        return self._run_goal(self.run_skill_client, goal, action, timeout, on_feedback, self.fault_check())
+
+    def detect(self, skill: str = "", timeout: float = 60.0, server_wait: float = SERVER_WAIT):
+        """kalm/detect_keypoints's answer (DetectKeypoints.Response) for the perception node's latest frame."""
+        from kalm_msgs.srv import DetectKeypoints
+
+        service = self.name(graph_names.DETECT_KEYPOINTS)
+        if not self.detect_client.wait_for_service(timeout_sec=server_wait):
+            raise CliError(f"service {service} has no server (waited {server_wait:.0f} s): start the cell with "
+                           f"`{START_CELL}`{self._namespace_argument()}")
+        response = call_with_resend(self.detect_client, DetectKeypoints.Request(skill=skill, use_latest=True),
+                                    timeout, resend_after=max(timeout / 3, 1.0))
+        if response is None:
+            raise CliError(f"{service}: no answer within {timeout:.0f} s")
+        return response
+
+    def running_cell(self, names=CELL_NAMES, discovery: float = DISCOVERY,
+                     partial: float = PARTIAL_DISCOVERY) -> dict[str, Server]:
+        """{graph name: its server} for the `names` (CELL_NAMES: (name, is an action)) served in this client's
+        namespace: once all are found, else after `discovery` s with none found (a new client's view of the graph
+        fills in over that time), or `partial` s with some (on loaded cores a cell's nodes are discovered one by
+        one: part of one seen early is not yet part of a cell)."""
+        started = time.monotonic()
+        while True:
+            found = {name: server for name, action in names
+                     if (server := self.watch.server(self.name(name), action)) is not None}
+            if len(found) == len(names) or time.monotonic() - started >= (partial if found else discovery):
+                return found
+            time.sleep(0.1)
+
+    def parameter(self, node: str, name: str, timeout: float = 5.0):
+        """Parameter `name` of `node` (fully qualified) as a Python value, None when the node does not answer or
+        has no such parameter."""
+        from rcl_interfaces.msg import ParameterType
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.parameter import parameter_value_to_python
+
+        client = self.node.create_client(GetParameters, f"{node}/get_parameters")
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                return None
+            response = call_with_resend(client, GetParameters.Request(names=[name]), timeout,
+                                        resend_after=timeout / 3)
+            if response is None or not response.values or response.values[0].type == ParameterType.PARAMETER_NOT_SET:
+                return None
+            return parameter_value_to_python(response.values[0])
+        finally:
+            self.node.destroy_client(client)
 
     def cell_servers(self) -> list[Server]:
         """The servers of the cell's names (CELL_NAMES) on the graph now; a `NodeGone` for a name an earlier call saw
@@ -223,15 +376,10 @@ class CellClient:
         goal = RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run)
         action = self.name(graph_names.RUN_SKILL)
         fault = self.fault_check(also)
-        handle = self._accepted(self.run_skill_client, goal, action, on_feedback, fault)
-        try:
-            result = self._wait(handle.get_result_async(), timeout, action, fault).result
-            lost = lost_node_in(result.reason)
-            if lost is not None:  # the executive saw the node leave before this client's graph did
-                raise NodeGone(result.reason, node=lost)
-        except NodeGone:
-            handle.cancel_goal_async()  # the executive, if it is still there, stops the arm
-            raise
+        result = self._run_goal(self.run_skill_client, goal, action, timeout, on_feedback, fault)
+        lost = lost_node_in(result.reason)
+        if lost is not None:  # the executive saw the node leave before this client's graph did
+            raise NodeGone(result.reason, node=lost)
         state = self._task_state
         simulated = state is not None and state.seed == seed
         success = bool(state.success) if simulated and not dry_run else bool(result.success)
@@ -242,12 +390,13 @@ class CellClient:
         return TrialRecord(seed=seed, success=success, executive_success=bool(result.success), reason=reason,
                            stage_times=list(result.stage_times), seconds=time.monotonic() - started)
 
-    def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None):
+    def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None,
+                server_wait: float = 60.0):
+        """kalm/distill's result (Distill.Result) for `goal` (kalm_msgs/action/Distill.Goal; paths as the distill
+        node sees them)."""
         action = self.name(graph_names.DISTILL)
-        if not self.distill_client.wait_for_server(timeout_sec=60.0):
-            raise CliError(f"action {action} is not available: is the distill node running?")
-        handle = self._accepted(self.distill_client, goal, action, on_feedback)
-        return self._wait(handle.get_result_async(), timeout, action).result
+        self.wait_for_action(self.distill_client, action, server_wait, START_DISTILL)
+        return self._run_goal(self.distill_client, goal, action, timeout, on_feedback)
 
 
 def _raise_fault(fault: FaultCheck) -> None:

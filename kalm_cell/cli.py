@@ -17,12 +17,17 @@ from kalm_runtime.errors import CliError
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "launch": ("kalm_cell.launcher.cli", "run a ROS 2 YAML launch file (the subset our files use) without ros2 launch"),
     "demo": ("kalm_cell.demo_cli", "the main job: record -> distill -> train -> run in the simulated cell"),
-    "run": ("kalm_cell.run_cli", "run a trained skill in the sim cell through /kalm/run_skill, with a report"),
+    "run": ("kalm_cell.run_cli", "run a trained skill in the sim cell through /kalm/run_skill, with a report "
+                                 "(launches the cell, or uses the one running)"),
     "interfaces": ("kalm_cell.interfaces_cli", "check that the kalm_msgs interfaces are built and importable"),
     "distill": ("kalm_cell.distill_cli", "distil task keypoints from recorded demos into a skill directory"),
     "record": ("kalm_cell.record", "record scripted-expert demos in the sim cell, one rosbag2 (MCAP) per demo"),
     "replay": ("kalm_cell.replay", "publish rosbag2 demos to the graph with their original timing and QoS"),
+    "export-demos": ("kalm_cell.export_demos_cli", "write SKILL_DIR/demos/*.npz, the training demos `kalm train` "
+                                                   "reads, from the bags the skill was distilled from"),
     "train": ("kalm_cell.train_cli", "train a skill's keypoint-conditioned Diffuser from SKILL_DIR/demos"),
+    "call": ("kalm_cell.call_cli", "call the running graph: `kalm call distill|run|detect` (/kalm/distill, "
+                                   "/kalm/run_skill, /kalm/detect_keypoints), with feedback; Ctrl-C cancels"),
     "bench": ("kalm_cell.bench_cli", "benchmarks: `kalm bench metaworld` (the paper's Table 1), `kalm bench cell`"),
 }
 
@@ -55,7 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:  # a bad $KALM_BLAS_THREADS
             raise CliError(str(exc)) from None
         return int(args._run(args) or 0)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interrupt:
+        if str(interrupt):  # cell_client.GoalCancelled: how the server answered the cancel
+            print(f"kalm {args.command}: interrupted: {interrupt}", file=sys.stderr)
         return 130
     except CliError as exc:
         print(f"kalm {args.command}: error: {exc}", file=sys.stderr)

@@ -1,8 +1,14 @@
 """`kalm run SKILL_DIR`: run a trained skill through /kalm/run_skill, in the sim cell by default.
 
-With --launch (default when no graph is up) it starts `sim_cell.launch.yaml` itself, resets the simulator to a new
-seed before every trial, judges success by the simulator's task check, and writes results.json, table.md and
-report.md (trajectory plot, per-stage timings, keypoint overlays) to --out, rewritten after every trial.
+Unless a sim cell already runs in its namespace it starts `sim_cell.launch.yaml` itself (stopped at the end); it
+resets the simulator to a new seed before every trial, judges success by the simulator's task check, and writes
+results.json, table.md and report.md (trajectory plot, per-stage timings, keypoint overlays) to --out, rewritten
+after every trial.
+
+It never starts a second graph on the names of a running one (two executives would share /kalm/run_skill, two
+simulators /kalm/sim/reset). A sim cell already running in the namespace with the same skill_dir is used, as with
+--no-launch, and said so in one line; one with another skill, or only some of the cell's servers (a robot cell, a
+stray node), is refused with the command to use instead. --no-launch waits for a cell started elsewhere.
 
 A node of the cell that dies (or, with --launch, the launched graph stopping) ends the run within seconds with an
 error naming the node, and with --launch the cause from its lines in graph.log; the trials that finished stay in
@@ -18,7 +24,7 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 from tqdm import tqdm
@@ -38,7 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--first-seed", type=int, default=1000, help="scene seed of the first trial (default 1000; "
                         "demos are recorded from seed 0)")
     parser.add_argument("--dry-run", action="store_true", help="plan every trial, move nothing")
-    parser.add_argument("--no-launch", action="store_true", help="use an already running cell graph")
+    parser.add_argument("--no-launch", action="store_true",
+                        help="never launch: wait for a cell graph started elsewhere (a running one is found and "
+                             "used without this flag too)")
     parser.add_argument("--namespace", default="", help="the cell's namespace (a launch's namespace:=; default none)")
     parser.add_argument("--out", type=Path, help="report folder (default runs/<timestamp>-<task>)")
     parser.add_argument("--camera-distance", type=float, nargs=2, default=(1.5, 2.0), metavar=("MIN", "MAX"),
@@ -48,8 +56,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def skill_identity(skill_dir: Path, task: str | None) -> tuple[str, str]:
     """(skill name as the nodes know it, sim task) of a trained skill directory."""
     metadata_file = skill_dir / "skill.json"
+    if not skill_dir.is_dir():
+        demo_skill = _latest_demo_skill(skill_dir.name)
+        hint = (f": did you mean {demo_skill} (the skill `make demo` trained)?" if demo_skill is not None else
+                f": distil one with `kalm distill --task TEXT --demos BAGS --out {skill_dir}`, then "
+                f"`kalm train {skill_dir}`")
+        raise CliError(f"{skill_dir}: no such skill directory{hint}")
     if not metadata_file.is_file():
-        raise CliError(f"{skill_dir}: not a skill directory (no skill.json): run `kalm distill` first")
+        raise CliError(f"{skill_dir}: not a skill directory (no skill.json): run `kalm distill` first, "
+                       f"with `--out {skill_dir}`")
     if not (skill_dir / "policy" / "checkpoint.pt").is_file():
         raise CliError(f"{skill_dir}: no policy/checkpoint.pt: run `kalm train {skill_dir}` first")
     from kalm_policy.base import keypoint_set_problem  # a checkpoint trained for other keypoints (re-distilled)
@@ -61,6 +76,12 @@ def skill_identity(skill_dir: Path, task: str | None) -> tuple[str, str]:
     if task is None:
         raise CliError(f"cannot tell the sim task from '{skill_dir.name}': give --task ({', '.join(task_names())})")
     return name, task
+
+
+def _latest_demo_skill(name: str, runs: Path = Path("runs")) -> Path | None:
+    """The newest runs/<timestamp>-demo/skills/NAME (where `make demo` writes its skill), None when there is none."""
+    found = sorted(runs.glob(f"*-demo/skills/{name}")) if name else []
+    return next((path for path in reversed(found) if (path / "skill.json").is_file()), None)
 
 
 def task_in_name(name: str) -> str | None:
@@ -104,14 +125,17 @@ def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: 
     from kalm_cell.report import write_run_report
 
     graph_log = out / "graph.log"
-    context = sim_graph(skill_dir, task, graph_log, first_seed, camera_distance, namespace) if launch else _nothing()
     records = []
     views, executed = None, None
 
     def save(error: str | None = None) -> Path:
         return write_run_report(out, task, skill_dir, records, views, executed, {"error": error} if error else None)
 
-    with context as process, CellClient(namespace=namespace) as cell:
+    with CellClient(namespace=namespace) as cell, ExitStack() as stack:
+        if launch and running_cell_to_use(cell, skill_dir, namespace):
+            launch = False
+        process = stack.enter_context(sim_graph(skill_dir, task, graph_log, first_seed, camera_distance, namespace)
+                                      if launch else _nothing())
         print(f"waiting for the cell graph{' (log: ' + str(graph_log) + ')' if launch else ''} ...", flush=True)
         launched = LaunchWatch(graph_log, process) if launch else None
         try:
@@ -139,6 +163,49 @@ def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: 
         report = save()
     print(f"{sum(r.success for r in records)}/{len(records)} successful; report: {report}")
     return report
+
+
+def running_cell_to_use(cell, skill_dir: Path, namespace: str = "") -> bool:
+    """Whether a sim cell for `skill_dir` already runs in the client's namespace (then `kalm run` uses it, saying
+    so in one line); False when none of the cell's names is served; a CliError, with the command to use instead,
+    when a cell with another skill, or only part of one, holds them (a launch would start a second graph)."""
+    from kalm_cell.cell_client import CELL_NAMES
+    from kalm_runtime import graph_names
+
+    found = cell.running_cell()
+    if not found:
+        return False
+    ns = f" --namespace {namespace}" if namespace else ""
+    ns_arg = f" namespace:={namespace}" if namespace else ""
+    served = ", ".join(f"{server.name} ({server.node})" for server in found.values())
+    missing = [cell.name(name) for name, _ in CELL_NAMES if name not in found]
+    stop = "stop it (Ctrl-C in the shell that launched it, or end those nodes)"
+    if graph_names.RUN_SKILL not in found or graph_names.SIM_RESET not in found:
+        raise CliError(f"part of a cell is already running on these names ({served}; not served: "
+                       f"{', '.join(missing)}): `kalm run` would start a second graph beside it. {stop.capitalize()} "
+                       f"and run again, or launch a whole sim cell (`kalm launch kalm_bringup sim_cell.launch.yaml "
+                       f"skill_dir:={skill_dir}{ns_arg}`) and use it with `kalm run {skill_dir} --no-launch{ns}`")
+    executive = found[graph_names.RUN_SKILL].node
+    perception = found.get(graph_names.DETECT_KEYPOINTS)
+    running = cell.parameter(perception.node, "skill_dir") if perception is not None else None
+    if running is not None and not _same_dir(str(running), skill_dir):
+        again = f"run `kalm run {skill_dir}{ns}` again"
+        if running:
+            fix = f"Run that skill on it with `kalm run {running} --no-launch{ns}`, or {stop} and {again}"
+        else:
+            fix = f"{stop.capitalize()} and {again}"
+        loaded = f"skill_dir:={running}" if running else "no skill loaded (its skill_dir is empty)"
+        raise CliError(f"a cell graph is already running on these names with {loaded} ({perception.node}): "
+                       f"`kalm run` does not start a second graph beside it. {fix}")
+    unchecked = "" if running is not None else " (its skill_dir could not be read: it must have loaded this skill)"
+    print(f"a cell graph is already running ({cell.name(graph_names.RUN_SKILL)} served by {executive}): using it, "
+          f"as with --no-launch; it keeps running afterwards{unchecked}", flush=True)
+    return True
+
+
+def _same_dir(running: str, skill_dir: Path) -> bool:
+    """Whether the running graph's skill_dir (relative ones as seen from here) is `skill_dir`."""
+    return bool(running) and Path(running).expanduser().resolve() == skill_dir.expanduser().resolve()
 
 
 class LaunchWatch:

@@ -110,7 +110,8 @@ class TrajectoryPolicy(ABC):
         config = PolicyConfig.from_dict(payload["config"], f"{path} config")
         if expected is not None and (differences := config.architecture_differences(expected)):
             raise PolicyError(f"{path} was trained with another config (checkpoint vs expected: "
-                              f"{'; '.join(differences)}): retrain with `kalm train` or change the config")
+                              f"{'; '.join(differences)}): retrain with {train_command(path, overwrite=True)} "
+                              "or change the config")
         check_keypoint_set(path, payload.get("metadata", {}))
         metadata = payload.get("metadata", {}) | {"code_version": payload["code_version"]}
         return cls.from_state(payload, config, metadata, path)
@@ -163,8 +164,38 @@ def resolve_checkpoint(path: Path) -> Path:
     if path.is_dir():
         path = checkpoint_path(path)
     if not path.is_file():
-        raise PolicyError(f"no policy checkpoint at {path}: train one with `kalm train {path.parent.parent}`")
+        raise PolicyError(f"no policy checkpoint at {path}{_relative_to_cwd(path)}: {_missing_checkpoint_fix(path)}")
     return path
+
+
+def skill_dir_of(checkpoint: Path) -> Path | None:
+    """The skill directory a checkpoint path belongs to (SKILL_DIR/policy/<file>.pt), None for one outside a skill."""
+    checkpoint = Path(checkpoint)
+    return checkpoint.parent.parent if checkpoint.parent.name == "policy" else None
+
+
+def train_command(checkpoint: Path, overwrite: bool = False) -> str:
+    """`kalm train SKILL_DIR` for the skill `checkpoint` belongs to (what re-trains exactly that file)."""
+    skill_dir = skill_dir_of(checkpoint)
+    flag = " --overwrite" if overwrite else ""
+    return f"`kalm train {skill_dir}{flag}`" if skill_dir is not None else f"`kalm train SKILL_DIR{flag}`"
+
+
+def _missing_checkpoint_fix(path: Path) -> str:
+    """What to run for a checkpoint that is not there: `path` is SKILL_DIR/policy/checkpoint.pt (a skill directory
+    was given, or its checkpoint file) or a path that does not exist at all (a skill directory not written yet)."""
+    skill_dir = skill_dir_of(path) if path.suffix == ".pt" else path
+    if skill_dir is None:
+        return "give a skill directory trained with `kalm train SKILL_DIR`, or its policy/checkpoint.pt"
+    if not skill_dir.is_dir():
+        return (f"there is no skill directory {skill_dir}: distil one with `kalm distill --task TEXT --demos BAGS "
+                f"--out {skill_dir}`, then `kalm train {skill_dir}`")
+    return f"train one with `kalm train {skill_dir}`"
+
+
+def _relative_to_cwd(path: Path) -> str:
+    """Where a relative path was looked for (a node's working directory is its launcher's, not always the user's)."""
+    return "" if path.is_absolute() else f" (in {Path.cwd()})"
 
 
 def write_checkpoint(path: Path, policy: TrajectoryPolicy) -> None:
@@ -226,7 +257,7 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
         raise PolicyError(f"{path}: checkpoint format {found!r}, this code reads formats "
                           f"{', '.join(map(str, READABLE_FORMATS))} (kalm_policy {kalm_policy.__version__}): "
-                          "retrain with `kalm train`")
+                          f"retrain with {train_command(path, overwrite=True)}")
     return payload
 
 

@@ -78,7 +78,8 @@ def _demo_record(path: Path, arrays: dict[str, np.ndarray]) -> DemoRecord:
 def distilled_matches(keypoints_file: Path, index: int, demo_path: Path) -> dict[str, np.ndarray]:
     """Keypoints matched in demo `index` by distillation (keypoints.npz: match_positions (D, K, 3), match_found)."""
     if not keypoints_file.is_file():
-        raise PolicyError(f"{demo_path}: has demo_index but {keypoints_file} does not exist (run `kalm distill`)")
+        raise PolicyError(f"{demo_path}: has demo_index but {keypoints_file} does not exist (distil the skill first: "
+                          f"`kalm distill --task TEXT --demos BAGS --out {keypoints_file.parent}`)")
     with np.load(keypoints_file) as data:
         if "match_positions" not in data.files or "match_found" not in data.files:
             raise PolicyError(f"{keypoints_file}: no match_positions / match_found arrays")
@@ -94,7 +95,9 @@ def load_demos(skill_dir: Path) -> list[DemoRecord]:
         raise PolicyError(f"skill directory {skill_dir} does not exist")
     files = sorted((skill_dir / DEMOS_DIR).glob("*.npz"))
     if not files:
-        raise PolicyError(f"{skill_dir / DEMOS_DIR}: no demo .npz files (see kalm_policy/skill.py for the format)")
+        raise PolicyError(f"{skill_dir / DEMOS_DIR}: no demo .npz files: export them from the bags the skill was "
+                          f"distilled from with `kalm export-demos {skill_dir} --demos BAGS` (the format: "
+                          "kalm_policy/skill.py)")
     demos, unmatched = [], []
     for path in files:
         arrays, distilled = _demo_arrays(path)

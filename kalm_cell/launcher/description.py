@@ -9,6 +9,7 @@ executable, a substitution) is a one-line error naming the file and what it does
 
 from __future__ import annotations
 
+import difflib
 import os
 import re
 import shlex
@@ -48,6 +49,7 @@ def parse_launch_file(path: str | Path, arguments: dict[str, str] | None = None)
     """All processes of `path` (includes expanded), with `arguments` (name:=value) applied."""
     path = Path(path).resolve()
     arguments = dict(arguments or {})
+    _refuse_unknown_arguments(path, arguments)
     context = _Context(file=path, variables={})
     processes = _parse_file(context, arguments, top_level=True)
     return processes
@@ -68,12 +70,35 @@ def _parse_file(context: _Context, arguments: dict[str, str], top_level: bool) -
         if not isinstance(body, dict):
             raise LaunchFileError(f"{where}: '{kind}' must be a mapping")
         processes += handler(context, body, arguments, f"{where} ({kind})")
-    unknown = set(arguments) - set(context.declared)
-    if top_level and unknown:
-        declared = ", ".join(sorted(context.declared)) or "none"
-        raise LaunchFileError(f"{context.file}: unknown launch argument(s) {sorted(unknown)} "
-                              f"(declared: {declared})")
+    if top_level:
+        _unknown_arguments_error(context.file, arguments, context.declared)
     return processes
+
+
+def _refuse_unknown_arguments(path: Path, arguments: dict[str, str]) -> None:
+    """A given argument the file does not declare is an error before anything else is read: a typo'd
+    `skil_dir:=` would otherwise surface as "launch argument 'skill_dir' has no default"."""
+    try:
+        actions = _load_actions(path)
+    except LaunchFileError:
+        return  # the parse names the problem
+    declared = [str(body["name"]) for action in actions if isinstance(action, dict) and len(action) == 1
+                for kind, body in action.items() if kind == "arg" and isinstance(body, dict) and "name" in body]
+    _unknown_arguments_error(path, arguments, declared)
+
+
+def _unknown_arguments_error(path: Path, arguments: dict[str, str], declared) -> None:
+    unknown = sorted(set(arguments) - set(declared))
+    if not unknown:
+        return
+    closest = {name: close[0] for name in unknown
+               if (close := difflib.get_close_matches(name, list(declared), n=1, cutoff=0.6))}
+    if len(unknown) == 1 and closest:
+        hint = f": did you mean {closest[unknown[0]]}:=?"
+    else:
+        hint = "".join(f"; for {name}:= did you mean {close}:=?" for name, close in closest.items())
+    listed = ", ".join(sorted(declared)) or "none"
+    raise LaunchFileError(f"{path}: unknown launch argument(s) {unknown}{hint} (declared: {listed})")
 
 
 def _load_actions(path: Path) -> list[Any]:

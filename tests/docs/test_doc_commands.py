@@ -1,5 +1,5 @@
-"""The commands in README.md and docs/robot.md are checked against what they name (issue: docs/robot.md's native
-route could not work; every command must be run by a test here or marked as needing what this machine lacks).
+"""The commands in README.md, docs/robot.md and docs/client.md are checked against what they name (issue: robot.md's
+native route could not work; every command must be run by a test here or marked as needing what this machine lacks).
 
 Each ```bash block is a list of commands (continuation lines joined, comments dropped). A command that uses this
 repository (`kalm ...`, `ros2 launch|run kalm_bringup ...`, `scripts/...`, `make ...`, `rviz2 -d <our config>`,
@@ -20,7 +20,7 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
-DOCS = [ROOT / "README.md", ROOT / "docs" / "robot.md"]
+DOCS = [ROOT / "README.md", ROOT / "docs" / "robot.md", ROOT / "docs" / "client.md"]
 BRINGUP = ROOT / "ros2_ws" / "src" / "kalm_bringup"
 NEEDS = re.compile(r"<!--\s*needs:\s*(.+?)\s*-->")
 # generic shell that uses nothing of ours and runs anywhere
@@ -170,7 +170,7 @@ def check(command: Command) -> bool:
 
 def test_the_docs_have_commands_to_check():
     found = all_commands()
-    assert {c.doc for c in found} == {"README.md", "robot.md"}
+    assert {c.doc for c in found} == {"README.md", "robot.md", "client.md"}
     assert sum(c.words[0] == "kalm" for c in found) >= 3
 
 
@@ -189,3 +189,44 @@ def test_the_checks_catch_a_wrong_command():
         with pytest.raises(AssertionError, match=complaint):
             check(Command("test", 1, tuple(shlex.split(text)), None))
     assert not check(Command("test", 1, ("docker", "build", "."), None))
+
+
+# where the docs find what `make demo` (`kalm demo`) wrote: `$(ls -d runs/*-demo/... | tail -n 1)`
+DEMO_GLOB = re.compile(r"\$\(ls -d (runs/\S+) \| tail -n 1\)")
+
+
+def test_the_docs_find_what_make_demo_writes_where_it_writes_it(tmp_path, monkeypatch):
+    """Issue 30: the README named a `skills/` folder that `make demo` never writes (its skill is under
+    runs/<timestamp>-demo/skills/). Each `ls -d runs/...` glob of the docs must match a folder `kalm demo` makes
+    (its steps stubbed: record, distill, export, train and the trials, which write the folders, are not run)."""
+    import fnmatch
+
+    from kalm_cell import demo_cli, skill_demos
+
+    globs = sorted({g for doc in DOCS for g in DEMO_GLOB.findall(doc.read_text())})
+    assert "runs/*-demo/skills/drawer-open" in globs, globs
+    made: list[Path] = []
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(demo_cli, "_kalm", lambda *args: made.extend(Path(a) for a in args if "/" in a))
+    monkeypatch.setattr(demo_cli, "_distill", lambda bags, text, skill_dir, log: made.append(skill_dir))
+    monkeypatch.setattr(skill_demos, "demo_bags", lambda demos: [])
+    monkeypatch.setattr(skill_demos, "export_policy_demos", lambda bags, skill_dir: [])
+
+    def trials(skill_dir, task, *args, **kwargs):
+        made.append(skill_dir)
+        report = skill_dir.parents[1] / "report.md"
+        report.parent.mkdir(parents=True, exist_ok=True)
+        report.write_text("")
+        return report
+
+    monkeypatch.setattr(demo_cli, "run_trials", trials)
+    assert demo_cli.run(build_demo_args()) == 0
+    relative = {str(path.relative_to(tmp_path)) for path in made if path.is_absolute()}
+    for pattern in globs:
+        assert any(fnmatch.fnmatch(path, pattern) for path in relative), f"{pattern} matches none of {relative}"
+
+
+def build_demo_args():
+    from kalm_cell.cli import build_parser
+
+    return build_parser("demo").parse_args(["demo"])

@@ -7,6 +7,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -200,3 +201,120 @@ def test_duration_plays_only_the_first_seconds_of_the_bag(bag: Path) -> None:
     assert process.returncode == 0, process.stdout + process.stderr
     assert f"published {expected} message(s)" in process.stdout
     assert main(["replay", str(bag), "--duration", "0"]) == 2
+
+
+def _replay(*args: str, timeout: float = 90) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "kalm_cell.cli", "replay", *args], cwd=ROOT, capture_output=True,
+                          text=True, timeout=timeout, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+def test_tf_static_plays_latched_with_the_recorded_camera_tree(ros, bag: Path) -> None:
+    """Issue 30: every replay warned "skipping /tf_static: message type tf2_msgs/msg/TFMessage is not installed"."""
+    from tf2_msgs.msg import TFMessage
+
+    from kalm_msgs_py.tf import tf_message_to_transforms
+    from kalm_runtime.qos import STATIC_TF_LISTENER
+
+    received: list = []
+    ros.node.create_subscription(TFMessage, "/tf_static", received.append, STATIC_TF_LISTENER)
+    result = _replay(str(bag), "--topics", "/tf_static", "--wait", "30")
+    output = result.stdout + result.stderr
+    assert result.returncode == 0, output
+    assert "skipping" not in output and "published 1 message(s)" in output
+    assert wait_for(lambda: received, timeout=10), output
+    links = {(t.parent, t.child) for t in tf_message_to_transforms(received[0])}
+    assert ("base", "camera_link") in links and ("camera_link", "camera_color_frame") in links
+
+
+def test_a_missing_workspace_type_names_the_fix(monkeypatch: pytest.MonkeyPatch) -> None:
+    import kalm_cell.replay as replay
+    from kalm_cell.replay import TopicInfo
+
+    warnings: list[str] = []
+
+    class Node:
+        def get_logger(self):
+            return type("Logger", (), {"warning": staticmethod(warnings.append)})()
+
+    monkeypatch.setattr(replay, "message_class", lambda _msgtype: None)
+    player = Player(Node(), publish_clock=False)
+    player.add(TopicInfo("/tf_static", "tf2_msgs/msg/TFMessage", True, True, 1))
+    player.add(TopicInfo("/franka/state", "franka_msgs/msg/FrankaRobotState", True, False, 1))
+    assert player.skipped == {"/tf_static": "tf2_msgs/msg/TFMessage",
+                              "/franka/state": "franka_msgs/msg/FrankaRobotState"}
+    assert "run `make setup` (builds ros2_ws)" in warnings[0]
+    assert warnings[1].endswith("(install its interface package)")
+
+
+def test_replay_refuses_topics_a_live_publisher_serves_and_publishes_nothing(ros, bag: Path) -> None:
+    """Issue 30: `kalm replay --loop` into the running sim cell made its trials fail, and nothing warned."""
+    received: list = []
+    ros.node.create_subscription(Image, "/camera/camera/color/image_raw", received.append, camera_qos())
+    live = ros.node.create_publisher(JointState, "/joint_states", 10)  # as a running cell's bridge
+    result = _replay(str(bag), "--topics", "/joint_states", "/camera/camera/color/image_raw", "--wait", "5")
+    assert result.returncode == 2, result.stdout + result.stderr
+    error = result.stderr
+    assert "live publishers already serve /joint_states (by /kalm_test_client)" in error
+    assert "replay only the others (--topics /camera/camera/color/image_raw)" in error
+    assert "--allow-live-topics" in error and "/camera/camera/color/image_raw (by" not in error
+    time.sleep(1.0)
+    assert not received, "the refused replay published"
+    ros.node.destroy_publisher(live)
+
+
+def test_allow_live_topics_publishes_with_a_warning_and_progress_shows(ros, bag: Path) -> None:
+    received: list = []
+    ros.node.create_subscription(JointState, "/joint_states", received.append, 100)
+    live = ros.node.create_publisher(JointState, "/joint_states", 10)
+    try:
+        result = _replay(str(bag), "--topics", "/joint_states", "--duration", "2.5", "--wait", "5",
+                         "--allow-live-topics")
+    finally:
+        ros.node.destroy_publisher(live)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "/joint_states: publishing alongside live publisher(s) /kalm_test_client" in result.stderr
+    assert wait_for(lambda: len(received) > 20, timeout=10), f"{len(received)} joint states"
+    # stderr is no terminal here: a progress line every PROGRESS_PERIOD (1 s) of the 2.5 s pass
+    lines = [line for line in result.stderr.splitlines() if line.startswith(f"{bag.name}: ") and "/2.5 s, " in line]
+    assert len(lines) >= 2, result.stderr
+    seconds = [float(line.split(": ")[1].split("/")[0]) for line in lines]
+    assert seconds == sorted(seconds) and 0 < seconds[0] < 2.5
+
+
+def test_a_live_publisher_that_appears_mid_play_stops_the_replay(ros, bag: Path) -> None:
+    received: list = []
+    ros.node.create_subscription(JointState, "/joint_states", received.append, 100)
+    process = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "replay", str(bag), "--loop", "--topics",
+                                "/joint_states", "--wait", "5"], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        assert wait_for(lambda: len(received) > 5 or process.poll() is not None, timeout=60)
+        assert process.poll() is None, process.communicate()
+        live = ros.node.create_publisher(JointState, "/joint_states", 10)
+        started = time.monotonic()
+        _, error = process.communicate(timeout=30)
+        stopped_after = time.monotonic() - started
+        ros.node.destroy_publisher(live)
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+            process.communicate()
+    assert process.returncode == 2, error
+    assert "live publishers already serve /joint_states (by /kalm_test_client)" in error
+    assert stopped_after < 15, f"stopped {stopped_after:.1f} s after the publisher appeared"
+
+
+def test_progress_bar_on_a_terminal(capsys: pytest.CaptureFixture) -> None:
+    from kalm_cell.replay import PlayProgress
+
+    progress = PlayProgress(loop=False, tty=True)
+    progress.start("demo_00", 2.0)
+    progress.update(1.0, 5)
+    progress.finish(Path("demos/demo_00"), 7)
+    captured = capsys.readouterr()
+    assert "demo_00: 2.0/2.0 s" in captured.err and "7 msgs" in captured.err
+    assert captured.out == "demos/demo_00: published 7 message(s)\n"
+    looping = PlayProgress(loop=True, tty=False)
+    looping.start("demo_00", 0.05)
+    looping.finish(Path("demos/demo_00"), 3)
+    assert capsys.readouterr().out == "", "a --loop pass prints no line of its own"

@@ -87,3 +87,22 @@ def test_bad_launch_files_give_one_line_errors(tmp_path, test_prefix, text, argu
 def test_missing_file_is_named(tmp_path):
     with pytest.raises(LaunchFileError, match="launch file not found"):
         parse_launch_file(tmp_path / "none.launch.yaml")
+
+
+def test_a_typod_argument_is_named_with_the_closest_declared_one(capsys):
+    """Issue 30: `skil_dir:=` was reported as "launch argument 'skill_dir' has no default", naming no typo."""
+    from kalm_cell.cli import main
+    from kalm_cell.launcher.description import package_share
+
+    launch = package_share("kalm_bringup") / "launch" / "sim_cell.launch.yaml"
+    with pytest.raises(LaunchFileError) as err:
+        parse_launch_file(launch, {"skil_dir": "skills/x"})
+    assert "unknown launch argument(s) ['skil_dir']: did you mean skill_dir:=?" in str(err.value)
+    assert "has no default" not in str(err.value)
+    assert main(["launch", "kalm_bringup", "sim_cell.launch.yaml", "skil_dir:=x", "sed:=3", "--print"]) == 2
+    error = capsys.readouterr().err
+    assert "['sed', 'skil_dir']" in error and "for sed:= did you mean seed:=?" in error
+    assert "for skil_dir:= did you mean skill_dir:=?" in error
+    assert main(["launch", "kalm_bringup", "sim_cell.launch.yaml", "zzz:=1", "--print"]) == 2
+    error = capsys.readouterr().err
+    assert "unknown launch argument(s) ['zzz'] (declared: camera_distance," in error and "mean" not in error
