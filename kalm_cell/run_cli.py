@@ -136,10 +136,13 @@ def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: 
             launch = False
         process = stack.enter_context(sim_graph(skill_dir, task, graph_log, first_seed, camera_distance, namespace)
                                       if launch else _nothing())
-        print(f"waiting for the cell graph{' (log: ' + str(graph_log) + ')' if launch else ''} ...", flush=True)
+        start = f"`kalm launch kalm_bringup sim_cell.launch.yaml skill_dir:={skill_dir}" + \
+            (f" namespace:={namespace}`" if namespace else "`")
+        print(f"waiting for the cell graph {f'(log: {graph_log})' if launch else f'(start it with {start})'} ...",
+              flush=True)
         launched = LaunchWatch(graph_log, process) if launch else None
         try:
-            _wait_graph(cell, launched, graph_log)
+            _wait_graph(cell, launched, graph_log if launch else start)
             _wait_for_first_frame(cell, task, skill, first_seed, also=launched)
             bar = tqdm(range(trials), desc=f"{task} trials", unit="trial")
             for index in bar:
@@ -254,7 +257,9 @@ def _nothing():
     yield None
 
 
-def _wait_graph(cell, launched: LaunchWatch | None, graph_log: Path, timeout: float = 180.0) -> None:
+def _wait_graph(cell, launched: LaunchWatch | None, graph_log: Path | str, timeout: float = 180.0) -> None:
+    """Until the cell answers; `graph_log` is the launched graph's log, or (--no-launch) the command that starts
+    one, for the message when none comes."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         fault = launched() if launched is not None else None
@@ -266,6 +271,8 @@ def _wait_graph(cell, launched: LaunchWatch | None, graph_log: Path, timeout: fl
             return
         except CliError:
             continue
+    if launched is None:
+        raise CliError(f"no cell graph answered within {timeout:.0f} s: start one with {graph_log}")
     raise CliError(f"the cell graph did not come up within {timeout:.0f} s (see {graph_log})")
 
 

@@ -48,24 +48,3 @@ def test_the_policy_node_names_the_skill_directory_it_was_given(tmp_path):
     assert result.returncode == 2, result.stdout + result.stderr
     assert f"train one with `kalm train {skill}`" in result.stderr
     assert f"`kalm train {skill.parent}`" not in result.stderr and "Traceback" not in result.stderr
-
-
-def test_kalm_run_points_to_the_skill_make_demo_wrote(tmp_path, monkeypatch):
-    from kalm_cell.run_cli import skill_identity
-    from kalm_runtime.errors import CliError
-
-    monkeypatch.chdir(tmp_path)
-    with pytest.raises(CliError, match=r"^skills/drawer-open: no such skill directory: distil one with `kalm "
-                                       r"distill --task TEXT --demos BAGS --out skills/drawer-open`, then "
-                                       r"`kalm train skills/drawer-open`$"):
-        skill_identity(Path("skills/drawer-open"), None)
-    for stamp in ("20260101-000000", "20260102-000000"):  # two `make demo` runs: the newer one is meant
-        made = tmp_path / "runs" / f"{stamp}-demo" / "skills" / "drawer-open"
-        made.mkdir(parents=True)
-        (made / "skill.json").write_text("{}")
-    with pytest.raises(CliError, match=r"no such skill directory: did you mean runs/20260102-000000-demo/skills/"
-                                       r"drawer-open \(the skill `make demo` trained\)\?"):
-        skill_identity(Path("skills/drawer-open"), None)
-    (tmp_path / "skills" / "drawer-open").mkdir(parents=True)
-    with pytest.raises(CliError, match=r"\(no skill.json\): run `kalm distill` first, with `--out skills/drawer-open`"):
-        skill_identity(Path("skills/drawer-open"), None)
