@@ -397,7 +397,8 @@ def summary(outcomes: Sequence[Outcome]) -> dict:
     times = np.array([o.seconds for o in solvable]) * 1e3
     return {
         "problems": len(outcomes), "solvable": len(solvable), "oracle_solvable": sum(o.oracle for o in outcomes),
-        "solved_of_solvable": sum(o.solved for o in solvable), "returned": len(returned),
+        "solved_of_solvable": sum(o.solved for o in solvable),
+        "solved_within_1s": sum(o.solved and o.seconds <= 1.0 for o in solvable), "returned": len(returned),
         "solved_beyond_oracle": sum(o.solved and not o.oracle for o in outcomes),
         "bridge_refusals": sum(bool(o.bridge_refusal) for o in returned),
         "approach_collisions": {m: sum(o.approach_collision.get(m, False) for o in returned)
@@ -433,8 +434,9 @@ def main(argv: list[str] | None = None) -> int:
             outcomes.append(run(franka, problem, recheck, oracle_solvable(generator, problem, args.oracle_seconds)))
         figures[kind] = stats = summary(outcomes)
         timing = stats["ms_per_request_solvable"]
-        print(f"{kind}: solved {stats['solved_of_solvable']}/{stats['solvable']} solvable "
-              f"({stats['problems']} problems, oracle {stats['oracle_solvable']}); bridge refusals "
+        print(f"{kind}: solved {stats['solved_of_solvable']}/{stats['solvable']} solvable, "
+              f"{stats['solved_within_1s']} within 1 s ({stats['problems']} problems, oracle "
+              f"{stats['oracle_solvable']}); bridge refusals "
               f"{stats['bridge_refusals']}/{stats['returned']}; collisions on the {RECHECK_STEP} rad recheck "
               f"approach {stats['approach_collisions']}, execution {stats['execution_collisions']} "
               f"({stats['configurations']} configurations); ms per solvable request median "
