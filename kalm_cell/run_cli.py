@@ -155,7 +155,7 @@ def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: 
 
                     views, executed = marker_views(cell.markers), np.array(cell.tool_path).reshape(-1, 3)
                 bar.set_postfix(success=f"{sum(r.success for r in records)}/{len(records)}")
-                if not record.executive_success:
+                if not record.success:  # a stage failed, or the task was not achieved (the reason says by how much)
                     tqdm.write(f"seed {seed}: {record.reason}")
                 report = save()
         except NodeGone as fault:
