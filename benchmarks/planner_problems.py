@@ -10,6 +10,8 @@ the goal, so one continuous IK branch is known to exist. Obstacles come from the
 - between_points: the same kind of box, given to the planner as its surface points (1 cm apart) in the scene.
 - elbow: a floating 10-20 cm box beside the goal configuration's elbow (other IK branches swing into it).
 - start_near: a 8-15 cm box 1-8 mm from the arm at its start (inside the 1 cm approach padding, as after a grasp).
+- hold: the table only; the execution stops half-way for 6 poses that repeat to within 1e-7 rad (a recorded
+  gripper action: the policy learns such near-repeats from its demos).
 
 Solvable: the known execution is free of every collision (0.0015 rad steps, no padding), its first configuration
 clear of the padding, and an oracle (OMPL RRT-Connect, 5 s, in the padded world with the tool kept in the
@@ -48,7 +50,7 @@ from kalm_planner.planning import PlannerSettings
 from kalm_planner.timing import TimedPath
 from kalm_planner.workspace import Workspace
 
-CLASSES = ("table", "between", "between_points", "elbow", "start_near")
+CLASSES = ("table", "between", "between_points", "elbow", "start_near", "hold")
 RECHECK_STEP = 0.0015  # rad per joint
 PADDING = 0.01  # the planner's approach padding (m)
 ESCAPE = 0.03  # the planner's start_escape_distance (m)
@@ -196,6 +198,11 @@ class Generator:
                 continue
             execution = self.execution(rng)
             if kind == "table":
+                return self._make(kind, start, execution, None)
+            if kind == "hold":
+                middle = HORIZON // 2
+                held = execution[middle] + rng.normal(0.0, 1e-7, (6, 7))
+                execution = np.concatenate([execution[:middle], held, execution[middle + 1:]])[:HORIZON]
                 return self._make(kind, start, execution, None)
             for _ in range(20):
                 box = self._between(rng, start, execution) if kind.startswith("between") else \

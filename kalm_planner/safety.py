@@ -101,7 +101,14 @@ class SafetyGuard:
 
     def check_positions(self, q: np.ndarray, times: np.ndarray, current_q: np.ndarray | None,
                         joint_state_age: float | None, gripper: np.ndarray | None = None) -> list[Violation]:
-        """`check` of positions (T, 7) already in URDF joint order, with their times (T,)."""
+        """`check` of positions (T, 7) already in URDF joint order, with their times (T,). (A trajectory message
+        with NaN or inf is refused when it is decoded, before `check`; arrays are checked here.)"""
+        q, times = np.asarray(q, dtype=float), np.asarray(times, dtype=float)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(times))):
+            return [Violation("trajectory", -1, "positions or times contain NaN or inf")]
+        if len(times) > 1 and np.any(np.diff(times) <= 0):
+            return [Violation("trajectory timing", int(np.argmax(np.diff(times) <= 0)) + 1,
+                              "times must strictly increase")]
         timing = self._check_timing(times)
         if timing:  # velocities and progress are undefined without a start, an end and time between them
             return timing

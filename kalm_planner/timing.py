@@ -42,12 +42,15 @@ class TimingSettings:
     sample_period: float = 0.05  # seconds between approach samples
     grid_step: float = 0.02  # path-parameter step (rad of joint-space distance) of toppra's grid
     dwell_time: float = 0.2  # seconds the arm rests where the execution repeats a waypoint
+    # rad (joint-space distance): consecutive waypoints closer than this are one held position (a near-repeat in
+    # a spline is a cusp where toppra's path velocity drops to zero)
+    hold_tolerance: float = 1e-4
 
     def __post_init__(self) -> None:
         for name in ("velocity_scale", "acceleration_scale"):
             if not 0 < getattr(self, name) <= 1:
                 raise ValueError(f"timing {name} must be in (0, 1], got {getattr(self, name)}")
-        for name in ("sample_period", "grid_step", "dwell_time"):
+        for name in ("sample_period", "grid_step", "dwell_time", "hold_tolerance"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"timing {name} must be > 0, got {getattr(self, name)}")
 
@@ -141,11 +144,13 @@ def _parameterise(path: ta.SplineInterpolator, knots: np.ndarray, limits: JointL
     """Times of the path parameters `knots` and the time-parameterised trajectory (toppra's grid: one point
     per `grid_step`, or `grid_points` uniform points)."""
     length = float(knots[-1])
-    count = grid_points or max(2, int(np.ceil(length / settings.grid_step)) + 1)
+    # at least one point between the ends: rest to rest over two grid points has zero path velocity throughout
+    count = grid_points or max(3, int(np.ceil(length / settings.grid_step)) + 1)
     uniform = np.linspace(0.0, length, count)
     # knots plus the uniform points not crowding a knot (near-coincident grid points make toppra stall)
     distance_to_knot = np.abs(uniform[:, None] - knots[None, :]).min(axis=1)
-    grid = np.unique(np.concatenate([uniform[distance_to_knot > settings.grid_step / 4], knots]))
+    crowding = min(settings.grid_step, length / (count - 1)) / 4
+    grid = np.unique(np.concatenate([uniform[distance_to_knot > crowding], knots]))
     constraints = _constraints(limits, settings)
     if tool is not None:
         constraints = [*constraints, ToolSpeedConstraint(tool, len(limits.velocity), tool.max_speed * LIMIT_SAFETY,
@@ -155,6 +160,9 @@ def _parameterise(path: ta.SplineInterpolator, knots: np.ndarray, limits: JointL
     if path_velocity is None or not np.all(np.isfinite(path_velocity)):
         raise TimingError("toppra found no parameterisation within the velocity/acceleration limits")
     path_velocity = np.maximum(path_velocity, 0.0)
+    if np.any(path_velocity[1:-1] <= 0.0):
+        raise TimingError(f"toppra's path velocity drops to zero inside the path (at s = "
+                          f"{grid[1:-1][np.argmax(path_velocity[1:-1] <= 0.0)]:.4f} of {length:.4f}): a cusp")
     # Constant path acceleration between grid points (toppra's ParametrizeConstAccel): dt = 2 ds / (v_i + v_i+1).
     times = np.concatenate([[0.0], np.cumsum(2.0 * np.diff(grid) / (path_velocity[:-1] + path_velocity[1:]))])
     trajectory = ta.parametrizer.ParametrizeConstAccel(path, grid, path_velocity)
@@ -169,13 +177,13 @@ def retime_smooth(waypoints: np.ndarray, limits: JointLimits, settings: TimingSe
                   tool: ToolSpeed | None = None) -> TimedPath:
     """Rest-to-rest cubic spline through every waypoint; one output point per waypoint.
 
-    Where a waypoint repeats the previous one (the arm holds while the gripper acts), the arm comes to rest
-    there and the next stretch starts `dwell_time` later.
+    Where a waypoint repeats the previous one within `hold_tolerance` (the arm holds while the gripper acts), the
+    arm comes to rest there and the next stretch starts `dwell_time` later.
     """
     settings = settings or TimingSettings()
     waypoints = np.asarray(waypoints, dtype=float)
     steps = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
-    breaks = np.flatnonzero(steps < 1e-9) + 1
+    breaks = np.flatnonzero(steps < settings.hold_tolerance) + 1
     timed: TimedPath | None = None
     for stretch in np.split(waypoints, breaks):
         part = _retime_stretch(stretch, limits, settings, tool)
@@ -244,6 +252,9 @@ def limit_violation(timed: TimedPath, limits: JointLimits, velocity_scale: float
     """'' when positions, velocities, accelerations and point-to-point mean velocities are within limits;
     otherwise a message naming the joint, the point and the value."""
     positions, times = timed.positions, timed.times
+    arrays = (positions, times, timed.velocities, timed.accelerations)
+    if not all(np.all(np.isfinite(values)) for values in arrays):
+        return "trajectory contains NaN or inf"
     if len(times) > 1 and np.any(np.diff(times) <= 0):
         return "trajectory times do not strictly increase"
     low = np.argwhere(positions < limits.lower - tolerance)

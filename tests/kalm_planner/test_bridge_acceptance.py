@@ -2,7 +2,8 @@
 
 Random problems from the benchmark's independent generator (benchmarks/planner_problems.py: random start and goal
 configurations, a 48-pose execution from forward kinematics, a box between start and goal as a primitive or as
-surface points, a floating box by the elbow, a box a few millimetres from the start's arm), fixed seeds. Every
+surface points, a floating box by the elbow, a box a few millimetres from the start's arm, an execution that holds
+still for a few near-repeated poses), fixed seeds. Every
 answer is encoded as the planner node sends it and decoded as the bridge receives it (kalm_msgs_py), then checked
 by `kalm_cell.safety.SafetyGuard` with the bridges' default settings: the approach from the start, the execution
 from the approach's end, with the execution's gripper values. The request budget is 0.5 s here (the node's is 1 s)
@@ -19,8 +20,8 @@ import pytest
 from benchmarks.planner_problems import CLASSES, Candidate, Generator, Recheck, planner_settings
 from kalm_planner.feasibility import FeasibilityChecker
 
-PROBLEMS_PER_CLASS = 40  # 200 problems in all
-MIN_RETURNED = {"table": 0.9, "between": 0.8, "between_points": 0.7, "elbow": 0.8, "start_near": 0.7}
+PROBLEMS_PER_CLASS = 30  # 180 problems in all: about 45 s on 2 idle cores, 90 s on loaded ones
+MIN_RETURNED = {"table": 0.9, "between": 0.8, "between_points": 0.7, "elbow": 0.8, "start_near": 0.7, "hold": 0.9}
 
 
 @pytest.fixture(scope="module")

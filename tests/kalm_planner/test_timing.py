@@ -99,3 +99,22 @@ def test_tool_speed_cap_holds_on_both_path_shapes(franka):
         assert limit_violation(capped, FR3_LIMITS, settings.velocity_scale, settings.acceleration_scale) == ""
     with pytest.raises(ValueError, match="tool max_speed must be > 0"):
         ToolSpeed(lambda q: np.zeros((3, 7)), 0.0)
+
+
+def test_near_repeats_and_short_stretches_give_finite_times():
+    """A recorded hold is rarely an exact repeat: waypoints 1e-7 rad apart are one held position; a stretch
+    shorter than the grid step between two holds, and a tiny straight segment, still get finite times."""
+    step = np.full(7, 0.003)
+    waypoints = np.stack([READY_POSE, READY_POSE + step, READY_POSE + step + 1e-7, READY_POSE + 2 * step,
+                          READY_POSE + 2 * step + 1e-8, READY_POSE + 3 * step])
+    timed = retime_smooth(waypoints, FR3_LIMITS)
+    assert np.all(np.isfinite(timed.times)) and np.all(np.diff(timed.times) > 0)
+    assert limit_violation(timed, FR3_LIMITS) == ""
+    tiny = retime_segments(np.stack([READY_POSE, READY_POSE + 1e-6, READY_POSE + 0.2]), FR3_LIMITS)
+    assert np.all(np.isfinite(tiny.times)) and limit_violation(tiny, FR3_LIMITS) == ""
+
+
+def test_limit_violation_refuses_non_finite_trajectories():
+    timed = retime_smooth(np.linspace(READY_POSE, READY_POSE + 0.2, 5), FR3_LIMITS)
+    broken = TimedPath(timed.positions, timed.velocities, timed.accelerations, np.r_[timed.times[:-1], np.inf])
+    assert limit_violation(broken, FR3_LIMITS) == "trajectory contains NaN or inf"
