@@ -10,7 +10,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
-DEFAULT_TORCH_THREADS = 2
+DEFAULT_TORCH_THREADS = 1
 DEFAULT_BLAS_THREADS = 1
 DEFAULT_PERCEPTION_THREADS = 2
 
@@ -30,7 +30,9 @@ def _threads(variable: str, default: int) -> int:
 
 
 def torch_threads() -> int:
-    """Threads for torch: $KALM_TORCH_THREADS (scripts/env.sh sets 2, the test suite 1)."""
+    """Threads for torch: $KALM_TORCH_THREADS, default 1 (benchmarks/thread_ab.py: beside other work two threads
+    with OpenMP's default spinning ran training 4-10x and sampling up to 20x slower; one thread was the fastest
+    or within noise of two passive ones)."""
     return _threads("KALM_TORCH_THREADS", DEFAULT_TORCH_THREADS)
 
 

@@ -14,7 +14,10 @@ source "${KALM_ROS_SETUP:-/opt/ros/jazzy/setup.bash}"
 source "$KALM_HOME/ros2_ws/install/local_setup.bash"
 # shellcheck disable=SC1091
 source "$KALM_HOME/.venv/bin/activate"
-export KALM_TORCH_THREADS="${KALM_TORCH_THREADS:-2}"
+export KALM_TORCH_THREADS="${KALM_TORCH_THREADS:-1}"
+# Idle OpenMP threads sleep instead of spinning: spinning threads on shared cores made 2-thread torch 4-10x slower
+# (benchmarks/thread_ab.py, docs/benchmarks.md "Compute under load").
+export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
 # As scripts/env.sh: discovery on this host unless opened (docs/robot.md), a 5 s DDS participant lease.
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$KALM_HOME/fastdds.xml}"

@@ -31,6 +31,9 @@ export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
 export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$KALM_ROOT/scripts/fastdds.xml}"  # 5 s lease
 # The 2 CI cores are shared: torch code reads this (kalm_runtime.compute.configure_torch).
-export KALM_TORCH_THREADS="${KALM_TORCH_THREADS:-2}"
+export KALM_TORCH_THREADS="${KALM_TORCH_THREADS:-1}"
+# Idle OpenMP threads sleep instead of spinning: spinning threads on shared cores made 2-thread torch 4-10x slower
+# (benchmarks/thread_ab.py, docs/benchmarks.md "Compute under load").
+export OMP_WAIT_POLICY="${OMP_WAIT_POLICY:-PASSIVE}"
 export MUJOCO_GL="${MUJOCO_GL:-osmesa}"
 export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-osmesa}"

@@ -1,5 +1,5 @@
-"""Policy tests train small networks: one torch thread (two threads on shared cores run several times slower;
-scripts/env.sh exports KALM_TORCH_THREADS=2, which the suite-wide setdefault does not override)."""
+"""Policy tests train small networks: one torch thread, whatever the shell exported (two threads on shared cores
+run several times slower)."""
 
 from __future__ import annotations
 

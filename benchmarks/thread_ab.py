@@ -1,0 +1,161 @@
+"""Torch thread settings by measurement: training and sampling with 1 and 2 intra-op threads (and 2 with OpenMP's
+passive wait policy), in alternation, on idle cores and beside a CPU hog (one busy process per core).
+
+    python -m benchmarks.thread_ab [--rounds 3] [--steps 60] [--regimes idle,hog] [--threads 1,2,2p]
+
+Each measurement is a child process (torch's thread pools are per process) with KALM_TORCH_THREADS set; the
+variants alternate within each round, so drift in the machine's load hits them alike. Training: `--steps` Diffuser
+steps on 10 Meta-World drawer-open demos (collected once); sampling: 16 candidates x 10 calls with the default
+DDIM steps on a policy trained once. Prints a markdown table (median wall and CPU seconds per variant, and each
+regime's wall time against idle) and the load average, for docs/benchmarks.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+STAGES = ("train", "sample")
+
+
+def child(stage: str, folder: Path, steps: int) -> int:
+    """One measurement in this process: prints {"wall": s, "cpu": s}."""
+    import dataclasses
+
+    from kalm_policy.config import PolicyConfig
+    from kalm_runtime.compute import configure_torch
+
+    configure_torch()
+    demos = pickle.loads((folder / "demos.pkl").read_bytes())
+    if stage == "train":
+        from kalm_policy.train import train_policy
+
+        config = dataclasses.replace(PolicyConfig(), train_steps=steps)
+        started, cpu = time.perf_counter(), time.process_time()
+        train_policy(demos, config, seed=0, progress=False)
+    else:
+        from kalm_policy.registry import load_policy
+
+        policy = load_policy(folder / "policy.pt")
+        keypoints = pickle.loads((folder / "keypoints.pkl").read_bytes())
+        policy.sample(keypoints, count=16, seed=0)  # warm-up
+        started, cpu = time.perf_counter(), time.process_time()
+        for call in range(10):
+            policy.sample(keypoints, count=16, seed=call)
+    print(json.dumps({"wall": time.perf_counter() - started, "cpu": time.process_time() - cpu}))
+    return 0
+
+
+def prepare(folder: Path) -> None:
+    """Demos, a briefly trained policy and a keypoint set for the children."""
+    import dataclasses
+
+    from kalm_cell.metaworld_benchmark import collect_demos
+    from kalm_envs.metaworld.world import MetaWorldWorld
+    from kalm_policy.base import write_checkpoint
+    from kalm_policy.config import PolicyConfig
+    from kalm_policy.train import train_policy
+    from kalm_runtime.compute import configure_torch
+
+    os.environ["KALM_TORCH_THREADS"] = "1"  # set-up only; the measured children set their own
+    configure_torch()
+    world = MetaWorldWorld("drawer-open", render=False)
+    demos, _ = collect_demos(world, 0, 10)
+    world.reset(12345)
+    (folder / "keypoints.pkl").write_bytes(pickle.dumps(world.keypoints()))
+    world.close()
+    (folder / "demos.pkl").write_bytes(pickle.dumps(demos))
+    result = train_policy(demos, dataclasses.replace(PolicyConfig(), train_steps=50), seed=0, progress=False)
+    write_checkpoint(folder / "policy.pt", result.policy)
+
+
+def variant_env(variant: str) -> dict[str, str]:
+    """A variant: a thread count, `p` appended for OpenMP's passive wait policy (`2p`)."""
+    env = dict(os.environ, KALM_TORCH_THREADS=variant.rstrip("p"))
+    if variant.endswith("p"):
+        env["OMP_WAIT_POLICY"] = "PASSIVE"
+    return env
+
+
+def measure(stage: str, threads: str, folder: Path, steps: int) -> dict[str, float]:
+    env = variant_env(threads)
+    done = subprocess.run([sys.executable, "-m", "benchmarks.thread_ab", "--child", stage, str(folder),
+                           "--steps", str(steps)], env=env, capture_output=True, text=True, timeout=1800)
+    if done.returncode != 0:
+        raise RuntimeError(f"{stage} with {threads} threads failed:\n{done.stderr[-3000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def hog(cores: int) -> list[subprocess.Popen]:
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(cores)]
+
+
+def run_regime(regime: str, variants: list[str], rounds: int, folder: Path, steps: int) -> dict:
+    hogs = hog(os.cpu_count() or 2) if regime == "hog" else []
+    figures: dict = {(stage, v): [] for stage in STAGES for v in variants}
+    loads = [os.getloadavg()[0]]
+    try:
+        for round_index in range(rounds):
+            for stage in STAGES:
+                for threads in variants if round_index % 2 == 0 else variants[::-1]:
+                    figures[(stage, threads)].append(measure(stage, threads, folder, steps))
+                    print(f"  {regime} round {round_index + 1}/{rounds} {stage} threads={threads}: "
+                          f"{figures[(stage, threads)][-1]['wall']:.1f} s", flush=True)
+            loads.append(os.getloadavg()[0])
+    finally:
+        for process in hogs:
+            process.kill()
+            process.wait()
+    return {"figures": figures, "loads": loads}
+
+
+def report(results: dict, variants: list[str], steps: int) -> None:
+    print("\n| stage | regime | torch threads | wall s (median) | CPU s (median) | wall vs idle | load |")
+    print("|---|---|---|---|---|---|---|")
+    for stage in STAGES:
+        for regime, result in results.items():
+            for threads in variants:
+                runs = result["figures"][(stage, threads)]
+                wall = statistics.median(r["wall"] for r in runs)
+                cpu = statistics.median(r["cpu"] for r in runs)
+                idle = results.get("idle")
+                ratio = ""
+                if idle is not None:
+                    base = statistics.median(r["wall"] for r in idle["figures"][(stage, threads)])
+                    ratio = f"{wall / base:.2f}x"
+                name = f"train {steps} steps" if stage == "train" else "sample 16 x 10 calls"
+                print(f"| {name} | {regime} | {threads} | {wall:.2f} | {cpu:.2f} | {ratio} | "
+                      f"{min(result['loads']):.1f}-{max(result['loads']):.1f} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--regimes", default="idle,hog")
+    parser.add_argument("--threads", default="1,2,2p", help="variants: thread counts, `p` = OMP_WAIT_POLICY=PASSIVE")
+    parser.add_argument("--child", nargs=2, metavar=("STAGE", "FOLDER"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.child:
+        return child(args.child[0], Path(args.child[1]), args.steps)
+    variants = args.threads.split(",")
+    with tempfile.TemporaryDirectory() as name:
+        folder = Path(name)
+        print("preparing demos and a policy ...", flush=True)
+        prepare(folder)
+        results = {regime: run_regime(regime, variants, args.rounds, folder, args.steps)
+                   for regime in args.regimes.split(",")}
+    report(results, variants, args.steps)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
