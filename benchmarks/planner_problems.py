@@ -25,11 +25,17 @@ as a primitive), and the bridges' `SafetyGuard` (kalm_cell.safety, default setti
 the ROS message round trip (kalm_msgs_py), the approach from the start and the execution from the approach's end.
 
     python -m benchmarks.planner_problems [--problems 60] [--classes all] [--seed 0] [--json PATH]
+    python -m benchmarks.planner_problems --skill-demos SKILL/demos   # recorded demos as candidates instead
+
+`--skill-demos`: a skill's training demos (`kalm export-demos`, *.npz) as candidates from the home pose, the way
+the policy's samples reach the planner: each demo from its start, 20% and 40% in, resampled to 48 poses, as
+recorded and shifted by 1 cm noise (3 draws); feasible, and accepted by the guard.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 from collections.abc import Sequence
@@ -421,6 +427,46 @@ def summary(outcomes: Sequence[Outcome]) -> dict:
     }
 
 
+def skill_demo_candidates(folder: str, rng: np.random.Generator) -> list[Candidate]:
+    from pathlib import Path
+
+    from kalm_policy.dataset import resample
+
+    candidates = []
+    for path in sorted(Path(folder).glob("*.npz")):
+        demo = np.load(path)
+        for fraction in (0.0, 0.2, 0.4):
+            start = int(fraction * len(demo["ee_poses"]))
+            poses, gripper = resample(demo["ee_poses"][start:], demo["gripper"][start:], HORIZON)
+            for draw in range(4):
+                shifted = poses.copy()
+                if draw:
+                    shifted[:, :3, 3] += rng.normal(0.0, 0.01, 3)
+                candidates.append(Candidate(shifted, np.clip(gripper, 0.0, 1.0)))
+    return candidates
+
+
+def bench_skill_demos(franka: FrankaModel, recheck: Recheck, folder: str, seed: int) -> dict:
+    checker = FeasibilityChecker(franka, FeasibilitySettings(planner=PlannerSettings(time_limit=0.2)))
+    feasible, accepted, seconds, raised = 0, 0, [], []
+    candidates = skill_demo_candidates(folder, np.random.default_rng(seed))
+    for candidate in tqdm(candidates, desc="skill demos", leave=False):
+        try:
+            result = checker.check([candidate], READY_POSE)
+        except Exception as exc:  # noqa: BLE001 - counted: a request the planner could not answer
+            raised.append(f"{type(exc).__name__}: {exc}")
+            continue
+        seconds.append(result.seconds["total"])
+        if not result.success:
+            continue
+        feasible += 1
+        problem = Problem("demo", READY_POSE, result.execution.positions, candidate.poses, candidate.gripper)
+        with contextlib.suppress(ValueError):  # not even a valid trajectory message (NaN or inf): refused
+            accepted += not recheck.bridge_refusal(problem, result.approach, result.execution)
+    return {"candidates": len(candidates), "feasible": feasible, "accepted": accepted, "raised": raised,
+            "ms_median": float(np.median(seconds) * 1e3) if seconds else float("nan")}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", type=int, default=60, help="problems per class")
@@ -428,7 +474,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--oracle-seconds", type=float, default=5.0)
     parser.add_argument("--json", help="also write the figures (and every miss and refusal) to this file")
+    parser.add_argument("--skill-demos", help="a skill's demos folder: its recorded demos as candidates instead")
     args = parser.parse_args(argv)
+    if args.skill_demos:
+        franka = load_franka()
+        figures = bench_skill_demos(franka, Recheck(franka), args.skill_demos, args.seed)
+        print(f"skill demos: {figures['feasible']}/{figures['candidates']} feasible, {figures['accepted']} accepted "
+              f"by the bridges' guard; {len(figures['raised'])} requests raised; median "
+              f"{figures['ms_median']:.0f} ms per request", flush=True)
+        if args.json:
+            with open(args.json, "w") as stream:
+                json.dump(figures, stream, indent=1)
+        return 0
     classes = CLASSES if args.classes == ["all"] else tuple(args.classes)
     franka = load_franka()
     generator, recheck = Generator(franka), Recheck(franka)
