@@ -61,8 +61,10 @@ class ActionClient(_RclpyActionClient):
     def __init__(self, node, action_type, action_name: str, *args, heartbeat: bool = False, **kwargs):
         self._registration_lock = threading.Lock()
         self._awaited: dict[bytes, threading.Event] = {}  # goal ids whose status message means "accepted"
-        super().__init__(node, action_type, action_name, *args, **kwargs)
+        # Before rclpy's __init__: it adds this client to the node's waitables, and a spinning executor may hand
+        # it the (transient-local) status of earlier goals at once, which `execute` reads.
         self._heartbeat = _Heartbeat(node, heartbeat_topic(action_name)) if heartbeat else None
+        super().__init__(node, action_type, action_name, *args, **kwargs)
 
     def send_goal_async(self, goal, feedback_callback=None, goal_uuid=None):
         first = False

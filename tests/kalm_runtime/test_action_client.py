@@ -181,3 +181,22 @@ def test_a_heartbeat_client_stops_beating_a_rejected_goal(harnesses):
     assert beating.wait_for_server(timeout_sec=20)
     assert beating.send_goal_and_wait(RunSkill.Goal(skill="s8"), timeout=20.0) is None
     assert wait_for(lambda: beating._heartbeat.beating == [], 5)
+
+
+def test_a_client_is_whole_before_rclpy_hands_it_to_the_executor(harnesses, monkeypatch):
+    """rclpy's __init__ adds the client to the node's waitables; a spinning executor may then hand it the latched
+    status of earlier goals at once, and `execute` reads the heartbeat (once an AttributeError that stopped the
+    executor: a fresh-clone `make test`'s sim-bridge tests saw their goals go unanswered)."""
+    _, client, action = harnesses
+    whole: list[bool] = []
+    add_waitable = client.node.add_waitable
+
+    def spy(waitable) -> None:
+        if isinstance(waitable, ActionClient):
+            whole.append(all(hasattr(waitable, n) for n in ("_heartbeat", "_awaited", "_registration_lock")))
+        add_waitable(waitable)
+
+    monkeypatch.setattr(client.node, "add_waitable", spy)
+    beating = ActionClient(client.node, RunSkill, action, heartbeat=True)
+    assert whole == [True]
+    beating.destroy()
