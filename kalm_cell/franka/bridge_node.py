@@ -226,7 +226,8 @@ class FrankaBridge(TrajectoryBridge, Node):
         publisher = self.create_publisher(PoseStamped, graph_names.CAMERA_POSE, LATCHED)
         message = PoseStamped(pose=pose)
         message.header.frame_id = str(data.get("frame_id", self.base_frame))
-        message.header.stamp = self.get_clock().now().to_msg()
+        # Stamp 0: a calibration holds for every frame, also a bag's frames recorded before this start (perception
+        # uses only frames taken since the camera pose changed).
         publisher.publish(message)
         if camera_tf != "off":
             self._camera_tf = CameraTf(self, matrix, message.header.frame_id, CameraFrames.of_color_optical(
