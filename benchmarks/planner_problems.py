@@ -482,9 +482,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"skill demos: {figures['feasible']}/{figures['candidates']} feasible, {figures['accepted']} accepted "
               f"by the bridges' guard; {len(figures['raised'])} requests raised; median "
               f"{figures['ms_median']:.0f} ms per request", flush=True)
-        if args.json:
-            with open(args.json, "w") as stream:
-                json.dump(figures, stream, indent=1)
+        write_json(args.json, figures)
         return 0
     classes = CLASSES if args.classes == ["all"] else tuple(args.classes)
     franka = load_franka()
@@ -506,10 +504,14 @@ def main(argv: list[str] | None = None) -> int:
               f"({stats['configurations']} configurations); ms per solvable request median "
               f"{timing.get('median', float('nan')):.0f} p90 {timing.get('p90', float('nan')):.0f} "
               f"max {timing.get('max', float('nan')):.0f} ({stats['over_1s']} over 1 s)", flush=True)
-    if args.json:
-        with open(args.json, "w") as stream:
-            json.dump(figures, stream, indent=1)
+    write_json(args.json, figures)
     return 0
+
+
+def write_json(path: str | None, figures: dict) -> None:
+    if path:
+        with open(path, "w") as stream:
+            json.dump(figures, stream, indent=1)
 
 
 if __name__ == "__main__":

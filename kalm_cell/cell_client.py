@@ -31,7 +31,7 @@ from kalm_cell.graph_watch import GraphWatch, Server, left, lost_node_in
 from kalm_runtime import graph_names
 from kalm_runtime.action_client import ActionClient
 from kalm_runtime.errors import CliError
-from kalm_runtime.node_runtime import SpinThread
+from kalm_runtime.node_runtime import SpinThread, wait_for
 from kalm_runtime.service_call import call_with_resend
 
 POLL = 0.02
@@ -213,10 +213,7 @@ class CellClient:
         from action_msgs.srv import CancelGoal
 
         answer = handle.cancel_goal_async()
-        deadline = time.monotonic() + timeout
-        while not answer.done() and time.monotonic() < deadline:
-            time.sleep(POLL)
-        if not answer.done():
+        if not wait_for(answer.done, timeout, period=POLL):
             return f"{what}: the server did not answer the cancel within {timeout:.0f} s (the goal may still run)"
         response = answer.result()
         if response.return_code != CancelGoal.Response.ERROR_NONE or not response.goals_canceling:
@@ -225,10 +222,7 @@ class CellClient:
                      CancelGoal.Response.ERROR_GOAL_TERMINATED: "the goal had already ended"}
             return f"{what}: the server refused the cancel ({codes.get(response.return_code, response.return_code)})"
         result = result if result is not None else handle.get_result_async()
-        deadline = time.monotonic() + timeout
-        while not result.done() and time.monotonic() < deadline:
-            time.sleep(POLL)
-        if not result.done():
+        if not wait_for(result.done, timeout, period=POLL):
             return f"{what}: cancel accepted; no result within {timeout:.0f} s (the goal is still stopping)"
         ended = result.result()
         states = {GoalStatus.STATUS_CANCELED: "cancelled", GoalStatus.STATUS_SUCCEEDED: "succeeded before the cancel",

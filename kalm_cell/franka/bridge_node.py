@@ -45,7 +45,6 @@ from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs_py.frames import CameraFrames, Transform, TransformTree, calibration_transforms
 from kalm_msgs_py.joints import data_to_joint_state
 from kalm_msgs_py.poses import matrix_to_pose
-from kalm_msgs_py.stamps import time_to_seconds
 from kalm_msgs_py.tf import tf_message_to_transforms, transforms_to_tf_message
 from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory
 from kalm_planner.description import FrankaDescription, load_franka
@@ -64,15 +63,14 @@ class CameraTf:
     `from_driver`, base -> camera_link once (and whenever) the camera driver's camera_link -> colour optical
     chain arrives on tf_static; else at once the whole camera tree."""
 
-    def __init__(self, node: Node, calibration: np.ndarray, base_frame: str, frames: CameraFrames, stamp: float,
+    def __init__(self, node: Node, calibration: np.ndarray, base_frame: str, frames: CameraFrames,
                  from_driver: bool) -> None:
-        self.node, self.calibration, self.base_frame, self.frames, self.stamp = node, calibration, base_frame, \
-            frames, stamp
+        self.node, self.calibration, self.base_frame, self.frames = node, calibration, base_frame, frames
         topic = node.resolve_topic_name(graph_names.TF_STATIC)
         self.publisher = node.create_publisher(TFMessage, topic, STATIC_TF_PUBLISHER)
         self.published: list[Transform] | None = None
         if not from_driver:
-            self._publish(calibration_transforms(calibration, base_frame, frames, None, stamp))
+            self._publish(calibration_transforms(calibration, base_frame, frames, None))
             return
         self.driver_tree = TransformTree()
         node.create_subscription(TFMessage, topic, self._on_tf_static, STATIC_TF_LISTENER)
@@ -85,8 +83,7 @@ class CameraTf:
             self.node.get_logger().warning(f"tf_static: {exc}", throttle_duration_sec=10.0)
             return
         self.driver_tree.add(t for t in received if t.parent != self.base_frame)  # not our own base -> link
-        transforms = calibration_transforms(self.calibration, self.base_frame, self.frames, self.driver_tree,
-                                            self.stamp)
+        transforms = calibration_transforms(self.calibration, self.base_frame, self.frames, self.driver_tree)
         if transforms is not None and not _same(transforms, self.published):
             self._publish(transforms)
 
@@ -230,8 +227,8 @@ class FrankaBridge(TrajectoryBridge, Node):
         # uses only frames taken since the camera pose changed).
         publisher.publish(message)
         if camera_tf != "off":
-            self._camera_tf = CameraTf(self, matrix, message.header.frame_id, CameraFrames.of_color_optical(
-                camera_frame), time_to_seconds(message.header.stamp), from_driver=camera_tf == "driver")
+            self._camera_tf = CameraTf(self, matrix, message.header.frame_id,
+                                       CameraFrames.of_color_optical(camera_frame), from_driver=camera_tf == "driver")
 
     # --- the action ---------------------------------------------------------------------------------------
     def run_trajectory(self, goal_handle, trajectory: JointTrajectoryData, gripper: np.ndarray) -> Outcome:
