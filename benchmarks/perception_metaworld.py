@@ -20,12 +20,12 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 import mujoco  # noqa: E402
 
-from kalm_envs.metaworld.tasks import TASKS  # noqa: E402
+from benchmarks.metaworld_bodies import ObjectRoots  # noqa: E402
 from kalm_msgs_py.camera import intrinsics_from_fovy  # noqa: E402
-from kalm_perception.geometry import RGBDFrame, rigid, rotation_about_z  # noqa: E402
+from kalm_perception.geometry import RGBDFrame, invert, rigid, rotation_about_z  # noqa: E402
 
-# Meta-World env -> root body of the object (its subtree is "the object"), from the task records
-OBJECT_ROOTS = {task.env_name: task.object_body for task in TASKS.values()}
+# Meta-World env -> root body of the object (its subtree is "the object"), found from each env's model
+OBJECT_ROOTS = ObjectRoots()
 NOT_ROBOT = {"world", "tablelink", "RetainingWall", "mocap"}
 
 
@@ -201,6 +201,25 @@ class MetaWorldScenes:
         y = -up / np.linalg.norm(up)
         x = np.cross(y, z)
         return rigid(np.stack([x, y, z], axis=1), position)
+
+
+def add_occluder(frame: RGBDFrame, target: np.ndarray, size: float, offset: np.ndarray, gap: float = 0.3
+                 ) -> RGBDFrame:
+    """`frame` with a grey square plate of side `size` (m), facing the camera `gap` (m) in front of the world point
+    `target`, shifted by `offset` (2,) plate sides sideways and up in the image: what a box or a person's arm
+    between the camera and the object shows (a nearer surface, neither the object's colour nor its depth)."""
+    camera = invert(frame.T_world_cam)[:3, :3] @ target + invert(frame.T_world_cam)[:3, 3]
+    depth = float(np.linalg.norm(camera)) - gap
+    centre = camera / np.linalg.norm(camera) * depth + np.array([*np.asarray(offset) * size, 0.0])
+    u, v = (frame.K @ (centre / centre[2]))[:2]
+    half = frame.K[0, 0] * size / 2 / centre[2]
+    height, width = frame.shape
+    rows = slice(int(max(0, v - half)), int(min(height, v + half)))
+    columns = slice(int(max(0, u - half)), int(min(width, u + half)))
+    rgb, depths = frame.rgb.copy(), frame.depth.copy()
+    rgb[rows, columns] = 118
+    depths[rows, columns] = centre[2]
+    return RGBDFrame(rgb, depths, frame.K, frame.T_world_cam, name=f"{frame.name} occluded")
 
 
 def ground_truth_local(scene: Scene, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
