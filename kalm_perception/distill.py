@@ -38,7 +38,7 @@ from kalm_perception.registration.config import RegistrationConfig
 from kalm_perception.registration.scene import remove_support_planes
 from kalm_perception.registration.search import Registration
 from kalm_perception.registration.symmetry import YawSymmetry, symmetric_poses
-from kalm_perception.registration.yaw import position_window, yaw_of, yaw_window
+from kalm_perception.registration.yaw import angle_between, position_window, yaw_of, yaw_window
 from kalm_perception.segmentation import ScoredMask, filter_masks
 
 Progress = Callable[[str, float, str], None]  # (stage, overall progress in [0, 1], detail)
@@ -143,6 +143,14 @@ class DistillConfig:
     # (no contact cue; the demos' yaw and position windows) places it this far (m) from the contact-checked
     # registration (`runtime_disagreements`). 0 turns the check off.
     runtime_tolerance: float = 0.02
+    # Outlier demos (`flag_outliers`): a demo is set aside when its registered pose or its share of candidates found
+    # lies beyond median + outlier_k * MAD of the demos' (a robust spread) and beyond these absolute tolerances;
+    # at most `max_outliers` of the verifying demos (the most deviant first).
+    outlier_k: float = 3.0
+    outlier_position: float = 0.10     # m, horizontal
+    outlier_yaw_deg: float = 60.0
+    outlier_found_share: float = 0.5   # a demo finding this share fewer of the candidates it sees than the median
+    max_outliers: float = 1 / 3
 
 
 @dataclass
@@ -160,7 +168,15 @@ class RoundRecord:
     kept: np.ndarray | None = None               # (N_c,) bool
     registration_scores: list[float] = field(default_factory=list)  # per demo (seed = 1)
     masks_on_support: int = 0                    # masks dropped before the choice: they lie on the table
+    outliers: dict[int, str] = field(default_factory=dict)  # verifying demo row -> why it was set aside
+    outlier_names: dict[str, str] = field(default_factory=dict)  # the same by demo name, for the report
     failure: str = ""
+
+    def consistent(self) -> np.ndarray:
+        """(D - 1,) bool: the verifying demos that count (not set aside as outliers)."""
+        rows = np.ones(len(self.found), dtype=bool)
+        rows[list(self.outliers)] = False
+        return rows
 
 
 @dataclass
@@ -179,6 +195,7 @@ class DistillResult:
     demo_positions: list[list[float]] = field(default_factory=list)  # the reference's centre in each matched demo
     yaw_symmetry: str = "none"  # the reference's (`registration.symmetry.YawSymmetry.label`)
     demo_order: list[int] = field(default_factory=list)  # the rows of `matches`: indices into run's demos, seed first
+    outlier_demos: dict[str, str] = field(default_factory=dict)  # demo name -> why it was set aside
 
 
 def sample_prompts(demo: Demo, proposal: CellProposal, grid, per_cell: int, rng: np.random.Generator) -> np.ndarray:
@@ -409,20 +426,26 @@ class Distiller:
             occluded.append([m.occluded for m in matches])
             reasons.append([m.reason for m in matches])
             registrations.append((registration, min_score))
+        record.outliers = flag_outliers(reference, registrations, np.array(found, dtype=bool),
+                                        ~np.array(occluded, dtype=bool), self.config)
+        record.outlier_names = {demos[j + 1].name: why for j, why in record.outliers.items()}
+        # The outliers give no run-time window and are not searched: the windows come from the consistent demos.
+        consistent = [(None, m) if j in record.outliers else (r, m) for j, (r, m) in enumerate(registrations)]
         if self.config.runtime_tolerance > 0:
             self._stage("verify", this.at(0.95), "searching every demo as run-time detection will")
-            self._timed("verify", runtime_disagreements, matcher, reference, demos, registrations, record.candidates,
+            self._timed("verify", runtime_disagreements, matcher, reference, demos, consistent, record.candidates,
                         self.config.runtime_tolerance, found, reasons)
         record.found, record.reasons = np.array(found, dtype=bool), reasons
         record.visible = ~np.array(occluded, dtype=bool)
-        return groups, registrations
+        return groups, consistent
 
     def _enough_verified(self, record: RoundRecord) -> bool:
         """Whether enough candidates passed (`record.kept`): found in at least 1 - delta of the demos that can see
         them and visible in at least `min_visible`; at least gamma of them and `min_keypoints`."""
-        rate = found_rate(record.found, record.visible)
+        rows = record.consistent()
+        rate = found_rate(record.found[rows], record.visible[rows])
         record.kept = (rate >= 1.0 - self.config.delta) & \
-            (record.visible.mean(axis=0) >= self.config.min_visible)
+            (record.visible[rows].mean(axis=0) >= self.config.min_visible)
         kept = int(record.kept.sum())
         if kept / len(rate) < self.config.gamma or kept < self.config.min_keypoints:
             common = _most_common([r for per_demo in record.reasons for r in per_demo if r])
@@ -445,8 +468,10 @@ class Distiller:
                         for p, px in zip(record.candidates[pick], record.candidate_pixels[pick], strict=True)]
         # Each demo's keypoints as run-time detection places them (an occluded one keeps its registered position),
         # from the registrations verification made: the policy trains on what it will be given.
-        matches = [seed_matches] + [matcher.match(keypoint_groups, demo.frame, "detect", registration, m)
-                                    for demo, (registration, m) in zip(demos[1:], registrations, strict=True)]
+        matches = [seed_matches] + [
+            [Match(None, None, 0.0, f"outlier demo: {record.outliers[j]}")] * len(pick) if j in record.outliers
+            else matcher.match(keypoint_groups, demo.frame, "detect", registration, m)
+            for j, (demo, (registration, m)) in enumerate(zip(demos[1:], registrations, strict=True))]
         placed = [r for (r, _), per_demo in zip(registrations, matches[1:], strict=True)
                   if r is not None and any(m.found for m in per_demo)]
         yaws, positions = demo_poses(reference, placed)
@@ -454,7 +479,8 @@ class Distiller:
                              keypoint_groups, reference, matches,
                              message=f"{len(pick)} keypoints from {kept}/{total} verified candidates in round "
                                      f"{record.index + 1}", demo_yaws_deg=yaws, demo_positions=positions,
-                             yaw_symmetry="none" if matcher.symmetry is None else matcher.symmetry.label)
+                             yaw_symmetry="none" if matcher.symmetry is None else matcher.symmetry.label,
+                             outlier_demos=dict(record.outlier_names))
 
     @staticmethod
     def _register_demo(matcher: RegistrationMatcher, reference: FusedReference, demo: Demo, i: int,
@@ -493,6 +519,48 @@ def demo_poses(reference: FusedReference, placed: list[Registration]) -> tuple[l
     positions = [[round(float(x), 4) for x in transform_points(T, centre[None])[0]]
                  for T in [np.eye(4)] + [r.transform for r in placed]]
     return yaws, positions
+
+
+def robust_limit(values: np.ndarray, k: float, tolerance: float) -> float:
+    """median + k * MAD (scaled to a normal's sigma) of `values`, and at least `tolerance`."""
+    median = float(np.median(values))
+    return max(tolerance, median + k * 1.4826 * float(np.median(np.abs(values - median))))
+
+
+def flag_outliers(reference: FusedReference, registrations: list[tuple[Registration | None, float | None]],
+                  found: np.ndarray, visible: np.ndarray, config: DistillConfig) -> dict[int, str]:
+    """The verifying demos (rows of `registrations`, `found`, `visible`) that disagree with the others, with why:
+    the object registered far from where the seed and the other demos put it (horizontal distance from their
+    median position, or yaw from their medoid), or far fewer of the candidates found than in the others. A
+    robust limit (`robust_limit`), so that one wrong demo cannot widen it; the seed is the reference and is never
+    flagged. At most `config.max_outliers` of the demos, the most deviant (deviation / limit) first."""
+    placed = [j for j, (r, _) in enumerate(registrations) if r is not None]
+    candidates: dict[int, tuple[float, str]] = {}
+    if len(placed) >= 3:
+        yaws, positions = demo_poses(reference, [registrations[j][0] for j in placed])
+        xy = np.asarray(positions)[:, :2]
+        distance = np.linalg.norm(xy - np.median(xy, axis=0), axis=1)
+        limit = robust_limit(distance, config.outlier_k, config.outlier_position)
+        radians = np.radians(yaws)
+        medoid = radians[int(np.argmin([np.median(angle_between(radians, y)) for y in radians]))]
+        turn = np.degrees(angle_between(radians, medoid))
+        turn_limit = robust_limit(turn, config.outlier_k, config.outlier_yaw_deg)
+        for row, j in enumerate(placed, start=1):  # row 0 is the seed
+            if distance[row] > limit:
+                candidates[j] = (distance[row] / limit, f"registered {100 * distance[row]:.0f} cm from the demos' "
+                                                         f"median position (limit {100 * limit:.0f} cm)")
+            elif turn[row] > turn_limit:
+                candidates[j] = (turn[row] / turn_limit, f"registered {turn[row]:.0f} deg turned from the demos' "
+                                                         f"typical yaw (limit {turn_limit:.0f} deg)")
+    share = found.sum(axis=1) / np.maximum(visible.sum(axis=1), 1)
+    shortfall = float(np.median(share)) - share
+    limit = robust_limit(shortfall, config.outlier_k, config.outlier_found_share)
+    for j in np.flatnonzero(shortfall > limit):
+        if int(j) not in candidates:
+            candidates[int(j)] = (shortfall[j] / limit, f"found {share[j]:.0%} of the candidates it sees, the demos' "
+                                                        f"median {np.median(share):.0%}")
+    worst = sorted(candidates, key=lambda j: -candidates[j][0])[: int(config.max_outliers * len(registrations))]
+    return {j: candidates[j][1] for j in sorted(worst)}
 
 
 def runtime_disagreements(matcher: RegistrationMatcher, reference: FusedReference, demos: list[Demo],

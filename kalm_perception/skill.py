@@ -123,6 +123,7 @@ def write_skill(out_dir: str | Path, name: str, result: DistillResult, frames: l
                 "fused_demos": reference.fused_demos, "registration_scores": reference.scores,
                 "support_height": reference.support_height, "demo_yaws_deg": result.demo_yaws_deg,
                 "yaw_symmetry": result.yaw_symmetry, "demo_positions": result.demo_positions,
+                "outlier_demos": result.outlier_demos,  # set aside: no matches, no part in the windows above
                 "descriptor_dim": int(descriptors.shape[1]),
                 "timings_s": {k: round(v, 3) for k, v in result.timings.items()}, "message": result.message}
     write_report(out, result, given, grid)
@@ -206,7 +207,8 @@ def _round_lines(out: Path, record: RoundRecord, seed: RGBDFrame, grid: Grid) ->
         overlay = _draw_points(seed.rgb, record.candidate_pixels[record.kept], (0, 255, 0), labels=False)
         overlay = _draw_points(overlay, record.candidate_pixels[~record.kept], (255, 0, 0), labels=False)
         _write_png(out / f"round{n}_candidates.png", overlay)
-        rate = found_rate(record.found, record.visible)
+        rows = record.consistent()
+        rate = found_rate(record.found[rows], record.visible[rows])
         lines += [f"Candidates: {int(record.kept.sum())}/{len(record.kept)} kept (green), rejected in red.", "",
                   f"![candidates](round{n}_candidates.png)", ""]
         reasons = Counter(r for per_demo in record.reasons for r in per_demo if r)
@@ -214,11 +216,15 @@ def _round_lines(out: Path, record: RoundRecord, seed: RGBDFrame, grid: Grid) ->
             lines += ["Rejection reasons (candidate x demo):", ""]
             lines += [f"- {count} x {reason}" for reason, count in reasons.most_common(8)]
             lines.append("")
-        lines.append(f"Found-rate per candidate (of the demos where it is not occluded): "
+        lines.append(f"Found-rate per candidate (of the consistent demos where it is not occluded): "
                      f"{', '.join(f'{r:.0%}' for r in rate)}")
         lines.append("")
         lines.append("Registration score per demo (seed first): " +
                      ", ".join(f"{s:.2f}" for s in record.registration_scores))
+        lines.append("")
+    if record.outlier_names:
+        lines += ["Outlier demos, excluded from verification and from the run-time search windows:", ""]
+        lines += [f"- {name}: {why}" for name, why in record.outlier_names.items()]
         lines.append("")
     if record.failure:
         lines += [f"Round failed: {record.failure}", ""]

@@ -414,3 +414,71 @@ def test_a_mask_on_the_table_is_dropped_before_the_choice():
     assert proposer.offered == [body.sum()] and error.value.result.rounds[0].masks_on_support == 1
     with pytest.raises(DistillationError, match="1 of those left lie on the table"):
         Distiller(ScriptedProposer(), Segmenter([table]), config, registration_config=REGISTRATION).run(demos, "open")
+
+
+def test_a_demo_whose_object_lies_elsewhere_than_its_recording_says_is_named_and_set_aside(tmp_path, monkeypatch):
+    """A planted outlier: demo 1's recording (its path and gripper) with the object moved 50 cm and turned in its
+    frame. It is named with why in the result, skill.json and report.md, gives no training matches, and neither
+    the run-time windows (the demos' positions and yaws) nor verification count it."""
+    import kalm_perception.distill as distill
+
+    searched = []
+    original = distill.runtime_disagreements
+    monkeypatch.setattr(distill, "runtime_disagreements",
+                        lambda *args: searched.append([r is not None for r, _ in args[3]]) or original(*args))
+    demos = make_demos()
+    planted_pose = object_pose(35 + 120, (0.45, 0.2))
+    frame, _ = render(orbit(-40 + 35, 45, target=(0.45, 0.2, 0.05)), planted_pose, name="planted")
+    demos.append(Demo(frame, demos[1].ee_positions, demos[1].gripper_closed, name="planted"))
+
+    class Direct(ScriptedProposer):  # at the object from the first round
+        def propose_cells(self, demo, task, round_index, feedback=""):
+            return super().propose_cells(demo, task, round_index + 1, feedback)
+
+    config = DistillConfig(num_candidates=16, num_keypoints=4, min_keypoints=4, max_rounds=1)
+    result = Distiller(Direct(), OfflineSegmenter(), config, registration_config=REGISTRATION).run(demos, "open")
+    assert list(result.outlier_demos) == ["planted"]
+    assert re.fullmatch(r"registered \d+ cm from the demos' median position \(limit \d+ cm\)",
+                        result.outlier_demos["planted"])
+    assert searched == [[True, True, True, False]]  # the run-time windows come from the consistent demos
+    record = result.rounds[-1]
+    assert list(record.outliers) == [3] and not record.consistent()[3] and record.consistent()[:3].all()
+    row = result.demo_order.index(4)
+    assert all(not m.found and m.reason.startswith("outlier demo: ") for m in result.matches[row])
+    assert len(result.demo_positions) == 4  # the seed and the three consistent demos
+    assert max(np.linalg.norm(np.array(p[:2])) for p in result.demo_positions) < 0.1
+    out = write_skill(tmp_path / "skill", "skill", result, [d.frame for d in demos], Grid(4, 4),
+                      np.zeros((4, 64), np.float32), np.zeros((4, 33), np.float32), {"vlm": "scripted"}, {})
+    assert json.loads((out / "skill.json").read_text())["outlier_demos"] == result.outlier_demos
+    report = (out / "report.md").read_text()
+    assert f"- planted: {result.outlier_demos['planted']}" in report
+
+
+def test_outliers_are_judged_by_a_robust_limit_with_an_absolute_floor():
+    """Poses spread as demos spread (10 cm, 50 deg) flag nothing; one demo 50 cm off is flagged and does not widen
+    the limit; a demo finding few candidates is flagged; no more than a third of the demos ever are."""
+    from types import SimpleNamespace
+
+    from kalm_perception.distill import flag_outliers
+    from kalm_perception.geometry import rigid, rotation_about_z
+    from kalm_perception.registration.search import Registration
+
+    reference = SimpleNamespace(cloud=SimpleNamespace(points=np.zeros((1, 3))))
+
+    def placed(poses):
+        return [(Registration(rigid(rotation_about_z(np.radians(yaw)), np.array([x, y, 0.0])), 0.9, 0.5, 0.0, 0),
+                 0.0) for x, y, yaw in poses]
+
+    spread = [(0.05, 0.0, 20), (-0.04, 0.05, -30), (0.0, -0.05, 50), (0.05, 0.05, -45), (-0.05, -0.02, 10)]
+    found, visible = np.ones((6, 8), bool), np.ones((6, 8), bool)
+    config = DistillConfig()
+    assert flag_outliers(reference, placed(spread[:5]), found[:5], visible[:5], config) == {}
+    flagged = flag_outliers(reference, placed(spread + [(0.5, 0.1, 0)]), found, visible, config)
+    assert list(flagged) == [5] and "51 cm from the demos' median position" in flagged[5]
+    turned = flag_outliers(reference, placed(spread + [(0.0, 0.0, 170)]), found, visible, config)
+    assert list(turned) == [5] and "170 deg turned" in turned[5]
+    few = found.copy()
+    few[2, 1:] = False
+    assert list(flag_outliers(reference, placed(spread + [(0.0, 0.0, 0)]), few, visible, config)) == [2]
+    many = placed(spread + [(0.5, 0.5, 0)] * 3)  # 3 of 8 disagree: at most 2 (a third) are set aside
+    assert len(flag_outliers(reference, many, np.ones((8, 8), bool), np.ones((8, 8), bool), config)) == 2
