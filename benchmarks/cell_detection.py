@@ -2,6 +2,8 @@
 
     python -m benchmarks.cell_detection SKILL_DIR DEMOS_DIR [--task drawer-open] [--views 40] [--first-seed 1000]
                                         [--camera-distance 0.9 1.3] [--fixed-camera] [--json OUT.json]
+                                        [--lighting random|nominal] [--brightness 0.45 --temperature 1]
+                                        [--occluder 0.15]
                                         [--set accept_score=0.6 ...] [--against crop_margin=-1 ...]
                                         [--against-checkout DIR]
 
@@ -24,6 +26,13 @@ detector on N BLAS threads instead (the first runs on $KALM_BLAS_THREADS, `kalm_
 at Open3D's default, one per core). `--against-checkout DIR` compares with another checkout's detector in the same
 way (a git worktree of an older commit: `git worktree add DIR COMMIT`), run in a child process that imports DIR's
 packages, on the same skill, the same views and `--set`'s settings.
+
+Conditions (issue 26): `--lighting random` (the default) draws each view's light from the cell's randomisation
+(brightness 0.4-1.5x, warm to cool; `nominal`: the scene's own light); `--brightness B --temperature T` lights
+every view so instead (T in [-1, 1]: cool to warm); `--occluder SIZE` puts a grey plate of that side (m) 0.3 m in
+front of the keypoints, shifted at random by up to a third of its side. Every view logs the detection's confidence
+and refusal; the summary counts the confident wrong answers (set median error > 5 cm, reported found) and the views
+answered among those where the detector before the refusal was right (set median error < 2 cm).
 
 Each view's CPU steal is logged too: the share of the cores' time the hypervisor gave to other guests during its
 detection (/proc/stat). On the 2-core project machine it changed within minutes: 20 button-side views at a median
@@ -185,6 +194,38 @@ def _missed(errors: list[float]) -> bool:
     return found.sum() < len(errors) / 2 or float(np.median(errors[found])) >= 0.02
 
 
+WRONG, RIGHT = 0.05, 0.02  # a set's median error (m): wrong beyond, right within
+
+
+def set_error(errors: np.ndarray) -> float:
+    """The set's error: the median over its found keypoints (NaN: none found)."""
+    found = errors[np.isfinite(errors)]
+    return float(np.median(found)) if len(found) else float("nan")
+
+
+def refusal_summary(rows: list[dict]) -> str:
+    """Confident wrong answers and answers kept, as one line (see the module doc)."""
+    answered = np.array([r["answered"] for r in rows])
+    raw = np.array([r["raw_set_error"] for r in rows])
+    final = np.array([r["set_error"] for r in rows])
+    wrong = answered & (np.nan_to_num(final, nan=0.0) > WRONG)
+    right = np.nan_to_num(raw, nan=1.0) < RIGHT
+    raw_wrong = np.nan_to_num(raw, nan=0.0) > WRONG
+    kept = answered[right].mean() if right.any() else float("nan")
+    return (f"confident wrong (set > {WRONG * 100:.0f} cm, reported found): {int(wrong.sum())}/{len(rows)} views "
+            f"({wrong.mean():.0%}; before the refusal {int(raw_wrong.sum())}); answered where the unrefused "
+            f"detection was right (< {RIGHT * 100:.0f} cm): {int(answered[right].sum())}/{int(right.sum())} "
+            f"({kept:.0%}); refusals: {sorted({r['refusal'].split(':')[0] for r in rows if r['refusal']})}")
+
+
+def occluded_frame(frame, truth: np.ndarray, size: float, seed: int):
+    """`frame` with a plate of side `size` in front of the keypoints (`add_occluder`), shifted by the seed."""
+    from benchmarks.perception_metaworld import add_occluder
+
+    offset = np.random.default_rng([seed, 26]).uniform(-1 / 3, 1 / 3, size=2)
+    return add_occluder(frame, truth.mean(axis=0), size, offset)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("skill_dir", type=Path)
@@ -195,6 +236,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--camera-distance", type=float, nargs=2, default=(0.9, 1.3))
     parser.add_argument("--fixed-camera", action="store_true")
     parser.add_argument("--json", type=Path, help="write every view's figures here")
+    parser.add_argument("--lighting", choices=["random", "nominal"], default="random",
+                        help="each view's light: the cell's randomisation (default) or the scene's own")
+    parser.add_argument("--brightness", type=float, help="light every view at this brightness (x the nominal)")
+    parser.add_argument("--temperature", type=float, default=0.0, help="with --brightness: -1 cool .. 1 warm")
+    parser.add_argument("--occluder", type=float, default=0.0, metavar="SIZE", help="a plate of this side (m)")
     parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                         help="override a RegistrationConfig field, e.g. accept_score=0.6 (repeatable)")
     parser.add_argument("--against", action="append", default=[], metavar="NAME=VALUE",
@@ -206,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("--against and --against-checkout: one comparison at a time")
 
     from kalm_cell.sim.cell import CellConfig, SimCell
-    from kalm_cell.sim.randomization import RandomizationConfig
+    from kalm_cell.sim.randomization import LightingSample, RandomizationConfig, light_tint
     from kalm_perception.detect import KeypointDetector
     from kalm_perception.geometry import RGBDFrame
     from kalm_runtime.compute import configure_torch
@@ -233,17 +279,21 @@ def main(argv: list[str] | None = None) -> int:
     seed_pose = seed_object_pose(args.demos_dir, detector.skill.reference_frame.T_world_cam)
     keypoints = detector.skill.groups.positions
     in_object = (np.linalg.inv(seed_pose) @ np.c_[keypoints, np.ones(len(keypoints))].T).T
-    randomization = RandomizationConfig(camera_pose=not args.fixed_camera,
+    randomization = RandomizationConfig(camera_pose=not args.fixed_camera, lighting=args.lighting == "random",
                                         distance_range=tuple(args.camera_distance))
     cell = SimCell(args.task, CellConfig(randomization=randomization))
     rows, compared = [], []
     for seed in tqdm(range(args.first_seed, args.first_seed + args.views), desc="views", unit="view"):
         sample = cell.reset(seed)
+        if args.brightness is not None:
+            cell.apply_lighting(LightingSample(brightness=args.brightness, tint=light_tint(args.temperature)))
         rendered = cell.render()
         k = rendered.intrinsics
         K = np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]])
         frame = RGBDFrame(rendered.rgb, rendered.depth, K, rendered.extrinsics, name=f"seed {seed}")
         truth = (cell.object_pose() @ in_object.T).T[:, :3]
+        if args.occluder > 0:
+            frame = occluded_frame(frame, truth, args.occluder, seed)
         if other is not None and seed % 2 == 0:  # the two in alternating order
             against_positions, against_seconds = other(frame)
         ticks = cpu_ticks()
@@ -255,8 +305,19 @@ def main(argv: list[str] | None = None) -> int:
         if other is not None:
             compared.append((seconds, against_seconds, np.allclose(detector.positions(detection),
                                                                   against_positions, atol=1e-4, equal_nan=True)))
+        raw = np.array([m.position if m.found else np.full(3, np.nan) for m in detection.unrefused])
+        raw_errors = np.linalg.norm(raw - truth, axis=1) if len(raw) else errors
+        confidence = detection.confidence
         rows.append({"seed": seed, "seconds": seconds, "steal": steal, "found": int(detection.num_found),
                      "score": detection.registration_score, "errors": errors.tolist(),
+                     "raw_errors": raw_errors.tolist(), "set_error": set_error(errors),
+                     "raw_set_error": set_error(raw_errors), "answered": bool(detection.num_found),
+                     "refusal": detection.refusal, "timings": detection.timings,
+                     "confidence": None if confidence is None else confidence.value,
+                     "checks": None if confidence is None else {
+                         "agreement": confidence.agreement, "support": confidence.support,
+                         "coverage": confidence.coverage, "occluded": int(confidence.occluded.sum()),
+                         "keypoints": confidence.keypoints.round(3).tolist()},
                      "elevation_deg": float(np.degrees(sample.camera_elevation)),
                      "azimuth_deg": float(np.degrees(sample.camera_azimuth)),
                      "distance": float(sample.camera_distance)})
@@ -279,6 +340,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"CPU steal during a detection: median {np.nanmedian(steal):.0%}, above {LOW_STEAL:.0%} in "
               f"{int((steal >= LOW_STEAL).sum())}/{len(steal)} views; detection median over the {len(calm)} views "
               f"under {LOW_STEAL:.0%}: {calm_median}")
+    print(refusal_summary(rows))
     misses = [(r["seed"], round(r["elevation_deg"]), round(r["azimuth_deg"])) for r in rows if _missed(r["errors"])]
     print(f"views with under half the keypoints found or their median >= 2 cm off (seed, elevation, azimuth): "
           f"{misses}")

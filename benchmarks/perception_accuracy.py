@@ -15,6 +15,12 @@ button box is 4-fold) that fits the view's keypoints best; objects without one h
 
     MUJOCO_GL=osmesa KALM_TORCH_THREADS=1 python -m benchmarks.perception_accuracy --tasks drawer-open-v3 \
         --demos 10 --views 100 --out /tmp/perception_accuracy.json
+
+Conditions of the test views only (the demos keep the task's own light and range, issue 26): `--brightness B
+--temperature T` (every light at B times its intensity; T in [-1, 1], cool to warm), `--occluder SIZE` (a grey
+plate of that side, m, 0.3 m in front of the keypoints), `--distance LOW HIGH` (camera range, m); `--view-seed`
+draws the views from their own seed (held-out views: a seed no tuning used). The distilled method's views also
+count the confident wrong answers and the answers kept (`benchmarks.cell_detection.refusal_summary`).
 """
 
 from __future__ import annotations
@@ -24,15 +30,18 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from benchmarks.cell_detection import refusal_summary, set_error
 from benchmarks.perception_metaworld import (
     MetaWorldScenes,
     Scene,
     SceneParams,
+    add_occluder,
     ground_truth_local,
     ground_truth_world,
     symmetric_truths,
@@ -138,6 +147,19 @@ def summarise(records: list[dict], symmetric: bool = False) -> dict:
     return out
 
 
+def refusal_record(detection, truths: list[np.ndarray], errors: list[float]) -> dict:
+    """A distilled view's confidence, refusal and errors before the refusal (`refusal_summary`'s fields)."""
+    raw = errors_of(detection.unrefused or detection.matches, truths)
+    confidence = detection.confidence
+    return {"answered": bool(detection.num_found), "refusal": detection.refusal, "raw_errors": raw,
+            "set_error": set_error(np.asarray(errors)), "raw_set_error": set_error(np.asarray(raw)),
+            "confidence": None if confidence is None else confidence.value,
+            "checks": None if confidence is None else {"agreement": confidence.agreement,
+                                                       "support": confidence.support,
+                                                       "coverage": confidence.coverage,
+                                                       "occluded": int(confidence.occluded.sum())}}
+
+
 def run_task(task: str, args: argparse.Namespace) -> dict:
     rng = np.random.default_rng(args.seed)
     scenes = MetaWorldScenes(task, args.width, args.height)
@@ -182,8 +204,19 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
     root_direction = object_direction(seed_scene, scenes.root)
     symmetry = scenes.yaw_symmetry()
     records, detect_s = [], []
+    from kalm_cell.sim.randomization import light_tint
+
+    scenes.set_lighting(args.brightness, light_tint(args.temperature))
+    scenes.distance_range = tuple(args.distance)
+    if args.view_seed is not None:
+        rng = np.random.default_rng(args.view_seed)
     for _ in tqdm(range(args.views), desc=f"{task} views", leave=False):
         scene = render_valid(scenes, rng, yaw_range)
+        if args.occluder > 0:
+            bodies, local = truth_local["distilled"]
+            target = np.nanmean(ground_truth_world(scene, bodies, local), axis=0)
+            scene = replace(scene, frame=add_occluder(scene.frame, target, args.occluder,
+                                                      rng.uniform(-1 / 3, 1 / 3, size=2)))
         angle = view_angle(root_direction, object_direction(scene, scenes.root))
         t0 = time.perf_counter()
         detection = detector.detect(scene.frame)
@@ -202,6 +235,9 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
             truths = symmetric_truths(scene, scenes.root, ground_truth_world(scene, bodies, local), *symmetry)
             records.append({"method": method, "angle": angle, "elevation": scene.params.elevation,
                             "errors": errors_of(found, truths), "errors_unturned": errors_of(found, truths[:1])})
+            if method == "distilled":
+                records[-1].update(refusal_record(detection, truths, records[-1]["errors"]))
+    scenes.set_lighting()
     scenes.close()
     return {"task": task, "distill_s": distill_s, "distill_message": result.message, "true_yaw_symmetry": symmetry[0],
             "skill_yaw_symmetry": result.yaw_symmetry,
@@ -223,6 +259,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seed-demo", choices=["chosen", "first"], default="chosen",
                         help="seed demo: the one distillation picks (default) or the first rendered")
+    parser.add_argument("--brightness", type=float, default=1.0, help="test views' light, x the task's own")
+    parser.add_argument("--temperature", type=float, default=0.0, help="test views' light: -1 cool .. 1 warm")
+    parser.add_argument("--occluder", type=float, default=0.0, metavar="SIZE", help="a plate of this side (m)")
+    parser.add_argument("--distance", type=float, nargs=2, default=(1.5, 2.0), help="test views' camera range (m)")
+    parser.add_argument("--view-seed", type=int, default=None, help="the test views' own seed (default: --seed's "
+                        "generator, after the demos)")
     parser.add_argument("--methods", nargs="+", default=["distilled", "unverified", "pixel", "unverified-pixel"])
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -244,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
         missed = sorted(round(r["elevation"]) for r in result["records"]
                         if r["method"] == "distilled" and np.isnan(r["errors"]).all())
         print(f"camera elevations (deg) of the views where the distilled detection found nothing: {missed}")
+        distilled = [r for r in result["records"] if r["method"] == "distilled"]
+        if distilled:
+            print(refusal_summary(distilled))
     if args.out:
         args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
                                        indent=1))

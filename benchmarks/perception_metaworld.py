@@ -74,6 +74,23 @@ class MetaWorldScenes:
         self.option = mujoco.MjvOption()
         self.option.sitegroup[:] = 0
         self.base_quat = self.model.body_quat[self.root].copy()
+        self.distance_range = (1.5, 2.0)
+        headlight = self.model.vis.headlight
+        self._lights = (self.model.light_diffuse.copy(), self.model.light_ambient.copy(),
+                        self.model.light_specular.copy(), np.array(headlight.ambient), np.array(headlight.diffuse),
+                        np.array(headlight.specular))
+
+    def set_lighting(self, brightness: float = 1.0, tint: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> None:
+        """Every light (and the headlight) at `brightness` times its own intensity, coloured by `tint` (RGB gains,
+        `kalm_cell.sim.randomization.light_tint`); (1, white) is the task's own light."""
+        gains = brightness * np.asarray(tint)
+        diffuse, ambient, specular, *head = self._lights
+        self.model.light_diffuse[:] = diffuse * gains
+        self.model.light_ambient[:] = ambient * gains
+        self.model.light_specular[:] = specular * gains
+        headlight = self.model.vis.headlight
+        for target, value in zip((headlight.ambient, headlight.diffuse, headlight.specular), head, strict=True):
+            target[:] = value * gains
 
     def object_vertices(self) -> np.ndarray:
         """World vertices of the object's visible meshes in the current state."""
@@ -123,7 +140,7 @@ class MetaWorldScenes:
         space = self.env._random_reset_space
         return SceneParams(object_xy=rng.uniform(space.low, space.high), yaw=float(rng.uniform(-yaw_range, yaw_range)),
                            elevation=float(rng.uniform(0, 90)), azimuth=float(rng.uniform(-90, 90)),
-                           distance=float(rng.uniform(1.5, 2.0)))
+                           distance=float(rng.uniform(*self.distance_range)))
 
     def set_object(self, params: SceneParams) -> None:
         self.env._last_rand_vec = np.asarray(params.object_xy, dtype=float)

@@ -2,12 +2,17 @@
 
 With a VLM (`locator`, an OpenAIProposer) the new view is first shown to the model with the skill's task, as the
 paper does; its cells are tried first by the registration. Without one, every plausible cluster is searched.
+Every detection carries a confidence per keypoint (each Match's `score`) and for the set
+(`registration.confidence`); a set under `min_confidence` is refused: every keypoint "not found" with the reason
+(occluded, low agreement, poor fit, too far), rather than a confident wrong answer. A frame whose scene colour
+differs from the reference view's by more than `relight_tolerance` (ScoringConfig; a dimmed or tinted light)
+and that does not register at `accept_score` is registered again with its colours scaled back (`lighting_gains`).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +21,10 @@ from kalm_perception.correspondence import Match
 from kalm_perception.geometry import RGBDFrame
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
+from kalm_perception.registration.confidence import Confidence, ConfidenceConfig, ConfidenceModel
 from kalm_perception.registration.config import RegistrationConfig
-from kalm_perception.registration.search import Registration
+from kalm_perception.registration.scoring import lighting_gains, relit, scene_colour
+from kalm_perception.registration.search import Registration, retried
 from kalm_perception.registration.yaw import position_window, yaw_window
 from kalm_perception.skill import Skill, load_skill
 
@@ -30,6 +37,9 @@ class Detection:
     timings: dict[str, float] = field(default_factory=dict)
     registration: Registration | None = None
     located: CellProposal | None = None  # the VLM's answer for this view, when a locator is configured
+    confidence: Confidence | None = None  # None when the object was not found at all
+    refusal: str = ""  # why the set was refused ('' when answered)
+    unrefused: list[Match] = field(default_factory=list)  # the matches before the refusal (benchmarks compare)
 
     @property
     def num_found(self) -> int:
@@ -41,11 +51,14 @@ class KeypointDetector:
 
     def __init__(self, skill: Skill | str | Path, match_config: MatchConfig | None = None,
                  registration_config: RegistrationConfig | None = None,
-                 locator: OpenAIProposer | None = None) -> None:
+                 locator: OpenAIProposer | None = None, confidence_config: ConfidenceConfig | None = None) -> None:
         self.skill = skill if isinstance(skill, Skill) else load_skill(skill)
         support = self.skill.metadata.get("support_height")
         self.matcher = RegistrationMatcher(self.skill.reference, match_config, registration_config, support)
         self.locator = locator
+        self.reference_colour = scene_colour(self.skill.reference_frame)
+        self.confidence = ConfidenceModel(self.skill.reference, self.skill.groups.positions,
+                                          self.matcher.registration_config, confidence_config)
         # The yaws the object had across the demos (skills from before they were recorded: any yaw).
         self.admissible = yaw_window(self.skill.metadata.get("demo_yaws_deg", []),
                                      self.matcher.registration_config.windows.yaw_margin_deg)
@@ -59,15 +72,41 @@ class KeypointDetector:
         located = self.locator.locate(frame, self.skill.task) if self.locator is not None else None
         region = self.locator.grid.region(frame.shape, located.cells) if located is not None else None
         asked = time.perf_counter()
-        registration = self.register(frame, region)
+        frame, registration = self.register_lit(frame, region)
         registered = time.perf_counter()
         matches = self.matcher.match(self.skill.groups, frame, "detect", registration)
+        checked = time.perf_counter()
+        confidence = None if not any(m.found for m in matches) else self.confidence(
+            frame, registration.transform, registration.alternatives)
+        answered, refusal = self.trusted(matches, confidence)
         end = time.perf_counter()
         score = 0.0 if registration is None else float(registration.score)
-        timings = {"register": registered - asked, "check": end - registered}
+        timings = {"register": registered - asked, "check": checked - registered, "confidence": end - checked}
         if located is not None:
             timings["locate"] = asked - start
-        return Detection(matches, score, end - start, timings, registration, located)
+        return Detection(answered, score, end - start, timings, registration, located, confidence, refusal, matches)
+
+    def trusted(self, matches: list[Match], confidence: Confidence | None) -> tuple[list[Match], str]:
+        """The matches with their keypoint confidence as score, or all "not found" with the refusal's reason."""
+        if confidence is None:
+            return matches, ""
+        refusal = confidence.refusal(self.confidence.config)
+        if refusal:
+            return [Match(None, None, 0.0, f"refused: {refusal}") for _ in matches], refusal
+        return [replace(m, score=float(c)) if m.found else m
+                for m, c in zip(matches, confidence.keypoints, strict=True)], ""
+
+    def register_lit(self, frame: RGBDFrame, region: np.ndarray | None) -> tuple[RGBDFrame, Registration | None]:
+        """(the frame as registered, its registration): `frame` itself, or, where its light differs from the
+        reference view's and it registers under accept_score, `frame` relit when that registers better."""
+        registration = self.register(frame, region)
+        gains = lighting_gains(frame, self.reference_colour)
+        if np.abs(np.log(gains)).max() <= self.matcher.registration_config.scoring.relight_tolerance:
+            return frame, registration
+        corrected = relit(frame, gains)
+        again = retried(registration, lambda: self.register(corrected, region),
+                        self.matcher.registration_config.acceptance.accept_score)
+        return (frame, registration) if again is registration else (corrected, again)
 
     def register(self, frame: RGBDFrame, region: np.ndarray | None) -> Registration | None:
         """The skill's registration in `frame` (`RegistrationMatcher.search` within the demos' windows)."""

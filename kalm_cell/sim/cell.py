@@ -34,6 +34,7 @@ from kalm_cell.sim.franka import (
 )
 from kalm_cell.sim.limits import CheckedTrajectory, TrajectoryChecker
 from kalm_cell.sim.randomization import (
+    LightingSample,
     RandomizationConfig,
     SceneSample,
     add_depth_noise,
@@ -212,13 +213,17 @@ class SimCell:
         self.model.cam_quat[camera] = optical_to_mujoco_quat(pose)
 
     def _apply_lighting(self, sample: SceneSample) -> None:
-        light = sample.lighting
+        self.apply_lighting(sample.lighting)
+
+    def apply_lighting(self, light: LightingSample) -> None:
+        """Light the scene with `light` until the next reset (a benchmark's fixed dim or tinted light)."""
         key, fill = (self.model.light(name).id for name in LIGHTS)
         direction = np.asarray(light.key_direction, dtype=float)
         self.model.light_dir[key] = direction / np.linalg.norm(direction)
-        self.model.light_diffuse[key] = light.key_diffuse
-        self.model.light_diffuse[fill] = light.fill_diffuse
-        self.model.vis.headlight.ambient[:] = light.ambient
+        self.model.light_diffuse[key] = light.rgb(light.key_diffuse)
+        self.model.light_diffuse[fill] = light.rgb(light.fill_diffuse)
+        self.model.vis.headlight.ambient[:] = light.rgb(light.ambient)
+        self.model.vis.headlight.diffuse[:] = light.rgb(light.headlight_diffuse)
 
     def _keypoint_visible(self) -> bool:
         """Does a ray from the scene camera reach the task's keypoint without touching the robot?"""

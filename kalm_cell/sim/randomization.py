@@ -43,12 +43,30 @@ class RandomizationConfig:
 FIXED_VIEW = (np.radians(35.0), np.radians(35.0), 1.6)  # elevation, azimuth, distance without camera randomisation
 
 
+BRIGHTNESS_RANGE = (0.4, 1.5)  # every light's intensity times this (issue 26: a room's dimmed and bright lights)
+WARM_TINT = (1.0, 0.8, 0.6)    # light colour at the warm end of the colour temperature range (about 3000 K)
+COOL_TINT = (0.75, 0.88, 1.0)  # ... and at the cool end (about 9000 K)
+
+
+def light_tint(temperature: float) -> tuple[float, float, float]:
+    """RGB gains of the light for a colour temperature in [-1, 1]: -1 cool, 0 neutral (white), 1 warm."""
+    end = np.asarray(WARM_TINT if temperature > 0 else COOL_TINT)
+    return tuple(float(v) for v in 1.0 + abs(temperature) * (end - 1.0))
+
+
 @dataclass(frozen=True)
 class LightingSample:
     key_direction: tuple[float, float, float] = (-0.4, 0.4, -1.0)
     key_diffuse: float = 0.5
     fill_diffuse: float = 0.3
     ambient: float = 0.35
+    headlight_diffuse: float = 0.4  # the scene's headlight (kalm_cell/sim/scene.py), not drawn: scaled and tinted
+    brightness: float = 1.0  # every light's intensity times this
+    tint: tuple[float, float, float] = (1.0, 1.0, 1.0)  # every light's RGB gains (`light_tint`)
+
+    def rgb(self, intensity: float) -> np.ndarray:
+        """A light's RGB colour for its grey `intensity`, at this sample's brightness and tint."""
+        return intensity * self.brightness * np.asarray(self.tint)
 
 
 @dataclass(frozen=True)
@@ -89,9 +107,11 @@ def sample_lighting(rng: np.random.Generator, config: RandomizationConfig) -> Li
     azimuth = rng.uniform(-np.pi, np.pi)
     tilt = rng.uniform(np.radians(20), np.radians(70))  # angle of the key light from vertical
     direction = (np.sin(tilt) * np.cos(azimuth), np.sin(tilt) * np.sin(azimuth), -np.cos(tilt))
-    return LightingSample(key_direction=tuple(float(v) for v in direction),
-                          key_diffuse=float(rng.uniform(0.25, 0.75)), fill_diffuse=float(rng.uniform(0.1, 0.4)),
-                          ambient=float(rng.uniform(0.2, 0.5)))
+    key, fill, ambient = rng.uniform(0.25, 0.75), rng.uniform(0.1, 0.4), rng.uniform(0.2, 0.5)
+    return LightingSample(key_direction=tuple(float(v) for v in direction), key_diffuse=float(key),
+                          fill_diffuse=float(fill), ambient=float(ambient),
+                          brightness=float(rng.uniform(*BRIGHTNESS_RANGE)),
+                          tint=light_tint(float(rng.uniform(-1.0, 1.0))))
 
 
 def camera_position(object_xy: tuple[float, float], object_yaw: float, target_height: float,

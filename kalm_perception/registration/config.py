@@ -94,6 +94,10 @@ class ScoringConfig:
     free_space_margin: float = 0.015
     free_space_weight: float = 1.0
     self_occlusion_margin: float = 0.03  # a reference point this far behind its own nearer surface is not scored
+    # At run time a frame whose scene colour differs from the reference view's by more than this (|log gain| of a
+    # channel: a dimmed or tinted light) and that registers under accept_score is registered again relit
+    # (`KeypointDetector.register_lit`); a large value never relights.
+    relight_tolerance: float = 0.1
 
 
 @dataclass(frozen=True)

@@ -121,6 +121,27 @@ def colours_agree(seen: np.ndarray, expected: np.ndarray, rgb_tolerance: float, 
     return agree
 
 
+def scene_colour(frame: RGBDFrame) -> np.ndarray:
+    """(3,) mean colour ([0, 1]) of the pixels with depth (the lit scene; a skybox or a window has none)."""
+    valid = frame.valid
+    if not valid.any():
+        return np.full(3, 0.5)
+    return frame.rgb[valid].reshape(-1, 3).astype(np.float64).mean(axis=0) / 255.0
+
+
+def lighting_gains(frame: RGBDFrame, reference_colour: np.ndarray) -> np.ndarray:
+    """(3,) per-channel gains that bring `frame`'s scene colour to `reference_colour` (`scene_colour` of the view
+    the reference was taken in): a room's light, dimmed or warmer, scales each channel alike over the whole scene
+    (grey world), so undoing it lets colours match as they did in the demos."""
+    return np.clip(np.asarray(reference_colour) / np.maximum(scene_colour(frame), 1e-3), 0.2, 5.0)
+
+
+def relit(frame: RGBDFrame, gains: np.ndarray) -> RGBDFrame:
+    """`frame` with its colours scaled by `gains` (`lighting_gains`), clipped to the 8-bit range."""
+    rgb = np.clip(frame.rgb.astype(np.float32) * np.asarray(gains, dtype=np.float32), 0, 255).astype(np.uint8)
+    return RGBDFrame(rgb, frame.depth, frame.K, frame.T_world_cam, name=frame.name)
+
+
 def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, config: RegistrationConfig
                   ) -> np.ndarray:
     """Which projected reference points lie behind the reference's own nearer surface (a z-buffer of the

@@ -125,3 +125,26 @@ def test_wrist_camera_moves_with_the_hand(cell: SimCell) -> None:
     np.testing.assert_allclose(cell.extrinsics("scene"), cell.extrinsics("scene"))
     with pytest.raises(ValueError, match="unknown camera 'top'"):
         cell.render("top")
+
+
+def test_lighting_spans_the_rooms_brightness_and_colour_temperature() -> None:
+    """Issue 26's range: brightness 0.4-1.5x, warm and cool light; the render follows it."""
+    task = task_spec("drawer-open")
+    lit = [draw_scene(task, seed, RandomizationConfig(lighting=True)).lighting for seed in range(60)]
+    brightness = np.array([light.brightness for light in lit])
+    assert brightness.min() >= 0.4 and brightness.max() <= 1.5
+    assert brightness.min() < 0.55 and brightness.max() > 1.35
+    red_over_blue = np.array([light.tint[0] / light.tint[2] for light in lit])
+    assert red_over_blue.min() < 0.8 and red_over_blue.max() > 1.5  # cool ones and warm ones
+
+
+def test_a_dim_warm_light_renders_darker_and_redder(cell: SimCell) -> None:
+    from kalm_cell.sim.randomization import LightingSample, light_tint
+
+    cell.reset(3)
+    plain = cell.render().rgb.astype(float)
+    cell.apply_lighting(LightingSample(brightness=0.45, tint=light_tint(1.0)))
+    dim = cell.render().rgb.astype(float)
+    cell.reset(3)
+    assert dim.mean() < 0.75 * plain.mean()
+    assert dim[..., 0].mean() / dim[..., 2].mean() > 1.2 * plain[..., 0].mean() / plain[..., 2].mean()
