@@ -143,6 +143,7 @@ class DistillConfig:
     # (no contact cue; the demos' yaw and position windows) places it this far (m) from the contact-checked
     # registration (`runtime_disagreements`). 0 turns the check off.
     runtime_tolerance: float = 0.02
+    part_share: float = 0.75  # of the candidates, on the moving part when the proposer names its support too
     # Outlier demos (`flag_outliers`): a demo is set aside when its registered pose or its share of candidates found
     # lies beyond median + outlier_k * MAD of the demos' (a robust spread) and beyond these absolute tolerances;
     # at most `max_outliers` of the verifying demos (the most deviant first).
@@ -199,9 +200,10 @@ class DistillResult:
 
 
 def sample_prompts(demo: Demo, proposal: CellProposal, grid, per_cell: int, rng: np.random.Generator) -> np.ndarray:
-    """Query points uniformly in each chosen cell (valid depth only), plus the contact pixel when known."""
+    """Query points uniformly in each chosen cell (valid depth only), plus the contact pixel when known and the
+    proposal's own prompts (on the part that moved)."""
     frame = demo.frame
-    prompts = [] if proposal.contact_pixel is None else [proposal.contact_pixel]
+    prompts = ([] if proposal.contact_pixel is None else [proposal.contact_pixel]) + list(proposal.prompt_pixels)
     for label in proposal.cells:
         u0, v0, u1, v1 = grid.bounds(frame.shape, label)
         v, u = np.nonzero(frame.valid[v0:v1, u0:u1])
@@ -328,11 +330,12 @@ class Distiller:
         segmented = self._segment(this)
         if segmented is None:
             return None
-        mask = self._choose_mask(this)
-        if mask is None:
+        chosen = self._choose_mask(this)
+        if chosen is None:
             return None
-        self._sample_candidates(this, mask)
-        reference, matcher = self._fuse_reference(this, mask, *segmented)
+        mask, support = chosen
+        self._sample_candidates(this, mask, support)
+        reference, matcher = self._fuse_reference(this, mask if support is None else mask | support, *segmented)
         groups, registrations = self._verify(this, reference, matcher)
         if not self._enough_verified(record):
             return None
@@ -372,8 +375,8 @@ class Distiller:
             return None
         return scene, support
 
-    def _choose_mask(self, this: _Round) -> np.ndarray | None:
-        """The proposer's mask (`record.choice`), valid-depth pixels only."""
+    def _choose_mask(self, this: _Round) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """The proposer's mask (`record.choice`) and its support's, if it names one, valid-depth pixels only."""
         record, frame = this.record, this.seed.frame
         try:
             record.choice = self._timed("propose", self.proposer.choose_mask, frame, [m.mask for m in record.masks],
@@ -381,16 +384,26 @@ class Distiller:
         except ProposalError as exc:
             record.failure = f"mask choice failed: {exc}"
             return None
-        return record.masks[record.choice.index].mask & frame.valid
+        support = getattr(record.choice, "support", None)
+        return record.masks[record.choice.index].mask & frame.valid, \
+            None if support is None else record.masks[support].mask & frame.valid
 
-    def _sample_candidates(self, this: _Round, mask: np.ndarray) -> None:
-        """N_c candidates in the mask by farthest point sampling (`record.candidates`, `record.candidate_pixels`)."""
-        record = this.record
+    def _sample_candidates(self, this: _Round, mask: np.ndarray, support: np.ndarray | None = None) -> None:
+        """N_c candidates by farthest point sampling (`record.candidates`, `record.candidate_pixels`): in the mask,
+        or with a support mask `config.part_share` of them on the part and the rest on its support."""
+        record, n = this.record, self.config.num_candidates
         self._stage("sample", this.at(0.2), f"mask {record.choice.index + 1}: {int(mask.sum())} pixels")
-        v, u = np.nonzero(mask)
-        world = this.seed.frame.points_world()[v, u]
-        chosen = self._timed("sample", farthest_points, world, self.config.num_candidates)
-        record.candidates, record.candidate_pixels = world[chosen], np.stack([u[chosen], v[chosen]], axis=1)
+        world_image = this.seed.frame.points_world()
+        on_part = n if support is None else int(round(self.config.part_share * n))
+        regions = [(mask, n)] if support is None else [(mask, on_part), (support & ~mask, n - on_part)]
+        candidates, pixels = [], []
+        for region, count in regions:
+            v, u = np.nonzero(region)
+            world = world_image[v, u]
+            chosen = self._timed("sample", farthest_points, world, count) if len(world) else np.zeros(0, dtype=int)
+            candidates.append(world[chosen])
+            pixels.append(np.stack([u[chosen], v[chosen]], axis=1))
+        record.candidates, record.candidate_pixels = np.concatenate(candidates), np.concatenate(pixels)
 
     def _fuse_reference(self, this: _Round, mask: np.ndarray, scene: tuple[np.ndarray, np.ndarray],
                         support: float | None) -> tuple[FusedReference, RegistrationMatcher]:

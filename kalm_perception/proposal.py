@@ -34,12 +34,14 @@ class ProposalError(RuntimeError):
 
 @dataclass
 class Demo:
-    """One demonstration: the initial calibrated RGBD frame and the end-effector path in the world frame."""
+    """One demonstration: the initial calibrated RGBD frame and the end-effector path in the world frame; the
+    recording's last frame, from the same camera, when known (what the demo moved: `moving_pixels`)."""
 
     frame: RGBDFrame
     ee_positions: np.ndarray              # (T, 3)
     gripper_closed: np.ndarray | None = None  # (T,) in [0, 1] (1 = closed), None if unknown
     name: str = "demo"
+    final_frame: RGBDFrame | None = None
 
 
 @dataclass(frozen=True)
@@ -123,12 +125,14 @@ class CellProposal:
     cells: list[str]
     rationale: str
     contact_pixel: tuple[int, int] | None = None
+    prompt_pixels: list[tuple[int, int]] = field(default_factory=list)  # more prompts (on the part that moved)
 
 
 @dataclass
 class MaskChoice:
     index: int
     rationale: str
+    support: int | None = None  # a larger mask holding the chosen part and what it hangs on (candidates on both)
 
 
 @dataclass
@@ -215,31 +219,84 @@ def _snap_pixel(frame: RGBDFrame, world: np.ndarray, point: np.ndarray, window: 
 MIN_CANDIDATE_PIXELS = 60  # a mask must hold enough pixels for N_c spread-out candidates
 
 
+def moving_pixels(demo: Demo, tolerance: float = 0.015, radius: float = 0.3, ignore_start: float = 0.1
+                  ) -> np.ndarray | None:
+    """(H, W) bool: the first frame's pixels whose surface the demo moved away, None without a last frame. A
+    point above the table, within `radius` of the demo's contact, moved when the last frame (same camera) has no
+    point within `tolerance` of it; the gripper's own start (`ignore_start` around the path's first position) is no
+    motion. An arm that hides the object in the last frame reads as motion too: the mask choice that uses this
+    (`OfflineProposer.choose_mask`) weighs overlap with the whole moved region, which such a band does not fill."""
+    from scipy.spatial import cKDTree
+
+    from kalm_perception.registration.clouds import scene_cloud
+    from kalm_perception.registration.config import RegistrationConfig
+    from kalm_perception.registration.scene import remove_support_planes
+
+    last = demo.final_frame
+    if last is None:
+        return None
+    if last.shape != demo.frame.shape:
+        raise ProposalError(f"{demo.name}: the last frame is {last.shape[1]}x{last.shape[0]}, the first "
+                            f"{demo.frame.shape[1]}x{demo.frame.shape[0]} (one camera must record both)")
+    try:
+        contact = find_contacts(demo, count=1)[0].position
+    except ProposalError:
+        return None
+    config = RegistrationConfig()
+    first = demo.frame.points_world()
+    support = remove_support_planes(scene_cloud(demo.frame, config)[0], config)[1]
+    candidate = demo.frame.valid & (np.linalg.norm(first - contact, axis=2) <= radius)
+    candidate &= np.linalg.norm(first - np.asarray(demo.ee_positions[0]), axis=2) > ignore_start
+    if support is not None:
+        candidate &= first[..., 2] > support + config.support.plane_distance
+    later = last.points_world()[last.valid]
+    if not candidate.any() or len(later) == 0:
+        return np.zeros(demo.frame.shape, dtype=bool)
+    distance, _ = cKDTree(later).query(first[candidate], distance_upper_bound=tolerance)
+    moved = np.zeros(demo.frame.shape, dtype=bool)
+    moved[candidate] = ~np.isfinite(distance)
+    return moved
+
+
 class OfflineProposer:
     """Deterministic proposals from the seeding demo's contact cues (no model, no network)."""
 
     name = "offline"
 
-    def __init__(self, grid: Grid | None = None) -> None:
+    def __init__(self, grid: Grid | None = None, prompts_on_motion: int = 6, min_motion_overlap: float = 0.2) -> None:
         self.grid = grid or Grid()
+        self.prompts_on_motion = prompts_on_motion
+        self.min_motion_overlap = min_motion_overlap
         self._contact: Contact | None = None
+        self._moved: np.ndarray | None = None
 
     def propose_cells(self, demo: Demo, task: str, round_index: int, feedback: str = "") -> CellProposal:
         contacts = find_contacts(demo)
         # Round 0: the best cue's cell; round 1: its 3x3 ring; round 2+: the next cue's cell and ring.
         contact = contacts[min(round_index // 2, len(contacts) - 1)]
         self._contact = contact
+        self._moved = moving_pixels(demo)
         cell = self.grid.cell_of(demo.frame.shape, contact.pixel)
         cells = [cell] if round_index % 2 == 0 else self.grid.ring(cell, 1)
-        return CellProposal(cells, f"{contact.cue} at path step {contact.index}, pixel "
-                                   f"({contact.pixel[0]:.0f}, {contact.pixel[1]:.0f}) in cell {cell}",
-                            (int(round(contact.pixel[0])), int(round(contact.pixel[1]))))
+        rationale = f"{contact.cue} at path step {contact.index}, pixel ({contact.pixel[0]:.0f}, " \
+                    f"{contact.pixel[1]:.0f}) in cell {cell}"
+        prompts: list[tuple[int, int]] = []
+        if self._moved is not None and self._moved.sum() >= MIN_CANDIDATE_PIXELS:
+            v, u = np.nonzero(self._moved)
+            pick = np.linspace(0, len(u) - 1, self.prompts_on_motion).round().astype(int)
+            prompts = [(int(u[k]), int(v[k])) for k in pick]
+            rationale += f"; {int(self._moved.sum())} pixels near it moved by the end of the demo (prompted)"
+        return CellProposal(cells, rationale, (int(round(contact.pixel[0])), int(round(contact.pixel[1]))),
+                            prompts)
 
     def choose_mask(self, frame: RGBDFrame, masks: list[np.ndarray], task: str) -> MaskChoice:
         if not masks:
             raise ProposalError("no mask to choose from")
         if self._contact is None:
             return MaskChoice(0, "no contact cue known: first mask")
+        moving = self._choose_moving(masks)
+        if moving is not None:
+            return moving
         u, v = np.clip(np.rint(self._contact.pixel).astype(int), 0, [frame.shape[1] - 1, frame.shape[0] - 1])
         window = (slice(max(0, v - 2), v + 3), slice(max(0, u - 2), u + 3))
         containing = [i for i, m in enumerate(masks) if m[window].any() and m.sum() >= MIN_CANDIDATE_PIXELS]
@@ -255,6 +312,28 @@ class OfflineProposer:
                                     f"{MIN_CANDIDATE_PIXELS} pixels)")
         best = int(np.argmin(distances))
         return MaskChoice(best, f"mask {best + 1} is nearest to the contact point ({distances[best] * 100:.1f} cm)")
+
+    def _choose_moving(self, masks: list[np.ndarray]) -> MaskChoice | None:
+        """The mask that best covers what moved during the demo (intersection over union with `moving_pixels`),
+        and as its support the smallest larger mask holding most of it: the part and what it hangs on. None
+        without motion or when no mask overlaps it by `min_motion_overlap`."""
+        moved = self._moved
+        if moved is None or moved.sum() < MIN_CANDIDATE_PIXELS:
+            return None
+        sizes = [int(m.sum()) for m in masks]
+        overlap = [float((m & moved).sum()) / max(1, int((m | moved).sum())) if sizes[i] >= MIN_CANDIDATE_PIXELS
+                   else 0.0 for i, m in enumerate(masks)]
+        best = int(np.argmax(overlap))
+        if overlap[best] < self.min_motion_overlap:
+            return None
+        part = masks[best]
+        holders = [i for i, m in enumerate(masks)
+                   if sizes[i] > 1.5 * sizes[best] and (m & part).sum() >= 0.8 * sizes[best]]
+        support = min(holders, key=lambda i: sizes[i]) if holders else None
+        text = f"mask {best + 1} covers the part that moved during the demo (overlap {overlap[best]:.2f} with its " \
+               f"{int(moved.sum())} moved pixels)"
+        text += "; no mask holds its support" if support is None else f"; mask {support + 1} holds it and its support"
+        return MaskChoice(best, text, support)
 
 
 def _image_content(rgb: np.ndarray) -> dict:
