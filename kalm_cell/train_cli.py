@@ -34,6 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame", choices=("local", "centroid", "world"), help="keypoint frame (default: config)")
     parser.add_argument("--config", type=Path, help="PolicyConfig YAML (default: SKILL_DIR/policy.yaml if present)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--device", help="torch device: auto (CUDA when present, the default, or $KALM_DEVICE), "
+                                         "cpu, cuda or cuda:N")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing policy/checkpoint.pt (the previous one is kept as checkpoint.pt.bak)")
 
@@ -53,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = PolicyConfig.from_yaml(args.config) if args.config else load_config(args.skill_dir)
         overrides = {k: v for k, v in (("train_steps", args.steps), ("frame_mode", args.frame)) if v is not None}
+        device = _device(args.device)
         config = dataclasses.replace(config, **overrides)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -61,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         for warning in caught:
             print(f"kalm train: warning: {warning.message}", file=sys.stderr)
         result = policy_class(args.policy).train(demos, config, seed=args.seed, progress=not args.quiet,
-                                                 metadata=metadata)
+                                                 metadata=metadata, device=str(device))
     except PolicyError as exc:
         raise CliError(str(exc)) from None
     paths = write_training_outputs(result, args.skill_dir / POLICY_DIR)
@@ -69,6 +72,15 @@ def run(args: argparse.Namespace) -> int:
     for label, path in paths.items():
         print(f"  {label}: {path}")
     return 0
+
+
+def _device(requested: str | None):
+    from kalm_runtime.compute import torch_device
+
+    try:
+        return torch_device(requested)
+    except ValueError as exc:
+        raise CliError(f"--device: {exc}") from None
 
 
 def _summary(result: TrainResult, demo_count: int) -> str:

@@ -65,6 +65,7 @@ class TrajectoryPolicy(ABC):
     config: PolicyConfig
     feature_dim: int  # keypoint feature size it conditions on (0: positions only)
     metadata: dict[str, Any]
+    device: Any = "cpu"  # where `sample` runs (`to_device`); a policy without a network stays on the CPU
 
     @property
     @abstractmethod
@@ -80,8 +81,13 @@ class TrajectoryPolicy(ABC):
     @classmethod
     @abstractmethod
     def train(cls, demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 0, progress: bool = True,
-              metadata: dict[str, Any] | None = None) -> TrainResult:
-        """A policy fitted to `demos` (reproducible for a seed)."""
+              metadata: dict[str, Any] | None = None, device: str | None = None) -> TrainResult:
+        """A policy fitted to `demos` (reproducible for a seed); `device` as `kalm_runtime.compute.torch_device`
+        reads it (None: $KALM_DEVICE, else auto), ignored by a policy without a network."""
+
+    def to_device(self, device: str | None = None) -> Self:
+        """Sample on `device` (as `train` reads it); a policy without a network has nothing to move."""
+        return self
 
     @abstractmethod
     def state(self) -> dict[str, Any]:

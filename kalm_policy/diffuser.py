@@ -35,7 +35,15 @@ class DiffusionPolicy(TrajectoryPolicy):
         self.reference = np.asarray(reference, dtype=float)
         self.feature_dim = feature_dim
         self.metadata = dict(metadata or {})
+        self.device = next(model.parameters()).device
         _, self.scheduler = make_schedulers(config.diffusion_steps)
+
+    def to_device(self, device: str | None = None) -> DiffusionPolicy:
+        from kalm_runtime.compute import torch_device
+
+        self.device = torch_device(device)
+        self.model.to(self.device)
+        return self
 
     @property
     def keypoint_count(self) -> int:
@@ -53,11 +61,12 @@ class DiffusionPolicy(TrajectoryPolicy):
                                                      self.feature_dim)
         frame = fit_frame(positions, found, self.reference, self.config.frame_mode)
         conditioning = torch.as_tensor(keypoint_input(positions, features, found, frame)[None], dtype=torch.float32)
+        conditioning = self.normaliser.keypoints_in(conditioning).to(self.device)
         generator = torch.Generator().manual_seed(int(seed) if seed is not None and seed >= 0
                                                   else int(np.random.SeedSequence().entropy % 2**63))
-        normalised = sample(self.model, self.scheduler, self.normaliser.keypoints_in(conditioning), count,
-                            self.config.horizon, 10, steps or self.config.sampling_steps, generator)
-        local = self.normaliser.trajectory_out(normalised).numpy().astype(float)
+        normalised = sample(self.model, self.scheduler, conditioning, count, self.config.horizon, 10,
+                            steps or self.config.sampling_steps, generator)
+        local = self.normaliser.trajectory_out(normalised.cpu()).numpy().astype(float)
         try:
             poses, gripper = decode_poses(local)
         except ValueError as exc:
@@ -67,10 +76,10 @@ class DiffusionPolicy(TrajectoryPolicy):
 
     @classmethod
     def train(cls, demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 0, progress: bool = True,
-              metadata: dict[str, Any] | None = None) -> TrainResult:
+              metadata: dict[str, Any] | None = None, device: str | None = None) -> TrainResult:
         from kalm_policy.train import train_policy
 
-        return train_policy(demos, config, seed=seed, progress=progress, metadata=metadata)
+        return train_policy(demos, config, seed=seed, progress=progress, metadata=metadata, device=device)
 
     # --- checkpoint ------------------------------------------------------------------------------------------
     def state(self) -> dict[str, Any]:

@@ -70,8 +70,10 @@ def make_schedulers(diffusion_steps: int):
 def diffusion_loss(model: torch.nn.Module, scheduler, trajectories: torch.Tensor, keypoints: torch.Tensor,
                    weights: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """Weighted L1 between the clean trajectory and the model's estimate of it from a noised copy."""
+    # drawn on the CPU generator and moved: the same seed gives the same batches on every device
     steps = torch.randint(0, scheduler.config.num_train_timesteps, (len(trajectories),), generator=generator)
     noise = torch.randn(trajectories.shape, generator=generator)
+    steps, noise = steps.to(trajectories.device), noise.to(trajectories.device)
     noisy = scheduler.add_noise(trajectories, noise, steps)
     estimate = model(noisy, steps, keypoints)
     return ((estimate - trajectories).abs() * weights).mean()
@@ -80,11 +82,12 @@ def diffusion_loss(model: torch.nn.Module, scheduler, trajectories: torch.Tensor
 @torch.inference_mode()
 def sample(model: torch.nn.Module, scheduler, keypoints: torch.Tensor, count: int, horizon: int, pose_dim: int,
            steps: int, generator: torch.Generator) -> torch.Tensor:
-    """`count` normalised trajectories (count, H, D) for one keypoint set (1, K, C) by DDIM in `steps` steps."""
+    """`count` normalised trajectories (count, H, D) for one keypoint set (1, K, C) by DDIM in `steps` steps, on
+    the keypoints' device; the initial noise comes from the CPU `generator` (one seed, one start on any device)."""
     scheduler.set_timesteps(steps)
     condition = keypoints.expand(count, -1, -1)
-    x = torch.randn((count, horizon, pose_dim), generator=generator)
+    x = torch.randn((count, horizon, pose_dim), generator=generator).to(keypoints.device)
     for step in scheduler.timesteps:
-        estimate = model(x, step.expand(count), condition)
+        estimate = model(x, step.expand(count).to(keypoints.device), condition)
         x = scheduler.step(estimate, step, x, eta=0.0).prev_sample
     return x

@@ -71,14 +71,20 @@ class PolicyNode(Node):
         p("num_samples", 16, "candidates per request when the request says 0", dynamic=True)
         p("max_samples", 64, "refuse requests for more candidates than this", dynamic=True)
         p("sampling_steps", 0, "DDIM steps (0 = the checkpoint's config)", dynamic=True)
+        device = p("device", "auto", "torch device for sampling: auto (CUDA when present), cpu, cuda or cuda:N")
         service = p("service", graph_names.SAMPLE_TRAJECTORIES, "service name to serve")
         if not skill_dir:
             raise PolicyError("parameter 'skill_dir' is empty: give the skill directory trained with `kalm train`")
         self.policy = load_policy(Path(skill_dir))
+        try:
+            self.policy.to_device(device)
+        except ValueError as exc:
+            raise PolicyError(f"parameter 'device': {exc}") from None
         self.skill = skill or skill_name(Path(skill_dir))
         self.create_service(SampleTrajectories, service, self._sample)
         self.get_logger().info(f"skill '{self.skill}': {self.policy.keypoint_count} keypoints, frame "
-                               f"{self.policy.config.frame_mode}, {self.policy.config.sampling_steps} DDIM steps")
+                               f"{self.policy.config.frame_mode}, {self.policy.config.sampling_steps} DDIM steps on "
+                               f"{self.policy.device}")
 
     def _sample(self, request: SampleTrajectories.Request, response: SampleTrajectories.Response):
         started = time.perf_counter()

@@ -55,8 +55,8 @@ class ReplayPolicy(TrajectoryPolicy):
 
     @classmethod
     def train(cls, demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 0, progress: bool = True,
-              metadata: dict[str, Any] | None = None) -> TrainResult:
-        """Index the demos (nothing to fit: `seed` and `progress` do not matter)."""
+              metadata: dict[str, Any] | None = None, device: str | None = None) -> TrainResult:
+        """Index the demos (nothing to fit: `seed`, `progress` and `device` do not matter)."""
         from kalm_policy.train import prepare_dataset
 
         del seed, progress

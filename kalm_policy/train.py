@@ -34,29 +34,30 @@ def prepare_dataset(demos: Sequence[DemoRecord], config: PolicyConfig) -> SkillD
 
 
 def train_policy(demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 0, progress: bool = True,
-                 metadata: dict | None = None) -> TrainResult:
+                 metadata: dict | None = None, device: str | None = None) -> TrainResult:
     import torch
     from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
     from kalm_policy.diffusion import Normaliser, diffusion_loss, make_schedulers
     from kalm_policy.model import KeypointUNet
-    from kalm_runtime.compute import configure_torch
+    from kalm_runtime.compute import configure_torch, torch_device
 
     configure_torch()
+    device = torch_device(device)
     started, cpu_started = time.monotonic(), time.process_time()
     dataset = prepare_dataset(demos, config)
     trajectories, keypoints = dataset.arrays()
     normaliser = Normaliser.fit(trajectories, keypoints)
     torch.manual_seed(seed)
     rng, generator = np.random.default_rng(seed), torch.Generator().manual_seed(seed)
-    model = KeypointUNet(model_shape(config, dataset.keypoint_count, dataset.feature_dim))
+    model = KeypointUNet(model_shape(config, dataset.keypoint_count, dataset.feature_dim)).to(device)
     ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(config.ema_decay))
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay,
                                   foreach=True)
     schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: learning_rate_factor(step, config.train_steps))
     training_scheduler, _ = make_schedulers(config.diffusion_steps)
     weights = torch.tensor([config.loss_weights[0]] * 3 + [config.loss_weights[1]] * 6 + [config.loss_weights[2]],
-                           dtype=torch.float32) / sum(config.loss_weights) * 3.0
+                           dtype=torch.float32, device=device) / sum(config.loss_weights) * 3.0
     losses = np.zeros(config.train_steps)
     model.train()
     steps = range(config.train_steps)
@@ -69,8 +70,8 @@ def train_policy(demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 
         trajectory_batch, keypoint_batch = augment_batch(trajectories[batch], keypoints[batch], rng,
                                                          config.augmentation)
         loss = diffusion_loss(model, training_scheduler,
-                              normaliser.trajectory_in(torch.from_numpy(trajectory_batch)),
-                              normaliser.keypoints_in(torch.from_numpy(keypoint_batch)), weights, generator)
+                              normaliser.trajectory_in(torch.from_numpy(trajectory_batch)).to(device),
+                              normaliser.keypoints_in(torch.from_numpy(keypoint_batch)).to(device), weights, generator)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -81,7 +82,8 @@ def train_policy(demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 
             steps.set_postfix(loss=f"{losses[max(0, step - 49):step + 1].mean():.4f}")
     info = {"seed": seed, "train_steps": config.train_steps, "demos": len(demos), "final_loss":
             float(losses[-min(100, len(losses)):].mean()), "train_seconds": time.monotonic() - started,
-            "train_cpu_seconds": time.process_time() - cpu_started, "torch_threads": torch.get_num_threads()}
+            "train_cpu_seconds": time.process_time() - cpu_started, "torch_threads": torch.get_num_threads(),
+            "device": str(device)}
     policy = DiffusionPolicy(ema.module, config, normaliser, dataset.reference, dataset.feature_dim,
                              (metadata or {}) | info)
     return TrainResult(policy, losses, time.monotonic() - started, dataset)

@@ -78,6 +78,28 @@ def parallel_map(function: Callable[[Item], Result], items: Iterable[Item]) -> l
     return list(pool.map(function, items))
 
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def torch_device(requested: str | None = None):
+    """The torch device for the policy's training and sampling: `requested`, else $KALM_DEVICE, else "auto" (CUDA
+    when torch sees a GPU, the CPU otherwise; "cuda:1" picks a GPU). Asking for CUDA where torch has none is a
+    ValueError naming the setting, not a silent fall-back to the CPU."""
+    import torch
+
+    name = (requested or os.environ.get("KALM_DEVICE") or "auto").strip()
+    source = "device" if requested else "KALM_DEVICE"
+    kind = name.split(":", 1)[0]
+    if kind not in DEVICES or (kind != "cuda" and ":" in name):
+        raise ValueError(f"{source} must be one of {', '.join(DEVICES)} (or cuda:N), got '{name}'")
+    if kind == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"{source} is '{name}' but torch {torch.__version__} sees no CUDA GPU here (a CPU-only "
+                         "build or no driver): use 'auto' or 'cpu'")
+    return torch.device(name)
+
+
 def configure_blas() -> None:
     """BLAS threads: `blas_threads()` for the BLAS libraries already loaded (threadpoolctl) and, through
     OPENBLAS_NUM_THREADS, for those loaded later and for child processes (the nodes `kalm launch` starts).

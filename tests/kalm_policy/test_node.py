@@ -126,3 +126,11 @@ def test_node_with_a_checkpoint_for_other_keypoints_exits_with_one_line(skill_di
     line = f"{skill}/policy/checkpoint.pt was trained for another keypoint set: {skill}/keypoints.npz holds another"
     assert line in result.stderr and f"`kalm train {skill} --overwrite`" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_node_with_a_device_torch_cannot_use_exits_with_one_line(skill_dir):
+    command = [*node_command(skill_dir), "-p", "device:=gpu"]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert "parameter 'device': device must be one of auto, cpu, cuda (or cuda:N), got 'gpu'" in result.stderr
+    assert "Traceback" not in result.stderr

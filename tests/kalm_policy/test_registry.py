@@ -49,7 +49,7 @@ class HoverPolicy(TrajectoryPolicy):
 
     @classmethod
     def train(cls, demos: Sequence[DemoRecord], config: PolicyConfig, seed: int = 0, progress: bool = True,
-              metadata: dict | None = None) -> TrainResult:
+              metadata: dict | None = None, device: str | None = None) -> TrainResult:
         policy = cls(config, len(demos[0].keypoints), 0.1, metadata)
         return TrainResult(policy, np.zeros(0), 0.0, prepare_dataset(demos, config))
 

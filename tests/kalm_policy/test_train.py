@@ -211,3 +211,28 @@ def test_a_demo_distillation_matched_nothing_in_is_left_out_with_a_warning(tmp_p
     (tmp_path / "demos" / "demo_0.npz").unlink()
     with pytest.raises(PolicyError, match="matched no keypoint in any demo"), pytest.warns(UserWarning):
         load_demos(tmp_path)
+
+
+def test_training_and_sampling_name_their_device_and_moving_keeps_the_samples(tiny_run):
+    demos, result = tiny_run
+    import torch
+
+    expected = "cuda" if torch.cuda.is_available() else "cpu"  # the default is auto
+    assert result.policy.metadata["device"] == expected and result.policy.device.type == expected
+    before = result.policy.sample(demos[0].keypoints, count=3, seed=5)
+    moved = result.policy.to_device("cpu")
+    assert moved is result.policy and {p.device.type for p in moved.model.parameters()} == {"cpu"}
+    after = moved.sample(demos[0].keypoints, count=3, seed=5)
+    np.testing.assert_allclose(after.poses, before.poses, atol=1e-4)  # same noise (CPU generator) on any device
+
+
+def test_kalm_train_on_a_device_torch_cannot_use_is_one_line_and_writes_nothing(tmp_path, capsys, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for i, kind in enumerate(("pull", "press")):
+        save_demo(tmp_path / "demos" / f"demo_{i:03d}.npz", demo(kind))
+    assert kalm(["train", str(tmp_path), "--steps", "5", "--quiet", "--device", "cuda"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("kalm train: error: --device: device is 'cuda' but torch") and len(err.splitlines()) == 1
+    assert not checkpoint_path(tmp_path).exists()

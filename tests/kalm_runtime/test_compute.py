@@ -107,3 +107,43 @@ def test_a_bad_perception_thread_count_is_a_clear_error(monkeypatch):
     monkeypatch.setenv("KALM_PERCEPTION_THREADS", "0")
     with pytest.raises(ValueError, match="KALM_PERCEPTION_THREADS must be >= 1, got 0"):
         parallel_map(abs, [-1, -2])
+
+
+@pytest.mark.parametrize(("requested", "environment", "cuda", "expected"), [
+    (None, None, False, "cpu"),  # auto, no GPU
+    (None, None, True, "cuda"),  # auto with one
+    ("auto", "cpu", True, "cuda"),  # the argument wins over $KALM_DEVICE
+    (None, "cpu", True, "cpu"),  # $KALM_DEVICE when no argument
+    ("cuda:1", None, True, "cuda:1"),
+])
+def test_the_torch_device_is_cuda_when_present_unless_asked_otherwise(monkeypatch, requested, environment, cuda,
+                                                                      expected):
+    import torch
+
+    from kalm_runtime.compute import torch_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    if environment is None:
+        monkeypatch.delenv("KALM_DEVICE", raising=False)
+    else:
+        monkeypatch.setenv("KALM_DEVICE", environment)
+    assert torch_device(requested) == torch.device(expected)
+
+
+@pytest.mark.parametrize(("requested", "environment", "message"), [
+    ("cuda", None, "device is 'cuda' but torch .* sees no CUDA GPU here .*: use 'auto' or 'cpu'"),
+    (None, "cuda:0", "KALM_DEVICE is 'cuda:0' but torch"),
+    ("gpu", None, r"device must be one of auto, cpu, cuda \(or cuda:N\), got 'gpu'"),
+    ("cpu:1", None, "got 'cpu:1'"),
+])
+def test_a_device_torch_cannot_use_is_a_clear_error(monkeypatch, requested, environment, message):
+    import torch
+
+    from kalm_runtime.compute import torch_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.delenv("KALM_DEVICE", raising=False)
+    if environment is not None:
+        monkeypatch.setenv("KALM_DEVICE", environment)
+    with pytest.raises(ValueError, match=message):
+        torch_device(requested)
