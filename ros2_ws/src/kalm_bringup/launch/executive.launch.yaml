@@ -1,0 +1,16 @@
+# The executive alone, for a robot PC whose perception, policy and planner run elsewhere (robot_pc.launch.yaml,
+# sim_robot_pc.launch.yaml; not meant to be launched alone).
+launch:
+- arg: {name: namespace, default: "", description: "cell namespace: every node and name of the cell under it; empty = none"}
+- arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
+- arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
+- node:
+    pkg: kalm_bringup
+    exec: kalm_executive
+    name: kalm_executive
+    namespace: "$(var namespace)"
+    param:
+    - {from: "$(find-pkg-share kalm_bringup)/config/executive.yaml"}
+    - {name: base_frame, value: "$(var base_frame)"}
+    - {name: detect_timeout, value: "$(var detect_timeout)"}
+    on_exit: shutdown

@@ -1,0 +1,26 @@
+# The simulated robot PC of a two-host cell: the MuJoCo sim bridge and the executive; compute_box.launch.yaml runs
+# the rest on the other host (tests/graph/test_two_hosts.py, benchmarks/two_hosts.py).
+#   kalm launch kalm_bringup sim_robot_pc.launch.yaml task:=drawer-open
+launch:
+- arg: {name: namespace, default: "", description: "cell namespace: every node and name of the cell under it; empty = none"}
+- arg: {name: task, default: "drawer-open", description: "drawer-open, drawer-close, button-side, button-top, lever-pull"}
+- arg: {name: seed, default: "0", description: "scene seed at start-up"}
+- arg: {name: camera_rate, default: "30.0", description: "Hz (simulation time) of the scene camera's RGBD frames"}
+- arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
+- node:
+    pkg: kalm_bringup
+    exec: kalm_sim_bridge
+    name: sim_bridge
+    namespace: "$(var namespace)"
+    param:
+    - {from: "$(find-pkg-share kalm_bringup)/config/sim_bridge.yaml"}
+    - {name: task, value: "$(var task)"}
+    - {name: seed, value: "$(var seed)"}
+    - {name: camera_rate, value: "$(var camera_rate)"}
+    on_exit: shutdown
+- include:
+    file: "$(find-pkg-share kalm_bringup)/launch/executive.launch.yaml"
+    arg:
+    - {name: namespace, value: "$(var namespace)"}
+    - {name: base_frame, value: "base"}
+    - {name: detect_timeout, value: "$(var detect_timeout)"}

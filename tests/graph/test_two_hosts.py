@@ -1,0 +1,141 @@
+"""Two hosts, two cells: each cell split across two network namespaces joined by a veth pair (tests/graph/netns.py),
+the robot PC (sim bridge, executive: sim_robot_pc.launch.yaml) in one, the compute box (perception, policy, planner:
+compute_box.launch.yaml) in the other, DDS over UDP only with SUBNET discovery. Two cells, /cell_a and /cell_b, in
+one domain.
+
+As in tests/graph/test_trial_reasons.py, the stand-in perception and policy answer the trials (straight descents
+clear of the drawer: the skill runs to its end, the drawer stays shut), the real planner, executive and sim bridge
+do the rest; the real perception node runs beside them, its service renamed, so that the camera frames cross the
+link to a real reader. The trials go through `CellClient` from a client process inside the robot namespace
+(`python -m benchmarks.two_hosts client`). Figures over 20 trials with a real skill: benchmarks/two_hosts.py.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from benchmarks.two_hosts import MB, client_command, client_records, compute_box, robot_pc, run_in, stop
+from tests.graph import netns
+
+pytestmark = pytest.mark.graph
+two_hosts = netns.two_hosts  # the rig fixture
+CELLS = ("cell_a", "cell_b")
+SKILL = "test-skill"  # the stand-ins' skill
+STANDINS = [sys.executable, "-m", "tests.kalm_cell.executive.standins"]
+DELAY = 1.5  # s each stand-in answer waits: the link is cut inside the policy's stage
+NAMED_WITHIN = 15.0  # s from the cut to a failure naming a compute-box node: 5 s DDS lease (scripts/fastdds.xml)
+# long stage limits: only the lost link, not a time limit, may end a wait within NAMED_WITHIN
+EXECUTIVE = ["-p", "candidates:=4", "-p", "service_wait:=30.0", "-p", "detect_timeout:=30.0",
+             "-p", "sample_timeout:=30.0", "-p", "feasibility_timeout:=30.0"]
+COMPUTE_NODES = {"standin_perception", "standin_policy", "kalm_planner", "kalm_perception"}
+
+
+def cell_processes(cell: str) -> tuple[dict[str, list[str]], dict[str, list[str]]]:
+    """(robot PC, compute box) commands of one cell, from the two hosts' launch files."""
+    robot = robot_pc(cell, camera_rate=2.0)
+    robot["kalm_executive"] += EXECUTIVE
+    launched = compute_box(cell, skill_dir="")
+    perception = launched["kalm_perception"]
+    at = perception.index("skill_dir:=")
+    perception = perception[:at - 1] + perception[at + 1:]  # no skill: it only reads the camera
+    ns = ["-r", f"__ns:=/{cell}"]
+    compute = {
+        "kalm_perception": [*perception, "-r", "kalm/detect_keypoints:=kalm/detect_keypoints_unused"],
+        "standin_perception": [*STANDINS, "perception", "--ros-args", *ns, "-p", f"delay:={DELAY}"],
+        "standin_policy": [*STANDINS, "policy", "--ros-args", *ns, "-p", f"delay:={DELAY}"],
+        "kalm_planner": [*launched["kalm_planner"], "-p", "request_time_limit:=5.0"],
+    }
+    return robot, compute
+
+
+@pytest.fixture(scope="module")
+def cells(two_hosts):
+    rig = two_hosts
+    started = {}
+    for cell in CELLS:
+        robot, compute = cell_processes(cell)
+        started.update({f"{cell}/{name}": rig.start(rig.robot, cmd) for name, cmd in robot.items()})
+        started.update({f"{cell}/{name}": rig.start(rig.compute, cmd) for name, cmd in compute.items()})
+    yield rig
+    for name, process in started.items():
+        output = stop(process)
+        assert process.returncode in (0, -9), f"{name} exited {process.returncode}:\n{output[-3000:]}"
+
+
+def client(rig, cell: str, seeds: list[int], timeout: float = 400.0, **options) -> list[dict]:
+    records, output = run_in(rig, client_command(cell, SKILL, seeds, trial_timeout=180, graph_wait=240,
+                                                 **options), timeout)
+    assert any(r["event"] == "ready" for r in records), output[-3000:]
+    return records
+
+
+def events(records: list[dict], kind: str) -> list[dict]:
+    return [r for r in records if r["event"] == kind]
+
+
+def test_a_trial_runs_across_the_hosts_and_its_traffic_crosses_the_veth(cells):
+    rig = cells
+    received, sent = rig.counters()
+    records = client(rig, "cell_a", [3])
+    received_after, sent_after = rig.counters()
+    [trial] = events(records, "trial")
+    # what the same stand-in skill gives on one host (test_trial_reasons.py): it ran to its end, the drawer is shut
+    assert trial["executive_success"] and not trial["success"], trial
+    assert trial["reason"].startswith("task not achieved: drawer opening "), trial
+    out, back = (sent_after - sent) / MB, (received_after - received) / MB
+    print(f"\nacross the veth during one trial ({trial['seconds']:.1f} s): robot -> compute {out:.1f} MB, "
+          f"compute -> robot {back:.2f} MB")
+    assert out > 1.0, f"{out:.3f} MB: the camera frames (2 Hz, two cells) did not cross the link"
+    assert back > 0.01, f"{back:.4f} MB: the answers did not cross the link"
+
+
+def test_link_loss_mid_trial_is_named_fast_and_the_next_trial_runs(cells):
+    rig = cells
+    records = client(rig, "cell_a", [4], cut_link=rig.robot.veth, cut_at="sample")
+    assert events(records, "link_down"), records
+    assert len(events(records, "failure")) == 1, records
+    [failure] = events(records, "failure")
+    print(f"\nlink cut during sample: named after {failure['after']:.2f} s: {failure['error']}")
+    assert "left the graph" in failure["error"], failure
+    assert failure["node"].rsplit("/", 1)[-1] in COMPUTE_NODES and failure["node"].startswith("/cell_a/"), failure
+    assert failure["after"] < NAMED_WITHIN, failure
+    [back] = events(records, "link_up")
+    assert back["back"], "the compute box's services did not come back after the link did"
+    # a new client process: after the leases ran out, the endpoints match again when the link is back, but a
+    # participant that dropped the compute box never gets its node names again (docs/robot.md, "Two PCs"), and
+    # CellClient's graph watch finds servers by node name
+    [trial] = events(client(rig, "cell_a", [5]), "trial")
+    assert trial["executive_success"], trial
+
+
+def test_two_cells_run_at_once_without_cross_talk(cells):
+    rig = cells
+    commands = {cell: rig.command(rig.robot, client_command(cell, SKILL, [seed], trial_timeout=180, graph_wait=240,
+                                                            watch=list(CELLS)))
+                for cell, seed in zip(CELLS, (6, 7), strict=True)}
+    running = {cell: subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+               for cell, cmd in commands.items()}
+    try:
+        outputs = {cell: process.communicate(timeout=400)[0] for cell, process in running.items()}
+    finally:
+        for process in running.values():
+            stop(process)
+    reports = {}
+    for cell, output in outputs.items():
+        records = client_records(output)
+        [trial] = events(records, "trial")
+        assert trial["executive_success"], f"{cell}: {trial}"
+        [reports[cell]] = events(records, "watch")
+    report = reports["cell_a"]  # the graph as one client saw it; its own heartbeats and goals, and the other's
+    for cell in CELLS:
+        other = next(c for c in CELLS if c != cell)
+        assert report["heartbeat_publishers"][cell] == [f"/{cell}/kalm_executive"], report
+        beats, goals = set(report["heartbeats"][cell]), set(report["goals"][cell])
+        assert beats and beats <= goals, f"{cell}: its executive's goals did not all reach its bridge: {report}"
+        assert not beats & set(report["goals"][other]), f"a goal of {cell}'s executive reached {other}'s bridge"
+        readers, writers = report["camera_readers"][cell], report["camera_writers"][cell]
+        assert readers == [f"/{cell}/kalm_perception_sensors"], f"{cell}'s camera readers: {readers}; {report}"
+        assert writers and all(w.startswith(f"/{cell}/sim_bridge") for w in writers), writers
