@@ -1,6 +1,7 @@
 """Demonstrations from rosbag2 files (MCAP or sqlite3), read with rosbags; bags are opened read-only.
 
-A demo is the first colour frame with its nearest aligned depth frame and the camera_info, the end-effector path
+A demo is the first colour frame with its nearest aligned depth frame and the camera_info (and the last such pair
+when the video has more than one frame: what the demo moved), the end-effector path
 (from a pose topic, or from joint states through the Franka model's forward kinematics) and the gripper state.
 Camera extrinsics come from `camera_pose` or from the bag's /tf_static chain base_frame -> camera frame.
 """
@@ -76,7 +77,6 @@ def read_demo(spec: str | Path, topics: DemoTopics | None = None, camera_pose: n
     from kalm_msgs_py.bags import open_bag
     from kalm_msgs_py.camera import camera_info_to_intrinsics
     from kalm_msgs_py.errors import MessageFormatError
-    from kalm_msgs_py.image import color_to_rgb, depth_to_metres
 
     topics = topics or DemoTopics()
     bag = Path(spec)
@@ -93,33 +93,67 @@ def read_demo(spec: str | Path, topics: DemoTopics | None = None, camera_pose: n
         if not colors or not depths:
             empty = topics.color if not colors else topics.depth
             raise DemoError(f"{bag}: topic '{empty}' has no message")
-        color_stamp, color_msg = colors[0]
-        color_ns = _header_ns(color_msg, color_stamp)
-        offsets = [abs(_header_ns(m, s) - color_ns) for s, m in depths]
-        best = int(np.argmin(offsets))
-        if offsets[best] > topics.max_sync_s * 1e9:
-            raise DemoError(f"{bag}: no '{topics.depth}' frame within {topics.max_sync_s * 1000:.0f} ms of the first "
-                            f"'{topics.color}' frame (nearest {offsets[best] / 1e6:.0f} ms)")
         try:
             intrinsics = camera_info_to_intrinsics(infos[0][1], field_name=topics.camera_info)
-            rgb = color_to_rgb(color_msg, field=topics.color)
-            depth = depth_to_metres(depths[best][1], field=topics.depth)
         except MessageFormatError as exc:
             raise DemoError(f"{bag}: {exc}") from None
         camera_frame = str(infos[0][1].header.frame_id)
         if camera_pose is None:
             camera_pose = _tf_static_pose(reader, topics, camera_frame, bag)
-        try:
-            frame = RGBDFrame(rgb, depth, intrinsics.matrix, camera_pose, name=f"{bag.name}")
-        except FrameError as exc:
-            raise DemoError(f"{bag}: {exc} (topics '{topics.color}', '{topics.depth}')") from None
-        if (intrinsics.height, intrinsics.width) != frame.shape:
-            raise DemoError(f"{bag}: '{topics.camera_info}' says {intrinsics.width}x{intrinsics.height} but the "
-                            f"images are {frame.shape[1]}x{frame.shape[0]}")
+        depth_index = _nearest_depth(colors[0], depths, topics, bag, "first")
+        frame = _frame(colors[0][1], depths[depth_index][1], intrinsics, camera_pose, topics, bag, bag.name)
+        last = _last_message(reader, topics.color)
+        final = None
+        if last[0] != colors[0][0]:  # the video's last frame: what the demo moved (`proposal.moving_pixels`)
+            last_depth = _nearest_depth(last, depths, topics, bag, "last")
+            final = _frame(last[1], depths[last_depth][1], intrinsics, camera_pose, topics, bag, f"{bag.name} last")
         path, gripper = _ee_path(reader, topics, bag, franka)
     finally:
         reader.close()
-    return Demo(frame, path, gripper, name=bag.name)
+    return Demo(frame, path, gripper, name=bag.name, final_frame=final)
+
+
+def _nearest_depth(color: tuple[int, Any], depths: list[tuple[int, Any]], topics: DemoTopics, bag: Path,
+                   which: str) -> int:
+    """The index of the depth frame nearest in time to a colour frame; a DemoError beyond `max_sync_s`."""
+    color_ns = _header_ns(color[1], color[0])
+    offsets = [abs(_header_ns(m, s) - color_ns) for s, m in depths]
+    best = int(np.argmin(offsets))
+    if offsets[best] > topics.max_sync_s * 1e9:
+        raise DemoError(f"{bag}: no '{topics.depth}' frame within {topics.max_sync_s * 1000:.0f} ms of the {which} "
+                        f"'{topics.color}' frame (nearest {offsets[best] / 1e6:.0f} ms)")
+    return best
+
+
+def _frame(color_msg: Any, depth_msg: Any, intrinsics: Any, camera_pose: np.ndarray, topics: DemoTopics, bag: Path,
+           name: str) -> RGBDFrame:
+    """One RGBD frame from a colour and a depth message; a DemoError naming the topic on bad input."""
+    from kalm_msgs_py.errors import MessageFormatError
+    from kalm_msgs_py.image import color_to_rgb, depth_to_metres
+
+    try:
+        rgb = color_to_rgb(color_msg, field=topics.color)
+        depth = depth_to_metres(depth_msg, field=topics.depth)
+    except MessageFormatError as exc:
+        raise DemoError(f"{bag}: {exc}") from None
+    try:
+        frame = RGBDFrame(rgb, depth, intrinsics.matrix, camera_pose, name=name)
+    except FrameError as exc:
+        raise DemoError(f"{bag}: {exc} (topics '{topics.color}', '{topics.depth}')") from None
+    if (intrinsics.height, intrinsics.width) != frame.shape:
+        raise DemoError(f"{bag}: '{topics.camera_info}' says {intrinsics.width}x{intrinsics.height} but the "
+                        f"images are {frame.shape[1]}x{frame.shape[0]}")
+    return frame
+
+
+def _last_message(reader: Any, topic: str) -> tuple[int, Any]:
+    """The topic's last message, deserialized alone (a video holds thousands of frames)."""
+    connections = [c for c in reader.connections if c.topic == topic]
+    last = None
+    for connection, stamp, raw in reader.messages(connections=connections):
+        last = (connection, stamp, raw)
+    connection, stamp, raw = last
+    return stamp, reader.deserialize(raw, connection.msgtype)
 
 
 def _ee_path(reader: Any, topics: DemoTopics, bag: Path, franka) -> tuple[np.ndarray, np.ndarray | None]:

@@ -21,8 +21,9 @@ def _header(store, stamp_ns, frame_id):
 
 
 def write_bag(path, storage=StoragePlugin.MCAP, camera_info=True, depth_scale=1.0, depth_size=None,
-              tf_static=False, frame=None, ee_path=None, gripper=None):
-    """A demo bag: colour, aligned depth (16UC1), camera_info, an end-effector pose topic, joint states."""
+              tf_static=False, frame=None, ee_path=None, gripper=None, last_frame=None):
+    """A demo bag: colour, aligned depth (16UC1), camera_info, an end-effector pose topic, joint states; with
+    `last_frame` a second colour and depth pair 2 s later (the video's end)."""
     store = typestore()
     frame = frame if frame is not None else render(CAMERA, object_pose())[0]
     ee_path = ee_path if ee_path is not None else np.c_[np.zeros(5), np.full(5, -0.07), np.linspace(0.4, 0.06, 5)]
@@ -47,12 +48,15 @@ def write_bag(path, storage=StoragePlugin.MCAP, camera_info=True, depth_scale=1.
                 binning_y=0, roi=store.types["sensor_msgs/msg/RegionOfInterest"](
                     x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
             add(TOPICS.camera_info, "sensor_msgs/msg/CameraInfo", info, stamp)
-        add(TOPICS.color, "sensor_msgs/msg/Image", Image(
-            header=_header(store, stamp, optical), height=120, width=160, encoding="rgb8", is_bigendian=0,
-            step=160 * 3, data=frame.rgb.ravel()), stamp)
-        add(TOPICS.depth, "sensor_msgs/msg/Image", Image(
-            header=_header(store, stamp + 10**7, optical), height=mm.shape[0], width=mm.shape[1], encoding="16UC1",
-            is_bigendian=0, step=mm.shape[1] * 2, data=mm.view(np.uint8).ravel()), stamp + 10**7)
+        for at, shown, millimetres in [(stamp, frame, mm)] + ([] if last_frame is None else [
+                (stamp + 2 * 10**9, last_frame, np.round(np.nan_to_num(last_frame.depth) * 1000).astype(np.uint16))]):
+            add(TOPICS.color, "sensor_msgs/msg/Image", Image(
+                header=_header(store, at, optical), height=120, width=160, encoding="rgb8", is_bigendian=0,
+                step=160 * 3, data=shown.rgb.ravel()), at)
+            add(TOPICS.depth, "sensor_msgs/msg/Image", Image(
+                header=_header(store, at + 10**7, optical), height=millimetres.shape[0], width=millimetres.shape[1],
+                encoding="16UC1", is_bigendian=0, step=millimetres.shape[1] * 2,
+                data=millimetres.view(np.uint8).ravel()), at + 10**7)
         Point, Quaternion = store.types["geometry_msgs/msg/Point"], store.types["geometry_msgs/msg/Quaternion"]
         for k, (x, y, z) in enumerate(ee_path):
             pose = store.types["geometry_msgs/msg/Pose"](position=Point(x=x, y=y, z=z),
@@ -99,6 +103,16 @@ def test_reads_a_demo_and_leaves_the_bag_untouched(tmp_path, storage):
     assert np.array_equal(demo.frame.rgb, expected.rgb)
     assert np.nanmax(np.abs(demo.frame.depth - expected.depth)) < 6e-4  # millimetre rounding
     assert demo.ee_positions.shape == (5, 3) and np.isclose(demo.ee_positions[-1, 2], 0.06)
+    assert demo.final_frame is None  # one frame: nothing to tell what moved
+
+
+def test_the_videos_last_frame_comes_with_the_demo(tmp_path):
+    turned, _ = render(CAMERA, object_pose(30))
+    bag = write_bag(tmp_path / "demo", last_frame=turned)
+    demo = read_demo(bag, TOPICS, camera_pose=CAMERA)
+    assert np.array_equal(demo.final_frame.rgb, turned.rgb) and not np.array_equal(demo.frame.rgb, turned.rgb)
+    assert np.nanmax(np.abs(demo.final_frame.depth - turned.depth)) < 6e-4
+    assert np.array_equal(demo.final_frame.T_world_cam, demo.frame.T_world_cam)
 
 
 def test_extrinsics_from_tf_static(tmp_path):

@@ -482,3 +482,20 @@ def test_outliers_are_judged_by_a_robust_limit_with_an_absolute_floor():
     assert list(flag_outliers(reference, placed(spread + [(0.0, 0.0, 0)]), few, visible, config)) == [2]
     many = placed(spread + [(0.5, 0.5, 0)] * 3)  # 3 of 8 disagree: at most 2 (a third) are set aside
     assert len(flag_outliers(reference, many, np.ones((8, 8), bool), np.ones((8, 8), bool), config)) == 2
+
+
+def test_with_a_support_mask_three_quarters_of_the_candidates_lie_on_the_part_and_the_rest_on_its_support():
+    from kalm_perception.distill import RoundRecord, _Round
+
+    demo = make_demos()[0]
+    _, local = render(orbit(POSES[0][2], 45), object_pose(), name="demo0")
+    whole = np.isfinite(local).all(axis=2) & demo.frame.valid
+    handle = whole & (local[..., 1] < -0.05)  # the white handle part
+    assert handle.sum() >= 10
+    distiller = Distiller(ScriptedProposer(), OfflineSegmenter(), DistillConfig(num_candidates=20))
+    this = _Round([demo], [None], "open", RoundRecord(0, choice=MaskChoice(0, "part", 1)),
+                  np.random.default_rng(0), 0.0, 1.0)
+    distiller._sample_candidates(this, handle, whole)
+    pixels = this.record.candidate_pixels
+    on_part = handle[pixels[:, 1], pixels[:, 0]]
+    assert len(pixels) == 20 and on_part.sum() == 15 and whole[pixels[:, 1], pixels[:, 0]].all()

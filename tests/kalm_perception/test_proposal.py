@@ -14,7 +14,7 @@ from kalm_perception.proposal import (
     make_locator,
     make_proposer,
 )
-from tests.kalm_perception.perception_scenes import object_pose, orbit, render
+from tests.kalm_perception.perception_scenes import Part, object_pose, orbit, render
 from tests.kalm_perception.stub_vlm import StubChat
 
 
@@ -122,3 +122,64 @@ def test_only_a_vlm_backend_has_a_run_time_query():
 def test_unknown_backend_is_named():
     with pytest.raises(ValueError, match="unknown proposal backend 'gpt'"):
         make_proposer("gpt")
+
+
+CASE = Part((0.16, 0.10, 0.10), (-0.08, -0.05, 0.0), (60, 180, 75))
+FRONT = Part((0.14, 0.02, 0.08), (-0.07, -0.07, 0.01), (0, 130, 200))  # the drawer's front, pulled along -y
+ARM = Part((0.03, 0.03, 0.3), (0.1, 0.1, 0.12), (200, 30, 30))  # in the last frame only, above the case
+
+
+def drawer_demo(pulled: float = 0.08, last: bool = True):
+    """A drawer whose front is pulled `pulled` along -y by the end of the demo; the last frame also shows an arm."""
+    camera = orbit(-60, 45)
+    frame, local = render(camera, object_pose(), parts=[CASE, FRONT], name="drawer")
+    moved = Part(FRONT.size, (FRONT.offset[0], FRONT.offset[1] - pulled, FRONT.offset[2]), FRONT.colour)
+    final, _ = render(camera, object_pose(), parts=[CASE, moved], clutter=[ARM], name="drawer last")
+    handle = np.array([0.0, -0.07, 0.05])
+    path = np.concatenate([np.linspace(handle + [0.0, -0.3, 0.3], handle, 30), handle + np.linspace(0, -pulled, 10)[
+        :, None] * [0.0, 1.0, 0.0]])
+    gripper = np.r_[np.zeros(30), np.ones(10)]
+    front = np.isfinite(local).all(axis=2) & (local[..., 1] < -0.0505)
+    return Demo(frame, path, gripper, "drawer demo", final if last else None), front, np.isfinite(local).all(axis=2)
+
+
+def test_what_moved_during_the_demo_is_the_drawer_front_not_its_case():
+    from kalm_perception.proposal import moving_pixels
+
+    demo, front, whole = drawer_demo()
+    moved = moving_pixels(demo)
+    assert front.sum() > 200 and moved.sum() > 0.5 * front.sum()
+    assert (moved & front).sum() >= 0.8 * moved.sum()  # mostly the front; the arm hides little of the case
+    assert moving_pixels(drawer_demo(last=False)[0]) is None
+    still = Demo(demo.frame, demo.ee_positions, demo.gripper_closed, "still", demo.frame)
+    assert moving_pixels(still).sum() == 0
+    small = Demo(demo.frame, demo.ee_positions, demo.gripper_closed, "odd camera",
+                 type(demo.frame)(demo.frame.rgb[::2, ::2], demo.frame.depth[::2, ::2], demo.frame.K,
+                                  demo.frame.T_world_cam))
+    with pytest.raises(ProposalError, match="odd camera: the last frame is 80x60, the first 160x120"):
+        moving_pixels(small)
+
+
+def test_the_offline_proposer_prompts_on_and_picks_the_part_that_moved_with_its_support():
+    """Masks offered: the whole drawer (case and front), the case without the front, the front, and a patch around
+    the contact across front and case. With the last frame the front is chosen (the part that moved) and the whole
+    drawer as its support; prompts lie on the front. The contact rule alone picks the smallest mask holding the
+    contact, the patch, whatever moved."""
+    demo, front, whole = drawer_demo()
+    proposer = OfflineProposer(Grid(4, 4))
+    proposal = proposer.propose_cells(demo, "open the drawer", 0)
+    assert len(proposal.prompt_pixels) == proposer.prompts_on_motion
+    assert all(front[v, u] for u, v in proposal.prompt_pixels)
+    assert "pixels near it moved by the end of the demo" in proposal.rationale
+    u, v = proposal.contact_pixel
+    patch = np.zeros_like(whole)
+    patch[v - 6: v + 7, u - 6: u + 7] = True
+    masks = [whole, whole & ~front, front, patch & whole]
+    assert 60 <= masks[3].sum() < front.sum() and (masks[3] & ~front).any()
+    choice = proposer.choose_mask(demo.frame, masks, "open the drawer")
+    assert (choice.index, choice.support) == (2, 0) and "moved during the demo" in choice.rationale
+
+    blind = OfflineProposer(Grid(4, 4))
+    blind.propose_cells(drawer_demo(last=False)[0], "open the drawer", 0)
+    contact_rule = blind.choose_mask(demo.frame, masks, "open the drawer")
+    assert (contact_rule.index, contact_rule.support) == (3, None)
