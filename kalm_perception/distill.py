@@ -148,8 +148,8 @@ class DistillConfig:
     # lies beyond median + outlier_k * MAD of the demos' (a robust spread) and beyond these absolute tolerances;
     # at most `max_outliers` of the verifying demos (the most deviant first).
     outlier_k: float = 3.0
-    outlier_position: float = 0.10     # m, horizontal
-    outlier_yaw_deg: float = 60.0
+    outlier_position: float = 0.20     # m, horizontal (Meta-World places an object within about 0.2 m)
+    outlier_yaw_deg: float = 90.0      # the demos of the benchmarks turn the object by up to +-45 deg
     outlier_found_share: float = 0.5   # a demo finding this share fewer of the candidates it sees than the median
     max_outliers: float = 1 / 3
 
