@@ -12,13 +12,18 @@ import pytest
 from benchmarks.two_hosts import RigError, TwoHosts
 
 
+def make_rig(domain: int) -> TwoHosts:
+    """A created rig, or the test fails saying why none could be made."""
+    try:
+        return TwoHosts(domain).create()
+    except (RigError, OSError) as error:
+        pytest.fail(f"cannot make the two-host rig (network namespaces need root and `ip`): {error}")
+
+
 @pytest.fixture(scope="module")
 def two_hosts(graph_domain: int) -> Iterator[TwoHosts]:
     """A fresh rig in the module's DDS domain (its processes get it, SUBNET discovery and UDP only)."""
-    try:
-        rig = TwoHosts(graph_domain).create()
-    except (RigError, FileNotFoundError, PermissionError) as error:
-        pytest.fail(f"cannot make the two-host rig (network namespaces need root and `ip`): {error}")
+    rig = make_rig(graph_domain)
     try:
         yield rig
     finally:

@@ -12,12 +12,24 @@ link to a real reader. The trials go through `CellClient` from a client process 
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
 import pytest
 
-from benchmarks.two_hosts import MB, client_command, client_records, compute_box, robot_pc, run_in, stop
+from benchmarks.two_hosts import (
+    MB,
+    PREFIX,
+    client_command,
+    client_records,
+    compute_box,
+    ip,
+    remove_leftovers,
+    robot_pc,
+    run_in,
+    stop,
+)
 from tests.graph import netns
 
 pytestmark = pytest.mark.graph
@@ -74,6 +86,32 @@ def client(rig, cell: str, seeds: list[int], timeout: float = 400.0, **options) 
 
 def events(records: list[dict], kind: str) -> list[dict]:
     return [r for r in records if r["event"] == kind]
+
+
+def test_a_rig_that_cannot_be_made_fails_the_test_naming_why(tmp_path, monkeypatch):
+    fake_ip = tmp_path / "ip"  # what `ip netns add` says to a user who is not root
+    fake_ip.write_text("#!/bin/sh\necho 'mount --make-shared /run/netns failed: Operation not permitted' >&2\n"
+                       "exit 1\n")
+    fake_ip.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path}:{os.environ['PATH']}")
+    with pytest.raises(pytest.fail.Exception) as failed:
+        netns.make_rig(1)
+    assert "cannot make the two-host rig" in str(failed.value) and "Operation not permitted" in str(failed.value)
+
+
+def test_a_rig_left_by_a_killed_run_is_removed_and_a_live_ones_kept():
+    dead = subprocess.Popen(["true"])
+    dead.wait()
+    names = [f"{PREFIX}-{dead.pid}-robot", f"{PREFIX}-{os.getpid()}-kept"]
+    for name in names:
+        ip("netns", "add", name)
+    try:
+        assert names[0] in remove_leftovers()
+        listed = ip("netns", "list").stdout
+        assert names[0] not in listed and names[1] in listed
+    finally:
+        ip("netns", "del", names[1], check=False)
+        ip("netns", "del", names[0], check=False)
 
 
 def test_a_trial_runs_across_the_hosts_and_its_traffic_crosses_the_veth(cells):
