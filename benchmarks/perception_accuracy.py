@@ -16,11 +16,12 @@ button box is 4-fold) that fits the view's keypoints best; objects without one h
     MUJOCO_GL=osmesa KALM_TORCH_THREADS=1 python -m benchmarks.perception_accuracy --tasks drawer-open-v3 \
         --demos 10 --views 100 --out /tmp/perception_accuracy.json
 
-Conditions of the test views only (the demos keep the task's own light and range, issue 26): `--brightness B
---temperature T` (every light at B times its intensity; T in [-1, 1], cool to warm), `--occluder SIZE` (a grey
-plate of that side, m, 0.3 m in front of the keypoints), `--distance LOW HIGH` (camera range, m); `--view-seed`
-draws the views from their own seed (held-out views: a seed no tuning used). The distilled method's views also
-count the confident wrong answers and the answers kept (`benchmarks.cell_detection.refusal_summary`).
+`--conditions` (issue 26) of the test views only, the demos keep the task's own light and range (`CONDITIONS`):
+nominal, dim-warm (every light at 0.45x, warm), bright-cool (1.5x, cool), dim (0.4x), occluded (a grey 15 cm
+plate 0.3 m in front of the keypoints), far (camera at 2.5-3 m), random-light (each view's light drawn as the
+sim cell's: 0.4-1.5x, cool to warm); `--view-seed` draws each condition's views from
+that seed (the same poses in every condition; held-out views: a seed no tuning used). The distilled method's
+views also count the confident wrong answers and the answers kept (`benchmarks.cell_detection.refusal_summary`).
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ from benchmarks.perception_metaworld import (
     ground_truth_world,
     symmetric_truths,
 )
+from kalm_cell.sim.randomization import BRIGHTNESS_RANGE, light_tint
 from kalm_perception.correspondence import PhiConfig, make_queries, phi
 from kalm_perception.detect import KeypointDetector
 from kalm_perception.distill import (
@@ -147,6 +149,25 @@ def summarise(records: list[dict], symmetric: bool = False) -> dict:
     return out
 
 
+# The test views' conditions (issue 26); the demos keep the task's own light and camera range.
+CONDITIONS: dict[str, dict] = {
+    "nominal": {},
+    "dim-warm": {"brightness": 0.45, "temperature": 1.0},
+    "bright-cool": {"brightness": 1.5, "temperature": -1.0},
+    "dim": {"brightness": 0.4},
+    "occluded": {"occluder": 0.15},
+    "far": {"distance": (2.5, 3.0)},
+    "random-light": {"random_light": True},  # each view's light drawn as the sim cell's (0.4-1.5x, cool to warm)
+}
+
+
+def set_condition(scenes: MetaWorldScenes, condition: str) -> None:
+    """Light and camera range of `condition` (`CONDITIONS`)."""
+    settings = CONDITIONS[condition]
+    scenes.set_lighting(settings.get("brightness", 1.0), light_tint(settings.get("temperature", 0.0)))
+    scenes.distance_range = settings.get("distance", (1.5, 2.0))
+
+
 def refusal_record(detection, truths: list[np.ndarray], errors: list[float]) -> dict:
     """A distilled view's confidence, refusal and errors before the refusal (`refusal_summary`'s fields)."""
     raw = errors_of(detection.unrefused or detection.matches, truths)
@@ -204,39 +225,41 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
     root_direction = object_direction(seed_scene, scenes.root)
     symmetry = scenes.yaw_symmetry()
     records, detect_s = [], []
-    from kalm_cell.sim.randomization import light_tint
-
-    scenes.set_lighting(args.brightness, light_tint(args.temperature))
-    scenes.distance_range = tuple(args.distance)
-    if args.view_seed is not None:
-        rng = np.random.default_rng(args.view_seed)
-    for _ in tqdm(range(args.views), desc=f"{task} views", leave=False):
-        scene = render_valid(scenes, rng, yaw_range)
-        if args.occluder > 0:
-            bodies, local = truth_local["distilled"]
-            target = np.nanmean(ground_truth_world(scene, bodies, local), axis=0)
-            scene = replace(scene, frame=add_occluder(scene.frame, target, args.occluder,
-                                                      rng.uniform(-1 / 3, 1 / 3, size=2)))
-        angle = view_angle(root_direction, object_direction(scene, scenes.root))
-        t0 = time.perf_counter()
-        detection = detector.detect(scene.frame)
-        detect_s.append(time.perf_counter() - t0)
-        matches = {"distilled": detection.matches}
-        matches["unverified"] = detector.matcher.match(unverified, scene.frame, "detect", detection.registration)
-        if "pixel" in args.methods:
-            matches["pixel"] = phi(queries, scene.frame, features.get(scene.frame), config=PhiConfig())
-        if "unverified-pixel" in args.methods:
-            matches["unverified-pixel"] = phi(unverified_queries, scene.frame, features.get(scene.frame),
-                                              config=PhiConfig())
-        for method, found in matches.items():
-            if method not in args.methods:
-                continue
-            bodies, local = truth_local[method]
-            truths = symmetric_truths(scene, scenes.root, ground_truth_world(scene, bodies, local), *symmetry)
-            records.append({"method": method, "angle": angle, "elevation": scene.params.elevation,
-                            "errors": errors_of(found, truths), "errors_unturned": errors_of(found, truths[:1])})
-            if method == "distilled":
-                records[-1].update(refusal_record(detection, truths, records[-1]["errors"]))
+    for condition in args.conditions:
+        views = rng if args.view_seed is None else np.random.default_rng(args.view_seed)  # the same views each
+        set_condition(scenes, condition)
+        lights = np.random.default_rng([args.seed, 26])  # apart from the views', which stay those of the others
+        for _ in tqdm(range(args.views), desc=f"{task} {condition} views", leave=False):
+            if CONDITIONS[condition].get("random_light"):
+                scenes.set_lighting(float(lights.uniform(*BRIGHTNESS_RANGE)), light_tint(lights.uniform(-1, 1)))
+            scene = render_valid(scenes, views, yaw_range)
+            if CONDITIONS[condition].get("occluder"):
+                bodies, local = truth_local["distilled"]
+                target = np.nanmean(ground_truth_world(scene, bodies, local), axis=0)
+                scene = replace(scene, frame=add_occluder(scene.frame, target, CONDITIONS[condition]["occluder"],
+                                                          views.uniform(-1 / 3, 1 / 3, size=2)))
+            angle = view_angle(root_direction, object_direction(scene, scenes.root))
+            t0 = time.perf_counter()
+            detection = detector.detect(scene.frame)
+            detect_s.append(time.perf_counter() - t0)
+            matches = {"distilled": detection.matches}
+            matches["unverified"] = detector.matcher.match(unverified, scene.frame, "detect", detection.registration)
+            if "pixel" in args.methods:
+                matches["pixel"] = phi(queries, scene.frame, features.get(scene.frame), config=PhiConfig())
+            if "unverified-pixel" in args.methods:
+                matches["unverified-pixel"] = phi(unverified_queries, scene.frame, features.get(scene.frame),
+                                                  config=PhiConfig())
+            for method, found in matches.items():
+                if method not in args.methods:
+                    continue
+                bodies, local = truth_local[method]
+                truths = symmetric_truths(scene, scenes.root, ground_truth_world(scene, bodies, local), *symmetry)
+                label = method if condition == "nominal" else f"{method} {condition}"
+                records.append({"method": label, "condition": condition, "angle": angle,
+                                "elevation": scene.params.elevation, "errors": errors_of(found, truths),
+                                "errors_unturned": errors_of(found, truths[:1])})
+                if method == "distilled":
+                    records[-1].update(refusal_record(detection, truths, records[-1]["errors"]))
     scenes.set_lighting()
     scenes.close()
     return {"task": task, "distill_s": distill_s, "distill_message": result.message, "true_yaw_symmetry": symmetry[0],
@@ -259,10 +282,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seed-demo", choices=["chosen", "first"], default="chosen",
                         help="seed demo: the one distillation picks (default) or the first rendered")
-    parser.add_argument("--brightness", type=float, default=1.0, help="test views' light, x the task's own")
-    parser.add_argument("--temperature", type=float, default=0.0, help="test views' light: -1 cool .. 1 warm")
-    parser.add_argument("--occluder", type=float, default=0.0, metavar="SIZE", help="a plate of this side (m)")
-    parser.add_argument("--distance", type=float, nargs=2, default=(1.5, 2.0), help="test views' camera range (m)")
+    parser.add_argument("--conditions", nargs="+", choices=sorted(CONDITIONS), default=["nominal"],
+                        help="the test views' conditions, each on the same views where --view-seed is given")
     parser.add_argument("--view-seed", type=int, default=None, help="the test views' own seed (default: --seed's "
                         "generator, after the demos)")
     parser.add_argument("--methods", nargs="+", default=["distilled", "unverified", "pixel", "unverified-pixel"])
@@ -286,9 +307,11 @@ def main(argv: list[str] | None = None) -> int:
         missed = sorted(round(r["elevation"]) for r in result["records"]
                         if r["method"] == "distilled" and np.isnan(r["errors"]).all())
         print(f"camera elevations (deg) of the views where the distilled detection found nothing: {missed}")
-        distilled = [r for r in result["records"] if r["method"] == "distilled"]
-        if distilled:
-            print(refusal_summary(distilled))
+        for condition in args.conditions:
+            distilled = [r for r in result["records"] if r["method"].split()[0] == "distilled"
+                         and r["condition"] == condition]
+            if distilled:
+                print(f"{condition}: {refusal_summary(distilled)}")
     if args.out:
         args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
                                        indent=1))

@@ -32,7 +32,7 @@ class ConfidenceConfig:
     rival_margin: float = 0.1       # agreement 1 when the best rival scores this much lower, 0 when equal
     min_visible_points: int = 150   # the view holds at least this many of the reference's points for full trust
     occluded_share: float = 0.5     # a keypoint with more of its support occluded than this is occluded
-    min_confidence: float = 0.5     # under this, the set is refused (calibrated on tuning seeds, docs/benchmarks.md)
+    min_confidence: float = 0.75    # under this, the set is refused (calibrated on tuning seeds, docs/benchmarks.md)
 
 
 @dataclass
