@@ -14,7 +14,18 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 
-from tests.ros_harness import graph_domain, quiet_domain, ros, ros_module  # noqa: E402,F401  (fixtures)
+from tests.ros_harness import graph_domain, quiet_domain, ros, ros_module, xdist_worker  # noqa: E402,F401
 
-if "ROS_DOMAIN_ID" not in os.environ:
-    os.environ["ROS_DOMAIN_ID"] = str(quiet_domain(random.SystemRandom().randint(1, 100)))
+
+def _pick_suite_domain() -> None:
+    """A domain the user exported is kept in a plain run; each xdist worker takes one of its own (its workers
+    inherit the controller's environment, so they would otherwise all share one)."""
+    given = os.environ.get("ROS_DOMAIN_ID")
+    if given is not None and xdist_worker()[1] == 1 and "KALM_TEST_DOMAIN_PICKED" not in os.environ:
+        return
+    start = int(given) if given is not None else random.SystemRandom().randint(1, 100)
+    os.environ["ROS_DOMAIN_ID"] = str(quiet_domain(start))
+    os.environ["KALM_TEST_DOMAIN_PICKED"] = "1"
+
+
+_pick_suite_domain()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator
 
 import pytest
@@ -82,25 +83,42 @@ def domain_is_quiet(domain: int, listen: float = 1.0) -> bool:
         probe.close()
 
 
+def xdist_worker() -> tuple[int, int]:
+    """(this worker's index, the number of workers) under pytest-xdist; (0, 1) in a plain pytest run."""
+    import os
+
+    name = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    return int(name.removeprefix("gw") or 0), int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+
+
+def own_domains(start: int) -> Iterator[int]:
+    """Domains 1..100 from `start` on (wrapping), only those of this xdist worker's residue class: two workers
+    of one run never probe (and then both take) the same domain at the same moment."""
+    index, count = xdist_worker()
+    mine = [domain for domain in range(1, 101) if (domain - 1) % count == index]
+    later = [domain for domain in mine if domain >= start]
+    yield from later + mine[: len(mine) - len(later)]
+
+
 def quiet_domain(start: int, tries: int = 20) -> int:
-    """The first domain from `start` on (1..100, wrapping) with no other node in it."""
-    for offset in range(tries):
-        domain = (start - 1 + offset) % 100 + 1
+    """The first of this worker's domains from `start` on (1..100, wrapping) with no other node in it."""
+    for domain in itertools.islice(own_domains(start), tries):
         if domain_is_quiet(domain):
             return domain
-    raise RuntimeError(f"ROS domains {start}..{start + tries - 1} (mod 100) all hold other nodes")
+    raise RuntimeError(f"{tries} ROS domains from {start} on (mod 100) all hold other nodes")
 
 
 @pytest.fixture(scope="module")
 def graph_domain() -> int:
     """A quiet DDS domain of the module's own: its server processes never meet another module's (or their
-    lingering discovery entries after shutdown), nor another test run's. Pass it to
+    lingering discovery entries after shutdown), nor another test run's or another xdist worker's. Pass it to
     `start_process(..., domain_id=graph_domain)`."""
     import os
 
+    base = int(os.environ["ROS_DOMAIN_ID"])
     _next_domain[0] += 1
-    domain = quiet_domain((int(os.environ["ROS_DOMAIN_ID"]) + _next_domain[0]) % 100 + 1)
-    _next_domain[0] = (domain - int(os.environ["ROS_DOMAIN_ID"]) - 1) % 100
+    domain = quiet_domain((base + _next_domain[0]) % 100 + 1)
+    _next_domain[0] = (domain - base - 1) % 100
     return domain
 
 

@@ -197,6 +197,8 @@ def test_a_client_is_whole_before_rclpy_hands_it_to_the_executor(harnesses, monk
         add_waitable(waitable)
 
     monkeypatch.setattr(client.node, "add_waitable", spy)
-    beating = ActionClient(client.node, RunSkill, action, heartbeat=True)
+    ActionClient(client.node, RunSkill, action, heartbeat=True)
     assert whole == [True]
-    beating.destroy()
+    # not destroyed here: destroying an action client while its node's executor spins can hand the executor the
+    # freed handle ("action client pointer is invalid"); this test's action name is its own, and the client goes
+    # with the module's node
