@@ -22,15 +22,16 @@ import numpy as np
 from benchmarks.cell_detection import RIGHT, WRONG
 
 
-def load(paths: list[Path]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """condition -> (set errors, confidences) of its views (NaN error: nothing found; NaN confidence: none)."""
+def load(paths: list[Path]) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """condition -> (set errors, confidences, keypoint errors as answered) of its views (NaN error: nothing found;
+    NaN confidence: none)."""
     out = {}
     for path in paths:
         rows = json.loads(path.read_text())
-        rows = rows["rows"] if isinstance(rows, dict) else rows
         errors = np.array([np.nan if r["raw_set_error"] is None else r["raw_set_error"] for r in rows], float)
         confidence = np.array([np.nan if r["confidence"] is None else r["confidence"] for r in rows], float)
-        out[path.stem.rsplit("-", 1)[-1]] = (errors, confidence)
+        keypoints = np.array([r["errors"] for r in rows], float)
+        out[path.stem.rsplit("-", 1)[-1]] = (errors, confidence, keypoints)
     return out
 
 
@@ -42,34 +43,39 @@ def counts(errors: np.ndarray, confidence: np.ndarray, threshold: float) -> tupl
     return int(wrong.sum()), len(errors), int((answered & right).sum()), int(right.sum())
 
 
-def calibrate(tune: dict[str, tuple[np.ndarray, np.ndarray]], max_wrong: float) -> float:
+def calibrate(tune: dict[str, tuple[np.ndarray, ...]], max_wrong: float) -> float:
     """The lowest threshold (of 0, 0.05, ... 1) with at most `max_wrong` confident wrong views per condition."""
     for threshold in np.round(np.arange(0.0, 1.0001, 0.05), 2):
-        if all(counts(*views, threshold)[0] <= max_wrong * len(views[0]) for views in tune.values()):
+        if all(counts(*views[:2], threshold)[0] <= max_wrong * len(views[0]) for views in tune.values()):
             return float(threshold)
     return 1.0
 
 
-def table(views: dict[str, tuple[np.ndarray, np.ndarray]], threshold: float) -> str:
-    lines = ["| condition | views | confident wrong (> 5 cm) | answered where right (< 2 cm) | before the refusal: "
-             "wrong |", "|---|---|---|---|---|"]
-    for name, (errors, confidence) in views.items():
+def table(views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], threshold: float) -> str:
+    """Per condition: the refusal's counts at `threshold`, and the keypoints as the detector answered them
+    (`errors`, at the detector's own threshold) against all keypoints."""
+    lines = ["| condition | views | confident wrong (> 5 cm) | answered where right (< 2 cm) | wrong before the "
+             "refusal | keypoints answered: median error, within 2 cm of all |", "|---|---|---|---|---|---|"]
+    for name, (errors, confidence, keypoints) in views.items():
         wrong, total, kept, right = counts(errors, confidence, threshold)
         before = counts(errors, confidence, -0.5)[0]
         kept_share = f"{kept / right:.0%}" if right else "-"
+        found = keypoints[np.isfinite(keypoints)]
+        median = f"{np.median(found) * 100:.2f} cm" if len(found) else "-"
+        within = np.mean(np.nan_to_num(keypoints, nan=1.0) < RIGHT)
         lines.append(f"| {name} | {total} | {wrong} ({wrong / total:.0%}) | {kept}/{right} ({kept_share}) | "
-                     f"{before} |")
+                     f"{before} | {median}, {within:.0%} |")
     return "\n".join(lines)
 
 
-def plot(views: dict[str, tuple[np.ndarray, np.ndarray]], threshold: float, out: Path) -> None:
+def plot(views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], threshold: float, out: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     figure, axes = plt.subplots(figsize=(6.5, 4.2))
-    for name, (errors, confidence) in views.items():
+    for name, (errors, confidence, _) in views.items():
         shown = np.isfinite(errors) & np.isfinite(confidence)
         axes.scatter(confidence[shown], np.maximum(errors[shown] * 100, 0.01), s=14, label=name, alpha=0.75)
     axes.set_yscale("log")

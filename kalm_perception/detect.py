@@ -4,9 +4,9 @@ With a VLM (`locator`, an OpenAIProposer) the new view is first shown to the mod
 paper does; its cells are tried first by the registration. Without one, every plausible cluster is searched.
 Every detection carries a confidence per keypoint (each Match's `score`) and for the set
 (`registration.confidence`); a set under `min_confidence` is refused: every keypoint "not found" with the reason
-(occluded, low agreement, poor fit, too far), rather than a confident wrong answer. A frame whose scene colour
-differs from the reference view's by more than `relight_tolerance` (ScoringConfig; a dimmed or tinted light)
-and that does not register at `accept_score` is registered again with its colours scaled back (`lighting_gains`).
+(occluded, low agreement, poor fit, too far), rather than a confident wrong answer. A frame that does not
+register at `accept_score` is registered again with colours matched up to per-channel gains (a dimmed or tinted
+light; ScoringConfig's `relight_gain_limit`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
 from kalm_perception.registration.confidence import Confidence, ConfidenceConfig, ConfidenceModel
 from kalm_perception.registration.config import RegistrationConfig
-from kalm_perception.registration.scoring import lighting_gains, relit, scene_colour
 from kalm_perception.registration.search import Registration, retried
 from kalm_perception.registration.yaw import position_window, yaw_window
 from kalm_perception.skill import Skill, load_skill
@@ -56,7 +55,7 @@ class KeypointDetector:
         support = self.skill.metadata.get("support_height")
         self.matcher = RegistrationMatcher(self.skill.reference, match_config, registration_config, support)
         self.locator = locator
-        self.reference_colour = scene_colour(self.skill.reference_frame)
+        self.relit = self.relit_matcher(match_config, support)
         self.confidence = ConfidenceModel(self.skill.reference, self.skill.groups.positions,
                                           self.matcher.registration_config, confidence_config)
         # The yaws the object had across the demos (skills from before they were recorded: any yaw).
@@ -72,7 +71,7 @@ class KeypointDetector:
         located = self.locator.locate(frame, self.skill.task) if self.locator is not None else None
         region = self.locator.grid.region(frame.shape, located.cells) if located is not None else None
         asked = time.perf_counter()
-        frame, registration = self.register_lit(frame, region)
+        registration = self.register_lit(frame, region)
         registered = time.perf_counter()
         matches = self.matcher.match(self.skill.groups, frame, "detect", registration)
         checked = time.perf_counter()
@@ -96,17 +95,23 @@ class KeypointDetector:
         return [replace(m, score=float(c)) if m.found else m
                 for m, c in zip(matches, confidence.keypoints, strict=True)], ""
 
-    def register_lit(self, frame: RGBDFrame, region: np.ndarray | None) -> tuple[RGBDFrame, Registration | None]:
-        """(the frame as registered, its registration): `frame` itself, or, where its light differs from the
-        reference view's and it registers under accept_score, `frame` relit when that registers better."""
+    def relit_matcher(self, match_config: MatchConfig | None, support: float | None) -> RegistrationMatcher | None:
+        """The matcher that matches colours up to per-channel gains (None where `relight_gain_limit` is 0)."""
+        config = self.matcher.registration_config
+        limit = config.scoring.relight_gain_limit
+        if limit <= 0:
+            return None
+        gained = replace(config, scoring=replace(config.scoring, colour_gain_limit=limit))
+        return RegistrationMatcher(self.skill.reference, match_config, gained, support)
+
+    def register_lit(self, frame: RGBDFrame, region: np.ndarray | None) -> Registration | None:
+        """`register`; where that is under accept_score, the better of it and the search with colours matched up
+        to per-channel gains (`relit`)."""
         registration = self.register(frame, region)
-        gains = lighting_gains(frame, self.reference_colour)
-        if np.abs(np.log(gains)).max() <= self.matcher.registration_config.scoring.relight_tolerance:
-            return frame, registration
-        corrected = relit(frame, gains)
-        again = retried(registration, lambda: self.register(corrected, region),
-                        self.matcher.registration_config.acceptance.accept_score)
-        return (frame, registration) if again is registration else (corrected, again)
+        if self.relit is None:
+            return registration
+        return retried(registration, lambda: self.relit.search(frame, self.admissible, self.near, region),
+                       self.matcher.registration_config.acceptance.accept_score)
 
     def register(self, frame: RGBDFrame, region: np.ndarray | None) -> Registration | None:
         """The skill's registration in `frame` (`RegistrationMatcher.search` within the demos' windows)."""

@@ -13,7 +13,7 @@ keypoints that are not occluded, and how much of the object the view holds (a fa
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -76,6 +76,10 @@ class ConfidenceModel:
         self.reference = reference
         self.keypoints = np.asarray(keypoints, dtype=float)
         self.registration = registration
+        # rivals are scored as the run-time retry scores (colours up to per-channel gains), so that a placement
+        # found under a dimmed light is not doubted for its colours alone
+        limit = max(registration.scoring.colour_gain_limit, registration.scoring.relight_gain_limit)
+        self.scoring = replace(registration, scoring=replace(registration.scoring, colour_gain_limit=limit))
         self.config = config or ConfidenceConfig()
         tree = cKDTree(reference.points)
         self.support_of = tree.query_ball_point(self.keypoints, self.config.support_radius)
@@ -128,14 +132,14 @@ class ConfidenceModel:
                   ) -> tuple[float, float]:
         """(agreement, how far the best rival moves the keypoints in cm): rivals are the alternatives that move
         the keypoints at least `rival_distance`, scored with the best at full resolution under one colour rule
-        (the search's scores mix its RGB and hue passes and its coarse and full clouds)."""
+        (the search's scores mix its colour passes and its coarse and full clouds)."""
         placed = transform_points(transform, self.keypoints)
         rivals = [T for _, T in alternatives
                   if np.median(np.linalg.norm(transform_points(T, self.keypoints) - placed, axis=1))
                   >= self.config.rival_distance]
         if not rivals:
             return 1.0, float("nan")
-        scorer = SceneScorer(frame, self.registration)
+        scorer = SceneScorer(frame, self.scoring)
         score = scorer(self.reference, transform)[0]
         scores = [scorer(self.reference, T)[0] for T in rivals]
         best = int(np.argmax(scores))

@@ -94,10 +94,12 @@ class ScoringConfig:
     free_space_margin: float = 0.015
     free_space_weight: float = 1.0
     self_occlusion_margin: float = 0.03  # a reference point this far behind its own nearer surface is not scored
-    # At run time a frame whose scene colour differs from the reference view's by more than this (|log gain| of a
-    # channel: a dimmed or tinted light) and that registers under accept_score is registered again relit
-    # (`KeypointDetector.register_lit`); a large value never relights.
-    relight_tolerance: float = 0.1
+    # Colours are matched up to per-channel gains within [1 / this, this], fitted per placement (`colour_gains`;
+    # 0: as they are). The search runs without; at run time a frame that registers under accept_score is
+    # registered again with `relight_gain_limit` (`KeypointDetector.register_lit`; 0: never), since a dimmed or
+    # tinted light moves every colour off the demos' and nothing registers.
+    colour_gain_limit: float = 0.0
+    relight_gain_limit: float = 3.0
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,9 @@
     confirmed fraction (predicted points the camera sees at their depth, in their colour)
     - free-space violation (predicted points where the camera sees something farther away).
 
-The free-space term is what rejects flips of box-like parts that still fit geometrically.
+The free-space term is what rejects flips of box-like parts that still fit geometrically. With
+`colour_gain_limit` a placement's colours are matched up to a per-channel gain fitted to what it covers (a light
+unlike the demos'; the detector's retry, `KeypointDetector.register_lit`).
 """
 
 from __future__ import annotations
@@ -56,8 +58,12 @@ class SceneScorer:
         # colour is checked only where the depth agrees (the rest cannot be confirmed anyway)
         hits = np.nonzero(at_depth)
         confirmed = np.zeros_like(at_depth)
-        confirmed[hits] = colours_agree(self._flat_rgb[flat[hits]], colors.astype(np.float32)[hits[1]],
-                                        self.scoring.colour_tolerance, self.scoring.hue_tolerance_deg)
+        seen, expected = self._flat_rgb[flat[hits]], colors.astype(np.float32)[hits[1]]
+        if self.scoring.colour_gain_limit > 0:
+            expected = expected * colour_gains(seen, expected, hits[0], len(transforms),
+                                               self.scoring.colour_gain_limit)[hits[0]]
+        confirmed[hits] = colours_agree(seen, expected, self.scoring.colour_tolerance,
+                                        self.scoring.hue_tolerance_deg)
         inside_count = inside.sum(axis=1)
         count = np.maximum(inside_count, 1)
         score = confirmed.sum(axis=1) / count - self.scoring.free_space_weight * behind.sum(axis=1) / count
@@ -87,8 +93,12 @@ class SceneScorer:
         margin = self.scoring.free_space_margin
         behind = ~np.isfinite(seen) | (seen > predicted + margin)
         at_depth = np.isfinite(seen) & (np.abs(seen - predicted) <= margin)
-        confirmed = at_depth & colours_agree(self.rgb[pixels[:, 1], pixels[:, 0]], colors,
-                                             self.scoring.colour_tolerance, self.scoring.hue_tolerance_deg)
+        seen_colors = self.rgb[pixels[:, 1], pixels[:, 0]]
+        if self.scoring.colour_gain_limit > 0 and at_depth.any():
+            colors = colors * colour_gains(seen_colors[at_depth], colors[at_depth], np.zeros(int(at_depth.sum()), int),
+                                           1, self.scoring.colour_gain_limit)[0]
+        confirmed = at_depth & colours_agree(seen_colors, colors, self.scoring.colour_tolerance,
+                                             self.scoring.hue_tolerance_deg)
         coverage, violation = float(confirmed.mean()), float(behind.mean())
         return coverage - self.scoring.free_space_weight * violation, coverage, violation
 
@@ -121,25 +131,18 @@ def colours_agree(seen: np.ndarray, expected: np.ndarray, rgb_tolerance: float, 
     return agree
 
 
-def scene_colour(frame: RGBDFrame) -> np.ndarray:
-    """(3,) mean colour ([0, 1]) of the pixels with depth (the lit scene; a skybox or a window has none)."""
-    valid = frame.valid
-    if not valid.any():
-        return np.full(3, 0.5)
-    return frame.rgb[valid].reshape(-1, 3).astype(np.float64).mean(axis=0) / 255.0
-
-
-def lighting_gains(frame: RGBDFrame, reference_colour: np.ndarray) -> np.ndarray:
-    """(3,) per-channel gains that bring `frame`'s scene colour to `reference_colour` (`scene_colour` of the view
-    the reference was taken in): a room's light, dimmed or warmer, scales each channel alike over the whole scene
-    (grey world), so undoing it lets colours match as they did in the demos."""
-    return np.clip(np.asarray(reference_colour) / np.maximum(scene_colour(frame), 1e-3), 0.2, 5.0)
-
-
-def relit(frame: RGBDFrame, gains: np.ndarray) -> RGBDFrame:
-    """`frame` with its colours scaled by `gains` (`lighting_gains`), clipped to the 8-bit range."""
-    rgb = np.clip(frame.rgb.astype(np.float32) * np.asarray(gains, dtype=np.float32), 0, 255).astype(np.uint8)
-    return RGBDFrame(rgb, frame.depth, frame.K, frame.T_world_cam, name=frame.name)
+def colour_gains(seen: np.ndarray, expected: np.ndarray, group: np.ndarray, groups: int, limit: float
+                 ) -> np.ndarray:
+    """(groups, 3) per-channel gains that best carry the `expected` colours onto the `seen` ones (least squares,
+    each row of the (M, 3) pairs in its `group`), within [1 / limit, limit]: a room's light, dimmed, brighter or
+    warmer, scales each channel of the object's colours alike (von Kries), so a placement is judged by its colours
+    up to that scaling."""
+    gains = np.ones((groups, 3), dtype=np.float32)
+    for channel in range(3):
+        num = np.bincount(group, weights=seen[:, channel] * expected[:, channel], minlength=groups)
+        den = np.bincount(group, weights=expected[:, channel] ** 2, minlength=groups)
+        gains[:, channel] = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 1.0)
+    return np.clip(gains, 1.0 / limit, limit)
 
 
 def self_occluded(pixels: np.ndarray, depth: np.ndarray, frame: RGBDFrame, config: RegistrationConfig

@@ -1,4 +1,7 @@
-"""A detection's confidence separates right placements from wrong ones, and a refusal names why."""
+"""A detection's confidence separates right placements from wrong ones, and a refusal names why; colours under
+another light match up to per-channel gains."""
+
+from dataclasses import replace
 
 import numpy as np
 
@@ -86,25 +89,32 @@ def dimmed(frame, gains):
     return RGBDFrame(rgb, frame.depth, frame.K, frame.T_world_cam, name="dim warm")
 
 
-def test_a_dim_warm_light_is_undone_so_that_the_colours_match_again():
-    from kalm_perception.registration.scoring import lighting_gains, relit, scene_colour
+def test_under_a_dim_warm_light_colours_match_up_to_per_channel_gains():
     from kalm_perception.registration.search import register
 
     reference = reference_from(VIEWS, object_pose(0))
-    seed_view, _ = render(orbit(-90, 40), object_pose(0), name="seed")
     pose = object_pose(30, (0.04, -0.03))
     frame, _ = render(orbit(-40, 45), pose, name="scene")
-    warm = np.array([1.0, 0.8, 0.6]) * 0.45
-    dim = dimmed(frame, warm)
-    gains = lighting_gains(dim, scene_colour(seed_view))
-    np.testing.assert_allclose(gains * warm, gains[0] * warm[0], rtol=0.25)  # the tint undone, up to brightness
+    dim = dimmed(frame, np.array([1.0, 0.8, 0.6]) * 0.45)
     lost = register(reference, dim, CONFIG)
-    assert lost is None or lost.score < CONFIG.acceptance.min_score  # the colours no longer match
-    found = register(reference, relit(dim, gains), CONFIG)
+    assert lost is None or lost.score < CONFIG.acceptance.min_score  # the colours no longer match as they are
+    gained = replace(CONFIG, scoring=replace(CONFIG.scoring, colour_gain_limit=3.0))
+    found = register(reference, dim, gained)
     assert found is not None and found.score >= CONFIG.acceptance.accept_score
     corners = np.array([[-0.08, -0.05, 0.0], [0.14, 0.05, 0.1]])
     assert np.linalg.norm(transform_points(found.transform, corners) - transform_points(pose, corners),
                           axis=1).max() < 0.012
+
+
+def test_the_gains_are_fitted_per_placement_and_kept_within_their_limit():
+    from kalm_perception.registration.scoring import colour_gains
+
+    expected = np.array([[0.5, 0.5, 0.5], [0.2, 0.4, 0.6], [0.5, 0.5, 0.5], [0.8, 0.1, 0.1]])
+    seen = expected * np.array([[0.9, 0.72, 0.54], [0.9, 0.72, 0.54], [1.0, 1.0, 1.0], [0.05, 1.0, 1.0]])
+    gains = colour_gains(seen, expected, np.array([0, 0, 1, 2]), 3, 3.0)
+    np.testing.assert_allclose(gains[0], [0.9, 0.72, 0.54], rtol=1e-5)
+    np.testing.assert_allclose(gains[1], 1.0)
+    assert gains[2, 0] == np.float32(1 / 3)  # far darker red than any light makes: held at the limit
 
 
 def test_a_refused_set_is_all_not_found_with_the_reason_and_a_trusted_one_carries_its_confidence():
