@@ -2,13 +2,16 @@
 distill) in two network namespaces joined by a veth pair; DDS crosses it over UDP only. Needs root.
 
     python -m benchmarks.two_hosts SKILL_DIR [--trials 20] [--first-seed 1000] [--traffic-seconds 20] [--out F.json]
+    python -m benchmarks.two_hosts SKILL_DIR --one-host ...   (the baseline: every node in one namespace)
 
-Figures: the success of `--trials` trials run across the hosts (the same skill's one-host figure: `kalm run`), the
-camera traffic across the veth at the bridge's 30 Hz 640x480 RGBD with perception subscribed, and the seconds
-from cutting the link (`ip link set ... down`, during the policy's stage) to the trial's named failure; then the
-link comes back and one more trial runs. The same module holds the rig (`TwoHosts`) that tests/graph/netns.py
-wraps as a fixture, and the trial client started inside the robot namespace (`python -m benchmarks.two_hosts
-client ...`, JSON lines on stdout).
+Figures: the success of `--trials` trials run across the hosts (camera at `kalm run`'s trial rate), the seconds
+from cutting the link (`ip link set ... down`, during the policy's stage) to the trial's named failure, then one
+more trial once the link is back, and the camera traffic across the veth with perception subscribed, the bridge
+started again at `--traffic-rate` (30 Hz 640x480 RGBD). `--one-host` runs the same trials, the same client, with
+both hosts' nodes in the robot namespace (loopback only).
+
+The same module holds the rig (`TwoHosts`) that tests/graph/netns.py wraps as a fixture, and the trial client
+started inside the robot namespace (`python -m benchmarks.two_hosts client ...`, JSON lines on stdout).
 """
 
 from __future__ import annotations
@@ -353,26 +356,47 @@ def traffic(rig: TwoHosts, seconds: float) -> float:
     return (sent_after - sent) / seconds / MB
 
 
+def trials(rig: TwoHosts, name: str, task: str, seeds: list[int]) -> dict:
+    records, _ = run_in(rig, client_command("cell", name, seeds, task=task, graph_wait=300),
+                        timeout=len(seeds) * 400 + 300)
+    done = [r for r in records if r["event"] in ("trial", "failure")]
+    return {"trials": len(done), "successes": sum(bool(r.get("success")) for r in done),
+            "failures": {r["seed"]: r.get("reason") or r.get("error") for r in done if not r.get("success")}}
+
+
+def link_loss(rig: TwoHosts, name: str, task: str, seed: int) -> list[dict]:
+    """A trial whose link is cut during the policy's stage, then (a new client, see docs/robot.md) the next one."""
+    cut, _ = run_in(rig, client_command("cell", name, [seed], task=task, cut_link=rig.robot.veth, cut_at="sample"),
+                    timeout=900)
+    cut += run_in(rig, client_command("cell", name, [seed + 1], task=task), timeout=900)[0]
+    return [r for r in cut if r["event"] in ("trial", "failure", "link_up")]
+
+
 def measure(args: argparse.Namespace, rig: TwoHosts) -> dict:
-    from kalm_cell.run_cli import skill_identity
+    """Trials at the trial camera rate (`kalm run`'s), the link loss, then the traffic at `--traffic-rate` (the
+    bridge started again at that rate)."""
+    from kalm_cell.run_cli import TRIAL_CAMERA_RATE, skill_identity
 
     name, task = skill_identity(args.skill_dir, None)
-    for cmd in robot_pc("cell", args.camera_rate).values():
+    compute = rig.robot if args.one_host else rig.compute
+    robot = robot_pc("cell", TRIAL_CAMERA_RATE)
+    bridge = rig.start(rig.robot, robot.pop("sim_bridge"))
+    for cmd in robot.values():
         rig.start(rig.robot, cmd)
     for cmd in compute_box("cell", args.skill_dir.resolve()).values():
-        rig.start(rig.compute, cmd)
+        rig.start(compute, cmd)
     seeds = list(range(args.first_seed, args.first_seed + args.trials))
-    records, _ = run_in(rig, client_command("cell", name, seeds, task=task, graph_wait=300),
-                        timeout=args.trials * 400 + 300)
-    trials = [r for r in records if r["event"] in ("trial", "failure")]
-    idle = traffic(rig, args.traffic_seconds)
-    cut, _ = run_in(rig, client_command("cell", name, [seeds[-1] + 1], task=task, cut_link=rig.robot.veth,
-                                        cut_at="sample"), timeout=900)
-    cut += run_in(rig, client_command("cell", name, [seeds[-1] + 2], task=task), timeout=900)[0]
-    return {"skill": str(args.skill_dir), "task": task, "trials": len(trials),
-            "successes": sum(bool(r.get("success")) for r in trials),
-            "failures": [r.get("reason") or r.get("error") for r in trials if not r.get("success")],
-            "camera_mb_per_s": idle, "link_loss": [r for r in cut if r["event"] in ("trial", "failure", "link_up")]}
+    figures = {"skill": str(args.skill_dir), "task": task, "hosts": 1 if args.one_host else 2,
+               **trials(rig, name, task, seeds)}
+    if args.one_host:
+        return figures
+    figures["link_loss"] = link_loss(rig, name, task, seeds[-1] + 1)
+    stop(bridge)
+    rig.start(rig.robot, robot_pc("cell", args.traffic_rate)["sim_bridge"])
+    time.sleep(args.traffic_seconds)  # the bridge's start-up, perception matching it again
+    figures["traffic_rate_hz"] = args.traffic_rate
+    figures["camera_mb_per_s"] = traffic(rig, args.traffic_seconds)
+    return figures
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -386,7 +410,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--trials", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=1000)
     parser.add_argument("--traffic-seconds", type=float, default=20.0)
-    parser.add_argument("--camera-rate", type=float, default=30.0, help="Hz of the sim camera's RGBD frames")
+    parser.add_argument("--traffic-rate", type=float, default=30.0,
+                        help="Hz of the sim camera's 640x480 RGBD frames while the traffic is measured")
+    parser.add_argument("--one-host", action="store_true",
+                        help="both hosts' nodes in one namespace (the same trials over loopback: the baseline)")
     parser.add_argument("--domain", type=int, default=42,
                         help="ROS domain (the namespaces see nothing but each other: any domain is quiet there)")
     parser.add_argument("--out", type=Path, help="write the figures as JSON here too")
