@@ -36,6 +36,7 @@ class ProcessSpec:
     cmd: list[str]
     required: bool = False
     source: str = ""  # file the action came from
+    node: str = ""  # the fully qualified ROS node name, when the launch file names the node
 
 
 @dataclass
@@ -158,10 +159,11 @@ def _node(context: _Context, body: dict, arguments: dict[str, str], where: str) 
     name = body.get("name")
     if name is not None:
         ros_args += ["-r", f"__node:={substitute(str(name), context, where)}"]
-    namespace = body.get("namespace")
+    namespace, ns = body.get("namespace"), "/"
     if namespace is not None:
         ns = substitute(str(namespace), context, where)
-        ros_args += ["-r", f"__ns:={ns if ns.startswith('/') else '/' + ns}"]
+        ns = ns if ns.startswith("/") else "/" + ns
+        ros_args += ["-r", f"__ns:={ns}"]
     for item in body.get("param", []) or []:
         ros_args += _param_args(item, context, where)
     for item in body.get("remap", []) or []:
@@ -173,7 +175,8 @@ def _node(context: _Context, body: dict, arguments: dict[str, str], where: str) 
     if ros_args:
         cmd += ["--ros-args", *ros_args]
     label = substitute(str(name), context, where) if name is not None else executable
-    return [ProcessSpec(name=label, cmd=cmd, required=_is_required(body, where), source=str(context.file))]
+    node = f"{ns.rstrip('/')}/{label}" if name is not None else ""
+    return [ProcessSpec(name=label, cmd=cmd, required=_is_required(body, where), source=str(context.file), node=node)]
 
 
 def _executable(context: _Context, body: dict, arguments: dict[str, str], where: str) -> list[ProcessSpec]:

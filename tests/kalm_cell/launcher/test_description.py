@@ -33,7 +33,7 @@ launch:
     on_exit: shutdown
 """)
     [spec] = parse_launch_file(launch, {"label": "sim"})
-    assert spec.name == "sim-one" and spec.required
+    assert spec.name == "sim-one" and spec.required and spec.node == "/kalm/sim-one"
     assert spec.cmd[0] == str(test_prefix / "lib" / "kalm_test_nodes" / "crasher")
     assert spec.cmd[1:] == ["0.1", "--ros-args", "-r", "__node:=sim-one", "-r", "__ns:=/kalm",
                             "-p", "label:=sim", "-p", "rate:=15", "-p", "gains:=[1.0, 2.5]",
@@ -106,3 +106,13 @@ def test_a_typod_argument_is_named_with_the_closest_declared_one(capsys):
     assert main(["launch", "kalm_bringup", "sim_cell.launch.yaml", "zzz:=1", "--print"]) == 2
     error = capsys.readouterr().err
     assert "unknown launch argument(s) ['zzz'] (declared: camera_distance," in error and "mean" not in error
+
+
+def test_a_named_node_without_namespace_is_at_the_root_and_an_unnamed_one_has_no_name(tmp_path, test_prefix):
+    launch = _write(tmp_path / "b.launch.yaml", """
+launch:
+- node: {pkg: kalm_test_nodes, exec: crasher, name: alone}
+- node: {pkg: kalm_test_nodes, exec: crasher}
+""")
+    named, unnamed = parse_launch_file(launch, {})
+    assert named.node == "/alone" and unnamed.node == ""

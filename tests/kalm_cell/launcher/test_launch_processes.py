@@ -142,3 +142,26 @@ def test_a_killed_launcher_takes_its_children_with_it(tmp_path):
     finally:
         if launch.poll() is None:
             launch.kill()
+
+
+def test_a_second_launch_on_the_same_node_names_is_refused_naming_them(tmp_path, ros):
+    path = tmp_path / "planner.launch.yaml"
+    path.write_text(PLANNER_SET)
+    first = _kalm_launch(path)
+    try:
+        ros.call(GetParameters, "/launchtest/planner/get_parameters", GetParameters.Request(names=["use_sim_time"]),
+                 timeout=30, appear_timeout=60)
+        second = subprocess.run([sys.executable, "-m", "kalm_cell.cli", "launch", str(path)], capture_output=True,
+                                text=True, timeout=60)
+        assert second.returncode == 2, second.stdout + second.stderr
+        line = f"kalm launch: error: {path}: node(s) /launchtest/planner already run on ROS domain"
+        assert second.stderr.startswith(line) and len(second.stderr.splitlines()) == 1, second.stderr
+        assert "--beside-running" in second.stderr and "Traceback" not in second.stderr
+        assert first.poll() is None  # the running graph is left alone
+    finally:
+        first.send_signal(signal.SIGINT)
+        try:
+            first.communicate(timeout=15)
+        finally:
+            if first.poll() is None:
+                first.kill()
