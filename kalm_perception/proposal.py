@@ -355,7 +355,10 @@ Then, on the last lines, answer with a JSON block exactly like
 {{"object": "...", "part": "...", "cells": ["B3", "B4"]}}
 ```
 using only cell labels drawn in the image (rows {rows}, columns 1-{cols}); list every cell the part
-overlaps.{feedback}"""
+overlaps.{motion}{feedback}"""
+MOTION_HINT = """
+Between this first frame and the last frame of the demonstration, the surfaces in cells {cells} moved (the
+robot's arm passing in front reads as motion too): the task's words decide which part matters."""
 
 LOCATE_PROMPT = """You see the robot's camera view of a new scene with a labelled grid drawn over it.
 Task: "{task}".
@@ -465,8 +468,21 @@ class OpenAIProposer:
 
     def propose_cells(self, demo: Demo, task: str, round_index: int, feedback: str = "") -> CellProposal:
         extra = f"\nA previous answer did not work: {feedback}. Choose differently." if feedback else ""
+        moved = self.moved_cells(demo)
+        motion = MOTION_HINT.format(cells=", ".join(moved)) if moved else ""
         return self._ask_cells(demo.frame, CELL_PROMPT.format(task=task, rows=self._rows(), cols=self.grid.cols,
-                                                              feedback=extra))
+                                                              motion=motion, feedback=extra))
+
+    def moved_cells(self, demo: Demo, share: float = 0.1) -> list[str]:
+        """The grid cells holding at least `share` of what moved during the demo (`moving_pixels`), a hint
+        for the model; none without a last frame."""
+        moved = moving_pixels(demo)
+        if moved is None or moved.sum() < MIN_CANDIDATE_PIXELS:
+            return []
+        v, u = np.nonzero(moved)
+        cells = [self.grid.cell_of(moved.shape, np.array([a, b])) for a, b in zip(u, v, strict=True)]
+        counts = {c: cells.count(c) for c in dict.fromkeys(cells)}
+        return [c for c in self.grid.labels() if counts.get(c, 0) >= share * len(cells)]
 
     def locate(self, frame: RGBDFrame, task: str) -> CellProposal:
         """Run time: the grid cells of `frame` that hold the task object."""

@@ -183,3 +183,20 @@ def test_the_offline_proposer_prompts_on_and_picks_the_part_that_moved_with_its_
     blind.propose_cells(drawer_demo(last=False)[0], "open the drawer", 0)
     contact_rule = blind.choose_mask(demo.frame, masks, "open the drawer")
     assert (contact_rule.index, contact_rule.support) == (3, None)
+
+
+def test_with_a_vlm_the_sentence_picks_the_part_and_what_moved_is_only_a_hint(stub):
+    """The cells that moved go into the prompt beside the task's words; the cells the model answers are the
+    proposal, even where nothing moved (the sentence names the part)."""
+    StubChat.replies = [GOOD_CELLS]
+    demo, front, _ = drawer_demo()
+    vlm = proposer(stub)
+    moved = vlm.moved_cells(demo)
+    assert moved and all(front[Grid(4, 4).region(front.shape, [c])].any() for c in moved)
+    proposal = vlm.propose_cells(demo, "open the drawer by its handle", 0)
+    text = StubChat.requests[0]["body"]["messages"][0]["content"][0]["text"]
+    assert 'Task: "open the drawer by its handle"' in text and f"cells {', '.join(moved)} moved" in text
+    assert proposal.cells == ["B2", "B3"]
+    StubChat.replies = [GOOD_CELLS]
+    proposer(stub).propose_cells(drawer_demo(last=False)[0], "open the drawer", 0)
+    assert "moved" not in StubChat.requests[-1]["body"]["messages"][0]["content"][0]["text"]
