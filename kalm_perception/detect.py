@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from kalm_perception.correspondence import Match
-from kalm_perception.geometry import RGBDFrame
+from kalm_perception.geometry import RGBDFrame, transform_points, world_to_pixels
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
 from kalm_perception.registration.confidence import Confidence, ConfidenceConfig, ConfidenceModel
@@ -76,7 +76,7 @@ class KeypointDetector:
         matches = self.matcher.match(self.skill.groups, frame, "detect", registration)
         checked = time.perf_counter()
         confidence = None if not any(m.found for m in matches) else self.confidence(
-            frame, registration.transform, registration.alternatives)
+            frame, registration.transform, self.rivals(frame, registration, region))
         answered, refusal = self.trusted(matches, confidence)
         end = time.perf_counter()
         score = 0.0 if registration is None else float(registration.score)
@@ -84,6 +84,20 @@ class KeypointDetector:
         if located is not None:
             timings["locate"] = asked - start
         return Detection(answered, score, end - start, timings, registration, located, confidence, refusal, matches)
+
+    def rivals(self, frame: RGBDFrame, registration: Registration, region: np.ndarray | None
+               ) -> list[tuple[float, np.ndarray]]:
+        """The registration's alternatives that could be the object: with a VLM's region, those whose reference
+        centre lies inside it (a look-alike the VLM did not name is no doubt about the one it named)."""
+        if region is None:
+            return registration.alternatives
+        centre = self.skill.reference.points.mean(axis=0)
+        kept = []
+        for score, T in registration.alternatives:
+            u, v = np.rint(world_to_pixels(frame, transform_points(T, centre[None]))[0]).astype(int)
+            if 0 <= v < region.shape[0] and 0 <= u < region.shape[1] and region[v, u]:
+                kept.append((score, T))
+        return kept
 
     def trusted(self, matches: list[Match], confidence: Confidence | None) -> tuple[list[Match], str]:
         """The matches with their keypoint confidence as score, or all "not found" with the refusal's reason."""

@@ -133,3 +133,25 @@ def test_a_refused_set_is_all_not_found_with_the_reason_and_a_trusted_one_carrie
     refused, refusal = KeypointDetector.trusted(detector, matches, wrong)
     assert refusal.startswith("poor fit") and not any(m.found for m in refused)
     assert all(m.reason == f"refused: {refusal}" for m in refused)
+
+
+def test_with_a_vlms_region_only_placements_inside_it_are_rivals():
+    from types import SimpleNamespace
+
+    from kalm_perception.detect import KeypointDetector
+    from kalm_perception.geometry import world_to_pixels
+    from kalm_perception.registration.search import Registration
+
+    checks = model()
+    frame, _ = render(orbit(-60, 40, distance=1.2), object_pose(0), name="scene")
+    detector = SimpleNamespace(skill=SimpleNamespace(reference=checks.reference))
+    elsewhere = rigid(np.eye(3), np.array([0.0, 0.25, 0.0]))  # a look-alike 25 cm away
+    registration = Registration(np.eye(4), 0.9, 0.9, 0.0, 0, [(0.9, elsewhere)])
+    assert KeypointDetector.rivals(detector, frame, registration, None) == registration.alternatives
+    u, v = np.rint(world_to_pixels(frame, checks.reference.points.mean(axis=0)[None])[0]).astype(int)
+    region = np.zeros(frame.shape, dtype=bool)
+    region[v - 5: v + 6, u - 5: u + 6] = True  # the VLM's cells around the object itself
+    assert KeypointDetector.rivals(detector, frame, registration, region) == []
+    u, v = np.rint(world_to_pixels(frame, (checks.reference.points.mean(axis=0) + [0, 0.25, 0])[None])[0]).astype(int)
+    region[v - 5: v + 6, u - 5: u + 6] = True
+    assert len(KeypointDetector.rivals(detector, frame, registration, region)) == 1
