@@ -376,7 +376,8 @@ class Distiller:
         return scene, support
 
     def _choose_mask(self, this: _Round) -> tuple[np.ndarray, np.ndarray | None] | None:
-        """The proposer's mask (`record.choice`) and its support's, if it names one, valid-depth pixels only."""
+        """The proposer's mask (`record.choice`), or the part it marks in it, and its support's mask if it names
+        one, valid-depth pixels only."""
         record, frame = this.record, this.seed.frame
         try:
             record.choice = self._timed("propose", self.proposer.choose_mask, frame, [m.mask for m in record.masks],
@@ -384,9 +385,9 @@ class Distiller:
         except ProposalError as exc:
             record.failure = f"mask choice failed: {exc}"
             return None
-        support = getattr(record.choice, "support", None)
-        return record.masks[record.choice.index].mask & frame.valid, \
-            None if support is None else record.masks[support].mask & frame.valid
+        support, part = getattr(record.choice, "support", None), getattr(record.choice, "part", None)
+        chosen = record.masks[record.choice.index].mask if part is None else part
+        return chosen & frame.valid, None if support is None else record.masks[support].mask & frame.valid
 
     def _sample_candidates(self, this: _Round, mask: np.ndarray, support: np.ndarray | None = None) -> None:
         """N_c candidates by farthest point sampling (`record.candidates`, `record.candidate_pixels`): in the mask,

@@ -133,6 +133,7 @@ class MaskChoice:
     index: int
     rationale: str
     support: int | None = None  # a larger mask holding the chosen part and what it hangs on (candidates on both)
+    part: np.ndarray | None = None  # (H, W) bool: the part within the chosen mask, which is then its support
 
 
 @dataclass
@@ -263,10 +264,12 @@ class OfflineProposer:
 
     name = "offline"
 
-    def __init__(self, grid: Grid | None = None, prompts_on_motion: int = 6, min_motion_overlap: float = 0.2) -> None:
+    def __init__(self, grid: Grid | None = None, prompts_on_motion: int = 6, min_motion_overlap: float = 0.2,
+                 max_part_share: float = 0.6) -> None:
         self.grid = grid or Grid()
         self.prompts_on_motion = prompts_on_motion
         self.min_motion_overlap = min_motion_overlap
+        self.max_part_share = max_part_share  # moved pixels filling less of the chosen mask: they are the part
         self._contact: Contact | None = None
         self._moved: np.ndarray | None = None
 
@@ -315,7 +318,8 @@ class OfflineProposer:
 
     def _choose_moving(self, masks: list[np.ndarray]) -> MaskChoice | None:
         """The mask that best covers what moved during the demo (intersection over union with `moving_pixels`),
-        and as its support the smallest larger mask holding most of it: the part and what it hangs on. None
+        and as its support the smallest larger mask holding most of it: the part and what it hangs on. Where the
+        moved pixels fill under `max_part_share` of that mask, they are the part and the mask its support. None
         without motion or when no mask overlaps it by `min_motion_overlap`."""
         moved = self._moved
         if moved is None or moved.sum() < MIN_CANDIDATE_PIXELS:
@@ -327,11 +331,16 @@ class OfflineProposer:
         if overlap[best] < self.min_motion_overlap:
             return None
         part = masks[best]
+        text = f"mask {best + 1} covers the part that moved during the demo (overlap {overlap[best]:.2f} with its " \
+               f"{int(moved.sum())} moved pixels)"
+        inside = part & moved
+        if MIN_CANDIDATE_PIXELS <= inside.sum() <= self.max_part_share * sizes[best]:
+            # The segmenter did not cut the part from what holds it (one colour): the moved pixels are the part.
+            return MaskChoice(best, text + f"; its {int(inside.sum())} moved pixels are the part, the rest of it "
+                                           "its support", best, inside)
         holders = [i for i, m in enumerate(masks)
                    if sizes[i] > 1.5 * sizes[best] and (m & part).sum() >= 0.8 * sizes[best]]
         support = min(holders, key=lambda i: sizes[i]) if holders else None
-        text = f"mask {best + 1} covers the part that moved during the demo (overlap {overlap[best]:.2f} with its " \
-               f"{int(moved.sum())} moved pixels)"
         text += "; no mask holds its support" if support is None else f"; mask {support + 1} holds it and its support"
         return MaskChoice(best, text, support)
 

@@ -179,6 +179,10 @@ def test_the_offline_proposer_prompts_on_and_picks_the_part_that_moved_with_its_
     choice = proposer.choose_mask(demo.frame, masks, "open the drawer")
     assert (choice.index, choice.support) == (2, 0) and "moved during the demo" in choice.rationale
 
+    uncut = proposer.choose_mask(demo.frame, [whole, whole & ~front], "open the drawer")  # one colour: no front
+    assert (uncut.index, uncut.support) == (0, 0) and "moved pixels are the part" in uncut.rationale
+    assert (uncut.part & front).sum() >= 0.8 * uncut.part.sum() and uncut.part.sum() >= 60
+
     blind = OfflineProposer(Grid(4, 4))
     blind.propose_cells(drawer_demo(last=False)[0], "open the drawer", 0)
     contact_rule = blind.choose_mask(demo.frame, masks, "open the drawer")
