@@ -224,9 +224,10 @@ def moving_pixels(demo: Demo, tolerance: float = 0.015, radius: float = 0.3, ign
                   ) -> np.ndarray | None:
     """(H, W) bool: the first frame's pixels whose surface the demo moved away, None without a last frame. A
     point above the table, within `radius` of the demo's contact, moved when the last frame (same camera) has no
-    point within `tolerance` of it; the gripper's own start (`ignore_start` around the path's first position) is no
-    motion. An arm that hides the object in the last frame reads as motion too: the mask choice that uses this
-    (`OfflineProposer.choose_mask`) weighs overlap with the whole moved region, which such a band does not fill."""
+    point within `tolerance` of it; the gripper's own start (`ignore_start` around the path's first position) and
+    the moved pixels connected to it (the arm) are no motion. An arm that hides the object in the last frame
+    reads as motion too: the mask choice that uses this (`OfflineProposer.choose_mask`) weighs overlap with the
+    whole moved region, which such a band does not fill."""
     from scipy.spatial import cKDTree
 
     from kalm_perception.registration.clouds import scene_cloud
@@ -246,17 +247,25 @@ def moving_pixels(demo: Demo, tolerance: float = 0.015, radius: float = 0.3, ign
     config = RegistrationConfig()
     first = demo.frame.points_world()
     support = remove_support_planes(scene_cloud(demo.frame, config)[0], config)[1]
-    candidate = demo.frame.valid & (np.linalg.norm(first - contact, axis=2) <= radius)
-    candidate &= np.linalg.norm(first - np.asarray(demo.ee_positions[0]), axis=2) > ignore_start
-    if support is not None:
-        candidate &= first[..., 2] > support + config.support.plane_distance
+    above = demo.frame.valid if support is None else \
+        demo.frame.valid & (np.nan_to_num(first[..., 2], nan=-np.inf) > support + config.support.plane_distance)
+    gripper = above & (np.linalg.norm(first - np.asarray(demo.ee_positions[0]), axis=2) <= ignore_start)
     later = last.points_world()[last.valid]
-    if not candidate.any() or len(later) == 0:
+    if not above.any() or len(later) == 0:
         return np.zeros(demo.frame.shape, dtype=bool)
-    distance, _ = cKDTree(later).query(first[candidate], distance_upper_bound=tolerance)
+    distance, _ = cKDTree(later).query(first[above], distance_upper_bound=tolerance)
     moved = np.zeros(demo.frame.shape, dtype=bool)
-    moved[candidate] = ~np.isfinite(distance)
-    return moved
+    moved[above] = ~np.isfinite(distance)
+    moved &= ~gripper
+    near = np.linalg.norm(np.nan_to_num(first, nan=np.inf) - contact, axis=2) <= radius
+    return moved & near & ~_attached(moved, gripper)
+
+
+def _attached(moved: np.ndarray, gripper: np.ndarray) -> np.ndarray:
+    """The moved pixels connected (in the image) to the gripper's start: the arm, which moves too."""
+    count, labels = cv2.connectedComponents((moved | gripper).astype(np.uint8), connectivity=8)
+    arm = np.unique(labels[gripper])
+    return np.isin(labels, arm[arm > 0]) & moved
 
 
 class OfflineProposer:

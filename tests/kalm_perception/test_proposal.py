@@ -14,7 +14,7 @@ from kalm_perception.proposal import (
     make_locator,
     make_proposer,
 )
-from tests.kalm_perception.perception_scenes import Part, object_pose, orbit, render
+from tests.kalm_perception.perception_scenes import Part, clutter_mask, object_pose, orbit, render
 from tests.kalm_perception.stub_vlm import StubChat
 
 
@@ -127,12 +127,14 @@ def test_unknown_backend_is_named():
 CASE = Part((0.16, 0.10, 0.10), (-0.08, -0.05, 0.0), (60, 180, 75))
 FRONT = Part((0.14, 0.02, 0.08), (-0.07, -0.07, 0.01), (0, 130, 200))  # the drawer's front, pulled along -y
 ARM = Part((0.03, 0.03, 0.3), (0.1, 0.1, 0.12), (200, 30, 30))  # in the last frame only, above the case
+BEAM = Part((0.03, 0.25, 0.03), (-0.015, -0.38, 0.3), (200, 30, 30))  # the arm at the start, from the gripper
 
 
-def drawer_demo(pulled: float = 0.08, last: bool = True):
-    """A drawer whose front is pulled `pulled` along -y by the end of the demo; the last frame also shows an arm."""
+def drawer_demo(pulled: float = 0.08, last: bool = True, arm: bool = False):
+    """A drawer whose front is pulled `pulled` along -y by the end of the demo; the last frame also shows an arm
+    above the case, and with `arm` the first frame shows the arm reaching from the gripper's start."""
     camera = orbit(-60, 45)
-    frame, local = render(camera, object_pose(), parts=[CASE, FRONT], name="drawer")
+    frame, local = render(camera, object_pose(), parts=[CASE, FRONT], name="drawer", clutter=[BEAM] if arm else [])
     moved = Part(FRONT.size, (FRONT.offset[0], FRONT.offset[1] - pulled, FRONT.offset[2]), FRONT.colour)
     final, _ = render(camera, object_pose(), parts=[CASE, moved], clutter=[ARM], name="drawer last")
     handle = np.array([0.0, -0.07, 0.05])
@@ -151,6 +153,10 @@ def test_what_moved_during_the_demo_is_the_drawer_front_not_its_case():
     assert front.sum() > 200 and moved.sum() > 0.5 * front.sum()
     assert (moved & front).sum() >= 0.8 * moved.sum()  # mostly the front; the arm hides little of the case
     assert moving_pixels(drawer_demo(last=False)[0]) is None
+    reaching = drawer_demo(arm=True)[0]
+    beam = clutter_mask(reaching.frame, render(orbit(-60, 45), object_pose(), parts=[CASE, FRONT],
+                                               clutter=[BEAM])[1])
+    assert beam.sum() > 50 and not (moving_pixels(reaching) & beam).any()  # the arm is no part that moved
     still = Demo(demo.frame, demo.ee_positions, demo.gripper_closed, "still", demo.frame)
     assert moving_pixels(still).sum() == 0
     small = Demo(demo.frame, demo.ee_positions, demo.gripper_closed, "odd camera",
