@@ -7,11 +7,12 @@ policy, planner, executive) and watches each node process as it appears: its thr
 each thread really used, native work such as rendering, torch and Open3D included) and py-spy samples of the
 thread holding Python's lock (`py-spy record --gil --format raw`: where the Python time goes; without --gil py-spy
 also counts threads waiting for the lock, and an idle bridge's executor thread read 34% busy against 4% measured).
-Other arguments go to `kalm run` (--task, --first-seed, ...). Writes into OUT: the run's report (run/), one
-collapsed-stack file per node (<node>.txt: the input of any flame-graph tool) and profile.md: the per-stage medians
-and 90th percentiles of the trials, each node's CPU seconds by thread, and the functions holding most of its Python
-samples, by self time and by inclusive time of our own code. py-spy reads other processes' memory: run as root (or
-with ptrace allowed). On shared cores, compare figures taken at the same load (printed beside them).
+All of it from the trials' start on (not the nodes' start-up). Other arguments go to `kalm run` (--task,
+--first-seed, ...). Writes into OUT: the run's report (run/), one collapsed-stack file per node (<node>.txt: the
+input of any flame-graph tool) and profile.md: the per-stage medians and 90th percentiles of the trials, each
+node's CPU seconds by thread, and the functions holding most of its Python samples, by self time and by inclusive
+time of our own code. py-spy reads other processes' memory: run as root (or with ptrace allowed). On shared cores,
+compare figures taken at the same load (printed beside them).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -48,7 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     load = os.getloadavg()[0]
     run = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "run", str(args.skill_dir), "--trials",
-                            str(args.trials), "--out", str(args.out / "run"), *run_arguments])
+                            str(args.trials), "--out", str(args.out / "run"), *run_arguments],
+                           stderr=subprocess.PIPE)
+    trials_started = threading.Event()
+    threading.Thread(target=_forward, args=(run.stderr, trials_started), daemon=True).start()
+    trials_started.wait()  # from here on: the trials, not the nodes' start-up (imports, loading the skill)
     profilers, threads = attach_while_running(run, py_spy, args.out, args.rate)
     for profiler in profilers.values():  # they end with their node; a stuck one is told to write and stop
         try:
@@ -68,12 +74,27 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _forward(stream, trials_started: threading.Event) -> None:
+    """Copy `kalm run`'s stderr through as it comes (a progress bar redraws without newlines); set
+    `trials_started` at its trial progress bar (or when it ends)."""
+    seen = b""
+    while chunk := os.read(stream.fileno(), 4096):
+        sys.stderr.buffer.write(chunk)
+        sys.stderr.flush()
+        seen = (seen + chunk)[-64:]
+        if b" trials:" in seen:
+            trials_started.set()
+    trials_started.set()
+
+
 def attach_while_running(run: subprocess.Popen, py_spy: Path, out: Path,
                          rate: int) -> tuple[dict[str, subprocess.Popen], dict[str, Counter]]:
     """A py-spy recorder on each node process of `run`'s graph, attached as the node appears, and each node's CPU
-    seconds by thread name (each thread's last reading, 0.5 s at most before it ended), until `run` ends."""
+    seconds by thread name from then on (each thread's last reading, 0.5 s at most before it ended), until `run`
+    ends."""
     profilers: dict[str, subprocess.Popen] = {}
     readings: dict[str, dict[int, tuple[str, float]]] = {}
+    before = {node: thread_cpu(pid) for node, pid in node_processes(run.pid).items()}  # start-up, left out
     while run.poll() is None:
         for node, pid in node_processes(run.pid).items():
             if node not in profilers:
@@ -85,8 +106,8 @@ def attach_while_running(run: subprocess.Popen, py_spy: Path, out: Path,
         time.sleep(0.5)
     threads = {node: Counter() for node in readings}
     for node, by_thread in readings.items():
-        for name, seconds in by_thread.values():
-            threads[node][name] += seconds
+        for thread, (name, seconds) in by_thread.items():
+            threads[node][name] += seconds - before.get(node, {}).get(thread, (name, 0.0))[1]
     return profilers, threads
 
 
