@@ -15,7 +15,7 @@ import benchmarks
 ROOT = Path(__file__).resolve().parents[2]
 MODULES = sorted(info.name for info in pkgutil.iter_modules(benchmarks.__path__))
 # Shared scene code imported by the benchmarks, not run on its own.
-LIBRARIES = ("perception_metaworld",)
+LIBRARIES = ("perception_metaworld", "metaworld_bodies")
 RUNNABLE = [name for name in MODULES if name not in LIBRARIES]
 
 
