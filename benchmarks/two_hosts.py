@@ -2,13 +2,16 @@
 distill) in two network namespaces joined by a veth pair; DDS crosses it over UDP only. Needs root.
 
     python -m benchmarks.two_hosts SKILL_DIR [--trials 20] [--first-seed 1000] [--traffic-seconds 20] [--out F.json]
+    python -m benchmarks.two_hosts SKILL_DIR --stream ...     (perception reads the camera stream across the link)
     python -m benchmarks.two_hosts SKILL_DIR --one-host ...   (the baseline: every node in one namespace)
 
-Figures: the success of `--trials` trials run across the hosts (camera at `kalm run`'s trial rate), the seconds
-from cutting the link (`ip link set ... down`, during the policy's stage) to the trial's named failure, then one
-more trial once the link is back, and the camera traffic across the veth with perception subscribed, the bridge
-started again at `--traffic-rate` (30 Hz 640x480 RGBD). `--one-host` runs the same trials, the same client, with
-both hosts' nodes in the robot namespace (loopback only).
+Figures: the success of `--trials` trials run across the hosts (camera at `kalm run`'s trial rate) and the bytes
+that crossed robot -> compute box during them, the seconds from cutting the link (`ip link set ... down`, during
+the policy's stage) to the trial's named failure, then one more trial once the link is back, and the traffic
+across the veth with no trial running, the bridge started again at `--traffic-rate` (30 Hz 640x480 RGBD). By
+default the executive sends the frame to detect in with each request (the two-PC launch files' default: only the
+frames detected in cross the link); `--stream` has perception read the camera across the link instead.
+`--one-host` runs the same trials, the same client, with both hosts' nodes in the robot namespace (loopback only).
 
 The same module holds the rig (`TwoHosts`) that tests/graph/netns.py wraps as a fixture, and the trial client
 started inside the robot namespace (`python -m benchmarks.two_hosts client ...`, JSON lines on stdout).
@@ -188,12 +191,14 @@ def host_commands(launch: str, arguments: dict[str, str]) -> dict[str, list[str]
     return {spec.name: [str(c) for c in spec.cmd] for spec in specs}
 
 
-def robot_pc(namespace: str, camera_rate: float) -> dict[str, list[str]]:
-    return host_commands("sim_robot_pc.launch.yaml", {"namespace": namespace, "camera_rate": str(camera_rate)})
+def robot_pc(namespace: str, camera_rate: float, send_frames: bool = True) -> dict[str, list[str]]:
+    return host_commands("sim_robot_pc.launch.yaml", {"namespace": namespace, "camera_rate": str(camera_rate),
+                                                      "send_frames": str(send_frames).lower()})
 
 
-def compute_box(namespace: str, skill_dir: Path | str) -> dict[str, list[str]]:
-    return host_commands("compute_box.launch.yaml", {"namespace": namespace, "skill_dir": str(skill_dir)})
+def compute_box(namespace: str, skill_dir: Path | str, camera_subscription: bool = False) -> dict[str, list[str]]:
+    return host_commands("compute_box.launch.yaml", {"namespace": namespace, "skill_dir": str(skill_dir),
+                                                     "camera_subscription": str(camera_subscription).lower()})
 
 
 # ---- the trial client, run inside the robot namespace ----
@@ -274,6 +279,11 @@ def _cutter(stage: str, veth: str, cut_at: list[float]):
     return on_feedback
 
 
+def _sent_bytes(veth: str) -> int:
+    """Bytes `veth` (of this process's namespace) has sent; 0 without one."""
+    return int(Path(f"/sys/class/net/{veth}/statistics/tx_bytes").read_text()) if veth else 0
+
+
 def run_client(args: argparse.Namespace) -> int:
     from kalm_cell.cell_client import CellClient
     from kalm_runtime.errors import CliError
@@ -290,9 +300,11 @@ def run_client(args: argparse.Namespace) -> int:
             cut = _cutter(args.cut_at, args.cut_link, cut_at) if args.cut_link and index == 0 else None
             try:
                 client.reset(args.task, seed)
+                sent = _sent_bytes(args.count_veth)
                 record = client.run_trial(args.skill, seed, timeout=args.trial_timeout, on_feedback=cut)
                 _emit(event="trial", seed=seed, success=record.success, executive_success=record.executive_success,
-                      reason=record.reason, seconds=record.seconds, cut=bool(cut_at))
+                      reason=record.reason, seconds=record.seconds, cut=bool(cut_at),
+                      sent_bytes=_sent_bytes(args.count_veth) - sent)
             except CliError as error:  # NodeGone included: the named cause
                 after = time.monotonic() - cut_at[0] if cut_at else None
                 _emit(event="failure", seed=seed, error=str(error), node=getattr(error, "node", ""), after=after)
@@ -311,6 +323,7 @@ def client_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seeds", type=int, nargs="+", required=True)
     parser.add_argument("--cut-link", default="", help="veth to take down during the first trial")
     parser.add_argument("--cut-at", default="sample", help="the stage during which it goes down")
+    parser.add_argument("--count-veth", default="", help="veth whose sent bytes each trial record carries")
     parser.add_argument("--watch", nargs="*", help="cells whose bridges' goals and heartbeats to record")
     parser.add_argument("--graph-wait", type=float, default=120.0)
     parser.add_argument("--trial-timeout", type=float, default=300.0)
@@ -357,11 +370,19 @@ def traffic(rig: TwoHosts, seconds: float) -> float:
 
 
 def trials(rig: TwoHosts, name: str, task: str, seeds: list[int]) -> dict:
+    """The trials' success, and what crossed the link robot -> compute box during them (per trial and per s of
+    trial: the camera frames, the stream or only those detected in)."""
+    _, sent = rig.counters()
     records, _ = run_in(rig, client_command("cell", name, seeds, task=task, graph_wait=300),
                         timeout=len(seeds) * 400 + 300)
+    _, sent_after = rig.counters()
     done = [r for r in records if r["event"] in ("trial", "failure")]
+    seconds = sum(r.get("seconds", 0.0) for r in done)
+    mb = (sent_after - sent) / MB  # includes the client's start-up (discovery) and the resets between trials
     return {"trials": len(done), "successes": sum(bool(r.get("success")) for r in done),
-            "failures": {r["seed"]: r.get("reason") or r.get("error") for r in done if not r.get("success")}}
+            "failures": {r["seed"]: r.get("reason") or r.get("error") for r in done if not r.get("success")},
+            "trial_seconds": seconds, "robot_to_compute_mb_per_trial": mb / max(len(done), 1),
+            "robot_to_compute_mb_per_trial_second": mb / seconds if seconds else None}
 
 
 def link_loss(rig: TwoHosts, name: str, task: str, seed: int) -> list[dict]:
@@ -374,25 +395,27 @@ def link_loss(rig: TwoHosts, name: str, task: str, seed: int) -> list[dict]:
 
 def measure(args: argparse.Namespace, rig: TwoHosts) -> dict:
     """Trials at the trial camera rate (`kalm run`'s), the link loss, then the traffic at `--traffic-rate` (the
-    bridge started again at that rate)."""
+    bridge started again at that rate) with no trial running."""
     from kalm_cell.run_cli import TRIAL_CAMERA_RATE, skill_identity
 
     name, task = skill_identity(args.skill_dir, None)
     compute = rig.robot if args.one_host else rig.compute
-    robot = robot_pc("cell", TRIAL_CAMERA_RATE)
+    send_frames = not args.stream
+    robot = robot_pc("cell", TRIAL_CAMERA_RATE, send_frames=send_frames)
     bridge = rig.start(rig.robot, robot.pop("sim_bridge"))
     for cmd in robot.values():
         rig.start(rig.robot, cmd)
-    for cmd in compute_box("cell", args.skill_dir.resolve()).values():
+    for cmd in compute_box("cell", args.skill_dir.resolve(), camera_subscription=args.stream).values():
         rig.start(compute, cmd)
     seeds = list(range(args.first_seed, args.first_seed + args.trials))
     figures = {"skill": str(args.skill_dir), "task": task, "hosts": 1 if args.one_host else 2,
-               **trials(rig, name, task, seeds)}
+               "frames": "stream" if args.stream else "sent with each detect request",
+               "trial_camera_rate_hz": TRIAL_CAMERA_RATE, **trials(rig, name, task, seeds)}
     if args.one_host:
         return figures
     figures["link_loss"] = link_loss(rig, name, task, seeds[-1] + 1)
     stop(bridge)
-    rig.start(rig.robot, robot_pc("cell", args.traffic_rate)["sim_bridge"])
+    rig.start(rig.robot, robot_pc("cell", args.traffic_rate, send_frames=send_frames)["sim_bridge"])
     time.sleep(args.traffic_seconds)  # the bridge's start-up, perception matching it again
     figures["traffic_rate_hz"] = args.traffic_rate
     figures["camera_mb_per_s"] = traffic(rig, args.traffic_seconds)
@@ -412,6 +435,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--traffic-seconds", type=float, default=20.0)
     parser.add_argument("--traffic-rate", type=float, default=30.0,
                         help="Hz of the sim camera's 640x480 RGBD frames while the traffic is measured")
+    parser.add_argument("--stream", action="store_true",
+                        help="perception reads the camera stream across the link (camera_subscription:=true, "
+                             "send_frames:=false) instead of the frames the executive sends with its requests")
     parser.add_argument("--one-host", action="store_true",
                         help="both hosts' nodes in one namespace (the same trials over loopback: the baseline)")
     parser.add_argument("--domain", type=int, default=42,

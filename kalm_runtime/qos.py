@@ -1,4 +1,4 @@
-"""QoS of the camera streams and of static transforms, shared by every node that publishes or reads them.
+"""QoS of the camera streams, static transforms and latched topics, shared by every node that uses them.
 
 realsense2_camera publishes images and camera_info with SYSTEM_DEFAULT QoS, which Fast DDS makes reliable. A
 best-effort reader of 640x480 frames (0.6-0.9 MB, sent in many fragments) loses most of them: 9.6 of 30 frames
@@ -28,3 +28,5 @@ STATIC_TF_PUBLISHER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, relia
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL)
 STATIC_TF_LISTENER = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# One latched message (markers, camera pose, skill status): a late reader gets the last one.
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)

@@ -2,11 +2,16 @@
 
 Per trial: ask the perception node for keypoints in its latest frame, the policy node for candidates, the planner
 for the first feasible one (with the latest joint state, and the depth image the keypoints were found in as the
-collision scene: perception returns it, so this node reads no camera topic), then the bridge's
+collision scene: perception returns it, so this node needs no camera topic), then the bridge's
 ExecuteTrajectory for the approach and the skill. Feedback per stage; cancel stops motion at once; every stage has
 a time limit; the result says which stage failed and why, and a wait on a node that leaves the graph ends at once
 naming it (kalm_cell.graph_watch). Anything the callback raises aborts the goal naming it. Publishes
 kalm/executive/markers (keypoints, candidates, chosen).
+
+`send_frames:=true` (a robot PC whose perception runs on another machine): this node reads the camera itself
+(kalm_runtime.camera_feed, with perception's camera parameters) and sends the frame to detect in with the request,
+so that one frame per trial crosses the link instead of the camera's stream (perception with
+`camera_subscription:=false`).
 
 Stopping (SIGINT/SIGTERM): `destroy_node` first ends the running goal (every wait here watches `stopping`): a
 callback still blocked in a wait keeps the process alive after `run_node` returns, as rclpy's executor threads are
@@ -24,7 +29,6 @@ from geometry_msgs.msg import Point
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -40,10 +44,13 @@ from kalm_msgs_py.kalm_types import (
     msg_to_candidates,
     msg_to_keypoint_set,
 )
+from kalm_msgs_py.poses import matrix_to_pose
 from kalm_msgs_py.trajectory import JointTrajectoryData, data_to_joint_trajectory, joint_trajectory_to_data
 from kalm_runtime import graph_names
 from kalm_runtime.action_client import ActionClient
+from kalm_runtime.camera_feed import CameraFeed
 from kalm_runtime.node_runtime import declare, run_node, sensor_node
+from kalm_runtime.qos import LATCHED
 from kalm_runtime.service_call import call_with_resend
 
 POLL = 0.01
@@ -51,7 +58,6 @@ POLL = 0.01
 RESEND_FRACTION = 0.5
 BRIDGE_ANSWER_WAIT = 5.0  # s for the bridge to accept or reject a trajectory goal
 STOP_WAIT = 3.0  # s destroy_node gives the running goal to end (its waits poll `stopping` every POLL)
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 class RosBackends:
@@ -102,12 +108,26 @@ class RosBackends:
         return response
 
     def detect(self, skill: str, timeout: float) -> KeypointSet:
-        response = self._call(Stage.DETECT, "perception", self.node.detect_client,
-                              DetectKeypoints.Request(skill=skill, use_latest=True), timeout)
+        response = self._call(Stage.DETECT, "perception", self.node.detect_client, self._detect_request(skill),
+                              timeout)
         self.detection = response
         keypoints = msg_to_keypoint_set(response.keypoints)
         self.node.show(keypoints=keypoints)
         return keypoints
+
+    def _detect_request(self, skill: str) -> DetectKeypoints.Request:
+        """Detect in perception's latest frame, or (send_frames) in this node's latest, sent with the request."""
+        if self.node.camera is None:
+            return DetectKeypoints.Request(skill=skill, use_latest=True)
+        try:
+            frame = self.node.camera.latest(stop=self.cancelled)
+        except LookupError as exc:
+            raise StageFailed(Stage.DETECT, f"camera (send_frames): {exc}") from None
+        if self.cancelled():
+            raise self._interrupted(Stage.DETECT)
+        return DetectKeypoints.Request(skill=skill, use_latest=False, color=frame.color, depth=frame.depth,
+                                       camera_info=frame.camera_info,
+                                       camera_pose=matrix_to_pose(frame.pose, "camera pose"))
 
     def sample(self, keypoints: KeypointSet, count: int, seed: int, timeout: float) -> list[TrajectoryCandidate]:
         request = SampleTrajectories.Request(keypoints=keypoint_set_to_msg(keypoints), num_samples=count, seed=seed)
@@ -184,7 +204,11 @@ class ExecutiveNode(Node):
         # before this node saw a service that was already up (the trial then failed although every node was
         # running). Nothing moves while waiting.
         self.service_wait = p("service_wait", 15.0, "s to wait for a service or the bridge's action to appear")
-        self.base_frame = p("base_frame", graph_names.BASE_FRAME, "robot base frame: of markers without a frame")
+        send_frames = p("send_frames", False, "read the camera here and send the frame to detect in with the "
+                                              "request (perception on another machine); false: perception's latest")
+        self.camera = CameraFeed(self) if send_frames else None
+        self.base_frame = self.camera.base_frame if self.camera else p(
+            "base_frame", graph_names.BASE_FRAME, "robot base frame: of markers without a frame")
         group = ReentrantCallbackGroup()
         self.detect_client = self.create_client(DetectKeypoints, p(
             "detect_service", graph_names.DETECT_KEYPOINTS, "perception service"), callback_group=group)

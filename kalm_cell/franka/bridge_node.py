@@ -32,7 +32,7 @@ from franka_msgs.action import ErrorRecovery, Grasp, Move
 from geometry_msgs.msg import Point, PoseStamped
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import JointState
 from tf2_msgs.msg import TFMessage
 from trajectory_msgs.msg import JointTrajectory
@@ -51,9 +51,8 @@ from kalm_planner.description import FrankaDescription, load_franka
 from kalm_runtime import graph_names
 from kalm_runtime.action_client import ActionClient
 from kalm_runtime.node_runtime import declare, run_node, sensor_node
-from kalm_runtime.qos import STATIC_TF_LISTENER, STATIC_TF_PUBLISHER
+from kalm_runtime.qos import LATCHED, STATIC_TF_LISTENER, STATIC_TF_PUBLISHER
 
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 CAMERA_TF_MODES = {"driver", "tree", "off"}
 DRIVER_TF_WARNING = 10.0  # s without the camera driver's chain on tf_static before the bridge says so
 

@@ -33,7 +33,7 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from tf2_msgs.msg import TFMessage
@@ -61,9 +61,8 @@ from kalm_msgs_py.trajectory import JointTrajectoryData
 from kalm_planner.description import FrankaDescription
 from kalm_runtime import graph_names
 from kalm_runtime.node_runtime import declare, run_node
-from kalm_runtime.qos import STATIC_TF_PUBLISHER, camera_qos
+from kalm_runtime.qos import LATCHED, STATIC_TF_PUBLISHER, camera_qos
 
-LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 BEST_EFFORT = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
 WRIST_PREFIX = graph_names.WRIST_CAMERA_PREFIX
 POLL = 0.005  # s between checks of a running trajectory

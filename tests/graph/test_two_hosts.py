@@ -5,9 +5,12 @@ one domain.
 
 As in tests/graph/test_trial_reasons.py, the stand-in perception and policy answer the trials (straight descents
 clear of the drawer: the skill runs to its end, the drawer stays shut), the real planner, executive and sim bridge
-do the rest; the real perception node runs beside them, its service renamed, so that the camera frames cross the
-link to a real reader. The trials go through `CellClient` from a client process inside the robot namespace
-(`python -m benchmarks.two_hosts client`). Figures over 20 trials with a real skill: benchmarks/two_hosts.py.
+do the rest; the real perception node runs beside them, its service renamed. cell_a is split as the launch files
+split a cell by default: its executive sends the frame to detect in with each request, perception reads no camera
+(the stand-in refuses a request without a frame); in cell_b the real perception node reads the camera stream
+across the link (`send_frames:=false`, `camera_subscription:=true`). The trials go through `CellClient` from a
+client process inside the robot namespace (`python -m benchmarks.two_hosts client`). Figures over 20 trials with
+a real skill: benchmarks/two_hosts.py.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -35,6 +39,9 @@ from tests.graph import netns
 pytestmark = pytest.mark.graph
 two_hosts = netns.two_hosts  # the rig fixture
 CELLS = ("cell_a", "cell_b")
+SENDS_FRAMES = {"cell_a": True, "cell_b": False}  # cell_a: only the frames detected in cross; cell_b: the stream
+CAMERA_RATE = 2.0  # Hz of each sim camera
+FRAME_MB = (640 * 480 * 3 + 640 * 480 * 2) / MB  # one 640x480 RGB + 16UC1 depth frame
 SKILL = "test-skill"  # the stand-ins' skill
 STANDINS = [sys.executable, "-m", "tests.kalm_cell.executive.standins"]
 DELAY = 1.5  # s each stand-in answer waits: the link is cut inside the policy's stage
@@ -47,16 +54,18 @@ COMPUTE_NODES = {"standin_perception", "standin_policy", "kalm_planner", "kalm_p
 
 def cell_processes(cell: str) -> tuple[dict[str, list[str]], dict[str, list[str]]]:
     """(robot PC, compute box) commands of one cell, from the two hosts' launch files."""
-    robot = robot_pc(cell, camera_rate=2.0)
+    sends = SENDS_FRAMES[cell]
+    robot = robot_pc(cell, camera_rate=CAMERA_RATE, send_frames=sends)
     robot["kalm_executive"] += EXECUTIVE
-    launched = compute_box(cell, skill_dir="")
+    launched = compute_box(cell, skill_dir="", camera_subscription=not sends)
     perception = launched["kalm_perception"]
     at = perception.index("skill_dir:=")
     perception = perception[:at - 1] + perception[at + 1:]  # no skill: it only reads the camera
     ns = ["-r", f"__ns:=/{cell}"]
     compute = {
         "kalm_perception": [*perception, "-r", "kalm/detect_keypoints:=kalm/detect_keypoints_unused"],
-        "standin_perception": [*STANDINS, "perception", "--ros-args", *ns, "-p", f"delay:={DELAY}"],
+        "standin_perception": [*STANDINS, "perception", "--ros-args", *ns, "-p", f"delay:={DELAY}",
+                               "-p", f"require_frame:={str(sends).lower()}"],
         "standin_policy": [*STANDINS, "policy", "--ros-args", *ns, "-p", f"delay:={DELAY}"],
         "kalm_planner": [*launched["kalm_planner"], "-p", "request_time_limit:=5.0"],
     }
@@ -114,20 +123,38 @@ def test_a_rig_left_by_a_killed_run_is_removed_and_a_live_ones_kept():
         ip("netns", "del", names[0], check=False)
 
 
-def test_a_trial_runs_across_the_hosts_and_its_traffic_crosses_the_veth(cells):
+def sent_mb(rig, seconds: float) -> float:
+    """MB robot -> compute box over `seconds` with no trial running: the camera streams that cross the link."""
+    _, sent = rig.counters()
+    time.sleep(seconds)
+    return (rig.counters()[1] - sent) / MB
+
+
+def test_a_trial_runs_across_the_hosts_and_only_its_frame_crosses_the_veth(cells):
     rig = cells
     received, sent = rig.counters()
-    records = client(rig, "cell_a", [3])
+    records = client(rig, "cell_a", [3], count_veth=rig.robot.veth)  # waits for both hosts' nodes
     received_after, sent_after = rig.counters()
     [trial] = events(records, "trial")
-    # what the same stand-in skill gives on one host (test_trial_reasons.py): it ran to its end, the drawer is shut
+    # what the same stand-in skill gives on one host (test_trial_reasons.py): it ran to its end, the drawer is shut;
+    # the stand-in answered, so the detect request carried a frame
     assert trial["executive_success"] and not trial["success"], trial
     assert trial["reason"].startswith("task not achieved: drawer opening "), trial
-    out, back = (sent_after - sent) / MB, (received_after - received) / MB
-    print(f"\nacross the veth during one trial ({trial['seconds']:.1f} s): robot -> compute {out:.1f} MB, "
-          f"compute -> robot {back:.2f} MB")
-    assert out > 1.0, f"{out:.3f} MB: the camera frames (2 Hz, two cells) did not cross the link"
-    assert back > 0.01, f"{back:.4f} MB: the answers did not cross the link"
+    idle_mb_per_s = sent_mb(rig, 6.0) / 6.0  # cell_b's stream (its perception reads across the link); cell_a: none
+    stream_mb_per_s = CAMERA_RATE * FRAME_MB
+    assert idle_mb_per_s > 0.5 * stream_mb_per_s, \
+        f"{idle_mb_per_s:.2f} MB/s: cell_b's camera stream ({stream_mb_per_s:.1f} MB/s) did not cross the link"
+    # during the trial, beside cell_b's stream (+- a frame of it): cell_a's frame detected in and the depth sent on
+    # to the planner (about 2.2 MB; that the frame crossed, the stand-in's answer shows); cell_a's stream would add
+    # stream_mb_per_s
+    extra = trial["sent_bytes"] / MB - idle_mb_per_s * trial["seconds"]
+    print(f"\nacross the veth during one cell_a trial ({trial['seconds']:.1f} s): robot -> compute "
+          f"{trial['sent_bytes'] / MB:.1f} MB ({extra:+.1f} MB beside cell_b's {idle_mb_per_s:.2f} MB/s stream; one "
+          f"frame is {FRAME_MB:.2f} MB); the client's whole life: robot -> compute {(sent_after - sent) / MB:.1f} MB, "
+          f"compute -> robot {(received_after - received) / MB:.2f} MB")
+    assert extra < 0.5 * stream_mb_per_s * trial["seconds"], \
+        f"{extra:.1f} MB beside cell_b's stream: cell_a's camera stream crossed the link"
+    assert (received_after - received) / MB > 0.01, "the answers did not cross the link"
 
 
 def test_link_loss_mid_trial_is_named_fast_and_the_next_trial_runs(cells):
@@ -175,5 +202,6 @@ def test_two_cells_run_at_once_without_cross_talk(cells):
         assert beats and beats <= goals, f"{cell}: its executive's goals did not all reach its bridge: {report}"
         assert not beats & set(report["goals"][other]), f"a goal of {cell}'s executive reached {other}'s bridge"
         readers, writers = report["camera_readers"][cell], report["camera_writers"][cell]
-        assert readers == [f"/{cell}/kalm_perception_sensors"], f"{cell}'s camera readers: {readers}; {report}"
+        reader = "kalm_executive_sensors" if SENDS_FRAMES[cell] else "kalm_perception_sensors"
+        assert readers == [f"/{cell}/{reader}"], f"{cell}'s camera readers: {readers}; {report}"
         assert writers and all(w.startswith(f"/{cell}/sim_bridge") for w in writers), writers

@@ -101,6 +101,26 @@ def test_detection_service_markers_and_errors(ros, skill_dir):
         stop(process)
 
 
+def test_without_a_camera_subscription_only_requests_with_their_frame_are_answered(ros, skill_dir):
+    """camera_subscription:=false (a compute box: the robot PC's executive sends the frames): no camera topic is
+    read, a use_latest request is refused naming why, a request with its frame is detected in."""
+    directory, keypoints = skill_dir
+    pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
+    publishers = CameraPublishers(ros, request_for(pose, camera))
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "camera_subscription:=false")
+    try:
+        latest = ros.call(DetectKeypoints, "/kalm/detect_keypoints", DetectKeypoints.Request(use_latest=True), 60,
+                          appear_timeout=30)
+        assert not latest.success and "this node reads no camera (camera_subscription is false)" in latest.message
+        # its service is up, so are its subscriptions had it made any (they come first)
+        assert not any(p.get_subscription_count() for p in publishers.images.values())
+        response = ros.call(DetectKeypoints, "/kalm/detect_keypoints", request_for(pose, camera), 60)
+        assert response.success, response.message
+        assert_found_near(response, transform_points(pose, keypoints))
+    finally:
+        stop(process)
+
+
 def assert_found_near(response, truth: np.ndarray) -> None:
     """At least 3 keypoints found, each within 1.5 cm of the truth."""
     found = [k for k in response.keypoints.keypoints if k.found]

@@ -2,7 +2,9 @@
 
 perception: serves kalm/detect_keypoints with four fixed keypoints of skill `test-skill` around (0.5, 0, 0.2) in
 `base`;
-`~/bad_scene` (SetBool) makes its answers carry a depth frame whose size disagrees with its camera_info.
+`~/bad_scene` (SetBool) makes its answers carry a depth frame whose size disagrees with its camera_info; with
+`require_frame:=true` it refuses a request that carries no frame (`use_latest`), as a perception node that reads no
+camera does.
 policy: serves kalm/sample_trajectories with straight descents onto the keypoint centroid, tool pointing down;
 `~/reachable` (SetBool) switches to candidates 3 m away that no Franka can reach.
 Both take a parameter `delay` (s before each answer, default 0), so a test can catch a trial inside their stage;
@@ -58,6 +60,7 @@ class StandInPerception(Delayed):
     def __init__(self) -> None:
         super().__init__("standin_perception")
         self.bad_scene = False
+        self.require_frame = declare(self, "require_frame", False, "refuse requests that carry no frame")
         self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect, callback_group=self.group)
         self.create_service(SetBool, "~/bad_scene", self._set_bad_scene, callback_group=self.group)
 
@@ -68,6 +71,9 @@ class StandInPerception(Delayed):
 
     def _detect(self, request, response):
         self.wait()
+        if self.require_frame and (request.use_latest or not len(request.color.data) or not len(request.depth.data)):
+            response.success, response.message = False, "no frame in the request (this node reads no camera)"
+            return response
         offsets = np.array([[0.03, 0, 0], [-0.03, 0, 0], [0, 0.03, 0], [0, -0.03, 0]])
         keypoints = KeypointSet(SKILL, [Keypoint(i, CENTRE + o, score=0.9) for i, o in enumerate(offsets)],
                                 frame_id=graph_names.BASE_FRAME)

@@ -10,3 +10,10 @@
     motion_margin: 10.0            # s beyond a trajectory's own duration before motion is stopped
     planning_time_limit: 0.0       # s per candidate; 0 = the planner's default
     service_wait: 15.0             # s to wait for the other nodes' services to appear (apart from the stage limits)
+    send_frames: false             # true: read the camera here and send the frame to detect in with the request
+    # with send_frames, the camera as perception reads it (perception.yaml's keys: color_topic, depth_topic,
+    # camera_info_topic, camera_frame, camera_pose, sync_slop, frame_wait, image_reliability)
+    color_topic: "camera/camera/color/image_raw"
+    depth_topic: "camera/camera/aligned_depth_to_color/image_raw"
+    camera_info_topic: "camera/camera/color/camera_info"
+    camera_frame: "camera_color_optical_frame"

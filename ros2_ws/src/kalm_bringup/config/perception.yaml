@@ -14,6 +14,7 @@
     camera_frame: "camera_color_optical_frame"  # its pose: base_frame -> it on tf_static, else camera_pose_topic
     sync_slop: 0.05                   # s between colour and depth stamps
     frame_wait: 10.0                  # s a detection waits for the camera's first frames and its pose
+    camera_subscription: true         # false: read no camera; every request carries its frame (send_frames)
     vlm: "offline"                    # or openai:<model>: ask the VLM where the task object is in each view
     base_url: ""                      # OpenAI-compatible endpoint (empty: $OPENAI_BASE_URL); key in $OPENAI_API_KEY
     yaw_margin: 45.0                  # deg the object may turn beyond its yaws in the demos (negative: any yaw)

@@ -7,6 +7,7 @@ launch:
 - arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train), as this PC sees it"}
 - arg: {name: skills_root, default: "skills", description: "where distilled skills go when a goal gives no output_dir"}
 - arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
+- arg: {name: camera_subscription, default: "false", description: "false = perception reads no camera: the robot PC's executive sends each frame to detect in (its send_frames:=true); true = perception reads the camera stream across the link"}
 - node:
     pkg: kalm_bringup
     exec: kalm_perception
@@ -16,6 +17,7 @@ launch:
     - {from: "$(find-pkg-share kalm_bringup)/config/perception.yaml"}
     - {name: skill_dir, value: "$(var skill_dir)"}
     - {name: base_frame, value: "$(var base_frame)"}
+    - {name: camera_subscription, value: "$(var camera_subscription)"}
     on_exit: shutdown
 - node:
     pkg: kalm_bringup

@@ -4,6 +4,7 @@ launch:
 - arg: {name: namespace, default: "", description: "cell namespace: every node and name of the cell under it; empty = none"}
 - arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
+- arg: {name: send_frames, default: "false", description: "true = the executive sends the frame to detect in with each request (perception reads no camera)"}
 - node:
     pkg: kalm_bringup
     exec: kalm_executive
@@ -13,4 +14,5 @@ launch:
     - {from: "$(find-pkg-share kalm_bringup)/config/executive.yaml"}
     - {name: base_frame, value: "$(var base_frame)"}
     - {name: detect_timeout, value: "$(var detect_timeout)"}
+    - {name: send_frames, value: "$(var send_frames)"}
     on_exit: shutdown

@@ -10,6 +10,7 @@ launch:
 - arg: {name: camera_calibration_file, default: "", description: "hand-eye calibration YAML"}
 - arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
+- arg: {name: send_frames, default: "true", description: "true = only the frame each detection uses crosses the link (the compute box's perception: camera_subscription false); false = the camera stream does"}
 - node:
     pkg: kalm_bringup
     exec: kalm_franka_bridge
@@ -26,3 +27,4 @@ launch:
     - {name: namespace, value: "$(var namespace)"}
     - {name: base_frame, value: "$(var base_frame)"}
     - {name: detect_timeout, value: "$(var detect_timeout)"}
+    - {name: send_frames, value: "$(var send_frames)"}

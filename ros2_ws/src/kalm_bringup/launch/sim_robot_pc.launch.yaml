@@ -7,6 +7,7 @@ launch:
 - arg: {name: seed, default: "0", description: "scene seed at start-up"}
 - arg: {name: camera_rate, default: "30.0", description: "Hz (simulation time) of the scene camera's RGBD frames"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
+- arg: {name: send_frames, default: "true", description: "true = only the frame each detection uses crosses the link (the compute box's perception: camera_subscription false); false = the camera stream does"}
 - node:
     pkg: kalm_bringup
     exec: kalm_sim_bridge
@@ -24,3 +25,4 @@ launch:
     - {name: namespace, value: "$(var namespace)"}
     - {name: base_frame, value: "base"}
     - {name: detect_timeout, value: "$(var detect_timeout)"}
+    - {name: send_frames, value: "$(var send_frames)"}
