@@ -51,6 +51,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, help="report folder (default runs/<timestamp>-<task>)")
     parser.add_argument("--camera-distance", type=float, nargs=2, default=(1.5, 2.0), metavar=("MIN", "MAX"),
                         help="scene camera distance range in m (default 1.5 2.0, the paper's)")
+    parser.add_argument("--camera-rate", type=_positive_rate, default=TRIAL_CAMERA_RATE, metavar="HZ",
+                        help=f"Hz of the launched sim camera's 640x480 RGBD frames (default {TRIAL_CAMERA_RATE:g}; "
+                             "30 is a RealSense's)")
+
+
+def _positive_rate(text: str) -> float:
+    rate = float(text)
+    if not rate > 0:
+        raise argparse.ArgumentTypeError(f"{text}: a camera rate must be > 0 Hz")
+    return rate
 
 
 def skill_identity(skill_dir: Path, task: str | None) -> tuple[str, str]:
@@ -93,17 +103,18 @@ def task_in_name(name: str) -> str | None:
 
 @contextmanager
 def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
-              camera_distance: tuple[float, float] = (1.5, 2.0), namespace: str = ""):
+              camera_distance: tuple[float, float] = (1.5, 2.0), namespace: str = "",
+              camera_rate: float = TRIAL_CAMERA_RATE):
     """The sim cell graph as a `kalm launch` child process, stopped with SIGINT on exit.
 
-    The simulator runs in real time, as the arm would, with the camera at TRIAL_CAMERA_RATE: run as fast as
-    possible, it renders without pause and takes a core from the nodes that are deciding.
+    The simulator runs in real time, as the arm would, with the camera at `camera_rate` (TRIAL_CAMERA_RATE by
+    default): run as fast as possible, it renders without pause and takes a core from the nodes that are deciding.
     """
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with open(log_path, "w") as log:
         process = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup",
                                     "sim_cell.launch.yaml", f"skill_dir:={skill_dir.resolve()}", f"task:={task}",
-                                    f"seed:={first_seed}", "real_time:=true", f"camera_rate:={TRIAL_CAMERA_RATE}",
+                                    f"seed:={first_seed}", "real_time:=true", f"camera_rate:={camera_rate}",
                                     f"camera_distance:=[{camera_distance[0]}, {camera_distance[1]}]",
                                     f"namespace:={namespace}"],
                                    stdout=log, stderr=subprocess.STDOUT)
@@ -120,7 +131,7 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
 
 def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: int, dry_run: bool,
                out: Path, launch: bool = True, camera_distance: tuple[float, float] = (1.5, 2.0),
-               namespace: str = "") -> Path:
+               namespace: str = "", camera_rate: float = TRIAL_CAMERA_RATE) -> Path:
     from kalm_cell.cell_client import CellClient, NodeGone, marker_views
     from kalm_cell.report import write_run_report
 
@@ -134,7 +145,8 @@ def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: 
     with CellClient(namespace=namespace) as cell, ExitStack() as stack:
         if launch and running_cell_to_use(cell, skill_dir, namespace):
             launch = False
-        process = stack.enter_context(sim_graph(skill_dir, task, graph_log, first_seed, camera_distance, namespace)
+        process = stack.enter_context(sim_graph(skill_dir, task, graph_log, first_seed, camera_distance, namespace,
+                                                camera_rate)
                                       if launch else _nothing())
         start = f"`kalm launch kalm_bringup sim_cell.launch.yaml skill_dir:={skill_dir}" + \
             (f" namespace:={namespace}`" if namespace else "`")
@@ -294,5 +306,6 @@ def run(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out}: exists and is not a directory")
     run_trials(args.skill_dir, task, skill, args.trials, args.first_seed, args.dry_run, out,
-               launch=not args.no_launch, camera_distance=tuple(args.camera_distance), namespace=args.namespace)
+               launch=not args.no_launch, camera_distance=tuple(args.camera_distance), namespace=args.namespace,
+               camera_rate=args.camera_rate)
     return 0
