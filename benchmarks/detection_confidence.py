@@ -9,6 +9,9 @@ part after '-' names the condition). A view's set error is the median error of i
 candidate thresholds at which every tuning condition has at most `--max-wrong` confident wrong views (set > 5 cm,
 confidence at or above it); the table gives, per held-out condition at that threshold, the confident wrong
 views and the views answered among those the unrefused detector got right (set < 2 cm). Prints markdown.
+
+`--threshold T` reports the views at T instead (e.g. the detector's committed `ConfidenceConfig.min_confidence`)
+and calibrates nothing: held-out views alone, `--tune` optional (where given, its table is printed at T too).
 """
 
 from __future__ import annotations
@@ -91,15 +94,24 @@ def plot(views: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]], threshold:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tune", type=Path, nargs="+", required=True)
+    parser.add_argument("--tune", type=Path, nargs="+", default=[])
     parser.add_argument("--held-out", type=Path, nargs="+", required=True)
     parser.add_argument("--max-wrong", type=float, default=0.01, help="share of views per condition")
+    parser.add_argument("--threshold", type=float, help="report at this threshold instead of calibrating one")
     parser.add_argument("--plot", type=Path)
     args = parser.parse_args(argv)
+    if args.threshold is None and not args.tune:
+        parser.error("--tune is required unless --threshold is given")
     tune, held = load(args.tune), load(args.held_out)
-    threshold = calibrate(tune, args.max_wrong)
-    print(f"threshold calibrated on the tuning views: {threshold:.2f}\n\ntuning views:\n{table(tune, threshold)}"
-          f"\n\nheld-out views:\n{table(held, threshold)}")
+    if args.threshold is None:
+        threshold = calibrate(tune, args.max_wrong)
+        print(f"threshold calibrated on the tuning views: {threshold:.2f}")
+    else:
+        threshold = args.threshold
+        print(f"threshold given: {threshold:.2f} (nothing calibrated)")
+    if tune:
+        print(f"\ntuning views:\n{table(tune, threshold)}")
+    print(f"\nheld-out views:\n{table(held, threshold)}")
     if args.plot:
         plot(held, threshold, args.plot)
         print(f"\nplot of the held-out views: {args.plot}")

@@ -10,7 +10,9 @@ object, so its arm's end pose does not fit the turned object; the last frame is 
 recording's last frame shows it). Distillation runs with the offline backends (`Distiller`, what `kalm distill`
 runs); the keypoints' true bodies come from the seed demo's segmentation render and the object and its moving
 part from the model (`benchmarks.metaworld_bodies`: no per-task table). Reported per task: success, candidates
-verified per round, seconds, the share of keypoints on the moving part and on the object, outlier demos.
+verified per round, seconds, the share of keypoints on the moving part and on the object, outlier demos, and the
+run-time search windows the skill records (`position_window_m`: the position window's radius; `yaw_window_deg`:
+the yaw window's half width, None where every yaw is open). `--max-outliers 0` flags no demo (to compare).
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from benchmarks.perception_accuracy import make_demos
 from benchmarks.perception_metaworld import MetaWorldScenes, ground_truth_local
 from kalm_perception.distill import DistillationError, DistillConfig, Distiller, contact_cue, seed_order
 from kalm_perception.proposal import Demo, OfflineProposer
+from kalm_perception.registration.config import RegistrationConfig
+from kalm_perception.registration.yaw import position_window, yaw_window
 from kalm_perception.segmentation import OfflineSegmenter
 from kalm_perception.skill import write_report
 
@@ -81,7 +85,8 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
             demos = with_last_frames(scenes, demos, rendered, bodies)
         contacts = [contact_cue(d) for d in demos]
         start = time.perf_counter()
-        distiller = Distiller(OfflineProposer(), OfflineSegmenter(), DistillConfig(max_rounds=args.rounds),
+        distiller = Distiller(OfflineProposer(), OfflineSegmenter(), DistillConfig(max_rounds=args.rounds,
+                                                                                 max_outliers=args.max_outliers),
                               progress=lambda stage, value, detail: print(
                                   f"  [{time.perf_counter() - start:6.1f} s] {stage} {value:.0%} {detail}",
                                   file=sys.stderr) if args.verbose else None)
@@ -99,10 +104,20 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
                 "choices": [r.choice.rationale if r.choice else r.failure for r in result.rounds]}
         if result.success:
             true_bodies, _ = ground_truth_local(rendered[result.demo_order[0]], result.keypoint_pixels)
-            row |= keypoint_shares(true_bodies, bodies) | {"message": result.message}
+            row |= keypoint_shares(true_bodies, bodies) | {"message": result.message} | search_windows(result)
         return row
     finally:
         scenes.close()
+
+
+def search_windows(result) -> dict:
+    """The run-time windows a skill distilled to `result` gives detection (`KeypointDetector`'s, at the default
+    margins): the position window's radius (m) and the yaw window's half width (deg); None where there is none."""
+    windows = RegistrationConfig().windows
+    near = position_window(result.demo_positions, windows.position_margin)
+    turn = yaw_window(result.demo_yaws_deg, windows.yaw_margin_deg)
+    return {"position_window_m": None if near is None else round(near[1], 3),
+            "yaw_window_deg": None if turn is None else round(float(np.degrees(turn.half_width)), 1)}
 
 
 def table(rows: list[dict]) -> str:
@@ -126,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--height", type=int, default=240)
     parser.add_argument("--yaw", type=float, default=45.0, help="object yaw range +- (deg)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-outliers", type=float, default=DistillConfig().max_outliers,
+                        help="share of the verifying demos that may be set aside as outliers (0: none)")
     parser.add_argument("--no-motion", action="store_true", help="demos without their last frame")
     parser.add_argument("--verbose", action="store_true")
     parser.add_argument("--out", type=Path)

@@ -48,6 +48,16 @@ class Scene:
     object_origin: np.ndarray
 
 
+class RejectedLayout(RuntimeError):
+    """The env's reset rejects the object layout it was given (`MetaWorldScenes.set_object`)."""
+
+
+# Draws of the frozen layout in one reset before it counts as rejected: Meta-World's resets that reject a layout
+# (box-close: lid and box nearer than 0.25 m; pick-place, push, reach, ...) redraw it in a loop, which with the
+# layout frozen would never end.
+MAX_LAYOUT_DRAWS = 50
+
+
 class MetaWorldScenes:
     def __init__(self, task: str, width: int = 320, height: int = 240, max_occlusion: float = 0.3) -> None:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
@@ -59,6 +69,17 @@ class MetaWorldScenes:
         env._freeze_rand_vec = False
         env.reset()
         self.env = env
+        self._layout_draws = 0
+        inner, draw = env.unwrapped, env.unwrapped._get_state_rand_vec
+
+        def guarded_draw():
+            if inner._freeze_rand_vec:  # a drawn layout would be redrawn
+                self._layout_draws += 1
+                if self._layout_draws > MAX_LAYOUT_DRAWS:
+                    raise RejectedLayout(f"{task}'s reset rejects the layout {np.round(inner._last_rand_vec, 3)}")
+            return draw()
+
+        inner._get_state_rand_vec = guarded_draw
         self.model, self.data = env.unwrapped.model, env.unwrapped.data
         self.root = self.model.body(OBJECT_ROOTS[task]).id
         self.object_bodies = {b for b in range(self.model.nbody) if self._in_subtree(b, self.root)}
@@ -143,9 +164,12 @@ class MetaWorldScenes:
                            distance=float(rng.uniform(*self.distance_range)))
 
     def set_object(self, params: SceneParams) -> None:
+        """The object at `params`' layout and yaw; RejectedLayout where the env's reset rejects the layout (it
+        would redraw a frozen layout for ever: `MAX_LAYOUT_DRAWS`)."""
         self.env._last_rand_vec = np.asarray(params.object_xy, dtype=float)
         self.env._freeze_rand_vec = True
         self.model.body_quat[self.root] = self.base_quat
+        self._layout_draws = 0
         self.env.reset()
         quat = np.zeros(4)
         mujoco.mju_axisAngle2Quat(quat, np.array([0.0, 0.0, 1.0]), params.yaw)
@@ -158,8 +182,12 @@ class MetaWorldScenes:
         return self.data.xpos[self.root].copy()
 
     def render(self, params: SceneParams) -> Scene | None:
-        """Render one scene, or None when the arm hides too much of the object or it is out of view."""
-        self.set_object(params)
+        """Render one scene, or None when the arm hides too much of the object, it is out of view, or the env
+        rejects the layout (`RejectedLayout`)."""
+        try:
+            self.set_object(params)
+        except RejectedLayout:
+            return None
         centre = self.object_centre() + np.array([0.0, 0.0, 0.08])
         camera = mujoco.MjvCamera()
         camera.type = mujoco.mjtCamera.mjCAMERA_FREE

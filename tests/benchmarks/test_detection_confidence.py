@@ -39,3 +39,18 @@ def test_the_threshold_is_the_lowest_that_keeps_every_tuning_condition_under_its
     assert counts(errors, confidence, 0.65) == (0, 4, 2, 3)
     assert calibrate({"a": (errors, confidence)}, 0.0) == 0.65
     assert calibrate({"a": (errors, confidence)}, 0.25) == 0.0
+
+
+def test_a_given_threshold_reports_the_held_out_views_at_it_without_tuning_views(tmp_path, capsys):
+    import json
+
+    from benchmarks.detection_confidence import main
+
+    view = {"errors": [0.001, 0.001], "refusal": ""}
+    rows = [view | {"raw_set_error": 0.001, "confidence": 0.9}, view | {"raw_set_error": 0.2, "confidence": 0.8},
+            view | {"raw_set_error": 0.2, "confidence": 0.5}, view | {"raw_set_error": None, "confidence": None}]
+    (tmp_path / "held-far.json").write_text(json.dumps(rows))
+    assert main(["--held-out", str(tmp_path / "held-far.json"), "--threshold", "0.75"]) == 0
+    printed = capsys.readouterr().out
+    assert "threshold given: 0.75" in printed and "tuning views" not in printed
+    assert "| far | 4 | 1 (25%) | 1/1 (100%) | 2 |" in printed

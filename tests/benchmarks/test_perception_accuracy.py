@@ -44,3 +44,24 @@ def test_errors_are_judged_at_the_one_turn_that_fits_the_view_best():
     assert np.count_nonzero(np.array(errors_of(matches(mixed), truths)) > 0.05) == 2
     missing = [SimpleNamespace(found=False, position=None)] + matches(truth[1:])
     assert np.isnan(errors_of(missing, truths)[0]) and np.allclose(errors_of(missing, truths)[1:], 0.0)
+
+
+def test_a_layout_the_envs_reset_rejects_is_no_scene_rather_than_a_hang():
+    """box-close's reset redraws its layout until lid and box stand 0.25 m apart; with the layout frozen it would
+    loop for ever. Such a layout renders as no scene (a new one is drawn), and an accepted one still renders."""
+    from benchmarks.perception_metaworld import RejectedLayout, SceneParams
+
+    scenes = MetaWorldScenes("box-close-v3", 64, 48)
+    try:
+        space = scenes.env._random_reset_space
+        rejected = np.concatenate([space.low[:3], space.low[:2], space.high[5:]])  # box on the lid
+        params = SceneParams(rejected, 0.0, 45.0, 0.0, 1.7)
+        with pytest.raises(RejectedLayout):
+            scenes.set_object(params)
+        assert scenes.render(params) is None
+        accepted = np.concatenate([space.low[:3], space.high[3:]])
+        assert np.linalg.norm(accepted[:2] - accepted[3:5]) >= 0.25
+        scenes.set_object(SceneParams(accepted, 0.0, 45.0, 0.0, 1.7))
+        assert np.allclose(scenes.data.body("boxbody").xpos[:2], accepted[3:5], atol=1e-6)
+    finally:
+        scenes.close()
