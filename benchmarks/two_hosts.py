@@ -27,6 +27,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -214,10 +215,13 @@ def _uuid(message) -> str:
     return bytes(message.uuid).hex() if hasattr(message, "uuid") else bytes(message.goal_id.uuid).hex()
 
 
+TERMINAL = {4: "succeeded", 5: "canceled", 6: "aborted"}  # action_msgs/GoalStatus
+
+
 class GoalWatch:
     """Who drives which bridge and who reads which camera, as the graph shows it: the goal ids each cell's bridge
-    reports (its action status), the goal ids of the heartbeats sent to it and the nodes that send them, and the
-    nodes on each end of each cell's colour and depth topics."""
+    reports (its action status) and when each ended how, the goal ids of the heartbeats sent to it and the nodes
+    that send them, and the nodes on each end of each cell's colour and depth topics."""
 
     def __init__(self, node, namespaces: list[str]) -> None:
         from action_msgs.msg import GoalStatusArray
@@ -228,27 +232,40 @@ class GoalWatch:
 
         self.node = node
         self.goals: dict[str, set[str]] = {ns: set() for ns in namespaces}
+        self.ended: dict[str, dict[str, tuple[str, float]]] = {ns: {} for ns in namespaces}  # id: (how, monotonic)
         self.heartbeats: dict[str, set[str]] = {ns: set() for ns in namespaces}
         self.beats = {ns: heartbeat_topic(f"/{ns}/{graph_names.EXECUTE_TRAJECTORY}") for ns in namespaces}
         self.cameras = {ns: [f"/{ns}/{graph_names.COLOR_IMAGE}", f"/{ns}/{graph_names.ALIGNED_DEPTH}"]
                         for ns in namespaces}
         for ns in namespaces:
             node.create_subscription(GoalStatusArray, f"/{ns}/{graph_names.EXECUTE_TRAJECTORY}/_action/status",
-                                     lambda m, ns=ns: self.goals[ns].update(_uuid(s.goal_info) for s in m.status_list),
-                                     10)
+                                     lambda m, ns=ns: self._on_status(ns, m), 10)
             node.create_subscription(UUID, self.beats[ns], lambda m, ns=ns: self.heartbeats[ns].add(_uuid(m)),
                                      HEARTBEAT_QOS)
+
+    def _on_status(self, ns: str, message) -> None:
+        for status in message.status_list:
+            goal = _uuid(status.goal_info)
+            self.goals[ns].add(goal)
+            if status.status in TERMINAL and goal not in self.ended[ns]:
+                self.ended[ns][goal] = TERMINAL[status.status], time.monotonic()
+
+    def ended_since(self, ns: str, since: float) -> list[tuple[str, float]]:
+        """(how, seconds after `since`) of the goals of `ns`'s bridge that ended after `since` (monotonic)."""
+        return sorted(((how, at - since) for how, at in self.ended[ns].values() if at > since), key=lambda e: e[1])
 
     def _nodes(self, infos) -> list[str]:
         return sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos})
 
     def report(self, discovery: float = 30.0) -> dict:
-        """What the graph shows, once every cell's camera has a reader (a fresh client may still be discovering the
-        other host's endpoints when its trial ends: discovery is not what this reports on)."""
+        """What the graph shows, once every cell's camera has a reader or after `discovery` s (a fresh client may
+        still be discovering the other host's endpoints when its trial ends: discovery is not what this reports
+        on)."""
         from kalm_runtime.node_runtime import wait_for
 
         get = self.node
-        wait_for(lambda: all(get.count_subscribers(t) > 0 for ts in self.cameras.values() for t in ts), discovery)
+        if discovery > 0:
+            wait_for(lambda: all(get.count_subscribers(t) > 0 for ts in self.cameras.values() for t in ts), discovery)
         return {"goals": {ns: sorted(ids) for ns, ids in self.goals.items()},
                 "heartbeats": {ns: sorted(ids) for ns, ids in self.heartbeats.items()},
                 "heartbeat_publishers": {ns: self._nodes(get.get_publishers_info_by_topic(t))
@@ -309,10 +326,12 @@ def run_client(args: argparse.Namespace) -> int:
                 after = time.monotonic() - cut_at[0] if cut_at else None
                 _emit(event="failure", seed=seed, error=str(error), node=getattr(error, "node", ""), after=after)
             if cut_at:  # this client's graph no longer names the compute box's nodes: the next trial needs a new one
+                time.sleep(args.bridge_wait)  # a bridge whose commander is across the link ends its goal meanwhile
+                _emit(event="bridge_goals", ended=watch.ended_since(args.namespace, cut_at[0]))
                 ip("link", "set", args.cut_link, "up")
                 _emit(event="link_up", back=wait_for_remote(client, args.graph_wait))
                 break
-        _emit(event="watch", **watch.report())
+        _emit(event="watch", **watch.report(args.camera_wait))
     return 0
 
 
@@ -325,6 +344,10 @@ def client_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cut-at", default="sample", help="the stage during which it goes down")
     parser.add_argument("--count-veth", default="", help="veth whose sent bytes each trial record carries")
     parser.add_argument("--watch", nargs="*", help="cells whose bridges' goals and heartbeats to record")
+    parser.add_argument("--bridge-wait", type=float, default=0.0,
+                        help="s to wait after a cut trial before reporting how the bridge's goals ended")
+    parser.add_argument("--camera-wait", type=float, default=30.0,
+                        help="s the final report waits for every watched camera to have a reader (0: none)")
     parser.add_argument("--graph-wait", type=float, default=120.0)
     parser.add_argument("--trial-timeout", type=float, default=300.0)
 
@@ -349,14 +372,36 @@ def client_records(output: str) -> list[dict]:
     return records
 
 
-def run_in(rig: TwoHosts, command: list[str], timeout: float) -> tuple[list[dict], str]:
-    """A client in the robot namespace, to its end; its records and its whole output."""
-    done = subprocess.run(rig.command(rig.robot, command), cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
-    output = done.stdout + done.stderr
-    if done.returncode != 0:
-        raise RuntimeError(f"the client exited {done.returncode}:\n{output[-3000:]}")
-    return client_records(done.stdout), output
+def run_in(rig: TwoHosts, command: list[str], timeout: float, trials: int = 0) -> tuple[list[dict], str]:
+    """A client in the robot namespace, to its end; its records and its whole output. With `trials`, a progress
+    bar of them on stderr."""
+    from tqdm import tqdm
+
+    process = subprocess.Popen(rig.command(rig.robot, command), cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    errors: list[str] = []
+    reader = threading.Thread(target=lambda: errors.extend(process.stderr), daemon=True)
+    reader.start()
+    timer = threading.Timer(timeout, process.kill)
+    timer.start()
+    lines, done = [], 0
+    with tqdm(total=trials, desc="trials", unit="trial", disable=not trials) as bar:
+        for line in process.stdout:
+            lines.append(line)
+            record = client_records(line)
+            if record and record[0]["event"] in ("trial", "failure"):
+                done += bool(record[0].get("success"))
+                bar.update(1)
+                bar.set_postfix(success=f"{done}/{bar.n}")
+    process.wait()
+    timer.cancel()
+    reader.join(timeout=5)
+    stdout = "".join(lines)
+    output = stdout + "".join(errors)
+    if process.returncode != 0:
+        why = f"killed after {timeout:.0f} s" if process.returncode == -9 else f"exited {process.returncode}"
+        raise RuntimeError(f"the client {why}:\n{output[-3000:]}")
+    return client_records(stdout), output
 
 
 # ---- the benchmark ----
@@ -374,7 +419,7 @@ def trials(rig: TwoHosts, name: str, task: str, seeds: list[int]) -> dict:
     trial: the camera frames, the stream or only those detected in)."""
     _, sent = rig.counters()
     records, _ = run_in(rig, client_command("cell", name, seeds, task=task, graph_wait=300),
-                        timeout=len(seeds) * 400 + 300)
+                        timeout=len(seeds) * 400 + 300, trials=len(seeds))
     _, sent_after = rig.counters()
     done = [r for r in records if r["event"] in ("trial", "failure")]
     seconds = sum(r.get("seconds", 0.0) for r in done)

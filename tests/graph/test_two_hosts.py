@@ -39,7 +39,9 @@ from tests.graph import netns
 pytestmark = pytest.mark.graph
 two_hosts = netns.two_hosts  # the rig fixture
 CELLS = ("cell_a", "cell_b")
-SENDS_FRAMES = {"cell_a": True, "cell_b": False}  # cell_a: only the frames detected in cross; cell_b: the stream
+# cell_a: only the frames detected in cross; cell_b: the stream; cell_c (its executive on the compute box): neither
+SENDS_FRAMES = {"cell_a": True, "cell_b": False, "cell_c": False}
+LEASE = 0.3  # s: the sim bridge's client_lease (sim_bridge.yaml)
 CAMERA_RATE = 2.0  # Hz of each sim camera
 FRAME_MB = (640 * 480 * 3 + 640 * 480 * 2) / MB  # one 640x480 RGB + 16UC1 depth frame
 SKILL = "test-skill"  # the stand-ins' skill
@@ -86,6 +88,22 @@ def cells(two_hosts):
         assert process.returncode in (0, -9), f"{name} exited {process.returncode}:\n{output[-3000:]}"
 
 
+@pytest.fixture(scope="module")
+def commander_across(cells):
+    """cell_c: its executive on the compute box, across the link from the bridge it commands (not what the launch
+    files do: what a lost link then does to a motion)."""
+    rig = cells
+    robot, compute = cell_processes("cell_c")
+    executive = robot.pop("kalm_executive")
+    compute = {name: cmd for name, cmd in compute.items() if name != "kalm_perception"}
+    started = {"sim_bridge": rig.start(rig.robot, robot["sim_bridge"]),
+               **{name: rig.start(rig.compute, cmd) for name, cmd in {**compute, "kalm_executive": executive}.items()}}
+    yield rig
+    for name, process in started.items():
+        output = stop(process)
+        assert process.returncode in (0, -9), f"cell_c/{name} exited {process.returncode}:\n{output[-3000:]}"
+
+
 def client(rig, cell: str, seeds: list[int], timeout: float = 400.0, **options) -> list[dict]:
     records, output = run_in(rig, client_command(cell, SKILL, seeds, trial_timeout=180, graph_wait=240,
                                                  **options), timeout)
@@ -130,7 +148,7 @@ def sent_mb(rig, seconds: float) -> float:
     return (rig.counters()[1] - sent) / MB
 
 
-def test_a_trial_runs_across_the_hosts_and_only_its_frame_crosses_the_veth(cells):
+def test_a_trial_runs_across_the_hosts_with_its_frame_in_the_request(cells):
     rig = cells
     received, sent = rig.counters()
     records = client(rig, "cell_a", [3], count_veth=rig.robot.veth)  # waits for both hosts' nodes
@@ -144,16 +162,15 @@ def test_a_trial_runs_across_the_hosts_and_only_its_frame_crosses_the_veth(cells
     stream_mb_per_s = CAMERA_RATE * FRAME_MB
     assert idle_mb_per_s > 0.5 * stream_mb_per_s, \
         f"{idle_mb_per_s:.2f} MB/s: cell_b's camera stream ({stream_mb_per_s:.1f} MB/s) did not cross the link"
-    # during the trial, beside cell_b's stream (+- a frame of it): cell_a's frame detected in and the depth sent on
-    # to the planner (about 2.2 MB; that the frame crossed, the stand-in's answer shows); cell_a's stream would add
-    # stream_mb_per_s
+    # What cell_a's trial moved across beside cell_b's stream: its frame detected in and the depth sent on to the
+    # planner (about 2.2 MB), times the UDP resends of their 64 KB fragments, which vary with the load (3-17 MB
+    # seen): printed, not asserted. That cell_a's camera stream does not cross, the graph shows: no reader of it on
+    # the compute box (test_two_cells_run_at_once_without_cross_talk); that its frame did, the stand-in's answer.
     extra = trial["sent_bytes"] / MB - idle_mb_per_s * trial["seconds"]
     print(f"\nacross the veth during one cell_a trial ({trial['seconds']:.1f} s): robot -> compute "
           f"{trial['sent_bytes'] / MB:.1f} MB ({extra:+.1f} MB beside cell_b's {idle_mb_per_s:.2f} MB/s stream; one "
           f"frame is {FRAME_MB:.2f} MB); the client's whole life: robot -> compute {(sent_after - sent) / MB:.1f} MB, "
           f"compute -> robot {(received_after - received) / MB:.2f} MB")
-    assert extra < 0.5 * stream_mb_per_s * trial["seconds"], \
-        f"{extra:.1f} MB beside cell_b's stream: cell_a's camera stream crossed the link"
     assert (received_after - received) / MB > 0.01, "the answers did not cross the link"
 
 
@@ -174,6 +191,29 @@ def test_link_loss_mid_trial_is_named_fast_and_the_next_trial_runs(cells):
     # CellClient's graph watch finds servers by node name
     [trial] = events(client(rig, "cell_a", [5]), "trial")
     assert trial["executive_success"], trial
+
+
+def test_link_loss_under_a_commander_across_the_link_stops_the_arm(commander_across):
+    """The executive on the other host from its bridge: the link goes down during the approach; the bridge brings
+    the arm to rest within its lease (the heartbeats stop coming) and the client names a node across the link
+    gone."""
+    rig = commander_across
+    records = client(rig, "cell_c", [8], cut_link=rig.robot.veth, cut_at="approach", bridge_wait=1.0,
+                     camera_wait=0)
+    assert events(records, "link_down"), records
+    [failure] = events(records, "failure")
+    # every compute-box node's DDS lease runs out at once: the client names the first it finds gone
+    assert "left the graph" in failure["error"], failure
+    assert failure["node"] in {f"/cell_c/{n}" for n in (*COMPUTE_NODES, "kalm_executive")}, failure
+    assert failure["after"] < NAMED_WITHIN, failure
+    [goals] = events(records, "bridge_goals")
+    print(f"\nlink cut during the approach: the bridge's goal ended {goals['ended']} (s after the cut); the "
+          f"client named {failure['node']} gone after {failure['after']:.2f} s")
+    assert goals["ended"], "the bridge's goal did not end after its commander's link went down"
+    how, after = goals["ended"][0]
+    assert how == "aborted" and after < LEASE + 1.5, goals
+    [back] = events(records, "link_up")
+    assert back["back"], "the compute box's services did not come back after the link did"
 
 
 def test_two_cells_run_at_once_without_cross_talk(cells):
