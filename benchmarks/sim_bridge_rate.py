@@ -5,7 +5,8 @@
 core:  SimBridge.tick() + render, no ROS, as fast as possible: the frames per wall second the cell can produce
        at the given camera rate, and the real-time factor (simulation s per wall s).
 graph: the kalm_sim_bridge node in its own process (real_time:=true), subscribed from this process: received
-       colour, depth and joint-state rates and the real-time factor from /clock.
+       colour, depth and joint-state rates, the real-time factor from /clock, and the CPU the bridge process and
+       this reader used (set FASTDDS_BUILTIN_TRANSPORTS to compare Fast DDS's transports).
 """
 
 from __future__ import annotations
@@ -73,9 +74,11 @@ def graph(seconds: float, camera_rate: float) -> None:
         while time.monotonic() < deadline and not node.count_publishers("/camera/camera/color/image_raw"):
             time.sleep(0.2)
         time.sleep(5.0)  # start-up transient: model build, first renders
+        cpu = _cpu_seconds(node_process.pid), time.process_time()
         measuring.set()
         time.sleep(seconds)
         measuring.clear()
+        cpu = _cpu_seconds(node_process.pid) - cpu[0], time.process_time() - cpu[1]
     finally:
         node_process.send_signal(signal.SIGINT)
         node_process.wait(timeout=20)
@@ -86,7 +89,15 @@ def graph(seconds: float, camera_rate: float) -> None:
     factor = (clock[-1][1] - clock[0][1]) / (clock[-1][0] - clock[0][0]) if len(clock) > 1 else float("nan")
     print(f"graph: colour {counts['color'] / seconds:.1f} Hz, aligned depth {counts['depth'] / seconds:.1f} Hz, "
           f"joint states {counts['joints'] / seconds:.1f} Hz, real-time factor {factor:.2f} "
-          f"(camera_rate {camera_rate}, real_time:=true, {seconds:.0f} s)")
+          f"(camera_rate {camera_rate}, real_time:=true, {seconds:.0f} s); CPU: bridge {cpu[0] / seconds:.0%} of a "
+          f"core, this reader {cpu[1] / seconds:.0%} (Fast DDS transports: "
+          f"{os.environ.get('FASTDDS_BUILTIN_TRANSPORTS', 'DEFAULT')})")
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process `pid` so far (/proc/PID/stat), all its threads."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main(argv: list[str] | None = None) -> int:
