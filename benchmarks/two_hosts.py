@@ -32,6 +32,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from kalm_runtime.processes import stop_process
+
 ROOT = Path(__file__).resolve().parents[1]
 PREFIX = "kalm2h"  # namespace names: kalm2h-<pid of the creating process>-<host>
 SUBNETS = ipaddress.ip_network("10.231.0.0/16")  # one /30 per rig, clear of this host's own addresses
@@ -173,14 +175,7 @@ class TwoHosts:
 
 def stop(process: subprocess.Popen, timeout: float = 20.0) -> str:
     """SIGINT (what a user's Ctrl-C sends), SIGKILL after `timeout`; everything the process printed."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-    try:
-        output, _ = process.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        output, _ = process.communicate()
-    return output or ""
+    return stop_process(process, timeout)
 
 
 # ---- the cell's processes, from the two hosts' launch files ----

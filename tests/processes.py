@@ -5,9 +5,10 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import signal
 import subprocess
 from pathlib import Path
+
+from kalm_runtime.processes import stop_process as kalm_stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 NODE_BIN = ROOT / "ros2_ws" / "install" / "kalm_bringup" / "lib" / "kalm_bringup"
@@ -28,14 +29,21 @@ def node_command(executable: str, *ros_args: str) -> list[str]:
 
 def stop_process(process: subprocess.Popen, timeout: float = 10.0) -> str:
     """SIGINT, wait, kill if needed; returns everything the process printed."""
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
+    return kalm_stop_process(process, timeout)
+
+
+@contextlib.contextmanager
+def running_graph(domain: int, commands: dict[str, list], services: list[str], ends_ok=lambda name, rc: rc in (0, -9)):
+    """The processes of `commands` started in `domain`, once every service in `services` is served; stopped on
+    exit, each checked with `ends_ok(name, returncode)` (the test fails naming one that ended otherwise)."""
+    processes = {name: start_process(cmd, domain) for name, cmd in commands.items()}
     try:
-        output, _ = process.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        output, _ = process.communicate()
-    return output
+        wait_for_graph(domain, processes, services=services)
+        yield processes
+    finally:
+        outputs = {name: stop_process(process) for name, process in processes.items()}
+    for name, process in processes.items():
+        assert ends_ok(name, process.returncode), f"{name} exited {process.returncode}:\n{outputs[name]}"
 
 
 def read_records(path: Path) -> list[dict]:

@@ -17,7 +17,7 @@ from kalm_msgs_py.image import array_to_image, metres_to_depth_image
 from kalm_msgs_py.poses import matrix_to_pose
 from kalm_msgs_py.stamps import make_header
 from kalm_runtime.qos import LATCHED, camera_qos
-from tests.processes import node_command, start_process, stop_process, wait_for_graph
+from tests.processes import node_command, running_graph
 from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
@@ -35,13 +35,9 @@ def graph(graph_domain):
         "executive": node_command("kalm_executive", "-p", "send_frames:=true", "-p", "frame_wait:=1.5",
                                   "-p", "joint_state_wait:=1.0", "-p", "service_wait:=2.0", "-p", "candidates:=2"),
     }
-    processes = {name: start_process(cmd, graph_domain) for name, cmd in commands.items()}
-    wait_for_graph(graph_domain, processes, services=[
-        "/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/run_skill/_action/send_goal"])
-    yield processes
-    for name, process in processes.items():
-        output = stop_process(process)
-        assert process.returncode in (0, -9), f"{name} exited {process.returncode}:\n{output}"
+    with running_graph(graph_domain, commands, services=[
+        "/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/run_skill/_action/send_goal"]) as processes:
+        yield processes
 
 
 def _trial(ros, feedback: list) -> RunSkill.Result:

@@ -11,7 +11,7 @@ from sensor_msgs.msg import JointState
 
 from kalm_msgs.action import RunSkill
 from kalm_planner.description import FR3_JOINT_NAMES, READY_POSE
-from tests.processes import node_command, start_process, stop_process, wait_for_graph
+from tests.processes import node_command, running_graph
 from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
@@ -26,13 +26,9 @@ def graph(graph_domain):
         "executive": node_command("kalm_executive", "-p", "joint_state_wait:=3.0", "-p", "service_wait:=2.0",
                                   "-p", "candidates:=2"),
     }
-    processes = {name: start_process(cmd, graph_domain) for name, cmd in commands.items()}
-    wait_for_graph(graph_domain, processes, services=[
-        "/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/run_skill/_action/send_goal"])
-    yield processes
-    for name, process in processes.items():
-        output = stop_process(process)
-        assert process.returncode in (0, -9), f"{name} exited {process.returncode}:\n{output}"
+    with running_graph(graph_domain, commands, services=[
+        "/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/run_skill/_action/send_goal"]) as processes:
+        yield processes
 
 
 def _send(ros, feedback: list):
