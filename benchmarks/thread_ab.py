@@ -1,7 +1,13 @@
 """Torch thread settings by measurement: training and sampling with 1 and 2 intra-op threads (and 2 with OpenMP's
-passive wait policy), in alternation, on idle cores and beside a CPU hog (one busy process per core).
+passive wait policy), in alternation, on idle cores, beside the whole sim cell and beside a CPU hog (one busy
+process per core).
 
-    python -m benchmarks.thread_ab [--rounds 3] [--steps 60] [--regimes idle,hog] [--threads 1,2,2p]
+    python -m benchmarks.thread_ab [--rounds 3] [--steps 60] [--regimes idle,cell,hog] [--threads 1,2,2p] \
+        [--cell-skill SKILL]
+
+The "cell" regime runs the sim cell graph (`sim_cell.launch.yaml`: sim bridge rendering and publishing 640x480
+RGBD at 30 Hz in real time, perception reading it, the policy, planner and executive idle) on `--cell-skill`, in a
+DDS domain of its own, while the stages are measured.
 
 Each measurement is a child process (torch's thread pools are per process) with KALM_TORCH_THREADS set; the
 variants alternate within each round, so drift in the machine's load hits them alike. Training: `--steps` Diffuser
@@ -23,7 +29,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from kalm_runtime.processes import stop_process
+
 STAGES = ("train", "sample")
+REGIMES = ("idle", "cell", "hog")
 
 
 def child(stage: str, folder: Path, steps: int) -> int:
@@ -98,8 +107,35 @@ def hog(cores: int) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(cores)]
 
 
-def run_regime(regime: str, variants: list[str], rounds: int, folder: Path, steps: int) -> dict:
-    hogs = hog(os.cpu_count() or 2) if regime == "hog" else []
+CELL_DOMAIN = 93  # the cell regime's graph: no other process of this benchmark is in it
+CELL_START = 30.0  # s for the graph's start-up (imports, model build, skill loading) before measuring
+
+
+def sim_cell(skill: Path) -> list[subprocess.Popen]:
+    """The sim cell graph at a 30 Hz camera, started and given CELL_START s to come up."""
+    from kalm_cell.run_cli import skill_identity
+
+    _, task = skill_identity(skill, None)
+    cell = subprocess.Popen([sys.executable, "-m", "kalm_cell.cli", "launch", "kalm_bringup", "sim_cell.launch.yaml",
+                             f"skill_dir:={skill.resolve()}", f"task:={task}", "real_time:=true", "camera_rate:=30.0"],
+                            env=dict(os.environ, ROS_DOMAIN_ID=str(CELL_DOMAIN)), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.STDOUT)
+    time.sleep(CELL_START)
+    if cell.poll() is not None:
+        raise RuntimeError(f"the sim cell graph exited {cell.returncode} during start-up")
+    return [cell]
+
+
+def background(regime: str, cell_skill: Path | None) -> list[subprocess.Popen]:
+    """The load of `regime`: nothing, one busy process per core, or the sim cell graph."""
+    if regime == "hog":
+        return hog(os.cpu_count() or 2)
+    return sim_cell(cell_skill) if regime == "cell" else []
+
+
+def run_regime(regime: str, variants: list[str], rounds: int, folder: Path, steps: int,
+               cell_skill: Path | None = None) -> dict:
+    hogs = background(regime, cell_skill)
     figures: dict = {(stage, v): [] for stage in STAGES for v in variants}
     loads = [os.getloadavg()[0]]
     try:
@@ -112,8 +148,7 @@ def run_regime(regime: str, variants: list[str], rounds: int, folder: Path, step
             loads.append(os.getloadavg()[0])
     finally:
         for process in hogs:
-            process.kill()
-            process.wait()
+            stop_process(process)
     return {"figures": figures, "loads": loads}
 
 
@@ -140,19 +175,24 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--steps", type=int, default=60)
-    parser.add_argument("--regimes", default="idle,hog")
+    parser.add_argument("--regimes", default="idle,hog", help="idle, cell (needs --cell-skill), hog")
+    parser.add_argument("--cell-skill", type=Path, help="trained skill the cell regime's graph loads")
     parser.add_argument("--threads", default="1,2,2p", help="variants: thread counts, `p` = OMP_WAIT_POLICY=PASSIVE")
     parser.add_argument("--child", nargs=2, metavar=("STAGE", "FOLDER"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.child:
         return child(args.child[0], Path(args.child[1]), args.steps)
-    variants = args.threads.split(",")
+    variants, regimes = args.threads.split(","), args.regimes.split(",")
+    if unknown := [r for r in regimes if r not in REGIMES]:
+        parser.error(f"--regimes: unknown {', '.join(unknown)} (choose from {', '.join(REGIMES)})")
+    if "cell" in regimes and args.cell_skill is None:
+        parser.error("--regimes cell needs --cell-skill SKILL (a trained skill, e.g. make demo's)")
     with tempfile.TemporaryDirectory() as name:
         folder = Path(name)
         print("preparing demos and a policy ...", flush=True)
         prepare(folder)
-        results = {regime: run_regime(regime, variants, args.rounds, folder, args.steps)
-                   for regime in args.regimes.split(",")}
+        results = {regime: run_regime(regime, variants, args.rounds, folder, args.steps, args.cell_skill)
+                   for regime in regimes}
     report(results, variants, args.steps)
     return 0
 
