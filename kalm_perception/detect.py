@@ -57,7 +57,8 @@ class KeypointDetector:
         self.locator = locator
         self.relit = self.relit_matcher(match_config, support)
         self.confidence = ConfidenceModel(self.skill.reference, self.skill.groups.positions,
-                                          self.matcher.registration_config, confidence_config)
+                                          self.matcher.registration_config, confidence_config,
+                                          self.matcher.symmetry)
         # The yaws the object had across the demos (skills from before they were recorded: any yaw).
         self.admissible = yaw_window(self.skill.metadata.get("demo_yaws_deg", []),
                                      self.matcher.registration_config.windows.yaw_margin_deg)

@@ -3,7 +3,9 @@
 The registration score alone does not separate right from wrong (a look-alike or a turned box scores as high as
 the truth; an occluder lowers a right one). The checks here do, each in [0, 1]:
 - agreement: the best placement against its rivals (`Registration.alternatives`, scored again at full resolution)
-  that put the keypoints elsewhere; a rival that scores nearly as well makes the answer a coin toss;
+  that put the keypoints elsewhere; a rival that scores nearly as well makes the answer a coin toss. For a
+  yaw-symmetric reference a rival is judged at its turn nearest the answer: a turn of the symmetry looks the same
+  and registrations are given at one canonical turn (`symmetry.canonical`), so it is no doubt;
 - support, per keypoint: of the reference's points around it that face the camera, the share the camera sees at
   the depth the placement predicts (depth only, so it holds under any light), the rest being seen past;
 - occlusion, per keypoint: the share of those points behind something that is not the object itself.
@@ -22,6 +24,7 @@ from kalm_perception.geometry import RGBDFrame, in_image, invert, project, trans
 from kalm_perception.registration.clouds import ObjectCloud
 from kalm_perception.registration.config import RegistrationConfig
 from kalm_perception.registration.scoring import SceneScorer, self_occluded
+from kalm_perception.registration.symmetry import YawSymmetry, symmetric_poses
 
 
 @dataclass(frozen=True)
@@ -72,8 +75,9 @@ class ConfidenceModel:
     """The checks for one skill: the reference cloud and its keypoints' support, found once."""
 
     def __init__(self, reference: ObjectCloud, keypoints: np.ndarray, registration: RegistrationConfig,
-                 config: ConfidenceConfig | None = None) -> None:
+                 config: ConfidenceConfig | None = None, symmetry: YawSymmetry | None = None) -> None:
         self.reference = reference
+        self.symmetry = symmetry  # the reference's yaw symmetry (`yaw_symmetry`), None: none
         self.keypoints = np.asarray(keypoints, dtype=float)
         self.registration = registration
         # rivals are scored as the run-time retry scores (colours up to per-channel gains), so that a placement
@@ -131,18 +135,22 @@ class ConfidenceModel:
     def agreement(self, frame: RGBDFrame, transform: np.ndarray, alternatives: list[tuple[float, np.ndarray]]
                   ) -> tuple[float, float]:
         """(agreement, how far the best rival moves the keypoints in cm): rivals are the alternatives that move
-        the keypoints at least `rival_distance`, scored with the best at full resolution under one colour rule
-        (the search's scores mix its colour passes and its coarse and full clouds)."""
+        the keypoints at least `rival_distance` (at their turn of the symmetry nearest the answer), scored with
+        the best at full resolution under one colour rule (the search's scores mix its colour passes and its
+        coarse and full clouds)."""
         placed = transform_points(transform, self.keypoints)
-        rivals = [T for _, T in alternatives
-                  if np.median(np.linalg.norm(transform_points(T, self.keypoints) - placed, axis=1))
-                  >= self.config.rival_distance]
+
+        def moved(T: np.ndarray) -> float:
+            poses = [T] if self.symmetry is None else symmetric_poses(T, self.symmetry)
+            return min(float(np.median(np.linalg.norm(transform_points(P, self.keypoints) - placed, axis=1)))
+                       for P in poses)
+
+        rivals = [(T, distance) for _, T in alternatives if (distance := moved(T)) >= self.config.rival_distance]
         if not rivals:
             return 1.0, float("nan")
         scorer = SceneScorer(frame, self.scoring)
         score = scorer(self.reference, transform)[0]
-        scores = [scorer(self.reference, T)[0] for T in rivals]
+        scores = [scorer(self.reference, T)[0] for T, _ in rivals]
         best = int(np.argmax(scores))
-        moved = np.median(np.linalg.norm(transform_points(rivals[best], self.keypoints) - placed, axis=1))
         agreement = float(np.clip((score - scores[best]) / self.config.rival_margin, 0.0, 1.0))
-        return agreement, float(moved * 100)
+        return agreement, rivals[best][1] * 100

@@ -75,6 +75,30 @@ def test_a_rival_placement_that_scores_as_well_is_low_agreement():
     assert checks(frame, np.eye(4), [(0.0, flip)]).agreement == 1.0
 
 
+def test_a_turn_of_the_references_own_symmetry_is_no_rival():
+    """The red cube's quarter turns look the same as the truth and registrations are given at one canonical turn
+    of the symmetry, so a turned placement is the same answer, not a coin toss (the cell's top button box was
+    refused in most views for it); a look-alike cube 25 cm away still is a rival."""
+    from kalm_perception.registration.symmetry import yaw_symmetry
+
+    box = [Part((0.12, 0.12, 0.1), (-0.06, -0.06, 0.0), (200, 60, 60))]
+    reference = reference_of(box)
+    symmetry = yaw_symmetry(reference)
+    assert symmetry is not None and symmetry.order == 4
+    checks = ConfidenceModel(reference, KEYPOINTS, CONFIG, symmetry=symmetry)
+    twin = Part((0.12, 0.12, 0.1), (-0.06, 0.19, 0.0), (200, 60, 60))
+    frame, _ = render(orbit(-60, 40, distance=1.2), object_pose(0), box, clutter=[twin], name="cubes")
+    for yaw in (90, 180, 270):
+        rival = turned(yaw, symmetry.pivot)
+        assert np.median(np.linalg.norm(transform_points(rival, KEYPOINTS) - KEYPOINTS, axis=1)) > 0.03
+        assert checks(frame, np.eye(4), [(0.0, rival)]).agreement == 1.0
+    elsewhere = checks(frame, np.eye(4), [(0.0, rigid(np.eye(3), np.array([0.0, 0.25, 0.0])))])
+    assert elsewhere.agreement < 0.3 and abs(elsewhere.rival_cm - 25) < 0.5
+    # without the symmetry, the turn is a rival (as for any reference that has none)
+    unaware = ConfidenceModel(reference, KEYPOINTS, CONFIG)
+    assert unaware(frame, np.eye(4), [(0.0, turned(180, symmetry.pivot))]).agreement < 0.3
+
+
 def test_a_view_that_holds_too_few_of_the_objects_points_is_too_far():
     checks = model(ConfidenceConfig(min_visible_points=100_000))
     frame, _ = render(orbit(-60, 40), object_pose(0), name="scene")
