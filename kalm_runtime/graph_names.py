@@ -40,6 +40,7 @@ EXECUTIVE_MARKERS = "kalm/executive/markers"  # keypoints, candidates, the chose
 
 # simulator only (evaluation, never used by the method)
 SIM_RESET = "kalm/sim/reset"  # kalm_msgs/srv/ResetCell
+SIM_PERTURB = "kalm/sim/perturb_object"  # kalm_msgs/srv/PerturbObject: nudge the object during a trial
 SIM_TASK_STATE = "kalm/sim/task_state"  # kalm_msgs/msg/TaskState
 SIM_OBJECT_POSE = "kalm/sim/object_pose"  # geometry_msgs/PoseStamped
 SIM_KEYPOINTS = "kalm/sim/keypoints"  # kalm_msgs/msg/KeypointSet: the object's oracle keypoints

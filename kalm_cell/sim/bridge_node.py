@@ -19,7 +19,8 @@ Publishes (stamps in simulation time, also on /clock):
   /kalm/sim/keypoints (kalm_msgs/KeypointSet: the object's oracle keypoints in the base frame).
 Serves /kalm/execute_trajectory (kalm_msgs/ExecuteTrajectory; every goal re-checked by the shared safety layer,
 a rejection names the limit and waypoint and nothing moves; the arm is brought to rest on a cancel, when the goal's
-client stops sending heartbeats, and at shutdown) and /kalm/sim/reset (kalm_msgs/ResetCell).
+client stops sending heartbeats, and at shutdown), /kalm/sim/reset (kalm_msgs/ResetCell) and
+/kalm/sim/perturb_object (kalm_msgs/PerturbObject: nudge the object during a trial).
 """
 
 from __future__ import annotations
@@ -43,12 +44,12 @@ from kalm_cell.sim.bridge import BridgeConfig, BridgeOutputs, SimBridge
 from kalm_cell.sim.camera import RgbdFrame
 from kalm_cell.sim.cell import CellConfig
 from kalm_cell.sim.limits import TrajectoryRejected
-from kalm_cell.sim.randomization import RandomizationConfig
+from kalm_cell.sim.randomization import Perturbation, RandomizationConfig, random_perturbation
 from kalm_cell.sim.tasks import DEFAULT_TASK, task_names
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs.msg import KeypointSet as KeypointSetMsg
 from kalm_msgs.msg import TaskState
-from kalm_msgs.srv import ResetCell
+from kalm_msgs.srv import PerturbObject, ResetCell
 from kalm_msgs_py.camera import Intrinsics, intrinsics_to_camera_info
 from kalm_msgs_py.frames import CameraFrames, camera_transforms
 from kalm_msgs_py.image import array_to_image, metres_to_depth_image
@@ -140,6 +141,7 @@ class SimBridgeNode(TrajectoryBridge, Node):
         group = ReentrantCallbackGroup()
         self.serve_trajectories(action_name, group)
         self.create_service(ResetCell, graph_names.SIM_RESET, self._reset, callback_group=group)
+        self.create_service(PerturbObject, graph_names.SIM_PERTURB, self._perturb, callback_group=group)
         self._stop = threading.Event()
         # Bounded: when publishing falls behind, stepping waits (nothing is dropped; real time slips).
         self._outbox: queue.Queue[BridgeOutputs | None] = queue.Queue(maxsize=3)
@@ -227,6 +229,26 @@ class SimBridgeNode(TrajectoryBridge, Node):
         response.message = (f"task {sample.task} seed {sample.seed}: object at "
                             f"({sample.object_xy[0]:.3f}, {sample.object_xy[1]:.3f}) yaw "
                             f"{np.degrees(sample.object_yaw):.1f} deg")
+        return response
+
+    def _perturb(self, request: PerturbObject.Request,
+                 response: PerturbObject.Response) -> PerturbObject.Response:
+        nudge = random_perturbation(int(request.seed)) if request.random else \
+            Perturbation(float(request.dx), float(request.dy), float(request.dyaw))
+        if not all(np.isfinite([nudge.dx, nudge.dy, nudge.dyaw])):
+            response.success, response.message = False, f"dx, dy, dyaw must be finite: {nudge}"
+            return response
+        try:
+            pose = self.bridge.request(lambda cell: cell.move_object(nudge)).result(10.0)
+        except RuntimeError as exc:
+            response.success, response.message = False, str(exc)
+            return response
+        response.success = True
+        response.dx, response.dy, response.dyaw = nudge.dx, nudge.dy, nudge.dyaw
+        response.object_pose = matrix_to_pose(pose)
+        response.message = (f"object moved by ({nudge.dx:+.3f}, {nudge.dy:+.3f}) m, {np.degrees(nudge.dyaw):+.1f} deg: "
+                            f"now at ({pose[0, 3]:.3f}, {pose[1, 3]:.3f})")
+        self.get_logger().info(response.message)
         return response
 
     # --- the action (kalm_cell.bridge_common.TrajectoryBridge) --------------------------------------------

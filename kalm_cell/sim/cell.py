@@ -9,7 +9,7 @@ cameras as RGBD frames with their intrinsics and extrinsics.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -35,6 +35,7 @@ from kalm_cell.sim.franka import (
 from kalm_cell.sim.limits import CheckedTrajectory, TrajectoryChecker
 from kalm_cell.sim.randomization import (
     LightingSample,
+    Perturbation,
     RandomizationConfig,
     SceneSample,
     add_depth_noise,
@@ -184,6 +185,19 @@ class SimCell:
         self._track()
         self.sample = sample
         return sample
+
+    def move_object(self, nudge: Perturbation) -> np.ndarray:
+        """Nudge the object on the table during a trial (the arm, the object's joint and the camera keep their
+        state; `sample` records where the object is now); the object's new pose. Before a reset: RuntimeError."""
+        if self.sample is None:
+            raise RuntimeError("the cell has no scene yet: reset it first")
+        x, y = self.sample.object_xy
+        self.sample = replace(self.sample, object_xy=(x + nudge.dx, y + nudge.dy),
+                              object_yaw=self.sample.object_yaw + nudge.dyaw)
+        self.model.body_pos[self._object_body] = [x + nudge.dx, y + nudge.dy, 0.0]
+        self.model.body_quat[self._object_body] = yaw_quaternion(self.sample.object_yaw)
+        mujoco.mj_forward(self.model, self.data)
+        return self.object_pose()
 
     def _place_and_check_view(self, sample: SceneSample) -> bool:
         self._apply(sample)

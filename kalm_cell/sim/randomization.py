@@ -114,6 +114,29 @@ def sample_lighting(rng: np.random.Generator, config: RandomizationConfig) -> Li
                           tint=light_tint(float(rng.uniform(-1.0, 1.0))))
 
 
+@dataclass(frozen=True)
+class Perturbation:
+    """A nudge of the object on the table during a trial: a planar offset (m, world frame) and a turn (rad)
+    about the object's vertical axis through its frame's origin."""
+
+    dx: float
+    dy: float
+    dyaw: float
+
+    @property
+    def distance(self) -> float:
+        return float(np.hypot(self.dx, self.dy))
+
+
+def random_perturbation(seed: int, distance: tuple[float, float] = (0.05, 0.10),
+                        turn_deg: tuple[float, float] = (10.0, 30.0)) -> Perturbation:
+    """A nudge `distance` m in a uniformly random direction and a turn of `turn_deg` deg either way, from `seed`."""
+    rng = np.random.default_rng(seed)
+    length, heading = rng.uniform(*distance), rng.uniform(-np.pi, np.pi)
+    turn = np.radians(rng.uniform(*turn_deg)) * rng.choice((-1.0, 1.0))
+    return Perturbation(float(length * np.cos(heading)), float(length * np.sin(heading)), float(turn))
+
+
 def camera_position(object_xy: tuple[float, float], object_yaw: float, target_height: float,
                     elevation: float, azimuth: float, distance: float) -> tuple[np.ndarray, np.ndarray]:
     """(camera position, look-at target) in the world for a view around the object's front."""

@@ -19,6 +19,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/SampleTrajectories.srv"
   "srv/CheckFeasibility.srv"
   "srv/ResetCell.srv"
+  "srv/PerturbObject.srv"
   "action/Distill.action"
   "action/RunSkill.action"
   "action/ExecuteTrajectory.action"

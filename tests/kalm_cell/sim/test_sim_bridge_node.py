@@ -14,10 +14,11 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 
 from kalm_msgs.action import ExecuteTrajectory
 from kalm_msgs.msg import TaskState
-from kalm_msgs.srv import ResetCell
+from kalm_msgs.srv import PerturbObject, ResetCell
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.image import color_to_rgb, depth_to_metres
 from kalm_msgs_py.joints import joint_state_to_data
+from kalm_msgs_py.poses import pose_to_matrix
 from kalm_msgs_py.trajectory import data_to_joint_trajectory, make_trajectory
 from kalm_planner.description import FR3_JOINT_NAMES
 from kalm_runtime.action_client import ActionClient
@@ -152,3 +153,25 @@ def test_reset_service_changes_task_and_seed(ros, latest: Latest) -> None:
     assert abs(_stamp(latest.messages["depth"]) - (clock_after.sec + 1e-9 * clock_after.nanosec)) < 1.0
     bad = call_with_resend(client, ResetCell.Request(task="juggle", seed=0), timeout=30.0, resend_after=10.0)
     assert bad is not None and not bad.success and "unknown task 'juggle'" in bad.message
+
+
+def test_perturb_service_nudges_the_object_during_a_trial(ros, latest: Latest) -> None:
+    poses = []
+    ros.node.create_subscription(PoseStamped, "/kalm/sim/object_pose", poses.append, 10)
+    client = ros.node.create_client(PerturbObject, "/kalm/sim/perturb_object")
+    assert client.wait_for_service(timeout_sec=30)
+    assert wait_for(lambda: poses, timeout=30)
+    before = pose_to_matrix(poses[-1].pose)
+    request = PerturbObject.Request(dx=0.05, dy=0.02, dyaw=float(np.radians(15.0)))
+    answer = call_with_resend(client, request, timeout=30.0, resend_after=10.0)
+    assert answer is not None and answer.success, answer
+    moved = pose_to_matrix(answer.object_pose)
+    assert np.allclose(moved[:3, 3], before[:3, 3] + [0.05, 0.02, 0.0], atol=1e-3)  # the cell went on meanwhile
+    count = len(poses)
+    assert wait_for(lambda: len(poses) > count + 2, timeout=30)
+    assert np.allclose(pose_to_matrix(poses[-1].pose)[:3, 3], moved[:3, 3], atol=1e-3)  # what the graph sees now
+    drawn = call_with_resend(client, PerturbObject.Request(random=True, seed=4), timeout=30.0, resend_after=10.0)
+    assert drawn is not None and drawn.success, drawn
+    assert 0.05 <= np.hypot(drawn.dx, drawn.dy) <= 0.10 and 10.0 <= abs(np.degrees(drawn.dyaw)) <= 30.0
+    bad = call_with_resend(client, PerturbObject.Request(dx=float("nan")), timeout=30.0, resend_after=10.0)
+    assert bad is not None and not bad.success and "finite" in bad.message

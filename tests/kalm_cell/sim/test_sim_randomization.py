@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from kalm_cell.sim.cell import CellConfig, SimCell
-from kalm_cell.sim.randomization import RandomizationConfig, draw_scene
+from kalm_cell.sim.randomization import Perturbation, RandomizationConfig, draw_scene, random_perturbation
 from kalm_cell.sim.tasks import task_spec
 
 
@@ -148,3 +148,39 @@ def test_a_dim_warm_light_renders_darker_and_redder(cell: SimCell) -> None:
     cell.reset(3)
     assert dim.mean() < 0.75 * plain.mean()
     assert dim[..., 0].mean() / dim[..., 2].mean() > 1.2 * plain[..., 0].mean() / plain[..., 2].mean()
+
+
+def test_random_perturbations_are_seeded_and_inside_their_ranges() -> None:
+    nudges = [random_perturbation(seed) for seed in range(200)]
+    assert random_perturbation(7) == random_perturbation(7) and nudges[0] != nudges[1]
+    distances = np.array([n.distance for n in nudges])
+    turns = np.degrees([n.dyaw for n in nudges])
+    assert distances.min() >= 0.05 and distances.max() <= 0.10
+    assert np.abs(turns).min() >= 10.0 and np.abs(turns).max() <= 30.0
+    assert (turns > 0).any() and (turns < 0).any()
+    headings = np.arctan2([n.dy for n in nudges], [n.dx for n in nudges])
+    assert np.histogram(headings, bins=4, range=(-np.pi, np.pi))[0].min() > 20  # every direction
+
+
+def test_a_nudge_moves_the_object_its_keypoints_and_nothing_else(cell: SimCell) -> None:
+    cell.reset(5)
+    arm, camera, joint = cell.arm_positions(), cell.extrinsics(), cell.articulation()
+    before, keypoints = cell.object_pose(), cell.keypoints()
+    nudge = Perturbation(0.06, -0.03, np.radians(20.0))
+    after = cell.move_object(nudge)
+    turn = np.array([[np.cos(nudge.dyaw), -np.sin(nudge.dyaw), 0], [np.sin(nudge.dyaw), np.cos(nudge.dyaw), 0],
+                     [0, 0, 1]])
+    assert np.allclose(after[:3, 3], before[:3, 3] + [0.06, -0.03, 0.0], atol=1e-9)
+    assert np.allclose(after[:3, :3], turn @ before[:3, :3], atol=1e-9)
+    assert np.allclose(cell.object_pose(), after)
+    for name, position in cell.keypoints().items():  # rigidly with the object
+        local = np.linalg.inv(before) @ np.r_[keypoints[name], 1.0]
+        assert np.allclose(position, (after @ local)[:3], atol=1e-6), name
+    assert np.allclose(cell.arm_positions(), arm) and np.allclose(cell.extrinsics(), camera)
+    assert cell.articulation() == pytest.approx(joint)
+    assert cell.sample.object_xy == pytest.approx((before[0, 3] + 0.06, before[1, 3] - 0.03))
+
+
+def test_a_nudge_before_any_scene_is_refused() -> None:
+    with SimCell("drawer-open") as fresh, pytest.raises(RuntimeError, match="reset it first"):
+        fresh.move_object(Perturbation(0.05, 0.0, 0.0))
