@@ -22,6 +22,7 @@ instead of launching a second one on the same names).
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -74,6 +75,50 @@ class TrialRecord:
     reason: str  # never empty: the failed stage and why, the task's success condition and by how much it was missed
     stage_times: list[float] = field(default_factory=list)  # detect, sample, feasibility, motion
     seconds: float = 0.0
+    perturbation: dict | None = None  # the object's nudge during the trial (`Nudger`): stage, offset, when
+
+
+@dataclass(frozen=True)
+class Perturb:
+    """When to nudge the object in a trial: `delay` s after the executive reports `stage` started (approach:
+    during the approach; execute: just before contact, the approach having ended at the pre-contact pose)."""
+
+    stage: str = "approach"
+    delay: float = 0.5
+
+
+class Nudger:
+    """A RunSkill feedback callback that nudges the object once, `perturb.delay` s after `perturb.stage` starts,
+    from its own thread (a feedback callback must not block); other feedback goes on to `then`."""
+
+    def __init__(self, cell: CellClient, perturb: Perturb, seed: int,
+                 then: Callable[[object], None] | None = None) -> None:
+        self.cell, self.perturb, self.seed, self.then = cell, perturb, seed, then
+        self._thread: threading.Thread | None = None
+        self._applied: dict | None = None
+        self._started = time.monotonic()
+
+    def __call__(self, feedback) -> None:
+        if feedback.stage == self.perturb.stage and feedback.detail == "started" and self._thread is None:
+            self._thread = threading.Thread(target=self._nudge, name="kalm-nudge", daemon=True)
+            self._thread.start()
+        if self.then is not None:
+            self.then(feedback)
+
+    def _nudge(self) -> None:
+        time.sleep(self.perturb.delay)
+        at = time.monotonic() - self._started
+        try:
+            self._applied = {**self.cell.perturb(self.seed), "after_s": round(at, 2)}
+        except CliError as exc:
+            self._applied = {"error": str(exc), "after_s": round(at, 2)}
+
+    def record(self) -> dict:
+        """What was done: the stage, and the offset with when (s into the trial), an error, or "not reached"."""
+        if self._thread is not None:
+            self._thread.join(timeout=15.0)
+        applied = self._applied if self._thread is not None else {"error": "the trial never reached the stage"}
+        return {"stage": self.perturb.stage, "delay_s": self.perturb.delay, **(applied or {"error": "no answer"})}
 
 
 class CellClient:
@@ -85,7 +130,7 @@ class CellClient:
 
         from kalm_msgs.action import Distill, RunSkill
         from kalm_msgs.msg import TaskState
-        from kalm_msgs.srv import DetectKeypoints, ResetCell
+        from kalm_msgs.srv import DetectKeypoints, PerturbObject, ResetCell
 
         self._context = rclpy.Context()
         rclpy.init(context=self._context)
@@ -96,6 +141,7 @@ class CellClient:
         self.run_skill_client = ActionClient(self.node, RunSkill, graph_names.RUN_SKILL)
         self.distill_client = ActionClient(self.node, Distill, graph_names.DISTILL)
         self.reset_client = self.node.create_client(ResetCell, graph_names.SIM_RESET)
+        self.perturb_client = self.node.create_client(PerturbObject, graph_names.SIM_PERTURB)
         self.detect_client = self.node.create_client(DetectKeypoints, graph_names.DETECT_KEYPOINTS)
         self._task_state = None
         self.node.create_subscription(TaskState, graph_names.SIM_TASK_STATE, self._on_task_state, 10)
@@ -359,10 +405,27 @@ class CellClient:
             time.sleep(POLL)
         time.sleep(settle)  # let the perception node receive frames of the new scene
 
+    def perturb(self, nudge_seed: int, timeout: float = 10.0) -> dict:
+        """Nudge the sim cell's object by the random perturbation of `nudge_seed` (5-10 cm, 10-30 deg); what the
+        bridge applied: dx, dy (m), dyaw_deg."""
+        from kalm_msgs.srv import PerturbObject
+
+        name = self.name(graph_names.SIM_PERTURB)
+        response = call_with_resend(self.perturb_client, PerturbObject.Request(random=True, seed=nudge_seed), timeout,
+                                    resend_after=timeout / 2)
+        if response is None:
+            raise CliError(f"{name}: no answer within {timeout:.0f} s (is the sim bridge running?)")
+        if not response.success:
+            raise CliError(f"{name}: {response.message}")
+        return {"dx": round(response.dx, 4), "dy": round(response.dy, 4),
+                "dyaw_deg": round(math.degrees(response.dyaw), 2)}
+
     def run_trial(self, skill: str, seed: int, dry_run: bool = False, timeout: float = 300.0,
-                  on_feedback: Callable[[object], None] | None = None, also: FaultCheck | None = None) -> TrialRecord:
+                  on_feedback: Callable[[object], None] | None = None, also: FaultCheck | None = None,
+                  perturb: Perturb | None = None) -> TrialRecord:
         """One trial through kalm/run_skill. A `NodeGone` (after cancelling the goal) as soon as a node serving
-        the cell leaves the graph or `also()` says why the cell cannot go on."""
+        the cell leaves the graph or `also()` says why the cell cannot go on. `perturb`: nudge the object once
+        during the trial (`Nudger`; the nudge's seed is the trial's), recorded in the record."""
         from kalm_msgs.action import RunSkill
 
         started = time.monotonic()
@@ -370,7 +433,8 @@ class CellClient:
         goal = RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run)
         action = self.name(graph_names.RUN_SKILL)
         fault = self.fault_check(also)
-        result = self._run_goal(self.run_skill_client, goal, action, timeout, on_feedback, fault)
+        nudger = Nudger(self, perturb, seed, on_feedback) if perturb is not None else None
+        result = self._run_goal(self.run_skill_client, goal, action, timeout, nudger or on_feedback, fault)
         lost = lost_node_in(result.reason)
         if lost is not None:  # the executive saw the node leave before this client's graph did
             raise NodeGone(result.reason, node=lost)
@@ -382,7 +446,8 @@ class CellClient:
         reason = trial_reason(bool(result.success), result.reason, state.summary if simulated and not dry_run else None,
                               success)
         return TrialRecord(seed=seed, success=success, executive_success=bool(result.success), reason=reason,
-                           stage_times=list(result.stage_times), seconds=time.monotonic() - started)
+                           stage_times=list(result.stage_times), seconds=time.monotonic() - started,
+                           perturbation=nudger.record() if nudger is not None else None)
 
     def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None,
                 server_wait: float = 60.0):

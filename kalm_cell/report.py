@@ -215,6 +215,16 @@ def _seconds(value: float) -> str:
     return f"{value:.2f}" if value > 0 else "-"
 
 
+def _perturbation(nudge: dict | None) -> str:
+    """A trial's nudge of the object, as the trial table shows it."""
+    if not nudge:
+        return "-"
+    if "error" in nudge:
+        return _cell(f"{nudge['stage']}: not applied ({nudge['error']})")
+    return (f"{nudge['stage']} +{nudge['delay_s']:g} s: ({nudge['dx'] * 100:+.1f}, {nudge['dy'] * 100:+.1f}) cm, "
+            f"{nudge['dyaw_deg']:+.1f} deg at {nudge['after_s']:.1f} s")
+
+
 def write_run_report(out: Path, task: str, skill_dir: Path, trials: list, views: dict | None = None,
                      executed: np.ndarray | None = None, extra: dict | None = None) -> Path:
     """Write results.json, table.md, trajectories.png, success.png, loss_curve.png and report.md into `out` (each
@@ -242,11 +252,14 @@ def write_run_report(out: Path, task: str, skill_dir: Path, trials: list, views:
         lines += ["## Trajectories (first trial that sampled)", "", "![trajectories](trajectories.png)", ""]
     lines += _loss_lines(out, skill_dir)
     lines += _picture_lines(out, skill_dir)
+    nudged = any(getattr(t, "perturbation", None) for t in trials)
     lines += ["## Trials", "", "| seed | success | executive | reason | "
-              + " | ".join(f"{s} s" for s in STAGES) + " | total s |", "|---|---|---|---|" + "---|" * (len(STAGES) + 1)]
+              + " | ".join(f"{s} s" for s in STAGES) + " | total s |" + (" perturbation |" if nudged else ""),
+              "|---|---|---|---|" + "---|" * (len(STAGES) + 1 + nudged)]
     for t in trials:
         stages = [_seconds(t.stage_times[i]) if len(t.stage_times) > i else "-" for i in range(len(STAGES))]
         lines.append(f"| {t.seed} | {'yes' if t.success else 'no'} | {'ok' if t.executive_success else 'failed'} | "
-                     f"{_cell(t.reason)} | {' | '.join(stages)} | {t.seconds:.1f} |")
+                     f"{_cell(t.reason)} | {' | '.join(stages)} | {t.seconds:.1f} |"
+                     + (f" {_perturbation(t.perturbation)} |" if nudged else ""))
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n", backup=False)
     return out / "report.md"

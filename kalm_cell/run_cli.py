@@ -51,6 +51,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, help="report folder (default runs/<timestamp>-<task>)")
     parser.add_argument("--camera-distance", type=float, nargs=2, default=(1.5, 2.0), metavar=("MIN", "MAX"),
                         help="scene camera distance range in m (default 1.5 2.0, the paper's)")
+    parser.add_argument("--perturb", choices=("approach", "execute"),
+                        help="nudge the object once per trial, by a random 5-10 cm and 10-30 deg (seeded by the "
+                             "trial's seed): during the approach, or as the execution starts (just before contact)")
+    parser.add_argument("--perturb-delay", type=float, default=0.5, metavar="S",
+                        help="s after that stage starts (default 0.5)")
     parser.add_argument("--camera-rate", type=_positive_rate, default=TRIAL_CAMERA_RATE, metavar="HZ",
                         help=f"Hz of the launched sim camera's 640x480 RGBD frames (default {TRIAL_CAMERA_RATE:g}; "
                              "30 is a RealSense's)")
@@ -131,7 +136,7 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
 
 def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: int, dry_run: bool,
                out: Path, launch: bool = True, camera_distance: tuple[float, float] = (1.5, 2.0),
-               namespace: str = "", camera_rate: float = TRIAL_CAMERA_RATE) -> Path:
+               namespace: str = "", camera_rate: float = TRIAL_CAMERA_RATE, perturb=None) -> Path:
     from kalm_cell.cell_client import CellClient, NodeGone, marker_views
     from kalm_cell.report import write_run_report
 
@@ -160,7 +165,7 @@ def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: 
             for index in bar:
                 seed = first_seed + index
                 cell.reset(task, seed, also=launched)
-                record = cell.run_trial(skill, seed, dry_run=dry_run, also=launched)
+                record = cell.run_trial(skill, seed, dry_run=dry_run, also=launched, perturb=perturb)
                 records.append(record)
                 if views is None and marker_views(cell.markers)["candidates"]:  # the first trial that sampled
                     import numpy as np
@@ -307,5 +312,15 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--out {out}: exists and is not a directory")
     run_trials(args.skill_dir, task, skill, args.trials, args.first_seed, args.dry_run, out,
                launch=not args.no_launch, camera_distance=tuple(args.camera_distance), namespace=args.namespace,
-               camera_rate=args.camera_rate)
+               camera_rate=args.camera_rate, perturb=_perturb(args))
     return 0
+
+
+def _perturb(args: argparse.Namespace):
+    from kalm_cell.cell_client import Perturb
+
+    if args.perturb is None:
+        return None
+    if not args.perturb_delay >= 0:
+        raise CliError(f"--perturb-delay {args.perturb_delay}: must be >= 0 s")
+    return Perturb(args.perturb, args.perturb_delay)

@@ -11,11 +11,14 @@ from __future__ import annotations
 import os
 import re
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.processes import node_command, start_process, stop_process, wait_for_graph
+from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
 ROOT = Path(__file__).resolve().parents[2]
@@ -78,3 +81,33 @@ def test_a_dry_run_is_judged_by_the_executive_and_says_what_it_planned(cell):
     client.reset("drawer-open", SEED)
     record = client.run_trial("test-skill", SEED, dry_run=True, timeout=120.0)
     assert record.success and record.reason.startswith("dry run: candidate "), record
+
+
+def test_a_trial_with_a_nudge_moves_the_object_during_the_approach_and_records_it(cell):
+    """`kalm run --perturb approach`: the object is nudged once, during the approach, by the trial seed's random
+    perturbation; the record (and so the report) says by how much and when."""
+    from geometry_msgs.msg import PoseStamped
+
+    from kalm_cell.cell_client import Perturb
+    from kalm_cell.sim.randomization import random_perturbation
+    from kalm_msgs_py.poses import pose_to_matrix
+
+    client, _ = cell
+    poses = []
+    client.node.create_subscription(PoseStamped, "/kalm/sim/object_pose", poses.append, 10)
+    client.reset("drawer-open", SEED)
+    assert wait_for(lambda: poses, 30)
+    before = pose_to_matrix(poses[-1].pose)
+    stages = []
+    record = client.run_trial("test-skill", SEED, timeout=180.0, perturb=Perturb("approach", 0.2),
+                              on_feedback=lambda f: stages.append((f.stage, f.detail, time.monotonic())))
+    nudge = record.perturbation
+    expected = random_perturbation(SEED)
+    assert nudge["stage"] == "approach" and "error" not in nudge, nudge
+    assert (nudge["dx"], nudge["dy"]) == pytest.approx((expected.dx, expected.dy), abs=1e-4)
+    assert nudge["dyaw_deg"] == pytest.approx(np.degrees(expected.dyaw), abs=0.01)
+    started = record.stage_times[0] + record.stage_times[1] + record.stage_times[2]  # the approach's start
+    assert nudge["after_s"] >= started + 0.2, (nudge, record.stage_times)
+    after = pose_to_matrix(poses[-1].pose)
+    assert np.allclose(after[:2, 3], before[:2, 3] + [expected.dx, expected.dy], atol=1e-3)
+    assert [s for s, d, _ in stages if d == "started"].count("approach") == 1

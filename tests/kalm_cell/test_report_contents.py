@@ -53,6 +53,21 @@ def test_failures_are_grouped_by_cause_and_every_trial_has_its_reason_and_stage_
     assert [failure_cause(t.reason) for t in _trials()[1:]] == ["detect", "task not achieved", "task not achieved"]
 
 
+def test_trials_with_a_nudge_show_it_and_keep_it_in_the_results(tmp_path):
+    nudged = _trials()[:2]
+    nudged[0].perturbation = {"stage": "approach", "delay_s": 0.5, "dx": 0.061, "dy": -0.02, "dyaw_deg": -14.3,
+                              "after_s": 1.62}
+    nudged[1].perturbation = {"stage": "approach", "delay_s": 0.5, "error": "the trial never reached the stage"}
+    report = write_run_report(tmp_path / "run", "drawer-open", tmp_path / "skill", nudged).read_text()
+    assert "| total s | perturbation |" in report
+    assert "| 4.0 | approach +0.5 s: (+6.1, -2.0) cm, -14.3 deg at 1.6 s |" in report
+    assert "| 2.0 | approach: not applied (the trial never reached the stage) |" in report
+    results = json.loads((tmp_path / "run" / "results.json").read_text())
+    assert results["trials"][0]["perturbation"]["dx"] == 0.061
+    plain = write_run_report(tmp_path / "plain", "drawer-open", tmp_path / "skill", _trials()).read_text()
+    assert "perturbation" not in plain
+
+
 def _views(rng) -> dict:
     return {"keypoints": rng.normal(size=(4, 3)), "candidates": [rng.normal(size=(48, 3)) for _ in range(3)],
             "chosen": 1}
