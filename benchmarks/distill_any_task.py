@@ -12,7 +12,8 @@ runs); the keypoints' true bodies come from the seed demo's segmentation render 
 part from the model (`benchmarks.metaworld_bodies`: no per-task table). Reported per task: success, candidates
 verified per round, seconds, the share of keypoints on the moving part and on the object, outlier demos, and the
 run-time search windows the skill records (`position_window_m`: the position window's radius; `yaw_window_deg`:
-the yaw window's half width, None where every yaw is open). `--max-outliers 0` flags no demo (to compare).
+the yaw window's half width, None where every yaw is open), each keypoint's true body by name
+(`keypoint_bodies`). `--max-outliers 0` flags no demo (to compare).
 """
 
 from __future__ import annotations
@@ -105,6 +106,8 @@ def run_task(task: str, args: argparse.Namespace) -> dict:
         if result.success:
             true_bodies, _ = ground_truth_local(rendered[result.demo_order[0]], result.keypoint_pixels)
             row |= keypoint_shares(true_bodies, bodies) | {"message": result.message} | search_windows(result)
+            row["keypoint_bodies"] = [scenes.model.body(int(b)).name or str(int(b)) if b >= 0 else "(none)"
+                                      for b in true_bodies]
         return row
     finally:
         scenes.close()
