@@ -3,6 +3,13 @@
 Every stage has a time limit and fails with a reason naming the stage and the service behind it. Motion happens
 only in the last two stages, after keypoints, candidates and a feasible plan exist; a cancel between or during
 stages stops the trial (and the bridge stops the arm).
+
+Watching the object (`WatchSettings.enabled`): during the approach the keypoints are detected again every `period`
+s; an answer too thin to act on (the detector's refusal, fewer than 3 keypoints found in both sets) is ignored.
+When the found keypoints moved rigidly by more than `move_threshold` or turned by more than `turn_threshold_deg`
+since the plan's detection, the arm is stopped and the trial samples and plans again from where the arm is, with
+the new keypoints (stage `replan` says why), at most `max_replans` times. The execution (contact) is not watched:
+there the part moves with the gripper.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ class Stage(StrEnum):
     FEASIBILITY = "feasibility"
     APPROACH = "approach"
     EXECUTE = "execute"
+    REPLAN = "replan"  # feedback only: the object moved during the approach, the trial samples and plans again
     DONE = "done"
 
 
@@ -38,6 +46,18 @@ class StageFailed(Exception):
         self.stage = stage
         self.reason = reason
         super().__init__(f"{stage.value}: {reason}")
+
+
+class ObjectMoved(Exception):
+    """The watched object moved during a motion; the backend stopped the arm. `reason` says by how much."""
+
+    def __init__(self, reason: str, keypoints: KeypointSet):
+        self.reason = reason
+        self.keypoints = keypoints  # where the object is now
+        super().__init__(reason)
+
+
+MotionCheck = Callable[[], "ObjectMoved | None"]
 
 
 @dataclass(frozen=True)
@@ -57,10 +77,27 @@ class Backends(Protocol):
 
     def plan(self, candidates: list[TrajectoryCandidate], keypoints: KeypointSet, timeout: float) -> Plan: ...
 
-    def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float) -> None:
+    def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float,
+                check: MotionCheck | None = None) -> None:
+        """Run the trajectory; with `check`, call it while the arm moves: when it returns an ObjectMoved, stop the
+        arm and raise it."""
+        ...
+
+    def watch(self, skill: str, timeout: float) -> KeypointSet | None:
+        """The keypoints detected again now, or None when the answer is not one to act on (refused, failed)."""
         ...
 
     def cancelled(self) -> bool: ...
+
+
+@dataclass(frozen=True)
+class WatchSettings:
+    enabled: bool = False
+    period: float = 0.3  # s between re-detections during the approach (each takes a detection's time)
+    move_threshold: float = 0.02  # m the keypoints' centroid may move
+    turn_threshold_deg: float = 5.0  # deg they may turn
+    max_replans: int = 2
+    timeout: float = 2.0  # s for one re-detection; a slower answer is ignored
 
 
 @dataclass(frozen=True)
@@ -71,6 +108,7 @@ class ExecutiveSettings:
     sample_timeout: float = 5.0
     feasibility_timeout: float = 10.0
     motion_margin: float = 10.0  # s beyond a trajectory's own duration
+    watch: WatchSettings = field(default_factory=WatchSettings)
 
     def timeout(self, stage: Stage) -> float:
         return {Stage.DETECT: self.detect_timeout, Stage.SAMPLE: self.sample_timeout,
@@ -87,6 +125,7 @@ class TrialOutcome:
     candidates: list[TrajectoryCandidate] = field(default_factory=list)
     plan: Plan | None = None
     moved: bool = False  # whether any motion was commanded
+    replans: list[str] = field(default_factory=list)  # why the trial sampled and planned again, in order
 
 
 StageCallback = Callable[[Stage, str], None]
@@ -100,26 +139,82 @@ def run_trial(backends: Backends, skill: str, settings: ExecutiveSettings, seed:
     report = on_stage or (lambda stage, detail: None)
     try:
         outcome.keypoints = _timed(backends, outcome, Stage.DETECT, report, lambda: _detect(backends, skill, settings))
-        outcome.candidates = _timed(backends, outcome, Stage.SAMPLE, report, lambda: backends.sample(
-            outcome.keypoints, settings.candidates, seed, settings.sample_timeout))
-        if not outcome.candidates:
-            raise StageFailed(Stage.SAMPLE, "the policy returned no candidates")
-        outcome.plan = _timed(backends, outcome, Stage.FEASIBILITY, report, lambda: backends.plan(
-            outcome.candidates, outcome.keypoints, settings.feasibility_timeout))
-        chosen = f"candidate {outcome.plan.chosen_index} of {len(outcome.candidates)}"
-        if dry_run:
-            outcome.reason = f"dry run: {chosen} is feasible; nothing moved"
-            report(Stage.DONE, outcome.reason)
-            outcome.success = True
-            return outcome
-        _move(backends, outcome, settings, report)
-        outcome.reason = f"skill executed: {chosen}, to the end of its trajectory"
+        while True:
+            _decide(backends, outcome, settings, seed, report)
+            chosen = f"candidate {outcome.plan.chosen_index} of {len(outcome.candidates)}"
+            if dry_run:
+                outcome.reason = f"dry run: {chosen} is feasible; nothing moved"
+                report(Stage.DONE, outcome.reason)
+                outcome.success = True
+                return outcome
+            try:
+                _move(backends, outcome, settings, report, skill)
+                break
+            except ObjectMoved as moved:
+                _replan(outcome, settings, moved, report)
+        outcome.reason = f"skill executed: {chosen}, to the end of its trajectory" + (
+            f", after {len(outcome.replans)} re-plan(s): {'; '.join(outcome.replans)}" if outcome.replans else "")
         report(Stage.DONE, outcome.reason)
         outcome.success = True
     except StageFailed as failure:
         outcome.failed_stage = failure.stage
         outcome.reason = str(failure)
     return outcome
+
+
+def _decide(backends: Backends, outcome: TrialOutcome, settings: ExecutiveSettings, seed: int,
+            report: StageCallback) -> None:
+    """Candidates for the outcome's keypoints and the first feasible one, from where the arm is now."""
+    outcome.candidates = _timed(backends, outcome, Stage.SAMPLE, report, lambda: backends.sample(
+        outcome.keypoints, settings.candidates, seed, settings.sample_timeout))
+    if not outcome.candidates:
+        raise StageFailed(Stage.SAMPLE, "the policy returned no candidates")
+    outcome.plan = _timed(backends, outcome, Stage.FEASIBILITY, report, lambda: backends.plan(
+        outcome.candidates, outcome.keypoints, settings.feasibility_timeout))
+
+
+def _replan(outcome: TrialOutcome, settings: ExecutiveSettings, moved: ObjectMoved, report: StageCallback) -> None:
+    """Take the moved object's keypoints for the next decision, or give up once max_replans are spent."""
+    if len(outcome.replans) >= settings.watch.max_replans:
+        raise StageFailed(Stage.APPROACH, f"the object kept moving: {moved.reason}; gave up after "
+                                          f"{len(outcome.replans)} re-plan(s), the arm stopped")
+    outcome.replans.append(moved.reason)
+    outcome.keypoints = moved.keypoints
+    report(Stage.REPLAN, moved.reason)
+
+
+def object_motion(before: KeypointSet, after: KeypointSet) -> tuple[float, float] | None:
+    """(m the centroid moved, deg turned) of the rigid motion taking the keypoints found in both sets from
+    `before` to `after` (scipy's Kabsch fit); None with fewer than 3 found in both (an answer too thin to act on)."""
+    from scipy.spatial.transform import Rotation
+
+    both = [k for k, (a, b) in enumerate(zip(before.keypoints, after.keypoints, strict=True)) if a.found and b.found]
+    if len(both) < 3:
+        return None
+    old, new = before.positions()[both], after.positions()[both]
+    rotation, _ = Rotation.align_vectors(new - new.mean(axis=0), old - old.mean(axis=0))
+    return float(np.linalg.norm(new.mean(axis=0) - old.mean(axis=0))), float(np.degrees(rotation.magnitude()))
+
+
+def motion_check(backends: Backends, skill: str, reference: KeypointSet, watch: WatchSettings) -> MotionCheck:
+    """A check for `execute`: at most every `watch.period` s, detect again and compare with `reference`."""
+    due = [time.monotonic() + watch.period]
+
+    def check() -> ObjectMoved | None:
+        if time.monotonic() < due[0]:
+            return None
+        seen = backends.watch(skill, watch.timeout)
+        due[0] = time.monotonic() + watch.period
+        motion = None if seen is None else object_motion(reference, seen)
+        if motion is None:
+            return None
+        moved, turned = motion
+        if moved <= watch.move_threshold and turned <= watch.turn_threshold_deg:
+            return None
+        return ObjectMoved(f"the object moved {moved * 100:.1f} cm and turned {turned:.1f} deg during the approach",
+                           seen)
+
+    return check
 
 
 def _detect(backends: Backends, skill: str, settings: ExecutiveSettings) -> KeypointSet:
@@ -134,18 +229,25 @@ def _detect(backends: Backends, skill: str, settings: ExecutiveSettings) -> Keyp
     return keypoints
 
 
-def _move(backends: Backends, outcome: TrialOutcome, settings: ExecutiveSettings, report: StageCallback) -> None:
+def _move(backends: Backends, outcome: TrialOutcome, settings: ExecutiveSettings, report: StageCallback,
+          skill: str = "") -> None:
     plan = outcome.plan
     assert plan is not None
 
-    def motion(stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray) -> Callable[[], None]:
+    def motion(stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray,
+               check: MotionCheck | None = None) -> Callable[[], None]:
         def move() -> None:
             outcome.moved = True
-            backends.execute(stage, trajectory, gripper, float(trajectory.times[-1]) + settings.motion_margin)
+            timeout = float(trajectory.times[-1]) + settings.motion_margin
+            if check is None:
+                backends.execute(stage, trajectory, gripper, timeout)
+            else:
+                backends.execute(stage, trajectory, gripper, timeout, check=check)
         return move
 
     if plan.approach is not None and len(plan.approach.times) > 1:
-        _timed(backends, outcome, Stage.APPROACH, report, motion(Stage.APPROACH, plan.approach, np.zeros(0)))
+        check = motion_check(backends, skill, outcome.keypoints, settings.watch) if settings.watch.enabled else None
+        _timed(backends, outcome, Stage.APPROACH, report, motion(Stage.APPROACH, plan.approach, np.zeros(0), check))
     _timed(backends, outcome, Stage.EXECUTE, report, motion(Stage.EXECUTE, plan.execution, plan.gripper))
 
 
@@ -156,5 +258,5 @@ def _timed(backends: Backends, outcome: TrialOutcome, stage: Stage, report: Stag
     started = time.monotonic()
     try:
         return work()
-    finally:
-        outcome.stage_times[stage] = time.monotonic() - started
+    finally:  # a stage run again after a re-plan adds to its time
+        outcome.stage_times[stage] = outcome.stage_times.get(stage, 0.0) + time.monotonic() - started

@@ -8,6 +8,10 @@ a time limit; the result says which stage failed and why, and a wait on a node t
 naming it (kalm_cell.graph_watch). Anything the callback raises aborts the goal naming it. Publishes
 kalm/executive/markers (keypoints, candidates, chosen).
 
+`watch_object:=true`: during the approach the keypoints are detected again (every `watch_period` s); when the
+object moved beyond `watch_move` / `watch_turn`, the arm is stopped and the trial samples and plans again from where
+the arm is (feedback stage `replan`, at most `max_replans` times; kalm_cell.executive.core).
+
 `send_frames:=true` (a robot PC whose perception runs on another machine): this node reads the camera itself
 (kalm_runtime.camera_feed, with perception's camera parameters) and sends the frame to detect in with the request,
 so that one frame per trial crosses the link instead of the camera's stream (perception with
@@ -32,7 +36,16 @@ from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_cell.executive.core import TIMED_STAGES, ExecutiveSettings, Plan, Stage, StageFailed, run_trial
+from kalm_cell.executive.core import (
+    TIMED_STAGES,
+    ExecutiveSettings,
+    MotionCheck,
+    Plan,
+    Stage,
+    StageFailed,
+    WatchSettings,
+    run_trial,
+)
 from kalm_cell.graph_watch import GraphWatch, Watcher
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
 from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
@@ -115,6 +128,16 @@ class RosBackends:
         self.node.show(keypoints=keypoints)
         return keypoints
 
+    def watch(self, skill: str, timeout: float) -> KeypointSet | None:
+        """A re-detection while the arm moves; None when perception refused or failed (not an answer to act on)."""
+        try:
+            response = self._call(Stage.APPROACH, "perception", self.node.detect_client, self._detect_request(skill),
+                                  timeout)
+        except StageFailed as failure:
+            self.node.get_logger().debug(f"re-detection ignored: {failure.reason}")
+            return None
+        return msg_to_keypoint_set(response.keypoints)
+
     def _detect_request(self, skill: str) -> DetectKeypoints.Request:
         """Detect in perception's latest frame, or (send_frames) in this node's latest, sent with the request."""
         if self.node.camera is None:
@@ -157,7 +180,8 @@ class RosBackends:
         self.node.show(keypoints=keypoints, candidates=candidates, chosen=plan.chosen_index)
         return plan
 
-    def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float) -> None:
+    def execute(self, stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray, timeout: float,
+                check: MotionCheck | None = None) -> None:
         client = self.node.execute_client
         watcher = self._appeared(stage, client.server_is_ready, self.node.execute_action, "bridge", action=True)
         goal = ExecuteTrajectory.Goal(trajectory=data_to_joint_trajectory(trajectory),
@@ -174,6 +198,13 @@ class RosBackends:
         while not result_future.done():
             if watcher() is not None:
                 raise StageFailed(stage, f"bridge: {watcher.why}")
+            moved = check() if check is not None else None  # a re-detection: this loop waits for its answer
+            if moved is not None:
+                handle.cancel_goal_async()  # stop the arm, and wait until it is at rest before re-planning
+                stopped = time.monotonic() + STOP_WAIT
+                while not result_future.done() and time.monotonic() < stopped:
+                    time.sleep(POLL)
+                raise moved
             if self.cancelled() or time.monotonic() > deadline:
                 handle.cancel_goal_async()  # stop the arm at once
                 why = f"no result within {timeout:.1f} s: stopped" if not self.cancelled() else \
@@ -195,7 +226,17 @@ class ExecutiveNode(Node):
             detect_timeout=p("detect_timeout", 5.0, "s for keypoint detection"),
             sample_timeout=p("sample_timeout", 5.0, "s for trajectory sampling"),
             feasibility_timeout=p("feasibility_timeout", 10.0, "s for the feasibility check"),
-            motion_margin=p("motion_margin", 10.0, "s allowed beyond a trajectory's duration"))
+            motion_margin=p("motion_margin", 10.0, "s allowed beyond a trajectory's duration"),
+            watch=WatchSettings(
+                enabled=p("watch_object", False, "detect the keypoints again during the approach; re-plan when the "
+                                                 "object moved"),
+                period=p("watch_period", WatchSettings.period, "s between re-detections during the approach"),
+                move_threshold=p("watch_move", WatchSettings.move_threshold,
+                                 "m the keypoints may move before the trial re-plans"),
+                turn_threshold_deg=p("watch_turn", WatchSettings.turn_threshold_deg,
+                                     "deg they may turn before the trial re-plans"),
+                max_replans=p("max_replans", WatchSettings.max_replans, "re-plans before the trial gives up"),
+                timeout=p("watch_timeout", WatchSettings.timeout, "s for one re-detection (a slower one is ignored)")))
         self.planning_time_limit = p("planning_time_limit", 0.0, "s per candidate; 0 = planner default")
         # Resolved here (namespace and remaps): the sensor node that subscribes takes no remaps of its own.
         self.joint_topic = self.resolve_topic_name(p("joint_states_topic", graph_names.JOINT_STATES, "joint states"))

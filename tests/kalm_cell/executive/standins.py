@@ -4,7 +4,8 @@ perception: serves kalm/detect_keypoints with four fixed keypoints of skill `tes
 `base`;
 `~/bad_scene` (SetBool) makes its answers carry a depth frame whose size disagrees with its camera_info; with
 `require_frame:=true` it refuses a request that carries no frame (`use_latest`), as a perception node that reads no
-camera does.
+camera does. With `follow_object:=true` the keypoints move rigidly with the sim object (kalm/sim/object_pose, as
+first seen); `~/occluded` (SetBool): after the next answer, every answer finds only 2 of the 4 (an arm in the way).
 policy: serves kalm/sample_trajectories with straight descents onto the keypoint centroid, tool pointing down;
 `~/reachable` (SetBool) switches to candidates 3 m away that no Franka can reach.
 Both take a parameter `delay` (s before each answer, default 0), so a test can catch a trial inside their stage;
@@ -63,6 +64,34 @@ class StandInPerception(Delayed):
         self.require_frame = declare(self, "require_frame", False, "refuse requests that carry no frame")
         self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect, callback_group=self.group)
         self.create_service(SetBool, "~/bad_scene", self._set_bad_scene, callback_group=self.group)
+        self.create_service(SetBool, "~/occluded", self._set_occluded, callback_group=self.group)
+        self.occluded_after: int | None = None  # answers still whole before the occlusion starts
+        self._object: np.ndarray | None = None  # the sim object's pose now
+        self._object_first: np.ndarray | None = None
+        if declare(self, "follow_object", False, "keypoints move with the sim object (kalm/sim/object_pose)"):
+            from geometry_msgs.msg import PoseStamped
+
+            from kalm_msgs_py.poses import pose_to_matrix
+
+            def on_pose(msg) -> None:
+                self._object = pose_to_matrix(msg.pose)
+                if self._object_first is None:
+                    self._object_first = self._object
+
+            self.create_subscription(PoseStamped, graph_names.SIM_OBJECT_POSE, on_pose, 10, callback_group=self.group)
+
+    def _set_occluded(self, request, response):
+        self.occluded_after = 1 if request.data else None
+        response.success = True
+        return response
+
+    def _positions(self) -> np.ndarray:
+        offsets = np.array([[0.03, 0, 0], [-0.03, 0, 0], [0, 0.03, 0], [0, -0.03, 0]])
+        points = CENTRE + offsets
+        if self._object is None or self._object_first is None:
+            return points
+        moved = self._object @ np.linalg.inv(self._object_first)
+        return points @ moved[:3, :3].T + moved[:3, 3]
 
     def _set_bad_scene(self, request, response):
         self.bad_scene = request.data
@@ -74,8 +103,13 @@ class StandInPerception(Delayed):
         if self.require_frame and (request.use_latest or not len(request.color.data) or not len(request.depth.data)):
             response.success, response.message = False, "no frame in the request (this node reads no camera)"
             return response
-        offsets = np.array([[0.03, 0, 0], [-0.03, 0, 0], [0, 0.03, 0], [0, -0.03, 0]])
-        keypoints = KeypointSet(SKILL, [Keypoint(i, CENTRE + o, score=0.9) for i, o in enumerate(offsets)],
+        found = [True] * 4
+        if self.occluded_after is not None:
+            if self.occluded_after == 0:
+                found = [True, True, False, False]
+            self.occluded_after = max(0, self.occluded_after - 1)
+        keypoints = KeypointSet(SKILL, [Keypoint(i, p, score=0.9, found=f)
+                                        for i, (p, f) in enumerate(zip(self._positions(), found, strict=True))],
                                 frame_id=graph_names.BASE_FRAME)
         response.keypoints = keypoint_set_to_msg(keypoints)
         if self.bad_scene:

@@ -10,6 +10,12 @@
     motion_margin: 10.0            # s beyond a trajectory's own duration before motion is stopped
     planning_time_limit: 0.0       # s per candidate; 0 = the planner's default
     service_wait: 15.0             # s to wait for the other nodes' services to appear (apart from the stage limits)
+    watch_object: false            # true: detect again during the approach, re-plan when the object moved
+    watch_period: 0.3              # s between those re-detections
+    watch_move: 0.02               # m the keypoints may move, and
+    watch_turn: 5.0                # deg they may turn, before the trial re-plans
+    max_replans: 2                 # then the trial gives up, naming why
+    watch_timeout: 2.0             # s for one re-detection (a slower answer is ignored)
     send_frames: false             # true: read the camera here and send the frame to detect in with the request
     # with send_frames, the camera as perception reads it (perception.yaml's keys: color_topic, depth_topic,
     # camera_info_topic, camera_frame, camera_pose, sync_slop, frame_wait, image_reliability)

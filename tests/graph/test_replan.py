@@ -1,0 +1,97 @@
+"""Closed loop: the executive watches the object during the approach (`watch_object:=true`) and re-plans when it
+moved. The graph: the MuJoCo sim bridge (drawer-open), a stand-in perception whose keypoints move with the sim
+object (`follow_object:=true`), the stand-in policy (straight descents onto the keypoints), the real planner and
+executive, every node its own process; trials through `CellClient` with `kalm run --perturb`'s nudge."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+from std_srvs.srv import SetBool
+
+from kalm_cell.cell_client import Perturb
+from tests.processes import node_command, running_graph
+from tests.ros_harness import wait_for
+
+pytestmark = pytest.mark.graph
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "ros2_ws" / "src" / "kalm_bringup" / "config"
+STANDINS = [sys.executable, "-m", "tests.kalm_cell.executive.standins"]
+SERVICES = ["/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/check_feasibility", "/kalm/sim/reset",
+            "/kalm/sim/perturb_object", "/kalm/execute_trajectory/_action/send_goal",
+            "/kalm/run_skill/_action/send_goal"]
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def cell(graph_domain):
+    from kalm_cell.cell_client import CellClient
+
+    commands = {
+        "sim_bridge": node_command("kalm_sim_bridge", "--params-file", CONFIG / "sim_bridge.yaml",
+                                   "-p", "task:=drawer-open", "-p", f"seed:={SEED}", "-p", "camera_rate:=1.0"),
+        "perception": [*STANDINS, "perception", "--ros-args", "-p", "follow_object:=true"],
+        "policy": [*STANDINS, "policy"],
+        "planner": node_command("kalm_planner", "--params-file", CONFIG / "planner.yaml",
+                                "-p", "request_time_limit:=5.0"),
+        "executive": node_command("kalm_executive", "--params-file", CONFIG / "executive.yaml",
+                                  "-p", "candidates:=4", "-p", "feasibility_timeout:=30.0",
+                                  "-p", "watch_object:=true", "-p", "watch_period:=0.2"),
+    }
+    previous = os.environ.get("ROS_DOMAIN_ID")
+    os.environ["ROS_DOMAIN_ID"] = str(graph_domain)  # the client's context reads it
+    try:
+        with running_graph(graph_domain, commands, SERVICES) as processes, CellClient("replan_cli") as client:
+            client.wait_for_graph(timeout=60.0)
+            yield client, processes
+    finally:
+        os.environ["ROS_DOMAIN_ID"] = previous or ""
+
+
+def trial(client, seed: int) -> tuple[object, list]:
+    feedback = []
+    client.reset("drawer-open", seed)
+    record = client.run_trial("test-skill", seed, timeout=180.0, perturb=Perturb("approach", 0.1),
+                              on_feedback=lambda f: feedback.append((f.stage, f.detail)))
+    return record, feedback
+
+
+def occlude(client, on: bool) -> None:
+    service = client.node.create_client(SetBool, "/standin_perception/occluded")
+    assert service.wait_for_service(timeout_sec=30)
+    try:
+        future = service.call_async(SetBool.Request(data=on))
+        assert wait_for(future.done, 30) and future.result().success
+    finally:
+        client.node.destroy_client(service)
+
+
+def test_a_nudge_during_the_approach_triggers_exactly_one_replan(cell):
+    client, _ = cell
+    record, feedback = trial(client, SEED)
+    assert record.perturbation and "error" not in record.perturbation, record.perturbation
+    replans = [detail for stage, detail in feedback if stage == "replan"]
+    print(f"\nnudge {record.perturbation}; re-plans: {replans}; {record.reason}")
+    assert len(replans) == 1 and "the object moved" in replans[0], feedback
+    started = [stage for stage, detail in feedback if detail == "started"]
+    assert started == ["detect", "sample", "feasibility", "approach", "sample", "feasibility", "approach",
+                       "execute"], started
+    # the stand-in skill runs to its end (the drawer stays shut: the trial's verdict is the task's own measure)
+    assert record.executive_success, record.reason
+
+
+def test_thin_answers_while_the_arm_is_in_the_way_trigger_none(cell):
+    client, _ = cell
+    occlude(client, True)
+    try:
+        record, feedback = trial(client, SEED)
+    finally:
+        occlude(client, False)
+    assert record.perturbation and "error" not in record.perturbation, record.perturbation
+    assert not [detail for stage, detail in feedback if stage == "replan"], feedback
+    assert record.executive_success, record.reason
+    started = [stage for stage, detail in feedback if detail == "started"]
+    assert started == ["detect", "sample", "feasibility", "approach", "execute"], started

@@ -1,0 +1,133 @@
+"""Watching the object during the approach (executive core): a move beyond the thresholds stops the arm and the
+trial samples and plans again with the new keypoints; answers too thin to act on are ignored; a bounded number of
+re-plans."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from kalm_cell.executive.core import (
+    ExecutiveSettings,
+    ObjectMoved,
+    Stage,
+    WatchSettings,
+    object_motion,
+    run_trial,
+)
+from kalm_msgs_py.kalm_types import Keypoint, KeypointSet
+from tests.kalm_cell.executive.test_core import FakeBackends
+
+POINTS = np.array([[0.55, 0.05, 0.10], [0.55, -0.05, 0.10], [0.60, 0.0, 0.20], [0.50, 0.0, 0.15]])
+WATCH = WatchSettings(enabled=True, period=0.0)
+
+
+def keypoint_set(points: np.ndarray, found=(True, True, True, True)) -> KeypointSet:
+    return KeypointSet("drawer-open", [Keypoint(i, p, found=f) for i, (p, f) in enumerate(zip(points, found,
+                                                                                             strict=True))])
+
+
+def moved(points: np.ndarray, shift=(0.0, 0.0, 0.0), turn_deg: float = 0.0) -> np.ndarray:
+    centre = points.mean(axis=0)
+    turned = Rotation.from_euler("z", turn_deg, degrees=True).apply(points - centre) + centre
+    return turned + np.asarray(shift)
+
+
+class WatchedBackends(FakeBackends):
+    """Re-detections follow a script of answers (None: a refused answer); the approach polls the check `polls`
+    times."""
+
+    def __init__(self, answers: list, polls: int = 3) -> None:
+        super().__init__()
+        self.answers, self.polls = list(answers), polls
+        self.watched = 0
+        self.where = keypoint_set(POINTS)
+        self.planned_for: list[np.ndarray] = []
+
+    def detect(self, skill, timeout):
+        self.calls.append("detect")
+        return keypoint_set(POINTS)
+
+    def sample(self, keypoints, count, seed, timeout):
+        self.planned_for.append(keypoints.positions())
+        return super().sample(keypoints, count, seed, timeout)
+
+    def watch(self, skill, timeout):
+        """The next scripted answer; once they are spent, the object stays where the last real answer saw it."""
+        self.watched += 1
+        if not self.answers:
+            return self.where
+        answer = self.answers.pop(0)
+        if answer is not None and sum(k.found for k in answer.keypoints) == len(answer.keypoints):
+            self.where = answer
+        return answer
+
+    def execute(self, stage, trajectory, gripper, timeout, check=None):
+        assert (check is not None) == (stage == Stage.APPROACH)  # only the approach is watched
+        for _ in range(self.polls if check else 0):
+            if (stop := check()) is not None:
+                self.calls.append(f"{stage.value} stopped")
+                raise stop
+        super().execute(stage, trajectory, gripper, timeout)
+
+
+def settings(**watch) -> ExecutiveSettings:
+    return ExecutiveSettings(watch=dataclasses.replace(WATCH, **watch))
+
+
+def test_the_motion_of_the_keypoints_is_measured_rigidly():
+    before = keypoint_set(POINTS)
+    assert object_motion(before, keypoint_set(moved(POINTS, (0.03, 0.04, 0.0)))) == pytest.approx((0.05, 0.0),
+                                                                                                  abs=1e-9)
+    shift, turn = object_motion(before, keypoint_set(moved(POINTS, turn_deg=12.0)))
+    assert shift == pytest.approx(0.0, abs=1e-9) and turn == pytest.approx(12.0, abs=1e-6)
+    thin = keypoint_set(moved(POINTS, (0.1, 0, 0)), found=(True, True, False, False))
+    assert object_motion(before, thin) is None  # two keypoints in common: nothing to act on
+
+
+def test_a_move_during_the_approach_stops_the_arm_and_triggers_exactly_one_replan():
+    backends = WatchedBackends([keypoint_set(POINTS), keypoint_set(moved(POINTS, (0.06, 0.0, 0.0), 15.0))])
+    seen = []
+    outcome = run_trial(backends, "drawer-open", settings(), on_stage=lambda s, d: seen.append((s, d)))
+    assert outcome.success, outcome.reason
+    assert backends.calls == ["detect", "sample", "feasibility", "approach stopped",
+                              "sample", "feasibility", "approach", "execute"]
+    replans = [d for s, d in seen if s == Stage.REPLAN]
+    assert len(replans) == 1 and "moved 6.0 cm and turned 15.0 deg" in replans[0], replans
+    assert np.allclose(backends.planned_for[1], moved(POINTS, (0.06, 0.0, 0.0), 15.0))  # the new keypoints
+    assert outcome.replans == replans and "after 1 re-plan(s)" in outcome.reason
+
+
+def test_small_moves_and_refused_or_thin_answers_trigger_none():
+    occluded = keypoint_set(moved(POINTS, (0.2, 0, 0)), found=(True, False, False, True))  # the arm in the way
+    answers = [keypoint_set(moved(POINTS, (0.01, 0.0, 0.0), 3.0)), None, occluded]
+    backends = WatchedBackends(answers)
+    seen = []
+    outcome = run_trial(backends, "drawer-open", settings(), on_stage=lambda s, d: seen.append(s))
+    assert outcome.success and not outcome.replans and Stage.REPLAN not in seen
+    assert backends.watched == 3 and backends.calls.count("sample") == 1
+
+
+def test_an_object_that_keeps_moving_ends_the_trial_naming_why_after_the_last_replan():
+    away = [keypoint_set(moved(POINTS, (0.05 * (i + 1), 0.0, 0.0))) for i in range(5)]
+    backends = WatchedBackends(away, polls=1)
+    outcome = run_trial(backends, "drawer-open", settings(max_replans=2))
+    assert not outcome.success and outcome.failed_stage == Stage.APPROACH
+    assert outcome.reason.startswith("approach: the object kept moving: the object moved 5.0 cm")
+    assert "gave up after 2 re-plan(s), the arm stopped" in outcome.reason
+    assert backends.calls.count("approach stopped") == 3 and "execute" not in backends.calls
+
+
+def test_without_watching_the_approach_is_not_checked():
+    backends = WatchedBackends([keypoint_set(moved(POINTS, (0.3, 0, 0)))])
+    backends.execute = lambda stage, trajectory, gripper, timeout: backends.moves.append(stage)  # takes no check
+    outcome = run_trial(backends, "drawer-open", ExecutiveSettings())
+    assert outcome.success and backends.watched == 0 and backends.moves == [Stage.APPROACH, Stage.EXECUTE]
+
+
+def test_an_object_moved_carries_where_the_object_is_now():
+    now = keypoint_set(moved(POINTS, (0.05, 0, 0)))
+    assert ObjectMoved("moved", now).keypoints is now
