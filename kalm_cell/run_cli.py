@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "trial's seed): during the approach, or as the execution starts (just before contact)")
     parser.add_argument("--perturb-delay", type=float, default=0.5, metavar="S",
                         help="s after that stage starts (default 0.5)")
+    parser.add_argument("--closed-loop", action="store_true",
+                        help="the launched cell's executive watches the object during the approach and re-plans "
+                             "when it moved (watch_object:=true)")
     parser.add_argument("--camera-rate", type=_positive_rate, default=TRIAL_CAMERA_RATE, metavar="HZ",
                         help=f"Hz of the launched sim camera's 640x480 RGBD frames (default {TRIAL_CAMERA_RATE:g}; "
                              "30 is a RealSense's)")
@@ -109,7 +112,7 @@ def task_in_name(name: str) -> str | None:
 @contextmanager
 def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
               camera_distance: tuple[float, float] = (1.5, 2.0), namespace: str = "",
-              camera_rate: float = TRIAL_CAMERA_RATE):
+              camera_rate: float = TRIAL_CAMERA_RATE, closed_loop: bool = False):
     """The sim cell graph as a `kalm launch` child process, stopped with SIGINT on exit.
 
     The simulator runs in real time, as the arm would, with the camera at `camera_rate` (TRIAL_CAMERA_RATE by
@@ -121,7 +124,7 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
                                     "sim_cell.launch.yaml", f"skill_dir:={skill_dir.resolve()}", f"task:={task}",
                                     f"seed:={first_seed}", "real_time:=true", f"camera_rate:={camera_rate}",
                                     f"camera_distance:=[{camera_distance[0]}, {camera_distance[1]}]",
-                                    f"namespace:={namespace}"],
+                                    f"namespace:={namespace}", f"watch_object:={str(closed_loop).lower()}"],
                                    stdout=log, stderr=subprocess.STDOUT)
         try:
             yield process
@@ -136,7 +139,8 @@ def sim_graph(skill_dir: Path, task: str, log_path: Path, first_seed: int,
 
 def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: int, dry_run: bool,
                out: Path, launch: bool = True, camera_distance: tuple[float, float] = (1.5, 2.0),
-               namespace: str = "", camera_rate: float = TRIAL_CAMERA_RATE, perturb=None) -> Path:
+               namespace: str = "", camera_rate: float = TRIAL_CAMERA_RATE, perturb=None,
+               closed_loop: bool = False) -> Path:
     from kalm_cell.cell_client import CellClient, NodeGone, marker_views
     from kalm_cell.report import write_run_report
 
@@ -151,7 +155,7 @@ def run_trials(skill_dir: Path, task: str, skill: str, trials: int, first_seed: 
         if launch and running_cell_to_use(cell, skill_dir, namespace):
             launch = False
         process = stack.enter_context(sim_graph(skill_dir, task, graph_log, first_seed, camera_distance, namespace,
-                                                camera_rate)
+                                                camera_rate, closed_loop)
                                       if launch else _nothing())
         start = f"`kalm launch kalm_bringup sim_cell.launch.yaml skill_dir:={skill_dir}" + \
             (f" namespace:={namespace}`" if namespace else "`")
@@ -312,7 +316,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--out {out}: exists and is not a directory")
     run_trials(args.skill_dir, task, skill, args.trials, args.first_seed, args.dry_run, out,
                launch=not args.no_launch, camera_distance=tuple(args.camera_distance), namespace=args.namespace,
-               camera_rate=args.camera_rate, perturb=_perturb(args))
+               camera_rate=args.camera_rate, perturb=_perturb(args), closed_loop=args.closed_loop)
     return 0
 
 

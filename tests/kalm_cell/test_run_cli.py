@@ -31,6 +31,11 @@ def test_the_camera_runs_at_the_trial_rate_unless_told(monkeypatch, tmp_path):
     assert "camera_rate:=30.0" in launched(monkeypatch, tmp_path, camera_rate=30.0)
 
 
+def test_the_executive_watches_the_object_only_when_asked(monkeypatch, tmp_path):
+    assert "watch_object:=false" in launched(monkeypatch, tmp_path)
+    assert "watch_object:=true" in launched(monkeypatch, tmp_path, closed_loop=True)
+
+
 def test_camera_rate_option_takes_positive_rates_only():
     parser = argparse.ArgumentParser()
     run_cli.add_arguments(parser)

@@ -5,6 +5,7 @@ launch:
 - arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
 - arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
+- arg: {name: watch_object, default: "false", description: "true = the executive watches the object during the approach and re-plans when it moved"}
 - node:
     pkg: kalm_bringup
     exec: kalm_perception
@@ -43,4 +44,5 @@ launch:
     - {from: "$(find-pkg-share kalm_bringup)/config/executive.yaml"}
     - {name: base_frame, value: "$(var base_frame)"}
     - {name: detect_timeout, value: "$(var detect_timeout)"}
+    - {name: watch_object, value: "$(var watch_object)"}
     on_exit: shutdown

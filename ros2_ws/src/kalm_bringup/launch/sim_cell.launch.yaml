@@ -10,6 +10,7 @@ launch:
 - arg: {name: camera_distance, default: "[1.5, 2.0]", description: "scene camera distance range [min, max] in m"}
 - arg: {name: camera_rate, default: "30.0", description: "Hz (simulation time) of the scene camera's RGBD frames"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
+- arg: {name: watch_object, default: "false", description: "true = the executive watches the object during the approach and re-plans when it moved"}
 - node:
     pkg: kalm_bringup
     exec: kalm_sim_bridge
@@ -30,3 +31,4 @@ launch:
     - {name: skill_dir, value: "$(var skill_dir)"}
     - {name: base_frame, value: "base"}
     - {name: detect_timeout, value: "$(var detect_timeout)"}
+    - {name: watch_object, value: "$(var watch_object)"}
