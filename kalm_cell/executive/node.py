@@ -136,6 +136,7 @@ class RosBackends:
         except StageFailed as failure:
             self.node.get_logger().debug(f"re-detection ignored: {failure.reason}")
             return None
+        self.detection = response  # its frame is the collision scene of a re-plan (the planner masks the arm)
         return msg_to_keypoint_set(response.keypoints)
 
     def _detect_request(self, skill: str) -> DetectKeypoints.Request:
@@ -349,6 +350,8 @@ class ExecutiveNode(Node):
             started = time.monotonic()
 
             def feedback(stage: Stage, detail: str, trial=trial, started=started) -> None:
+                if stage == Stage.REPLAN:
+                    self.get_logger().warning(f"trial {trial}: re-planning: {detail}")
                 goal_handle.publish_feedback(RunSkill.Feedback(stage=stage.value, trial=trial, detail=detail,
                                                                elapsed=time.monotonic() - started))
 
