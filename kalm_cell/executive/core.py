@@ -7,8 +7,8 @@ stages stops the trial (and the bridge stops the arm).
 Watching the object (`WatchSettings.enabled`): during the approach the keypoints are detected again every `period`
 s; an answer too thin to act on (the detector's refusal, fewer than 3 keypoints found in both sets) is ignored.
 When the found keypoints moved rigidly by more than `move_threshold` or turned by more than `turn_threshold_deg`
-since the plan's detection, the arm is stopped and the trial samples and plans again from where the arm is, with
-the new keypoints (stage `replan` says why), at most `max_replans` times. The execution (contact) is not watched:
+since the plan's detection, the arm is stopped and the trial detects, samples and plans again from where the arm
+is (stage `replan` says why), at most `max_replans` times. The execution (contact) is not watched:
 there the part moves with the gripper.
 """
 
@@ -152,6 +152,10 @@ def run_trial(backends: Backends, skill: str, settings: ExecutiveSettings, seed:
                 break
             except ObjectMoved as moved:
                 _replan(outcome, settings, moved, report)
+                # detected again with the arm at rest: keypoints and collision scene from one frame that agrees
+                # with the arm's state (a frame from during the motion shows the arm where it no longer is)
+                outcome.keypoints = _timed(backends, outcome, Stage.DETECT, report,
+                                           lambda: _detect(backends, skill, settings))
         outcome.reason = f"skill executed: {chosen}, to the end of its trajectory" + (
             f", after {len(outcome.replans)} re-plan(s): {'; '.join(outcome.replans)}" if outcome.replans else "")
         report(Stage.DONE, outcome.reason)
@@ -174,12 +178,11 @@ def _decide(backends: Backends, outcome: TrialOutcome, settings: ExecutiveSettin
 
 
 def _replan(outcome: TrialOutcome, settings: ExecutiveSettings, moved: ObjectMoved, report: StageCallback) -> None:
-    """Take the moved object's keypoints for the next decision, or give up once max_replans are spent."""
+    """Count a re-plan and say why, or give up once max_replans are spent."""
     if len(outcome.replans) >= settings.watch.max_replans:
         raise StageFailed(Stage.APPROACH, f"the object kept moving: {moved.reason}; gave up after "
                                           f"{len(outcome.replans)} re-plan(s), the arm stopped")
     outcome.replans.append(moved.reason)
-    outcome.keypoints = moved.keypoints
     report(Stage.REPLAN, moved.reason)
 
 

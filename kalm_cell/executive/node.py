@@ -136,7 +136,6 @@ class RosBackends:
         except StageFailed as failure:
             self.node.get_logger().debug(f"re-detection ignored: {failure.reason}")
             return None
-        self.detection = response  # its frame is the collision scene of a re-plan (the planner masks the arm)
         return msg_to_keypoint_set(response.keypoints)
 
     def _detect_request(self, skill: str) -> DetectKeypoints.Request:

@@ -77,7 +77,7 @@ def test_a_nudge_during_the_approach_triggers_exactly_one_replan(cell):
     print(f"\nnudge {record.perturbation}; re-plans: {replans}; {record.reason}")
     assert len(replans) == 1 and "the object moved" in replans[0], feedback
     started = [stage for stage, detail in feedback if detail == "started"]
-    assert started == ["detect", "sample", "feasibility", "approach", "sample", "feasibility", "approach",
+    assert started == ["detect", "sample", "feasibility", "approach", "detect", "sample", "feasibility", "approach",
                        "execute"], started
     # the stand-in skill runs to its end (the drawer stays shut: the trial's verdict is the task's own measure)
     assert record.executive_success, record.reason

@@ -1,5 +1,5 @@
 """Watching the object during the approach (executive core): a move beyond the thresholds stops the arm and the
-trial samples and plans again with the new keypoints; answers too thin to act on are ignored; a bounded number of
+trial detects, samples and plans again; answers too thin to act on are ignored; a bounded number of
 re-plans."""
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ class WatchedBackends(FakeBackends):
 
     def detect(self, skill, timeout):
         self.calls.append("detect")
-        return keypoint_set(POINTS)
+        return self.where  # where the object is now
 
     def sample(self, keypoints, count, seed, timeout):
         self.planned_for.append(keypoints.positions())
@@ -94,10 +94,11 @@ def test_a_move_during_the_approach_stops_the_arm_and_triggers_exactly_one_repla
     outcome = run_trial(backends, "drawer-open", settings(), on_stage=lambda s, d: seen.append((s, d)))
     assert outcome.success, outcome.reason
     assert backends.calls == ["detect", "sample", "feasibility", "approach stopped",
-                              "sample", "feasibility", "approach", "execute"]
+                              "detect", "sample", "feasibility", "approach", "execute"]
     replans = [d for s, d in seen if s == Stage.REPLAN]
     assert len(replans) == 1 and "moved 6.0 cm and turned 15.0 deg" in replans[0], replans
-    assert np.allclose(backends.planned_for[1], moved(POINTS, (0.06, 0.0, 0.0), 15.0))  # the new keypoints
+    # detected again (the arm at rest): the new keypoints
+    assert np.allclose(backends.planned_for[1], moved(POINTS, (0.06, 0.0, 0.0), 15.0))
     assert outcome.replans == replans and "after 1 re-plan(s)" in outcome.reason
 
 
