@@ -34,8 +34,12 @@ def cell(tmp_path_factory, graph_domain):
     record = tmp_path_factory.mktemp("fake") / "record.jsonl"
     record.touch()
     fake = start_process([sys.executable, "-m", "tests.kalm_cell.franka.fake_franka", record], graph_domain)
+    # client_lease 1.0 s: this test process is the goals' client, and on 2 loaded cores (two test workers, a
+    # rendering sim cell beside) its heartbeats once paused past the default 0.3 s mid-motion; the lease itself is
+    # tested against separate client processes (tests/graph/test_liveness.py, benchmarks/stop_latency.py)
     armed = start_process(node_command("kalm_franka_bridge", "-r", "__node:=armed_bridge", "-p", "armed:=true",
-                                       "-p", "execution_margin:=1.5", "-p", "server_timeout:=5.0"), graph_domain)
+                                       "-p", "execution_margin:=1.5", "-p", "server_timeout:=5.0",
+                                       "-p", "client_lease:=1.0"), graph_domain)
     dry = start_process(node_command("kalm_franka_bridge", "-r", "__node:=dry_bridge",
                                      "-p", "action_name:=/dry/execute_trajectory"), graph_domain)
     processes = {"fake": fake, "armed": armed, "dry": dry}

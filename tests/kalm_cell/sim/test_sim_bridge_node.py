@@ -36,7 +36,10 @@ LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability
 def bridge_process():
     with running([sys.executable, "-c", "from kalm_cell.sim.bridge_node import main; main()", "--ros-args",
                   "-p", "task:=drawer-open", "-p", "seed:=2", "-p", "real_time:=false",
-                  "-p", "camera_rate:=5.0"]) as process:
+                  "-p", "camera_rate:=5.0",
+                  # this test process is the goals' client: a lease beyond a loaded machine's scheduling pauses
+                  # (the 0.3 s default is tested in tests/graph/test_liveness.py)
+                  "-p", "client_lease:=1.0"]) as process:
         yield process
 
 
