@@ -33,6 +33,10 @@ from tests.ros_harness import RosHarness, quiet_domain, wait_for
 
 pytestmark = pytest.mark.graph
 STOPPED_WITHIN = 2.0  # s: the 0.3 s default lease, plus a wide margin for loaded cores (benchmarks.stop_latency)
+# s from a signal to the bridge until its controller goal's cancel arrives: the process's own shutdown (0.016 s
+# median on idle cores, benchmarks.stop_latency; 2.4 s once with a second test worker's sim cells beside it); the
+# 6 s motion still has over 5 s to run, so a cancel by then is the shutdown's, not the motion's end
+SHUTDOWN_CANCELLED_WITHIN = 4.0
 SEND_GOAL = "/kalm/execute_trajectory/_action/send_goal"
 
 
@@ -136,7 +140,7 @@ def test_franka_controller_goal_is_cancelled_soon_after_the_client_is_killed(fra
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_franka_bridge_stopped_mid_motion_cancels_its_controller_goal(franka, sig):
     direction = 1.0 if sig == signal.SIGINT else -1.0
-    assert franka_bridge_signal(franka.record, franka.domain, sig, direction) < STOPPED_WITHIN  # and exits 0
+    assert franka_bridge_signal(franka.record, franka.domain, sig, direction) < SHUTDOWN_CANCELLED_WITHIN  # exits 0
 
 
 def test_franka_gripper_goal_is_cancelled_when_the_lease_is_lost(franka, franka_bridge):
