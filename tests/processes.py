@@ -33,15 +33,17 @@ def stop_process(process: subprocess.Popen, timeout: float = 10.0) -> str:
 
 
 @contextlib.contextmanager
-def running_graph(domain: int, commands: dict[str, list], services: list[str], ends_ok=lambda name, rc: rc in (0, -9)):
-    """The processes of `commands` started in `domain`, once every service in `services` is served; stopped on
-    exit, each checked with `ends_ok(name, returncode)` (the test fails naming one that ended otherwise)."""
+def running_graph(domain: int, commands: dict[str, list], services: list[str], ends_ok=lambda name, rc: rc in (0, -9),
+                  timeout: float = 60.0, stop_timeout: float = 10.0):
+    """The processes of `commands` started in `domain`, once every service in `services` is served (within
+    `timeout` s); stopped on exit, each checked with `ends_ok(name, returncode)` (the test fails naming one that
+    ended otherwise)."""
     processes = {name: start_process(cmd, domain) for name, cmd in commands.items()}
     try:
-        wait_for_graph(domain, processes, services=services)
+        wait_for_graph(domain, processes, services=services, timeout=timeout)
         yield processes
     finally:
-        outputs = {name: stop_process(process) for name, process in processes.items()}
+        outputs = {name: stop_process(process, stop_timeout) for name, process in processes.items()}
     for name, process in processes.items():
         assert ends_ok(name, process.returncode), f"{name} exited {process.returncode}:\n{outputs[name]}"
 

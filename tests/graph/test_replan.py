@@ -5,50 +5,22 @@ executive, every node its own process; trials through `CellClient` with `kalm ru
 
 from __future__ import annotations
 
-import os
-import sys
-from pathlib import Path
-
 import pytest
 from std_srvs.srv import SetBool
 
 from kalm_cell.cell_client import Perturb
-from tests.processes import node_command, running_graph
+from tests.graph.sim_standin_cell import sim_standin_cell
 from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
-ROOT = Path(__file__).resolve().parents[2]
-CONFIG = ROOT / "ros2_ws" / "src" / "kalm_bringup" / "config"
-STANDINS = [sys.executable, "-m", "tests.kalm_cell.executive.standins"]
-SERVICES = ["/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/check_feasibility", "/kalm/sim/reset",
-            "/kalm/sim/perturb_object", "/kalm/execute_trajectory/_action/send_goal",
-            "/kalm/run_skill/_action/send_goal"]
 SEED = 3
 
 
 @pytest.fixture(scope="module")
 def cell(graph_domain):
-    from kalm_cell.cell_client import CellClient
-
-    commands = {
-        "sim_bridge": node_command("kalm_sim_bridge", "--params-file", CONFIG / "sim_bridge.yaml",
-                                   "-p", "task:=drawer-open", "-p", f"seed:={SEED}", "-p", "camera_rate:=1.0"),
-        "perception": [*STANDINS, "perception", "--ros-args", "-p", "follow_object:=true"],
-        "policy": [*STANDINS, "policy"],
-        "planner": node_command("kalm_planner", "--params-file", CONFIG / "planner.yaml",
-                                "-p", "request_time_limit:=5.0"),
-        "executive": node_command("kalm_executive", "--params-file", CONFIG / "executive.yaml",
-                                  "-p", "candidates:=4", "-p", "feasibility_timeout:=30.0",
-                                  "-p", "watch_object:=true", "-p", "watch_period:=0.2"),
-    }
-    previous = os.environ.get("ROS_DOMAIN_ID")
-    os.environ["ROS_DOMAIN_ID"] = str(graph_domain)  # the client's context reads it
-    try:
-        with running_graph(graph_domain, commands, SERVICES) as processes, CellClient("replan_cli") as client:
-            client.wait_for_graph(timeout=60.0)
-            yield client, processes
-    finally:
-        os.environ["ROS_DOMAIN_ID"] = previous or ""
+    with sim_standin_cell(graph_domain, "replan_cli", SEED, perception=("-p", "follow_object:=true"),
+                          executive=("-p", "watch_object:=true", "-p", "watch_period:=0.2")) as running:
+        yield running
 
 
 def trial(client, seed: int) -> tuple[object, list]:

@@ -8,55 +8,23 @@ trial fails and its reason is the drawer-open task's own measure against its goa
 
 from __future__ import annotations
 
-import os
 import re
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.processes import node_command, start_process, stop_process, wait_for_graph
+from tests.graph.sim_standin_cell import sim_standin_cell
 from tests.ros_harness import wait_for
 
 pytestmark = pytest.mark.graph
-ROOT = Path(__file__).resolve().parents[2]
-CONFIG = ROOT / "ros2_ws" / "src" / "kalm_bringup" / "config"
-STANDINS = [sys.executable, "-m", "tests.kalm_cell.executive.standins"]
-SERVICES = ["/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/check_feasibility", "/kalm/sim/reset",
-            "/kalm/execute_trajectory/_action/send_goal", "/kalm/run_skill/_action/send_goal"]
 SEED = 3
 
 
 @pytest.fixture(scope="module")
 def cell(graph_domain):
-    from kalm_cell.cell_client import CellClient
-
-    commands = {
-        # real time (a sim run flat out takes a core), few camera frames: nothing here reads them
-        "sim_bridge": node_command("kalm_sim_bridge", "--params-file", CONFIG / "sim_bridge.yaml",
-                                   "-p", "task:=drawer-open", "-p", f"seed:={SEED}", "-p", "camera_rate:=1.0"),
-        "perception": [*STANDINS, "perception"],
-        "policy": [*STANDINS, "policy"],
-        "planner": node_command("kalm_planner", "--params-file", CONFIG / "planner.yaml",
-                                "-p", "request_time_limit:=5.0"),
-        "executive": node_command("kalm_executive", "--params-file", CONFIG / "executive.yaml",
-                                  "-p", "candidates:=4", "-p", "feasibility_timeout:=30.0"),
-    }
-    processes = {name: start_process(command, graph_domain) for name, command in commands.items()}
-    previous = os.environ.get("ROS_DOMAIN_ID")
-    os.environ["ROS_DOMAIN_ID"] = str(graph_domain)  # the client's context reads it
-    try:
-        wait_for_graph(graph_domain, processes, services=SERVICES, timeout=120.0)
-        with CellClient("trial_reason_cli") as client:
-            client.wait_for_graph(timeout=60.0)
-            yield client, processes
-    finally:
-        os.environ["ROS_DOMAIN_ID"] = previous or ""
-        for name, process in processes.items():
-            output = stop_process(process, timeout=20.0)
-            assert process.returncode in (0, -9), f"{name} exited {process.returncode}:\n{output[-3000:]}"
+    with sim_standin_cell(graph_domain, "trial_reason_cli", SEED) as running:
+        yield running
 
 
 def test_an_executed_trial_that_misses_the_goal_says_by_how_much(cell):
