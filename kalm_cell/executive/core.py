@@ -51,9 +51,8 @@ class StageFailed(Exception):
 class ObjectMoved(Exception):
     """The watched object moved during a motion; the backend stopped the arm. `reason` says by how much."""
 
-    def __init__(self, reason: str, keypoints: KeypointSet):
+    def __init__(self, reason: str):
         self.reason = reason
-        self.keypoints = keypoints  # where the object is now
         super().__init__(reason)
 
 
@@ -214,8 +213,7 @@ def motion_check(backends: Backends, skill: str, reference: KeypointSet, watch: 
         moved, turned = motion
         if moved <= watch.move_threshold and turned <= watch.turn_threshold_deg:
             return None
-        return ObjectMoved(f"the object moved {moved * 100:.1f} cm and turned {turned:.1f} deg during the approach",
-                           seen)
+        return ObjectMoved(f"the object moved {moved * 100:.1f} cm and turned {turned:.1f} deg during the approach")
 
     return check
 

@@ -12,7 +12,6 @@ from scipy.spatial.transform import Rotation
 
 from kalm_cell.executive.core import (
     ExecutiveSettings,
-    ObjectMoved,
     Stage,
     WatchSettings,
     object_motion,
@@ -127,8 +126,3 @@ def test_without_watching_the_approach_is_not_checked():
     backends.execute = lambda stage, trajectory, gripper, timeout: backends.moves.append(stage)  # takes no check
     outcome = run_trial(backends, "drawer-open", ExecutiveSettings())
     assert outcome.success and backends.watched == 0 and backends.moves == [Stage.APPROACH, Stage.EXECUTE]
-
-
-def test_an_object_moved_carries_where_the_object_is_now():
-    now = keypoint_set(moved(POINTS, (0.05, 0, 0)))
-    assert ObjectMoved("moved", now).keypoints is now
