@@ -2,12 +2,19 @@
 
     kalm bench cell --tasks all --demos 10 --trials 50 --out DIR [--steps N] [--camera-distance 0.9 1.3]
     kalm bench cell --tasks all --trials 50 --reuse EARLIER_OUT --out DIR   (trials only, with earlier skills)
+    kalm bench cell --tasks all --trials 20 --perturb approach --out DIR     (open vs closed loop, nudged object)
 
 Per task: record demos with the scripted expert, distill through the /kalm/distill action (offline backends),
 train the Diffuser, launch sim_cell.launch.yaml and run trials on new scenes through /kalm/run_skill (perception,
 policy and planner nodes included). Writes DIR/TASK/ (demos, skill, run report) and, over all tasks,
 DIR/results.json, DIR/table.md and DIR/success.png. A task whose skill cannot be made (its distillation fails)
 scores 0 with the reason, and the benchmark goes on.
+
+`--perturb approach|execute`: each task's trials run in four arms on the same seeds, each with its own launched
+graph: open loop and closed loop (the executive watching the object, `watch_object:=true`), each unperturbed and
+with the object nudged by the trial seed's random 5-10 cm / 10-30 deg `--perturb-delay` s into the stage (the same
+nudge in both loops). The success rate is the closed loop's under perturbation; the table gives all four and the
+closed loop's re-plans.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ import json
 import time
 from pathlib import Path
 
+from kalm_cell.cell_client import Perturb
 from kalm_cell.demo_cli import CELL_CAMERA_DISTANCE, prepare_skill, step_banner
 from kalm_cell.run_cli import run_trials
 from kalm_cell.sim.tasks import task_names
@@ -33,7 +41,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("MIN", "MAX"), help="scene camera distance range in m (default 0.9 1.3)")
     parser.add_argument("--reuse", type=Path, help="an earlier run's --out: run trials with its trained skills "
                         "(EARLIER/TASK/skills/TASK), no recording, distillation or training")
+    parser.add_argument("--perturb", choices=("approach", "execute"),
+                        help="run open and closed loop, each unperturbed and with the object nudged (5-10 cm, "
+                             "10-30 deg, seeded by the trial) during that stage, on the same seeds")
+    parser.add_argument("--perturb-delay", type=float, default=0.5, metavar="S",
+                        help="s after the stage starts (default 0.5)")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
+
+
+# (name, closed loop, nudged) of the arms `--perturb` runs, in this order on the same seeds
+ARMS = (("open", False, False), ("closed", True, False), ("open perturbed", False, True),
+        ("closed perturbed", True, True))
 
 
 def parse_tasks(text: str) -> list[str]:
@@ -54,7 +72,7 @@ def reused_skill(earlier: Path, task: str) -> tuple[Path, dict[str, float]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kalm_cell.report import plot_success
+    from kalm_cell.report import plot_arms, plot_success
 
     tasks = parse_tasks(args.tasks)
     if args.demos < 2 or args.trials < 1:
@@ -73,28 +91,81 @@ def run(args: argparse.Namespace) -> int:
                              "seconds": {"total": round(time.monotonic() - started, 1)}}
             _write_summary(out, results, args)
             continue
-        t = step_banner(f"4/4 run {args.trials} trials of {task} through /kalm/run_skill")
-        report = run_trials(skill_dir, task, skill_dir.name, args.trials, args.first_seed, False, out / task / "run",
-                            camera_distance=tuple(args.camera_distance))
+        t = time.monotonic()
+        results[task] = (_run_arms(args, task, skill_dir, out / task) if args.perturb else
+                         _run_plain(args, task, skill_dir, out / task))
         timings["run"] = time.monotonic() - t
         timings["total"] = time.monotonic() - started
-        run_results = json.loads((report.parent / "results.json").read_text())
-        results[task] = {"success_rate": run_results["success_rate"], "trials": len(run_results["trials"]),
-                         "report": str(report), "seconds": {k: round(v, 1) for k, v in timings.items()}}
+        results[task]["seconds"] = {k: round(v, 1) for k, v in timings.items()}
         _write_summary(out, results, args)
-    plot_success(out / "success.png", [(task, r["success_rate"]) for task, r in results.items()])
+    if args.perturb:
+        plot_arms(out / "success.png", {task: r.get("arms", {}) for task, r in results.items()})
+    else:
+        plot_success(out / "success.png", [(task, r["success_rate"]) for task, r in results.items()])
     print(f"\n{(out / 'table.md').read_text()}")
     return 0
 
 
+def _run_plain(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) -> dict:
+    step_banner(f"4/4 run {args.trials} trials of {task} through /kalm/run_skill")
+    report = run_trials(skill_dir, task, skill_dir.name, args.trials, args.first_seed, False, out / "run",
+                        camera_distance=tuple(args.camera_distance))
+    run_results = json.loads((report.parent / "results.json").read_text())
+    return {"success_rate": run_results["success_rate"], "trials": len(run_results["trials"]), "report": str(report)}
+
+
+def _run_arms(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) -> dict:
+    """The four ARMS on the same seeds; the task's success rate is the closed loop's under perturbation."""
+    if not args.perturb_delay >= 0:
+        raise CliError(f"--perturb-delay {args.perturb_delay}: must be >= 0 s")
+    arms = {}
+    for number, (name, closed_loop, nudged) in enumerate(ARMS, start=1):
+        step_banner(f"4/4 arm {number}/{len(ARMS)}: {args.trials} trials of {task}, {name} "
+                    f"({'watching the object' if closed_loop else 'detect once'}"
+                    f"{f', nudged {args.perturb_delay:g} s into the {args.perturb}' if nudged else ''})")
+        report = run_trials(skill_dir, task, skill_dir.name, args.trials, args.first_seed, False,
+                            out / f"run-{name.replace(' ', '-')}", camera_distance=tuple(args.camera_distance),
+                            perturb=Perturb(args.perturb, args.perturb_delay) if nudged else None,
+                            closed_loop=closed_loop)
+        trials = json.loads((report.parent / "results.json").read_text())["trials"]
+        arms[name] = {"success_rate": sum(t["success"] for t in trials) / len(trials), "trials": len(trials),
+                      "replans": sum(len(t.get("replans", [])) for t in trials),
+                      "replanned_trials": sum(bool(t.get("replans")) for t in trials), "report": str(report)}
+    return {"success_rate": arms["closed perturbed"]["success_rate"], "trials": arms["closed perturbed"]["trials"],
+            "arms": arms}
+
+
 def _write_summary(out: Path, results: dict[str, dict], args: argparse.Namespace) -> None:
     mean = sum(r["success_rate"] for r in results.values()) / len(results)
+    perturbation = {"stage": args.perturb, "delay_s": args.perturb_delay} if args.perturb else None
     (out / "results.json").write_text(json.dumps({"demos": args.demos, "trials": args.trials,
                                                   "camera_distance": list(args.camera_distance),
+                                                  "perturbation": perturbation, "first_seed": args.first_seed,
                                                   "tasks": results, "mean_success_rate": mean}, indent=2))
+    lines = _arms_table(results) if args.perturb else _plain_table(results)
+    (out / "table.md").write_text("\n".join(lines) + "\n")
+
+
+def _plain_table(results: dict[str, dict]) -> list[str]:
+    mean = sum(r["success_rate"] for r in results.values()) / len(results)
     lines = ["| task | trials | success % | minutes (record + distill + train + trials) | note |",
              "|---|---|---|---|---|"]
     lines += [f"| {task} | {r['trials']} | {100 * r['success_rate']:.0f} | {r['seconds']['total'] / 60:.1f} | "
               f"{r.get('error', '')[:160]} |" for task, r in results.items()]
-    lines.append(f"| **mean** | | **{100 * mean:.0f}** | | |")
-    (out / "table.md").write_text("\n".join(lines) + "\n")
+    return [*lines, f"| **mean** | | **{100 * mean:.0f}** | | |"]
+
+
+def _arms_table(results: dict[str, dict]) -> list[str]:
+    """Success % per arm (trials each), and the closed loop's re-plans without and with the nudge."""
+    lines = [f"| task | trials per arm | {' | '.join(f'{name} %' for name, _, _ in ARMS)} | re-plans closed "
+             "(unperturbed / perturbed) | minutes | note |", "|---|---|" + "---|" * len(ARMS) + "---|---|---|"]
+    for task, r in results.items():
+        arms = r.get("arms", {})
+        rates = [f"{100 * arms[name]['success_rate']:.0f}" if name in arms else "-" for name, _, _ in ARMS]
+        replans = " / ".join(str(arms[name]["replans"]) if name in arms else "-"
+                             for name in ("closed", "closed perturbed"))
+        lines.append(f"| {task} | {r['trials']} | {' | '.join(rates)} | {replans} | "
+                     f"{r['seconds']['total'] / 60:.1f} | {r.get('error', '')[:160]} |")
+    means = [sum(r.get("arms", {}).get(name, {}).get("success_rate", 0.0) for r in results.values()) / len(results)
+             for name, _, _ in ARMS]
+    return [*lines, f"| **mean** | | {' | '.join(f'**{100 * m:.0f}**' for m in means)} | | | |"]

@@ -76,6 +76,7 @@ class TrialRecord:
     stage_times: list[float] = field(default_factory=list)  # detect, sample, feasibility, motion
     seconds: float = 0.0
     perturbation: dict | None = None  # the object's nudge during the trial (`Nudger`): stage, offset, when
+    replans: list[str] = field(default_factory=list)  # why the executive sampled and planned again (stage `replan`)
 
 
 @dataclass(frozen=True)
@@ -433,8 +434,16 @@ class CellClient:
         goal = RunSkill.Goal(skill=skill, trials=1, dry_run=dry_run)
         action = self.name(graph_names.RUN_SKILL)
         fault = self.fault_check(also)
-        nudger = Nudger(self, perturb, seed, on_feedback) if perturb is not None else None
-        result = self._run_goal(self.run_skill_client, goal, action, timeout, nudger or on_feedback, fault)
+        replans: list[str] = []
+
+        def feedback(message) -> None:
+            if message.stage == "replan":
+                replans.append(message.detail)
+            if on_feedback is not None:
+                on_feedback(message)
+
+        nudger = Nudger(self, perturb, seed, feedback) if perturb is not None else None
+        result = self._run_goal(self.run_skill_client, goal, action, timeout, nudger or feedback, fault)
         lost = lost_node_in(result.reason)
         if lost is not None:  # the executive saw the node leave before this client's graph did
             raise NodeGone(result.reason, node=lost)
@@ -447,7 +456,7 @@ class CellClient:
                               success)
         return TrialRecord(seed=seed, success=success, executive_success=bool(result.success), reason=reason,
                            stage_times=list(result.stage_times), seconds=time.monotonic() - started,
-                           perturbation=nudger.record() if nudger is not None else None)
+                           perturbation=nudger.record() if nudger is not None else None, replans=replans)
 
     def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None,
                 server_wait: float = 60.0):

@@ -128,6 +128,28 @@ def plot_success(path: Path, rows: list[tuple[str, float]]) -> None:
     _save(figure, path)
 
 
+def plot_arms(path: Path, arms_per_task: dict[str, dict[str, dict]]) -> None:
+    """Grouped bars: success % per task, one bar per arm (`kalm bench cell --perturb`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(name for arms in arms_per_task.values() for name in arms))
+    figure, axes = plt.subplots(figsize=(max(4, 1.6 * len(arms_per_task)), 3.2))
+    width = 0.8 / max(1, len(names))
+    for index, name in enumerate(names):
+        xs = [task + (index - (len(names) - 1) / 2) * width for task in range(len(arms_per_task))]
+        axes.bar(xs, [100 * arms.get(name, {}).get("success_rate", 0.0) for arms in arms_per_task.values()],
+                 width, label=name)
+    axes.set_xticks(range(len(arms_per_task)), list(arms_per_task))
+    axes.set_ylim(0, 105)
+    axes.set_ylabel("success [%]")
+    axes.legend(fontsize=7, loc="lower right")
+    figure.tight_layout()
+    _save(figure, path)
+
+
 def stage_summary(trials: list) -> dict[str, float]:
     """Median seconds per stage over trials that reached it."""
     summary = {}
@@ -253,13 +275,16 @@ def write_run_report(out: Path, task: str, skill_dir: Path, trials: list, views:
     lines += _loss_lines(out, skill_dir)
     lines += _picture_lines(out, skill_dir)
     nudged = any(getattr(t, "perturbation", None) for t in trials)
+    replanned = nudged or any(getattr(t, "replans", None) for t in trials)
     lines += ["## Trials", "", "| seed | success | executive | reason | "
-              + " | ".join(f"{s} s" for s in STAGES) + " | total s |" + (" perturbation |" if nudged else ""),
-              "|---|---|---|---|" + "---|" * (len(STAGES) + 1 + nudged)]
+              + " | ".join(f"{s} s" for s in STAGES) + " | total s |" + (" perturbation |" if nudged else "")
+              + (" re-plans |" if replanned else ""),
+              "|---|---|---|---|" + "---|" * (len(STAGES) + 1 + nudged + replanned)]
     for t in trials:
         stages = [_seconds(t.stage_times[i]) if len(t.stage_times) > i else "-" for i in range(len(STAGES))]
         lines.append(f"| {t.seed} | {'yes' if t.success else 'no'} | {'ok' if t.executive_success else 'failed'} | "
                      f"{_cell(t.reason)} | {' | '.join(stages)} | {t.seconds:.1f} |"
-                     + (f" {_perturbation(t.perturbation)} |" if nudged else ""))
+                     + (f" {_perturbation(t.perturbation)} |" if nudged else "")
+                     + (f" {len(getattr(t, 'replans', []))} |" if replanned else ""))
     atomic_write_text(out / "report.md", "\n".join(lines) + "\n", backup=False)
     return out / "report.md"

@@ -92,3 +92,43 @@ def test_reuse_runs_trials_with_the_earlier_skills_and_trains_nothing(tmp_path, 
     results = json.loads((tmp_path / "again" / "results.json").read_text())
     assert results["tasks"]["drawer-open"]["success_rate"] == 1.0
     assert "no trained skill" in results["tasks"]["lever-pull"]["error"]
+
+
+def test_perturb_runs_open_and_closed_loop_on_the_same_seeds_with_and_without_the_nudge(tmp_path, monkeypatch):
+    import kalm_cell.bench_cell as bench
+    from kalm_cell.cli import main
+
+    arms = []
+    outcome = {  # (closed loop, nudged) -> successes per trial and re-plans in each trial
+        (False, False): ([True, True, True], [0, 0, 0]), (True, False): ([True, True, True], [0, 0, 0]),
+        (False, True): ([False, True, False], [0, 0, 0]), (True, True): ([True, True, False], [1, 2, 1])}
+
+    def trials(skill_dir, task, skill, count, first_seed, dry_run, out, camera_distance, perturb=None,
+               closed_loop=False):
+        arms.append((out.name, first_seed, count, perturb, closed_loop))
+        successes, replans = outcome[(closed_loop, perturb is not None)]
+        out.mkdir(parents=True)
+        (out / "results.json").write_text(json.dumps({"trials": [
+            {"seed": first_seed + k, "success": ok, "replans": ["moved"] * n}
+            for k, (ok, n) in enumerate(zip(successes, replans, strict=True))]}))
+        return out / "report.md"
+
+    monkeypatch.setattr(bench, "prepare_skill", lambda task, *_: (tmp_path / "skills" / task, {}))
+    monkeypatch.setattr(bench, "run_trials", trials)
+    assert main(["bench", "cell", "--tasks", "lever-pull", "--trials", "3", "--first-seed", "2000",
+                 "--perturb", "approach", "--perturb-delay", "0.7", "--out", str(tmp_path / "out")]) == 0
+    assert [(name, seed, count, closed) for name, seed, count, _, closed in arms] == [
+        ("run-open", 2000, 3, False), ("run-closed", 2000, 3, True), ("run-open-perturbed", 2000, 3, False),
+        ("run-closed-perturbed", 2000, 3, True)]
+    nudges = [perturb for *_, perturb, _ in arms]
+    assert nudges[:2] == [None, None]
+    assert all(p.stage == "approach" and p.delay == 0.7 for p in nudges[2:])
+    results = json.loads((tmp_path / "out" / "results.json").read_text())
+    task = results["tasks"]["lever-pull"]
+    assert task["success_rate"] == pytest.approx(2 / 3)  # the closed loop's, under perturbation
+    assert task["arms"]["open perturbed"]["success_rate"] == pytest.approx(1 / 3)
+    assert task["arms"]["closed perturbed"]["replans"] == 4
+    assert task["arms"]["closed perturbed"]["replanned_trials"] == 3
+    assert results["perturbation"] == {"stage": "approach", "delay_s": 0.7}
+    assert "| lever-pull | 3 | 100 | 100 | 33 | 67 | 0 / 4 |" in (tmp_path / "out" / "table.md").read_text()
+    assert (tmp_path / "out" / "success.png").stat().st_size > 0
