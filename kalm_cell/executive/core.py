@@ -4,12 +4,13 @@ Every stage has a time limit and fails with a reason naming the stage and the se
 only in the last two stages, after keypoints, candidates and a feasible plan exist; a cancel between or during
 stages stops the trial (and the bridge stops the arm).
 
-Watching the object (`WatchSettings.enabled`): during the approach the keypoints are detected again every `period`
-s; an answer too thin to act on (the detector's refusal, fewer than 3 keypoints found in both sets) is ignored.
-When the found keypoints moved rigidly by more than `move_threshold` or turned by more than `turn_threshold_deg`
-since the plan's detection, the arm is stopped and the trial detects, samples and plans again from where the arm
-is (stage `replan` says why), at most `max_replans` times. The execution (contact) is not watched:
-there the part moves with the gripper.
+Watching the object (`WatchSettings.enabled`): while the arm does not touch the object (the approach, and the
+execution until the tool first comes within `contact_distance` of a keypoint) the keypoints are detected again
+every `period` s; an answer too thin to act on (the detector's refusal, fewer than 3 keypoints found in both
+sets) is ignored. When the found keypoints moved rigidly by more than `move_threshold` or turned by more than
+`turn_threshold_deg` since the plan's detection, the arm is stopped and the trial detects, samples and plans again
+from where the arm is (stage `replan` says why), at most `max_replans` times. From contact on the execution is
+not watched: there the part moves with the gripper. Without a tool position the execution is not watched at all.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ class Stage(StrEnum):
     FEASIBILITY = "feasibility"
     APPROACH = "approach"
     EXECUTE = "execute"
-    REPLAN = "replan"  # feedback only: the object moved during the approach, the trial samples and plans again
+    REPLAN = "replan"  # feedback only: the object moved before contact, the trial samples and plans again
     DONE = "done"
 
 
@@ -49,10 +50,11 @@ class StageFailed(Exception):
 
 
 class ObjectMoved(Exception):
-    """The watched object moved during a motion; the backend stopped the arm. `reason` says by how much."""
+    """The watched object moved during a motion (`stage`); the backend stopped the arm. `reason` says by how
+    much."""
 
-    def __init__(self, reason: str):
-        self.reason = reason
+    def __init__(self, reason: str, stage: Stage = Stage.APPROACH):
+        self.reason, self.stage = reason, stage
         super().__init__(reason)
 
 
@@ -86,6 +88,10 @@ class Backends(Protocol):
         """The keypoints detected again now, or None when the answer is not one to act on (refused, failed)."""
         ...
 
+    def tool_position(self) -> np.ndarray | None:
+        """The tool's latest measured position in the keypoints' frame; None when none is known."""
+        ...
+
     def cancelled(self) -> bool: ...
 
 
@@ -93,6 +99,7 @@ class Backends(Protocol):
 class WatchSettings:
     enabled: bool = False
     period: float = 0.3  # s between re-detections during the approach (each takes a detection's time)
+    contact_distance: float = 0.05  # m from the tool to the nearest keypoint where the execution stops watching
     move_threshold: float = 0.02  # m the keypoints' centroid may move
     turn_threshold_deg: float = 5.0  # deg they may turn
     max_replans: int = 2
@@ -179,8 +186,8 @@ def _decide(backends: Backends, outcome: TrialOutcome, settings: ExecutiveSettin
 def _replan(outcome: TrialOutcome, settings: ExecutiveSettings, moved: ObjectMoved, report: StageCallback) -> None:
     """Count a re-plan and say why, or give up once max_replans are spent."""
     if len(outcome.replans) >= settings.watch.max_replans:
-        raise StageFailed(Stage.APPROACH, f"the object kept moving: {moved.reason}; gave up after "
-                                          f"{len(outcome.replans)} re-plan(s), the arm stopped")
+        raise StageFailed(moved.stage, f"the object kept moving: {moved.reason}; gave up after "
+                                       f"{len(outcome.replans)} re-plan(s), the arm stopped")
     outcome.replans.append(moved.reason)
     report(Stage.REPLAN, moved.reason)
 
@@ -198,24 +205,43 @@ def object_motion(before: KeypointSet, after: KeypointSet) -> tuple[float, float
     return float(np.linalg.norm(new.mean(axis=0) - old.mean(axis=0))), float(np.degrees(rotation.magnitude()))
 
 
-def motion_check(backends: Backends, skill: str, reference: KeypointSet, watch: WatchSettings) -> MotionCheck:
-    """A check for `execute`: at most every `watch.period` s, detect again and compare with `reference`."""
+def motion_check(backends: Backends, skill: str, reference: KeypointSet, watch: WatchSettings,
+                 stage: Stage = Stage.APPROACH) -> MotionCheck:
+    """A check for `execute`: at most every `watch.period` s, detect again and compare with `reference`; in the
+    execution only until the tool first touches the object (`touching`), checked before and after each detection
+    (the part may have moved with the gripper while it ran)."""
     due = [time.monotonic() + watch.period]
+    touched = [False]
+
+    def contact() -> bool:
+        touched[0] = touched[0] or (stage == Stage.EXECUTE and touching(backends.tool_position(), reference,
+                                                                        watch.contact_distance))
+        return touched[0]
 
     def check() -> ObjectMoved | None:
-        if time.monotonic() < due[0]:
+        if time.monotonic() < due[0] or contact():
             return None
         seen = backends.watch(skill, watch.timeout)
         due[0] = time.monotonic() + watch.period
-        motion = None if seen is None else object_motion(reference, seen)
+        motion = None if seen is None or contact() else object_motion(reference, seen)
         if motion is None:
             return None
         moved, turned = motion
         if moved <= watch.move_threshold and turned <= watch.turn_threshold_deg:
             return None
-        return ObjectMoved(f"the object moved {moved * 100:.1f} cm and turned {turned:.1f} deg during the approach")
+        during = "the approach" if stage == Stage.APPROACH else "the execution, before contact"
+        return ObjectMoved(f"the object moved {moved * 100:.1f} cm and turned {turned:.1f} deg during {during}", stage)
 
     return check
+
+
+def touching(tool: np.ndarray | None, keypoints: KeypointSet, distance: float) -> bool:
+    """Whether the tool is within `distance` of a found keypoint; an unknown tool position counts as touching
+    (the execution is then not watched)."""
+    found = keypoints.positions()[[k.found for k in keypoints.keypoints]]
+    if tool is None or not len(found):
+        return True
+    return bool(np.min(np.linalg.norm(found - np.asarray(tool, dtype=float), axis=1)) <= distance)
 
 
 def _detect(backends: Backends, skill: str, settings: ExecutiveSettings) -> KeypointSet:
@@ -246,10 +272,15 @@ def _move(backends: Backends, outcome: TrialOutcome, settings: ExecutiveSettings
                 backends.execute(stage, trajectory, gripper, timeout, check=check)
         return move
 
+    def check(stage: Stage) -> MotionCheck | None:
+        return motion_check(backends, skill, outcome.keypoints, settings.watch, stage) if settings.watch.enabled \
+            else None
+
     if plan.approach is not None and len(plan.approach.times) > 1:
-        check = motion_check(backends, skill, outcome.keypoints, settings.watch) if settings.watch.enabled else None
-        _timed(backends, outcome, Stage.APPROACH, report, motion(Stage.APPROACH, plan.approach, np.zeros(0), check))
-    _timed(backends, outcome, Stage.EXECUTE, report, motion(Stage.EXECUTE, plan.execution, plan.gripper))
+        _timed(backends, outcome, Stage.APPROACH, report,
+               motion(Stage.APPROACH, plan.approach, np.zeros(0), check(Stage.APPROACH)))
+    _timed(backends, outcome, Stage.EXECUTE, report,
+           motion(Stage.EXECUTE, plan.execution, plan.gripper, check(Stage.EXECUTE)))
 
 
 def _timed(backends: Backends, outcome: TrialOutcome, stage: Stage, report: StageCallback, work: Callable):

@@ -8,9 +8,11 @@ a time limit; the result says which stage failed and why, and a wait on a node t
 naming it (kalm_cell.graph_watch). Anything the callback raises aborts the goal naming it. Publishes
 kalm/executive/markers (keypoints, candidates, chosen).
 
-`watch_object:=true`: during the approach the keypoints are detected again (every `watch_period` s); when the
-object moved beyond `watch_move` / `watch_turn`, the arm is stopped and the trial samples and plans again from where
-the arm is (feedback stage `replan`, at most `max_replans` times; kalm_cell.executive.core).
+`watch_object:=true`: during the approach, and during the execution until the tool (its pose from
+`tool_pose_topic`) first comes within `watch_contact` m of a keypoint, the keypoints are detected again (every
+`watch_period` s); when the object moved beyond `watch_move` / `watch_turn`, the arm is stopped and the trial
+samples and plans again from where the arm is (feedback stage `replan`, at most `max_replans` times;
+kalm_cell.executive.core).
 
 `send_frames:=true` (a robot PC whose perception runs on another machine): this node reads the camera itself
 (kalm_runtime.camera_feed, with perception's camera parameters) and sends the frame to detect in with the request,
@@ -29,10 +31,11 @@ import time
 from functools import partial
 
 import numpy as np
-from geometry_msgs.msg import Point
+from geometry_msgs.msg import Point, PoseStamped
 from rclpy.action import ActionServer, CancelResponse
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -71,6 +74,7 @@ POLL = 0.01
 RESEND_FRACTION = 0.5
 BRIDGE_ANSWER_WAIT = 5.0  # s for the bridge to accept or reject a trajectory goal
 STOP_WAIT = 3.0  # s destroy_node gives the running goal to end (its waits poll `stopping` every POLL)
+TOOL_POSE_AGE = 0.5  # s after which the latest tool pose no longer says where the tool is
 
 
 class RosBackends:
@@ -137,6 +141,9 @@ class RosBackends:
             self.node.get_logger().debug(f"re-detection ignored: {failure.reason}")
             return None
         return msg_to_keypoint_set(response.keypoints)
+
+    def tool_position(self) -> np.ndarray | None:
+        return self.node.tool_position()
 
     def _detect_request(self, skill: str) -> DetectKeypoints.Request:
         """Detect in perception's latest frame, or (send_frames) in this node's latest, sent with the request."""
@@ -228,9 +235,11 @@ class ExecutiveNode(Node):
             feasibility_timeout=p("feasibility_timeout", 10.0, "s for the feasibility check"),
             motion_margin=p("motion_margin", 10.0, "s allowed beyond a trajectory's duration"),
             watch=WatchSettings(
-                enabled=p("watch_object", False, "detect the keypoints again during the approach; re-plan when the "
-                                                 "object moved"),
-                period=p("watch_period", WatchSettings.period, "s between re-detections during the approach"),
+                enabled=p("watch_object", False, "detect the keypoints again until the tool touches the object; "
+                                                 "re-plan when it moved"),
+                period=p("watch_period", WatchSettings.period, "s between re-detections while watching"),
+                contact_distance=p("watch_contact", WatchSettings.contact_distance,
+                                   "m from the tool to a keypoint where the execution stops being watched"),
                 move_threshold=p("watch_move", WatchSettings.move_threshold,
                                  "m the keypoints may move before the trial re-plans"),
                 turn_threshold_deg=p("watch_turn", WatchSettings.turn_threshold_deg,
@@ -265,6 +274,12 @@ class ExecutiveNode(Node):
         self._joint_state: JointState | None = None
         self._lock = threading.Lock()
         sensor_node(self).create_subscription(JointState, self.joint_topic, self._on_joint_state, 10)
+        self._tool: tuple[float, np.ndarray] | None = None  # (monotonic receipt time, position in base_frame)
+        if self.settings.watch.enabled:
+            tool_topic = self.resolve_topic_name(p("tool_pose_topic", graph_names.TOOL_POSE,
+                                                   "the tool pose (base frame), read while watching"))
+            sensor_node(self).create_subscription(PoseStamped, tool_topic, self._on_tool_pose,
+                                                  qos_profile_sensor_data)
         self.markers = self.create_publisher(MarkerArray, graph_names.EXECUTIVE_MARKERS, LATCHED)
         self.watch = GraphWatch(self)
         self.stopping = threading.Event()
@@ -275,6 +290,19 @@ class ExecutiveNode(Node):
     def _on_joint_state(self, msg: JointState) -> None:
         with self._lock:
             self._joint_state = msg
+
+    def _on_tool_pose(self, msg: PoseStamped) -> None:
+        if msg.header.frame_id not in ("", self.base_frame):  # not comparable with the keypoints
+            return
+        position = np.array([msg.pose.position.x, msg.pose.position.y, msg.pose.position.z])
+        with self._lock:
+            self._tool = (time.monotonic(), position)
+
+    def tool_position(self) -> np.ndarray | None:
+        """The tool's position from the latest pose, None without one received in the last TOOL_POSE_AGE s."""
+        with self._lock:
+            tool = self._tool
+        return tool[1] if tool is not None and time.monotonic() - tool[0] <= TOOL_POSE_AGE else None
 
     def feasibility_request(self, candidates: list[TrajectoryCandidate], keypoints: KeypointSet,
                             detection: DetectKeypoints.Response | None = None) -> CheckFeasibility.Request | None:

@@ -1,7 +1,8 @@
-"""Closed loop: the executive watches the object during the approach (`watch_object:=true`) and re-plans when it
-moved. The graph: the MuJoCo sim bridge (drawer-open), a stand-in perception whose keypoints move with the sim
-object (`follow_object:=true`), the stand-in policy (straight descents onto the keypoints), the real planner and
-executive, every node its own process; trials through `CellClient` with `kalm run --perturb`'s nudge."""
+"""Closed loop: the executive watches the object until the tool touches it (`watch_object:=true`: the approach,
+the execution before contact) and re-plans when it moved. The graph: the MuJoCo sim bridge (drawer-open), a
+stand-in perception whose keypoints move with the sim object (`follow_object:=true`), the stand-in policy (straight
+descents onto the keypoints), the real planner and executive, every node its own process; trials through
+`CellClient` with `kalm run --perturb`'s nudge."""
 
 from __future__ import annotations
 
@@ -23,10 +24,10 @@ def cell(graph_domain):
         yield running
 
 
-def trial(client, seed: int) -> tuple[object, list]:
+def trial(client, seed: int, stage: str = "approach") -> tuple[object, list]:
     feedback = []
     client.reset("drawer-open", seed)
-    record = client.run_trial("test-skill", seed, timeout=180.0, perturb=Perturb("approach", 0.1),
+    record = client.run_trial("test-skill", seed, timeout=180.0, perturb=Perturb(stage, 0.1),
                               on_feedback=lambda f: feedback.append((f.stage, f.detail)))
     return record, feedback
 
@@ -53,6 +54,19 @@ def test_a_nudge_during_the_approach_triggers_exactly_one_replan(cell):
                        "execute"], started
     # the stand-in skill runs to its end (the drawer stays shut: the trial's verdict is the task's own measure)
     assert record.executive_success, record.reason
+
+
+def test_a_nudge_in_the_execution_before_contact_triggers_exactly_one_replan(cell):
+    client, _ = cell
+    record, feedback = trial(client, SEED, "execute")  # the stand-in's descents start 0.3 m above the keypoints
+    assert record.perturbation and "error" not in record.perturbation, record.perturbation
+    replans = [detail for stage, detail in feedback if stage == "replan"]
+    print(f"\nnudge {record.perturbation}; re-plans: {replans}; {record.reason}")
+    assert len(replans) == 1 and replans[0].endswith("during the execution, before contact"), feedback
+    started = [stage for stage, detail in feedback if detail == "started"]
+    assert started[:8] == ["detect", "sample", "feasibility", "approach", "execute", "detect", "sample",
+                           "feasibility"], started
+    assert started[-1] == "execute" and record.executive_success, record.reason
 
 
 def test_thin_answers_while_the_arm_is_in_the_way_trigger_none(cell):

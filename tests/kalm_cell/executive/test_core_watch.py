@@ -35,16 +35,24 @@ def moved(points: np.ndarray, shift=(0.0, 0.0, 0.0), turn_deg: float = 0.0) -> n
     return turned + np.asarray(shift)
 
 
-class WatchedBackends(FakeBackends):
-    """Re-detections follow a script of answers (None: a refused answer); the approach polls the check `polls`
-    times."""
+FAR = np.array([0.3, 0.3, 0.5])  # a tool position 0.3 m and more from every keypoint
 
-    def __init__(self, answers: list, polls: int = 3) -> None:
+
+class WatchedBackends(FakeBackends):
+    """Re-detections follow a script of answers (None: a refused answer); each watched motion polls the check
+    `polls` times; the tool is at `tools[stage]` (one position, or one per poll), by default far from the object."""
+
+    def __init__(self, answers: list, polls: int = 3, tools: dict | None = None) -> None:
         super().__init__()
         self.answers, self.polls = list(answers), polls
         self.watched = 0
         self.where = keypoint_set(POINTS)
         self.planned_for: list[np.ndarray] = []
+        self.tools = tools or {}
+        self.tool: np.ndarray | None = FAR
+
+    def tool_position(self):
+        return self.tool
 
     def detect(self, skill, timeout):
         self.calls.append("detect")
@@ -65,8 +73,9 @@ class WatchedBackends(FakeBackends):
         return answer
 
     def execute(self, stage, trajectory, gripper, timeout, check=None):
-        assert (check is not None) == (stage == Stage.APPROACH)  # only the approach is watched
-        for _ in range(self.polls if check else 0):
+        tools = self.tools.get(stage, FAR)
+        for poll in range(self.polls if check else 0):
+            self.tool = tools if tools is None or np.ndim(tools) == 1 else tools[min(poll, len(tools) - 1)]
             if (stop := check()) is not None:
                 self.calls.append(f"{stage.value} stopped")
                 raise stop
@@ -108,7 +117,38 @@ def test_small_moves_and_refused_or_thin_answers_trigger_none():
     seen = []
     outcome = run_trial(backends, "drawer-open", settings(), on_stage=lambda s, d: seen.append(s))
     assert outcome.success and not outcome.replans and Stage.REPLAN not in seen
-    assert backends.watched == 3 and backends.calls.count("sample") == 1
+    assert backends.watched == 6 and backends.calls.count("sample") == 1  # 3 in the approach, 3 in the execution
+
+
+def test_a_move_in_the_execution_before_contact_triggers_exactly_one_replan():
+    still = [keypoint_set(POINTS)] * 3  # the approach sees the object where it was
+    backends = WatchedBackends([*still, keypoint_set(moved(POINTS, (0.0, 0.07, 0.0), 20.0))])
+    seen = []
+    outcome = run_trial(backends, "drawer-open", settings(), on_stage=lambda s, d: seen.append((s, d)))
+    assert outcome.success, outcome.reason
+    assert backends.calls == ["detect", "sample", "feasibility", "approach", "execute stopped",
+                              "detect", "sample", "feasibility", "approach", "execute"]
+    replans = [d for s, d in seen if s == Stage.REPLAN]
+    assert replans == ["the object moved 7.0 cm and turned 20.0 deg during the execution, before contact"]
+    assert np.allclose(backends.planned_for[1], moved(POINTS, (0.0, 0.07, 0.0), 20.0))
+
+
+def test_from_contact_on_the_execution_is_not_watched_the_part_moves_with_the_gripper():
+    touching = POINTS[0] + [0.0, 0.0, 0.03]  # 3 cm above a keypoint: within the 5 cm contact distance
+    pulled = [keypoint_set(moved(POINTS, (-0.1 * k, 0.0, 0.0))) for k in range(1, 4)]  # the drawer opening
+    backends = WatchedBackends([*[keypoint_set(POINTS)] * 4, *pulled],
+                               tools={Stage.EXECUTE: [FAR, touching, touching]})
+    outcome = run_trial(backends, "drawer-open", settings(), on_stage=lambda s, d: None)
+    assert outcome.success and not outcome.replans, outcome.reason
+    assert backends.watched == 3 + 1  # the approach's 3, the execution's one poll before contact
+    assert backends.calls.count("sample") == 1 and len(backends.answers) == 3  # the drawer's motion never read
+
+
+def test_without_a_tool_position_the_execution_is_not_watched():
+    backends = WatchedBackends([*[keypoint_set(POINTS)] * 3, keypoint_set(moved(POINTS, (0.1, 0.0, 0.0)))],
+                               tools={Stage.EXECUTE: None})
+    outcome = run_trial(backends, "drawer-open", settings())
+    assert outcome.success and not outcome.replans and backends.watched == 3
 
 
 def test_an_object_that_keeps_moving_ends_the_trial_naming_why_after_the_last_replan():

@@ -5,7 +5,7 @@ launch:
 - arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
 - arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
-- arg: {name: watch_object, default: "false", description: "true = the executive watches the object during the approach and re-plans when it moved"}
+- arg: {name: watch_object, default: "false", description: "true = the executive watches the object until the tool touches it (the approach, the execution before contact) and re-plans when it moved"}
 - node:
     pkg: kalm_bringup
     exec: kalm_perception

@@ -10,7 +10,7 @@ launch:
 - arg: {name: camera_distance, default: "[1.5, 2.0]", description: "scene camera distance range [min, max] in m"}
 - arg: {name: camera_rate, default: "30.0", description: "Hz (simulation time) of the scene camera's RGBD frames"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
-- arg: {name: watch_object, default: "false", description: "true = the executive watches the object during the approach and re-plans when it moved"}
+- arg: {name: watch_object, default: "false", description: "true = the executive watches the object until the tool touches it (the approach, the execution before contact) and re-plans when it moved"}
 - node:
     pkg: kalm_bringup
     exec: kalm_sim_bridge
