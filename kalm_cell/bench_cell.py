@@ -14,7 +14,7 @@ scores 0 with the reason, and the benchmark goes on.
 graph: open loop and closed loop (the executive watching the object, `watch_object:=true`), each unperturbed and
 with the object nudged by the trial seed's random 5-10 cm / 10-30 deg `--perturb-delay` s into the stage (the same
 nudge in both loops). The success rate is the closed loop's under perturbation; the table gives all four and the
-closed loop's re-plans.
+closed loop's re-plans. `--arms` runs some of them (`--arms open-perturbed,closed-perturbed`).
 """
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ from kalm_cell.demo_cli import CELL_CAMERA_DISTANCE, prepare_skill, step_banner
 from kalm_cell.run_cli import run_trials
 from kalm_cell.sim.tasks import task_names
 from kalm_runtime.errors import CliError
+
+# (name, closed loop, nudged) of the arms `--perturb` runs, in this order on the same seeds
+ARMS = (("open", False, False), ("closed", True, False), ("open perturbed", False, True),
+        ("closed perturbed", True, True))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,12 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "10-30 deg, seeded by the trial) during that stage, on the same seeds")
     parser.add_argument("--perturb-delay", type=float, default=0.5, metavar="S",
                         help="s after the stage starts (default 0.5)")
+    parser.add_argument("--arms", default="all", help="with --perturb: comma-separated arms to run, or 'all' "
+                        f"({', '.join(name.replace(' ', '-') for name, _, _ in ARMS)})")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
 
 
-# (name, closed loop, nudged) of the arms `--perturb` runs, in this order on the same seeds
-ARMS = (("open", False, False), ("closed", True, False), ("open perturbed", False, True),
-        ("closed perturbed", True, True))
 
 
 def parse_tasks(text: str) -> list[str]:
@@ -62,6 +65,17 @@ def parse_tasks(text: str) -> list[str]:
     if unknown or not tasks:
         raise CliError(f"--tasks: unknown task(s) {unknown or [text]} (known: {', '.join(known)}, or all)")
     return tasks
+
+
+def parse_arms(text: str) -> list[str]:
+    """The arm names of `--arms` (spelt with '-' for ' '), in ARMS order; `all` is every arm."""
+    known = [name for name, _, _ in ARMS]
+    chosen = known if text == "all" else [t.strip().replace("-", " ") for t in text.split(",") if t.strip()]
+    unknown = [t for t in chosen if t not in known]
+    if unknown or not chosen:
+        raise CliError(f"--arms: unknown arm(s) {unknown or [text]} (known: "
+                       f"{', '.join(n.replace(' ', '-') for n in known)}, or all)")
+    return [name for name in known if name in chosen]
 
 
 def reused_skill(earlier: Path, task: str) -> tuple[Path, dict[str, float]]:
@@ -75,6 +89,7 @@ def run(args: argparse.Namespace) -> int:
     from kalm_cell.report import plot_arms, plot_success
 
     tasks = parse_tasks(args.tasks)
+    args.arm_names = parse_arms(args.arms)
     if args.demos < 2 or args.trials < 1:
         raise CliError(f"--demos must be >= 2 and --trials >= 1 (got {args.demos}, {args.trials})")
     out = args.out.resolve()
@@ -115,12 +130,14 @@ def _run_plain(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) 
 
 
 def _run_arms(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) -> dict:
-    """The four ARMS on the same seeds; the task's success rate is the closed loop's under perturbation."""
+    """The chosen ARMS on the same seeds; the task's success rate is the closed loop's under perturbation (else
+    the last arm's)."""
     if not args.perturb_delay >= 0:
         raise CliError(f"--perturb-delay {args.perturb_delay}: must be >= 0 s")
     arms = {}
-    for number, (name, closed_loop, nudged) in enumerate(ARMS, start=1):
-        step_banner(f"4/4 arm {number}/{len(ARMS)}: {args.trials} trials of {task}, {name} "
+    chosen = [arm for arm in ARMS if arm[0] in args.arm_names]
+    for number, (name, closed_loop, nudged) in enumerate(chosen, start=1):
+        step_banner(f"4/4 arm {number}/{len(chosen)}: {args.trials} trials of {task}, {name} "
                     f"({'watching the object' if closed_loop else 'detect once'}"
                     f"{f', nudged {args.perturb_delay:g} s into the {args.perturb}' if nudged else ''})")
         report = run_trials(skill_dir, task, skill_dir.name, args.trials, args.first_seed, False,
@@ -131,8 +148,8 @@ def _run_arms(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) -
         arms[name] = {"success_rate": sum(t["success"] for t in trials) / len(trials), "trials": len(trials),
                       "replans": sum(len(t.get("replans", [])) for t in trials),
                       "replanned_trials": sum(bool(t.get("replans")) for t in trials), "report": str(report)}
-    return {"success_rate": arms["closed perturbed"]["success_rate"], "trials": arms["closed perturbed"]["trials"],
-            "arms": arms}
+    headline = arms.get("closed perturbed") or arms[chosen[-1][0]]
+    return {"success_rate": headline["success_rate"], "trials": headline["trials"], "arms": arms}
 
 
 def _write_summary(out: Path, results: dict[str, dict], args: argparse.Namespace) -> None:

@@ -132,3 +132,28 @@ def test_perturb_runs_open_and_closed_loop_on_the_same_seeds_with_and_without_th
     assert results["perturbation"] == {"stage": "approach", "delay_s": 0.7}
     assert "| lever-pull | 3 | 100 | 100 | 33 | 67 | 0 / 4 |" in (tmp_path / "out" / "table.md").read_text()
     assert (tmp_path / "out" / "success.png").stat().st_size > 0
+
+
+def test_arms_picks_which_arms_run_and_names_unknown_ones(tmp_path, monkeypatch, capsys):
+    import kalm_cell.bench_cell as bench
+    from kalm_cell.cli import main
+
+    ran = []
+
+    def trials(skill_dir, task, skill, count, first_seed, dry_run, out, camera_distance, perturb=None,
+               closed_loop=False):
+        ran.append(out.name)
+        out.mkdir(parents=True)
+        (out / "results.json").write_text(json.dumps({"trials": [{"seed": 0, "success": closed_loop}]}))
+        return out / "report.md"
+
+    monkeypatch.setattr(bench, "prepare_skill", lambda task, *_: (tmp_path / "skills" / task, {}))
+    monkeypatch.setattr(bench, "run_trials", trials)
+    assert main(["bench", "cell", "--tasks", "button-top", "--trials", "1", "--perturb", "execute",
+                 "--arms", "closed-perturbed,open-perturbed", "--out", str(tmp_path / "out")]) == 0
+    assert ran == ["run-open-perturbed", "run-closed-perturbed"]  # in the benchmark's order
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["tasks"]["button-top"]["success_rate"] == 1.0
+    assert "| button-top | 1 | - | - | 0 | 100 | - / 0 |" in (tmp_path / "out" / "table.md").read_text()
+    assert main(["bench", "cell", "--tasks", "button-top", "--perturb", "execute", "--arms", "closed,sideways",
+                 "--out", str(tmp_path / "bad")]) != 0
+    assert "--arms: unknown arm(s) ['sideways']" in capsys.readouterr().err
