@@ -145,9 +145,13 @@ def _run_arms(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) -
                             perturb=Perturb(args.perturb, args.perturb_delay) if nudged else None,
                             closed_loop=closed_loop)
         trials = json.loads((report.parent / "results.json").read_text())["trials"]
+        watched = [w for t in trials for w in t.get("watched", [])]
+        seconds = sum(w["seconds"] for w in watched)
         arms[name] = {"success_rate": sum(t["success"] for t in trials) / len(trials), "trials": len(trials),
                       "replans": sum(len(t.get("replans", [])) for t in trials),
-                      "replanned_trials": sum(bool(t.get("replans")) for t in trials), "report": str(report)}
+                      "replanned_trials": sum(bool(t.get("replans")) for t in trials), "report": str(report),
+                      "redetections_per_s": round(sum(w["detections"] for w in watched) / seconds, 2)
+                      if seconds > 0 else None}
     headline = arms.get("closed perturbed") or arms[chosen[-1][0]]
     return {"success_rate": headline["success_rate"], "trials": headline["trials"], "arms": arms}
 
@@ -175,14 +179,18 @@ def _plain_table(results: dict[str, dict]) -> list[str]:
 def _arms_table(results: dict[str, dict]) -> list[str]:
     """Success % per arm (trials each), and the closed loop's re-plans without and with the nudge."""
     lines = [f"| task | trials per arm | {' | '.join(f'{name} %' for name, _, _ in ARMS)} | re-plans closed "
-             "(unperturbed / perturbed) | minutes | note |", "|---|---|" + "---|" * len(ARMS) + "---|---|---|"]
+             "(unperturbed / perturbed) | re-detections per watched s | minutes | note |",
+             "|---|---|" + "---|" * len(ARMS) + "---|---|---|---|"]
     for task, r in results.items():
         arms = r.get("arms", {})
         rates = [f"{100 * arms[name]['success_rate']:.0f}" if name in arms else "-" for name, _, _ in ARMS]
         replans = " / ".join(str(arms[name]["replans"]) if name in arms else "-"
                              for name in ("closed", "closed perturbed"))
-        lines.append(f"| {task} | {r['trials']} | {' | '.join(rates)} | {replans} | "
+        rates_hz = [arms[name]["redetections_per_s"] for name in ("closed", "closed perturbed")
+                    if arms.get(name, {}).get("redetections_per_s") is not None]
+        hz = f"{min(rates_hz):.1f}-{max(rates_hz):.1f}" if rates_hz else "-"
+        lines.append(f"| {task} | {r['trials']} | {' | '.join(rates)} | {replans} | {hz} | "
                      f"{r['seconds']['total'] / 60:.1f} | {r.get('error', '')[:160]} |")
     means = [sum(r.get("arms", {}).get(name, {}).get("success_rate", 0.0) for r in results.values()) / len(results)
              for name, _, _ in ARMS]
-    return [*lines, f"| **mean** | | {' | '.join(f'**{100 * m:.0f}**' for m in means)} | | | |"]
+    return [*lines, f"| **mean** | | {' | '.join(f'**{100 * m:.0f}**' for m in means)} | | | | |"]

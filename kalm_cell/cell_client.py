@@ -23,6 +23,7 @@ instead of launching a second one on the same names).
 from __future__ import annotations
 
 import math
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -65,6 +66,9 @@ class GoalCancelled(KeyboardInterrupt):
 
 
 FaultCheck = Callable[[], NodeGone | None]  # why the cell cannot go on, None while it can
+# the executive's feedback after a watched motion (kalm_cell.executive.core.ObjectWatch.summary)
+WATCHED = re.compile(r"watched: (?P<detections>\d+) re-detections \((?P<usable>\d+) usable\) in "
+                     r"(?P<seconds>[\d.]+) s(, contact at [\d.]+ s)?")
 
 
 @dataclass
@@ -77,6 +81,7 @@ class TrialRecord:
     seconds: float = 0.0
     perturbation: dict | None = None  # the object's nudge during the trial (`Nudger`): stage, offset, when
     replans: list[str] = field(default_factory=list)  # why the executive sampled and planned again (stage `replan`)
+    watched: list[dict] = field(default_factory=list)  # per watched motion: stage, re-detections, usable, seconds
 
 
 @dataclass(frozen=True)
@@ -435,10 +440,14 @@ class CellClient:
         action = self.name(graph_names.RUN_SKILL)
         fault = self.fault_check(also)
         replans: list[str] = []
+        watched: list[dict] = []
 
         def feedback(message) -> None:
             if message.stage == "replan":
                 replans.append(message.detail)
+            elif (watch := WATCHED.fullmatch(message.detail)) is not None:
+                watched.append({"stage": message.stage, "detections": int(watch["detections"]),
+                                "usable": int(watch["usable"]), "seconds": float(watch["seconds"])})
             if on_feedback is not None:
                 on_feedback(message)
 
@@ -456,7 +465,8 @@ class CellClient:
                               success)
         return TrialRecord(seed=seed, success=success, executive_success=bool(result.success), reason=reason,
                            stage_times=list(result.stage_times), seconds=time.monotonic() - started,
-                           perturbation=nudger.record() if nudger is not None else None, replans=replans)
+                           perturbation=nudger.record() if nudger is not None else None, replans=replans,
+                           watched=watched)
 
     def distill(self, goal, timeout: float = 1800.0, on_feedback: Callable[[object], None] | None = None,
                 server_wait: float = 60.0):

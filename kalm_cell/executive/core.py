@@ -205,34 +205,47 @@ def object_motion(before: KeypointSet, after: KeypointSet) -> tuple[float, float
     return float(np.linalg.norm(new.mean(axis=0) - old.mean(axis=0))), float(np.degrees(rotation.magnitude()))
 
 
-def motion_check(backends: Backends, skill: str, reference: KeypointSet, watch: WatchSettings,
-                 stage: Stage = Stage.APPROACH) -> MotionCheck:
-    """A check for `execute`: at most every `watch.period` s, detect again and compare with `reference`; in the
-    execution only until the tool first touches the object (`touching`), checked before and after each detection
-    (the part may have moved with the gripper while it ran)."""
-    due = [time.monotonic() + watch.period]
-    touched = [False]
+class ObjectWatch:
+    """A check for `execute` (`MotionCheck`): at most every `watch.period` s, detect again and compare with
+    `reference`; in the execution only until the tool first touches the object (`touching`), checked before and
+    after each detection (the part may have moved with the gripper meanwhile). Counts what it did (`summary`)."""
 
-    def contact() -> bool:
-        touched[0] = touched[0] or (stage == Stage.EXECUTE and touching(backends.tool_position(), reference,
-                                                                        watch.contact_distance))
-        return touched[0]
+    def __init__(self, backends: Backends, skill: str, reference: KeypointSet, watch: WatchSettings,
+                 stage: Stage = Stage.APPROACH) -> None:
+        self.backends, self.skill, self.reference, self.watch, self.stage = backends, skill, reference, watch, stage
+        self.started = time.monotonic()
+        self.due = self.started + watch.period
+        self.contact_at: float | None = None  # s into the motion when the tool first touched the object
+        self.detections = self.usable = 0
 
-    def check() -> ObjectMoved | None:
-        if time.monotonic() < due[0] or contact():
+    def _contact(self) -> bool:
+        if self.contact_at is None and self.stage == Stage.EXECUTE and touching(
+                self.backends.tool_position(), self.reference, self.watch.contact_distance):
+            self.contact_at = time.monotonic() - self.started
+        return self.contact_at is not None
+
+    def __call__(self) -> ObjectMoved | None:
+        if time.monotonic() < self.due or self._contact():
             return None
-        seen = backends.watch(skill, watch.timeout)
-        due[0] = time.monotonic() + watch.period
-        motion = None if seen is None or contact() else object_motion(reference, seen)
+        seen = self.backends.watch(self.skill, self.watch.timeout)
+        self.detections += 1
+        self.due = time.monotonic() + self.watch.period
+        motion = None if seen is None or self._contact() else object_motion(self.reference, seen)
         if motion is None:
             return None
+        self.usable += 1
         moved, turned = motion
-        if moved <= watch.move_threshold and turned <= watch.turn_threshold_deg:
+        if moved <= self.watch.move_threshold and turned <= self.watch.turn_threshold_deg:
             return None
-        during = "the approach" if stage == Stage.APPROACH else "the execution, before contact"
-        return ObjectMoved(f"the object moved {moved * 100:.1f} cm and turned {turned:.1f} deg during {during}", stage)
+        during = "the approach" if self.stage == Stage.APPROACH else "the execution, before contact"
+        return ObjectMoved(f"the object moved {moved * 100:.1f} cm and turned {turned:.1f} deg during {during}",
+                           self.stage)
 
-    return check
+    def summary(self) -> str:
+        """What the watch did, as the feedback detail `watched: N re-detections (M usable) in T s[, contact at C s]`."""
+        watched = self.contact_at if self.contact_at is not None else time.monotonic() - self.started
+        contact = f", contact at {self.contact_at:.2f} s" if self.contact_at is not None else ""
+        return f"watched: {self.detections} re-detections ({self.usable} usable) in {watched:.2f} s{contact}"
 
 
 def touching(tool: np.ndarray | None, keypoints: KeypointSet, distance: float) -> bool:
@@ -262,18 +275,21 @@ def _move(backends: Backends, outcome: TrialOutcome, settings: ExecutiveSettings
     assert plan is not None
 
     def motion(stage: Stage, trajectory: JointTrajectoryData, gripper: np.ndarray,
-               check: MotionCheck | None = None) -> Callable[[], None]:
+               check: ObjectWatch | None = None) -> Callable[[], None]:
         def move() -> None:
             outcome.moved = True
             timeout = float(trajectory.times[-1]) + settings.motion_margin
             if check is None:
                 backends.execute(stage, trajectory, gripper, timeout)
-            else:
+                return
+            try:
                 backends.execute(stage, trajectory, gripper, timeout, check=check)
+            finally:
+                report(stage, check.summary())
         return move
 
-    def check(stage: Stage) -> MotionCheck | None:
-        return motion_check(backends, skill, outcome.keypoints, settings.watch, stage) if settings.watch.enabled \
+    def check(stage: Stage) -> ObjectWatch | None:
+        return ObjectWatch(backends, skill, outcome.keypoints, settings.watch, stage) if settings.watch.enabled \
             else None
 
     if plan.approach is not None and len(plan.approach.times) > 1:

@@ -166,3 +166,16 @@ def test_without_watching_the_approach_is_not_checked():
     backends.execute = lambda stage, trajectory, gripper, timeout: backends.moves.append(stage)  # takes no check
     outcome = run_trial(backends, "drawer-open", ExecutiveSettings())
     assert outcome.success and backends.watched == 0 and backends.moves == [Stage.APPROACH, Stage.EXECUTE]
+
+
+def test_each_watched_motion_reports_what_the_watch_did_in_the_form_the_cell_client_reads():
+    from kalm_cell.cell_client import WATCHED
+
+    touching = POINTS[0] + [0.0, 0.0, 0.03]
+    backends = WatchedBackends([], tools={Stage.EXECUTE: [FAR, FAR, touching]})
+    seen = []
+    assert run_trial(backends, "drawer-open", settings(), on_stage=lambda s, d: seen.append((s, d))).success
+    watched = [(s, WATCHED.fullmatch(d)) for s, d in seen if d.startswith("watched:")]
+    assert [s for s, _ in watched] == [Stage.APPROACH, Stage.EXECUTE] and all(m is not None for _, m in watched)
+    assert [(m["detections"], m["usable"]) for _, m in watched] == [("3", "3"), ("2", "2")]
+    assert ", contact at" in seen[[d for _, d in seen].index(watched[1][1].string)][1]
