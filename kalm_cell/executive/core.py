@@ -98,7 +98,7 @@ class Backends(Protocol):
 @dataclass(frozen=True)
 class WatchSettings:
     enabled: bool = False
-    period: float = 0.3  # s between re-detections during the approach (each takes a detection's time)
+    period: float = 0.3  # s between re-detections while watching (each takes a detection's time)
     contact_distance: float = 0.05  # m from the tool to the nearest keypoint where the execution stops watching
     move_threshold: float = 0.02  # m the keypoints' centroid may move
     turn_threshold_deg: float = 5.0  # deg they may turn
