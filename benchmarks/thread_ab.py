@@ -1,9 +1,15 @@
-"""Torch thread settings by measurement: training and sampling with 1 and 2 intra-op threads (and 2 with OpenMP's
-passive wait policy), in alternation, on idle cores, beside the whole sim cell and beside a CPU hog (one busy
-process per core).
+"""Thread settings by measurement: training and sampling with 1 and 2 torch intra-op threads (and 2 with OpenMP's
+passive wait policy), perception with 1 and 2 perception threads, the sim camera's rendering with 1 and 2
+llvmpipe threads; in alternation, on idle cores, beside the whole sim cell and beside a CPU hog (one busy process
+per core).
 
     python -m benchmarks.thread_ab [--rounds 3] [--steps 60] [--regimes idle,cell,hog] [--threads 1,2,2p] \
         [--cell-skill SKILL]
+
+With `--cell-skill` (a trained sim-cell skill, e.g. make demo's) it also measures detection (`KeypointDetector` on
+6 rendered 640x480 views of the skill's task, after one warm-up) under $KALM_PERCEPTION_THREADS, and rendering (30
+RGBD frames of the cell, MuJoCo on OSMesa) under $LP_NUM_THREADS (llvmpipe's rasteriser threads); the `p` variants
+apply to torch only.
 
 The "cell" regime runs the sim cell graph (`sim_cell.launch.yaml`: sim bridge rendering and publishing 640x480
 RGBD at 30 Hz in real time, perception reading it, the policy, planner and executive idle) on `--cell-skill`, in a
@@ -31,7 +37,11 @@ from pathlib import Path
 
 from kalm_runtime.processes import stop_process
 
-STAGES = ("train", "sample")
+STAGES = ("train", "sample", "detect", "render")
+CELL_STAGES = ("detect", "render")  # need --cell-skill
+KNOBS = {"train": "KALM_TORCH_THREADS", "sample": "KALM_TORCH_THREADS", "detect": "KALM_PERCEPTION_THREADS",
+         "render": "LP_NUM_THREADS"}  # the variable each stage's thread variant sets
+VIEWS, RENDERS = 6, 30
 REGIMES = ("idle", "cell", "hog")
 
 
@@ -43,6 +53,8 @@ def child(stage: str, folder: Path, steps: int) -> int:
     from kalm_runtime.compute import configure_torch
 
     configure_torch()
+    if stage in CELL_STAGES:
+        return cell_child(stage, folder)
     demos = pickle.loads((folder / "demos.pkl").read_bytes())
     if stage == "train":
         from kalm_policy.train import train_policy
@@ -61,6 +73,51 @@ def child(stage: str, folder: Path, steps: int) -> int:
             policy.sample(keypoints, count=16, seed=call)
     print(json.dumps({"wall": time.perf_counter() - started, "cpu": time.process_time() - cpu}))
     return 0
+
+
+def cell_child(stage: str, folder: Path) -> int:
+    """Detection on the prepared views, or rendering of the cell: prints {"wall": s, "cpu": s}."""
+    from kalm_cell.sim.cell import SimCell
+
+    skill, task = json.loads((folder / "cell.json").read_text()).values()
+    if stage == "render":
+        cell = SimCell(task)
+        cell.reset(5000)
+        cell.render()  # warm-up: the renderer's context
+        started, cpu = time.perf_counter(), time.process_time()
+        for _ in range(RENDERS):
+            cell.render()
+    else:
+        from kalm_perception.detect import KeypointDetector
+
+        frames = pickle.loads((folder / "frames.pkl").read_bytes())
+        detector = KeypointDetector(Path(skill))
+        detector.detect(frames[0])  # warm-up
+        started, cpu = time.perf_counter(), time.process_time()
+        for frame in frames:
+            detector.detect(frame)
+    print(json.dumps({"wall": time.perf_counter() - started, "cpu": time.process_time() - cpu}))
+    return 0
+
+
+def prepare_cell(folder: Path, skill: Path) -> None:
+    """VIEWS rendered views of the skill's task for the detection child, and the skill and task for both."""
+    import numpy as np
+
+    from kalm_cell.run_cli import skill_identity
+    from kalm_cell.sim.cell import SimCell
+    from kalm_perception.geometry import RGBDFrame
+
+    _, task = skill_identity(skill, None)
+    cell, frames = SimCell(task), []
+    for seed in range(5000, 5000 + VIEWS):
+        cell.reset(seed)
+        rendered = cell.render()
+        k = rendered.intrinsics
+        K = np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]])
+        frames.append(RGBDFrame(rendered.rgb, rendered.depth, K, rendered.extrinsics, name=f"seed {seed}"))
+    (folder / "frames.pkl").write_bytes(pickle.dumps(frames))
+    (folder / "cell.json").write_text(json.dumps({"skill": str(skill.resolve()), "task": task}))
 
 
 def prepare(folder: Path) -> None:
@@ -86,16 +143,21 @@ def prepare(folder: Path) -> None:
     write_checkpoint(folder / "policy.pt", result.policy)
 
 
-def variant_env(variant: str) -> dict[str, str]:
-    """A variant: a thread count, `p` appended for OpenMP's passive wait policy (`2p`)."""
-    env = dict(os.environ, KALM_TORCH_THREADS=variant.rstrip("p"))
+def variant_env(stage: str, variant: str) -> dict[str, str]:
+    """A variant of `stage`'s knob: a thread count, `p` appended for OpenMP's passive wait policy (`2p`)."""
+    env = dict(os.environ, **{KNOBS[stage]: variant.rstrip("p")})
     if variant.endswith("p"):
         env["OMP_WAIT_POLICY"] = "PASSIVE"
     return env
 
 
+def stage_variants(stage: str, variants: list[str]) -> list[str]:
+    """The variants that mean something for `stage` (OpenMP's wait policy is torch's)."""
+    return variants if KNOBS[stage] == "KALM_TORCH_THREADS" else list(dict.fromkeys(v.rstrip("p") for v in variants))
+
+
 def measure(stage: str, threads: str, folder: Path, steps: int) -> dict[str, float]:
-    env = variant_env(threads)
+    env = variant_env(stage, threads)
     done = subprocess.run([sys.executable, "-m", "benchmarks.thread_ab", "--child", stage, str(folder),
                            "--steps", str(steps)], env=env, capture_output=True, text=True, timeout=1800)
     if done.returncode != 0:
@@ -134,14 +196,15 @@ def background(regime: str, cell_skill: Path | None) -> list[subprocess.Popen]:
 
 
 def run_regime(regime: str, variants: list[str], rounds: int, folder: Path, steps: int,
-               cell_skill: Path | None = None) -> dict:
+               cell_skill: Path | None = None, stages: tuple[str, ...] = STAGES) -> dict:
     hogs = background(regime, cell_skill)
-    figures: dict = {(stage, v): [] for stage in STAGES for v in variants}
+    figures: dict = {(stage, v): [] for stage in stages for v in stage_variants(stage, variants)}
     loads = [os.getloadavg()[0]]
     try:
         for round_index in range(rounds):
-            for stage in STAGES:
-                for threads in variants if round_index % 2 == 0 else variants[::-1]:
+            for stage in stages:
+                ordered = stage_variants(stage, variants)
+                for threads in ordered if round_index % 2 == 0 else ordered[::-1]:
                     figures[(stage, threads)].append(measure(stage, threads, folder, steps))
                     print(f"  {regime} round {round_index + 1}/{rounds} {stage} threads={threads}: "
                           f"{figures[(stage, threads)][-1]['wall']:.1f} s", flush=True)
@@ -152,12 +215,14 @@ def run_regime(regime: str, variants: list[str], rounds: int, folder: Path, step
     return {"figures": figures, "loads": loads}
 
 
-def report(results: dict, variants: list[str], steps: int) -> None:
-    print("\n| stage | regime | torch threads | wall s (median) | CPU s (median) | wall vs idle | load |")
+def report(results: dict, variants: list[str], steps: int, stages: tuple[str, ...] = STAGES) -> None:
+    names = {"train": f"train {steps} steps", "sample": "sample 16 x 10 calls",
+             "detect": f"detect {VIEWS} views", "render": f"render {RENDERS} frames"}
+    print("\n| stage | regime | threads (variable) | wall s (median) | CPU s (median) | wall vs idle | load |")
     print("|---|---|---|---|---|---|---|")
-    for stage in STAGES:
+    for stage in stages:
         for regime, result in results.items():
-            for threads in variants:
+            for threads in stage_variants(stage, variants):
                 runs = result["figures"][(stage, threads)]
                 wall = statistics.median(r["wall"] for r in runs)
                 cpu = statistics.median(r["cpu"] for r in runs)
@@ -166,8 +231,7 @@ def report(results: dict, variants: list[str], steps: int) -> None:
                 if idle is not None:
                     base = statistics.median(r["wall"] for r in idle["figures"][(stage, threads)])
                     ratio = f"{wall / base:.2f}x"
-                name = f"train {steps} steps" if stage == "train" else "sample 16 x 10 calls"
-                print(f"| {name} | {regime} | {threads} | {wall:.2f} | {cpu:.2f} | {ratio} | "
+                print(f"| {names[stage]} | {regime} | {threads} ({KNOBS[stage]}) | {wall:.2f} | {cpu:.2f} | {ratio} | "
                       f"{min(result['loads']):.1f}-{max(result['loads']):.1f} |")
 
 
@@ -176,7 +240,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--regimes", default="idle,hog", help="idle, cell (needs --cell-skill), hog")
-    parser.add_argument("--cell-skill", type=Path, help="trained skill the cell regime's graph loads")
+    parser.add_argument("--cell-skill", type=Path, help="trained sim-cell skill: the cell regime's graph loads it, "
+                        "and detection and rendering are measured on its task")
     parser.add_argument("--threads", default="1,2,2p", help="variants: thread counts, `p` = OMP_WAIT_POLICY=PASSIVE")
     parser.add_argument("--child", nargs=2, metavar=("STAGE", "FOLDER"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -191,9 +256,12 @@ def main(argv: list[str] | None = None) -> int:
         folder = Path(name)
         print("preparing demos and a policy ...", flush=True)
         prepare(folder)
-        results = {regime: run_regime(regime, variants, args.rounds, folder, args.steps, args.cell_skill)
+        stages = STAGES if args.cell_skill else tuple(s for s in STAGES if s not in CELL_STAGES)
+        if args.cell_skill:
+            prepare_cell(folder, args.cell_skill)
+        results = {regime: run_regime(regime, variants, args.rounds, folder, args.steps, args.cell_skill, stages)
                    for regime in regimes}
-    report(results, variants, args.steps)
+    report(results, variants, args.steps, stages)
     return 0
 
 
