@@ -57,8 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perturb-delay", type=float, default=0.5, metavar="S",
                         help="s after that stage starts (default 0.5)")
     parser.add_argument("--closed-loop", action="store_true",
-                        help="the launched cell's executive watches the object during the approach and re-plans "
-                             "when it moved (watch_object:=true)")
+                        help="the launched cell's executive watches the object until the tool touches it (the "
+                             "approach, the execution before contact) and re-plans when it moved (watch_object:=true)")
     parser.add_argument("--camera-rate", type=_positive_rate, default=TRIAL_CAMERA_RATE, metavar="HZ",
                         help=f"Hz of the launched sim camera's 640x480 RGBD frames (default {TRIAL_CAMERA_RATE:g}; "
                              "30 is a RealSense's)")

@@ -275,9 +275,9 @@ class ExecutiveNode(Node):
         self._lock = threading.Lock()
         sensor_node(self).create_subscription(JointState, self.joint_topic, self._on_joint_state, 10)
         self._tool: tuple[float, np.ndarray] | None = None  # (monotonic receipt time, position in base_frame)
+        tool_topic = self.resolve_topic_name(p("tool_pose_topic", graph_names.TOOL_POSE,
+                                               "the tool pose (base frame), read with watch_object"))
         if self.settings.watch.enabled:
-            tool_topic = self.resolve_topic_name(p("tool_pose_topic", graph_names.TOOL_POSE,
-                                                   "the tool pose (base frame), read while watching"))
             sensor_node(self).create_subscription(PoseStamped, tool_topic, self._on_tool_pose,
                                                   qos_profile_sensor_data)
         self.markers = self.create_publisher(MarkerArray, graph_names.EXECUTIVE_MARKERS, LATCHED)

@@ -10,8 +10,10 @@
     motion_margin: 10.0            # s beyond a trajectory's own duration before motion is stopped
     planning_time_limit: 0.0       # s per candidate; 0 = the planner's default
     service_wait: 15.0             # s to wait for the other nodes' services to appear (apart from the stage limits)
-    watch_object: false            # true: detect again during the approach, re-plan when the object moved
+    watch_object: false            # true: detect again until the tool touches the object, re-plan when it moved
     watch_period: 0.3              # s between those re-detections
+    watch_contact: 0.05            # m from the tool to a keypoint where the execution stops being watched
+    tool_pose_topic: "franka_robot_state_broadcaster/current_pose"  # the tool pose (base frame), read while watching
     watch_move: 0.02               # m the keypoints may move, and
     watch_turn: 5.0                # deg they may turn, before the trial re-plans
     max_replans: 2                 # then the trial gives up, naming why
