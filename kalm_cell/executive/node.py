@@ -277,6 +277,9 @@ class ExecutiveNode(Node):
         self._tool: tuple[float, np.ndarray] | None = None  # (monotonic receipt time, position in base_frame)
         tool_topic = self.resolve_topic_name(p("tool_pose_topic", graph_names.TOOL_POSE,
                                                "the tool pose (base frame), read with watch_object"))
+        # franka_robot_state_broadcaster stamps the pose with the URDF's root link (franka_semantic_components)
+        self.tool_frame = p("tool_pose_frame", "", "a frame of the tool pose that coincides with base_frame "
+                            "(e.g. fr3_link0); empty: base_frame only")
         if self.settings.watch.enabled:
             sensor_node(self).create_subscription(PoseStamped, tool_topic, self._on_tool_pose,
                                                   qos_profile_sensor_data)
@@ -292,7 +295,11 @@ class ExecutiveNode(Node):
             self._joint_state = msg
 
     def _on_tool_pose(self, msg: PoseStamped) -> None:
-        if msg.header.frame_id not in ("", self.base_frame):  # not comparable with the keypoints
+        if msg.header.frame_id not in ("", self.base_frame, self.tool_frame):  # not comparable with the keypoints
+            self.get_logger().warning(
+                f"the tool pose comes in frame '{msg.header.frame_id}', not base_frame '{self.base_frame}': the "
+                "execution is not watched (set tool_pose_frame if that frame coincides with the base)",
+                once=True)
             return
         position = np.array([msg.pose.position.x, msg.pose.position.y, msg.pose.position.z])
         with self._lock:

@@ -14,6 +14,7 @@
     watch_period: 0.3              # s between those re-detections
     watch_contact: 0.05            # m from the tool to a keypoint where the execution stops being watched
     tool_pose_topic: "franka_robot_state_broadcaster/current_pose"  # the tool pose (base frame), read while watching
+    tool_pose_frame: ""            # its frame if not base_frame but coincident with it (franka_ros2: the URDF root)
     watch_move: 0.02               # m the keypoints may move, and
     watch_turn: 5.0                # deg they may turn, before the trial re-plans
     max_replans: 2                 # then the trial gives up, naming why
