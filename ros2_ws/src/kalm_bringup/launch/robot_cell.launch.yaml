@@ -6,6 +6,7 @@ launch:
 - arg: {name: skill_dir, description: "skill directory (kalm distill + kalm train)"}
 - arg: {name: armed, default: "false", description: "true = send trajectories to the arm"}
 - arg: {name: camera_calibration_file, default: "", description: "hand-eye calibration YAML"}
+- arg: {name: watch_object, default: "false", description: "true = the executive watches the object until the tool touches it (the approach, the execution before contact) and re-plans when it moved"}
 - node:
     pkg: kalm_bringup
     exec: kalm_franka_bridge
@@ -23,3 +24,4 @@ launch:
     - {name: skill_dir, value: "$(var skill_dir)"}
     - {name: base_frame, value: "base"}
     - {name: detect_timeout, value: "30.0"}
+    - {name: watch_object, value: "$(var watch_object)"}

@@ -11,6 +11,7 @@ launch:
 - arg: {name: base_frame, default: "base", description: "robot base frame: every pose on the graph"}
 - arg: {name: detect_timeout, default: "30.0", description: "s the executive waits for keypoint detection"}
 - arg: {name: send_frames, default: "true", description: "true = only the frame each detection uses crosses the link (the compute box's perception: camera_subscription false); false = the camera stream does"}
+- arg: {name: watch_object, default: "false", description: "true = the executive watches the object until the tool touches it (the approach, the execution before contact) and re-plans when it moved"}
 - node:
     pkg: kalm_bringup
     exec: kalm_franka_bridge
@@ -28,3 +29,4 @@ launch:
     - {name: base_frame, value: "$(var base_frame)"}
     - {name: detect_timeout, value: "$(var detect_timeout)"}
     - {name: send_frames, value: "$(var send_frames)"}
+    - {name: watch_object, value: "$(var watch_object)"}
