@@ -119,7 +119,7 @@ class PlannerNode(Node):
         scene = SceneSettings(
             keypoint_margin=p("keypoint_margin", 0.08,
                               "radius (m) around each keypoint removed from the scene for the approach check"),
-            robot_margin=p("robot_margin", 0.03,
+            robot_margin=p("robot_margin", SceneSettings.robot_margin,
                            "points this close (m) to the robot at its start state are the robot, not obstacles"),
             resolution=p("scene_resolution", 0.02, "octree leaf size (m) of the depth scene"),
             pixel_stride=p("pixel_stride", 2, "use every n-th depth row and column"))

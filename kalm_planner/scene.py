@@ -35,7 +35,11 @@ class SceneSettings:
     crop_upper: tuple[float, float, float] = (1.2, 1.0, 1.3)
     support_height: float = 0.0  # z of the surface the robot stands on
     support_clearance: float = 0.01  # points up to this height above the surface are the surface itself
-    robot_margin: float = 0.03  # points this close to the robot's collision geometry at its current state
+    # Points this close to the robot's collision geometry at its current state are the robot itself. The
+    # primitives do not cover the rendered arm everywhere: with the arm near the object (a re-plan after it
+    # stopped), 3-7 of about 15000 arm pixels lay beyond 0.03 m, enough to put the re-plan's goal "in
+    # collision"; none beyond 0.05 m (the sim arm rendered part way along the button-top expert's path).
+    robot_margin: float = 0.05
     keypoint_margin: float = 0.08  # radius of the sphere around each keypoint excluded from the check
     # Depth behind the arm's visible surface counted as occupied (the arm hides that space from the camera).
     # Off by default: in benchmarks/planner_bench.py a 0.15 m shadow cast by the arm at its start state onto the

@@ -78,13 +78,14 @@ def test_space_the_arm_hides_from_the_camera_is_occupied(franka):
     hand = franka.frame_pose("panda_hand", READY_POSE)[:3, 3]
     towards = (hand - camera) / np.linalg.norm(hand - camera)
     visible_surface = hand - 0.05 * towards  # where the camera ray meets the hand
-    settings = SceneSettings(resolution=0.01, robot_shadow_depth=0.2)
+    settings = SceneSettings(resolution=0.01, robot_shadow_depth=0.2, robot_margin=0.03)  # the geometry above
     points = scene_obstacle_points(visible_surface[None], settings, franka, READY_POSE, camera_origin=camera)
     assert len(points) > 0
     # all of the shadow lies behind the hand along the ray, clear of the robot body
     along = (points - camera) @ towards
     assert np.all(along > np.linalg.norm(visible_surface - camera))
     assert not robot_body_mask(franka, READY_POSE, points, settings.robot_margin).any()
-    without = scene_obstacle_points(visible_surface[None], SceneSettings(resolution=0.01, robot_shadow_depth=0.0),
+    without = scene_obstacle_points(visible_surface[None], SceneSettings(resolution=0.01, robot_shadow_depth=0.0,
+                                                                         robot_margin=0.03),
                                     franka, READY_POSE, camera_origin=camera)
     assert len(without) == 0

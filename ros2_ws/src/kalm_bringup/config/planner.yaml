@@ -10,7 +10,7 @@
     request_time_limit: 1.0           # s for all candidates of one request
     approach_padding: 0.01            # m clearance of the approach from table, boxes and depth scene
     keypoint_margin: 0.08             # m around each keypoint excluded from the approach's scene check
-    robot_margin: 0.03                # m around the robot's own body removed from the depth scene
+    robot_margin: 0.05                # m around the robot's own body removed from the depth scene
     scene_resolution: 0.02            # m octree leaf
     pixel_stride: 2                   # depth pixels: every 2nd row and column
     velocity_scale: 0.5               # fraction of the joint velocity limits used
