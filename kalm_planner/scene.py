@@ -38,7 +38,7 @@ class SceneSettings:
     # Points this close to the robot's collision geometry at its current state are the robot itself. The
     # primitives do not cover the rendered arm everywhere: with the arm near the object (a re-plan after it
     # stopped), 3-7 of about 15000 arm pixels lay beyond 0.03 m, enough to put the re-plan's goal "in
-    # collision"; none beyond 0.05 m (the sim arm rendered part way along the button-top expert's path).
+    # collision"; none beyond 0.05 m (python -m benchmarks.robot_self_filter).
     robot_margin: float = 0.05
     keypoint_margin: float = 0.08  # radius of the sphere around each keypoint excluded from the check
     # Depth behind the arm's visible surface counted as occupied (the arm hides that space from the camera).
