@@ -1,9 +1,16 @@
-"""Suite-wide settings: an isolated ROS 2 domain per run, and deliberate torch threads."""
+"""Suite-wide settings: an isolated ROS 2 domain per run, deliberate torch threads, Ctrl-C's signal delivered."""
 
 from __future__ import annotations
 
 import os
 import random
+import signal
+
+# A suite started with SIGINT ignored (under nohup, or as a background job of a non-interactive shell) passes the
+# ignoring on to every child process, and the tests that stop a node or a `kalm` command with SIGINT, as a user's
+# Ctrl-C does, then see it run on (3 failures in such a run). A handler, unlike an ignore, is reset at exec.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # Every pytest run gets its own DDS domain on localhost only, so parallel runs (CI, developers) never see
 # each other's nodes: a random one, moved on from while another run's nodes show up in it. Set before the tests'
