@@ -24,9 +24,8 @@ import json
 import time
 from pathlib import Path
 
-from kalm_cell.cell_client import Perturb
 from kalm_cell.demo_cli import CELL_CAMERA_DISTANCE, prepare_skill, step_banner
-from kalm_cell.run_cli import run_trials
+from kalm_cell.run_cli import add_perturb_arguments, perturb_option, run_trials
 from kalm_cell.sim.tasks import task_names
 from kalm_runtime.errors import CliError
 
@@ -45,11 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("MIN", "MAX"), help="scene camera distance range in m (default 0.9 1.3)")
     parser.add_argument("--reuse", type=Path, help="an earlier run's --out: run trials with its trained skills "
                         "(EARLIER/TASK/skills/TASK), no recording, distillation or training")
-    parser.add_argument("--perturb", choices=("approach", "execute"),
-                        help="run open and closed loop, each unperturbed and with the object nudged (5-10 cm, "
-                             "10-30 deg, seeded by the trial) during that stage, on the same seeds")
-    parser.add_argument("--perturb-delay", type=float, default=0.5, metavar="S",
-                        help="s after the stage starts (default 0.5)")
+    add_perturb_arguments(parser, "run open and closed loop, each unperturbed and with the object nudged (5-10 cm, "
+                                  "10-30 deg, seeded by the trial) during that stage, on the same seeds")
     parser.add_argument("--arms", default="all", help="with --perturb: comma-separated arms to run, or 'all' "
                         f"({', '.join(name.replace(' ', '-') for name, _, _ in ARMS)})")
     parser.add_argument("--out", type=Path, required=True, help="output directory")
@@ -89,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     from kalm_cell.report import plot_arms, plot_success
 
     tasks = parse_tasks(args.tasks)
-    args.arm_names = parse_arms(args.arms)
+    args.arm_names, args.nudge = parse_arms(args.arms), perturb_option(args)  # refused before any work
     if args.demos < 2 or args.trials < 1:
         raise CliError(f"--demos must be >= 2 and --trials >= 1 (got {args.demos}, {args.trials})")
     out = args.out.resolve()
@@ -132,8 +128,6 @@ def _run_plain(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) 
 def _run_arms(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) -> dict:
     """The chosen ARMS on the same seeds; the task's success rate is the closed loop's under perturbation (else
     the last arm's)."""
-    if not args.perturb_delay >= 0:
-        raise CliError(f"--perturb-delay {args.perturb_delay}: must be >= 0 s")
     arms = {}
     chosen = [arm for arm in ARMS if arm[0] in args.arm_names]
     for number, (name, closed_loop, nudged) in enumerate(chosen, start=1):
@@ -142,7 +136,7 @@ def _run_arms(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) -
                     f"{f', nudged {args.perturb_delay:g} s into the {args.perturb}' if nudged else ''})")
         report = run_trials(skill_dir, task, skill_dir.name, args.trials, args.first_seed, False,
                             out / f"run-{name.replace(' ', '-')}", camera_distance=tuple(args.camera_distance),
-                            perturb=Perturb(args.perturb, args.perturb_delay) if nudged else None,
+                            perturb=args.nudge if nudged else None,
                             closed_loop=closed_loop)
         trials = json.loads((report.parent / "results.json").read_text())["trials"]
         watched = [w for t in trials for w in t.get("watched", [])]

@@ -51,17 +51,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, help="report folder (default runs/<timestamp>-<task>)")
     parser.add_argument("--camera-distance", type=float, nargs=2, default=(1.5, 2.0), metavar=("MIN", "MAX"),
                         help="scene camera distance range in m (default 1.5 2.0, the paper's)")
-    parser.add_argument("--perturb", choices=("approach", "execute"),
-                        help="nudge the object once per trial, by a random 5-10 cm and 10-30 deg (seeded by the "
-                             "trial's seed): during the approach, or as the execution starts (just before contact)")
-    parser.add_argument("--perturb-delay", type=float, default=0.5, metavar="S",
-                        help="s after that stage starts (default 0.5)")
+    add_perturb_arguments(parser, "nudge the object once per trial, by a random 5-10 cm and 10-30 deg (seeded by "
+                                  "the trial's seed): during the approach, or as the execution starts (just before "
+                                  "contact)")
     parser.add_argument("--closed-loop", action="store_true",
                         help="the launched cell's executive watches the object until the tool touches it (the "
                              "approach, the execution before contact) and re-plans when it moved (watch_object:=true)")
     parser.add_argument("--camera-rate", type=_positive_rate, default=TRIAL_CAMERA_RATE, metavar="HZ",
                         help=f"Hz of the launched sim camera's 640x480 RGBD frames (default {TRIAL_CAMERA_RATE:g}; "
                              "30 is a RealSense's)")
+
+
+def add_perturb_arguments(parser: argparse.ArgumentParser, perturb_help: str) -> None:
+    """--perturb STAGE and --perturb-delay S (`perturb_option` reads them)."""
+    parser.add_argument("--perturb", choices=("approach", "execute"), help=perturb_help)
+    parser.add_argument("--perturb-delay", type=float, default=0.5, metavar="S",
+                        help="s after that stage starts (default 0.5)")
 
 
 def _positive_rate(text: str) -> float:
@@ -316,11 +321,12 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--out {out}: exists and is not a directory")
     run_trials(args.skill_dir, task, skill, args.trials, args.first_seed, args.dry_run, out,
                launch=not args.no_launch, camera_distance=tuple(args.camera_distance), namespace=args.namespace,
-               camera_rate=args.camera_rate, perturb=_perturb(args), closed_loop=args.closed_loop)
+               camera_rate=args.camera_rate, perturb=perturb_option(args), closed_loop=args.closed_loop)
     return 0
 
 
-def _perturb(args: argparse.Namespace):
+def perturb_option(args: argparse.Namespace):
+    """The Perturb of `add_perturb_arguments`' options, None without --perturb; a CliError for a negative delay."""
     from kalm_cell.cell_client import Perturb
 
     if args.perturb is None:

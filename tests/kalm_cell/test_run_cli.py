@@ -51,11 +51,11 @@ def test_perturb_options_make_the_trials_nudge(monkeypatch):
 
     parser = argparse.ArgumentParser()
     run_cli.add_arguments(parser)
-    assert run_cli._perturb(parser.parse_args(["skill"])) is None
-    assert run_cli._perturb(parser.parse_args(["skill", "--perturb", "execute", "--perturb-delay", "0.2"])) == \
+    assert run_cli.perturb_option(parser.parse_args(["skill"])) is None
+    assert run_cli.perturb_option(parser.parse_args(["skill", "--perturb", "execute", "--perturb-delay", "0.2"])) == \
         Perturb("execute", 0.2)
-    assert run_cli._perturb(parser.parse_args(["skill", "--perturb", "approach"])) == Perturb("approach", 0.5)
+    assert run_cli.perturb_option(parser.parse_args(["skill", "--perturb", "approach"])) == Perturb("approach", 0.5)
     with pytest.raises(CliError, match="--perturb-delay -1.0: must be >= 0 s"):
-        run_cli._perturb(parser.parse_args(["skill", "--perturb", "approach", "--perturb-delay", "-1"]))
+        run_cli.perturb_option(parser.parse_args(["skill", "--perturb", "approach", "--perturb-delay", "-1"]))
     with pytest.raises(SystemExit):
         parser.parse_args(["skill", "--perturb", "grasp"])
