@@ -68,7 +68,7 @@ class GoalCancelled(KeyboardInterrupt):
 FaultCheck = Callable[[], NodeGone | None]  # why the cell cannot go on, None while it can
 # the executive's feedback after a watched motion (kalm_cell.executive.core.ObjectWatch.summary)
 WATCHED = re.compile(r"watched: (?P<detections>\d+) re-detections \((?P<usable>\d+) usable\) in "
-                     r"(?P<seconds>[\d.]+) s(, contact at [\d.]+ s)?")
+                     r"(?P<seconds>[\d.]+) s(, (contact|no tool position) at [\d.]+ s)?")
 
 
 @dataclass

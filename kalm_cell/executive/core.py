@@ -216,12 +216,14 @@ class ObjectWatch:
         self.started = time.monotonic()
         self.due = self.started + watch.period
         self.contact_at: float | None = None  # s into the motion when the tool first touched the object
+        self.tool_lost = False  # the watch stopped at contact_at because no tool position was known
         self.detections = self.usable = 0
 
     def _contact(self) -> bool:
-        if self.contact_at is None and self.stage == Stage.EXECUTE and touching(
-                self.backends.tool_position(), self.reference, self.watch.contact_distance):
-            self.contact_at = time.monotonic() - self.started
+        if self.contact_at is None and self.stage == Stage.EXECUTE:
+            tool = self.backends.tool_position()
+            if touching(tool, self.reference, self.watch.contact_distance):
+                self.contact_at, self.tool_lost = time.monotonic() - self.started, tool is None
         return self.contact_at is not None
 
     def __call__(self) -> ObjectMoved | None:
@@ -242,9 +244,11 @@ class ObjectWatch:
                            self.stage)
 
     def summary(self) -> str:
-        """What the watch did, as the feedback detail `watched: N re-detections (M usable) in T s[, contact at C s]`."""
+        """What the watch did, as the feedback detail `watched: N re-detections (M usable) in T s[, contact at C s]`
+        (`, no tool position at C s` where it stopped because the tool's position was not known)."""
         watched = self.contact_at if self.contact_at is not None else time.monotonic() - self.started
-        contact = f", contact at {self.contact_at:.2f} s" if self.contact_at is not None else ""
+        contact = "" if self.contact_at is None else \
+            f", {'no tool position' if self.tool_lost else 'contact'} at {self.contact_at:.2f} s"
         return f"watched: {self.detections} re-detections ({self.usable} usable) in {watched:.2f} s{contact}"
 
 

@@ -21,8 +21,9 @@ SERVICES = ["/kalm/detect_keypoints", "/kalm/sample_trajectories", "/kalm/check_
             "/kalm/run_skill/_action/send_goal"]
 
 
-def commands(seed: int, perception: tuple[str, ...] = (), executive: tuple[str, ...] = ()) -> dict[str, list]:
-    """The graph's commands; `perception` / `executive`: more `-p NAME:=VALUE` arguments for those two."""
+def commands(seed: int, perception: tuple[str, ...] = (), executive: tuple[str, ...] = (),
+             planner: tuple[str, ...] = ()) -> dict[str, list]:
+    """The graph's commands; `perception` / `executive` / `planner`: more `-p NAME:=VALUE` arguments for those."""
     return {
         # real time (a sim run flat out takes a core), few camera frames: nothing here reads them
         "sim_bridge": node_command("kalm_sim_bridge", "--params-file", CONFIG / "sim_bridge.yaml",
@@ -30,7 +31,7 @@ def commands(seed: int, perception: tuple[str, ...] = (), executive: tuple[str, 
         "perception": [*STANDINS, "perception", "--ros-args", *perception],
         "policy": [*STANDINS, "policy"],
         "planner": node_command("kalm_planner", "--params-file", CONFIG / "planner.yaml",
-                                "-p", "request_time_limit:=5.0"),
+                                "-p", "request_time_limit:=5.0", *planner),
         "executive": node_command("kalm_executive", "--params-file", CONFIG / "executive.yaml",
                                   "-p", "candidates:=4", "-p", "feasibility_timeout:=30.0", *executive),
     }
@@ -38,14 +39,14 @@ def commands(seed: int, perception: tuple[str, ...] = (), executive: tuple[str, 
 
 @contextlib.contextmanager
 def sim_standin_cell(domain: int, client_name: str, seed: int, perception: tuple[str, ...] = (),
-                     executive: tuple[str, ...] = ()) -> Iterator[tuple[object, dict]]:
+                     executive: tuple[str, ...] = (), planner: tuple[str, ...] = ()) -> Iterator[tuple[object, dict]]:
     """(CellClient, processes) of the running graph; everything stopped (and checked) on exit."""
     from kalm_cell.cell_client import CellClient
 
     previous = os.environ.get("ROS_DOMAIN_ID")
     os.environ["ROS_DOMAIN_ID"] = str(domain)  # the client's context reads it
     try:
-        with running_graph(domain, commands(seed, perception, executive), SERVICES, timeout=120.0,
+        with running_graph(domain, commands(seed, perception, executive, planner), SERVICES, timeout=120.0,
                            stop_timeout=20.0) as processes, CellClient(client_name) as client:
             client.wait_for_graph(timeout=60.0)
             yield client, processes

@@ -20,7 +20,10 @@ SEED = 3
 @pytest.fixture(scope="module")
 def cell(graph_domain):
     with sim_standin_cell(graph_domain, "replan_cli", SEED, perception=("-p", "follow_object:=true"),
-                          executive=("-p", "watch_object:=true", "-p", "watch_period:=0.2")) as running:
+                          executive=("-p", "watch_object:=true", "-p", "watch_period:=0.2"),
+                          # slow motions: at the default speeds the descent reaches contact 0.5 s into the
+                          # execution, too soon for a nudge 0.1 s in and a re-detection on a loaded machine
+                          planner=("-p", "max_tool_speed:=0.1")) as running:
         yield running
 
 
@@ -47,7 +50,7 @@ def test_a_nudge_during_the_approach_triggers_exactly_one_replan(cell):
     record, feedback = trial(client, SEED)
     assert record.perturbation and "error" not in record.perturbation, record.perturbation
     replans = [detail for stage, detail in feedback if stage == "replan"]
-    print(f"\nnudge {record.perturbation}; re-plans: {replans}; {record.reason}")
+    print(f"\nnudge {record.perturbation}; re-plans: {replans}; {record.reason}; feedback {feedback}")
     assert len(replans) == 1 and "the object moved" in replans[0], feedback
     started = [stage for stage, detail in feedback if detail == "started"]
     assert started == ["detect", "sample", "feasibility", "approach", "detect", "sample", "feasibility", "approach",
@@ -58,10 +61,10 @@ def test_a_nudge_during_the_approach_triggers_exactly_one_replan(cell):
 
 def test_a_nudge_in_the_execution_before_contact_triggers_exactly_one_replan(cell):
     client, _ = cell
-    record, feedback = trial(client, SEED, "execute")  # the stand-in's descents start 0.3 m above the keypoints
+    record, feedback = trial(client, SEED, "execute")  # the descents start 0.15 m above
     assert record.perturbation and "error" not in record.perturbation, record.perturbation
     replans = [detail for stage, detail in feedback if stage == "replan"]
-    print(f"\nnudge {record.perturbation}; re-plans: {replans}; {record.reason}")
+    print(f"\nnudge {record.perturbation}; re-plans: {replans}; {record.reason}; feedback {feedback}")
     assert len(replans) == 1 and replans[0].endswith("during the execution, before contact"), feedback
     started = [stage for stage, detail in feedback if detail == "started"]
     assert started[:8] == ["detect", "sample", "feasibility", "approach", "execute", "detect", "sample",

@@ -147,8 +147,13 @@ def test_from_contact_on_the_execution_is_not_watched_the_part_moves_with_the_gr
 def test_without_a_tool_position_the_execution_is_not_watched():
     backends = WatchedBackends([*[keypoint_set(POINTS)] * 3, keypoint_set(moved(POINTS, (0.1, 0.0, 0.0)))],
                                tools={Stage.EXECUTE: None})
-    outcome = run_trial(backends, "drawer-open", settings())
+    seen = []
+    outcome = run_trial(backends, "drawer-open", settings(), on_stage=lambda s, d: seen.append((s, d)))
     assert outcome.success and not outcome.replans and backends.watched == 3
+    from kalm_cell.cell_client import WATCHED
+
+    said = [d for s, d in seen if s == Stage.EXECUTE and d.startswith("watched:")]
+    assert len(said) == 1 and ", no tool position at 0." in said[0] and WATCHED.fullmatch(said[0]), said
 
 
 def test_an_object_that_keeps_moving_ends_the_trial_naming_why_after_the_last_replan():
