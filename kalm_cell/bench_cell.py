@@ -145,6 +145,8 @@ def _run_arms(args: argparse.Namespace, task: str, skill_dir: Path, out: Path) -
                       "replans": sum(len(t.get("replans", [])) for t in trials),
                       "replanned_trials": sum(bool(t.get("replans")) for t in trials), "report": str(report),
                       "redetections_per_s": round(sum(w["detections"] for w in watched) / seconds, 2)
+                      if seconds > 0 else None,
+                      "checks_per_s": round(sum(w.get("checks", 0) for w in watched) / seconds, 2)
                       if seconds > 0 else None}
     headline = arms.get("closed perturbed") or arms[chosen[-1][0]]
     return {"success_rate": headline["success_rate"], "trials": headline["trials"], "arms": arms}
@@ -170,19 +172,23 @@ def _plain_table(results: dict[str, dict]) -> list[str]:
     return [*lines, f"| **mean** | | **{100 * mean:.0f}** | | |"]
 
 
+def _rate_range(arms: dict[str, dict], key: str) -> str:
+    """'lo-hi' of a per-watched-second rate over the closed-loop arms ('-' where none was watched)."""
+    rates = [arms[name][key] for name in ("closed", "closed perturbed") if arms.get(name, {}).get(key) is not None]
+    return f"{min(rates):.1f}-{max(rates):.1f}" if rates else "-"
+
+
 def _arms_table(results: dict[str, dict]) -> list[str]:
     """Success % per arm (trials each), and the closed loop's re-plans without and with the nudge."""
     lines = [f"| task | trials per arm | {' | '.join(f'{name} %' for name, _, _ in ARMS)} | re-plans closed "
-             "(unperturbed / perturbed) | re-detections per watched s | minutes | note |",
+             "(unperturbed / perturbed) | re-detections / placement checks per watched s | minutes | note |",
              "|---|---|" + "---|" * len(ARMS) + "---|---|---|---|"]
     for task, r in results.items():
         arms = r.get("arms", {})
         rates = [f"{100 * arms[name]['success_rate']:.0f}" if name in arms else "-" for name, _, _ in ARMS]
         replans = " / ".join(str(arms[name]["replans"]) if name in arms else "-"
                              for name in ("closed", "closed perturbed"))
-        rates_hz = [arms[name]["redetections_per_s"] for name in ("closed", "closed perturbed")
-                    if arms.get(name, {}).get("redetections_per_s") is not None]
-        hz = f"{min(rates_hz):.1f}-{max(rates_hz):.1f}" if rates_hz else "-"
+        hz = " / ".join(_rate_range(arms, key) for key in ("redetections_per_s", "checks_per_s"))
         lines.append(f"| {task} | {r['trials']} | {' | '.join(rates)} | {replans} | {hz} | "
                      f"{r['seconds']['total'] / 60:.1f} | {r.get('error', '')[:160]} |")
     means = [sum(r.get("arms", {}).get(name, {}).get("success_rate", 0.0) for r in results.values()) / len(results)

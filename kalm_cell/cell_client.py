@@ -67,7 +67,8 @@ class GoalCancelled(KeyboardInterrupt):
 
 FaultCheck = Callable[[], NodeGone | None]  # why the cell cannot go on, None while it can
 # the executive's feedback after a watched motion (kalm_cell.executive.core.ObjectWatch.summary)
-WATCHED = re.compile(r"watched: (?P<detections>\d+) re-detections \((?P<usable>\d+) usable\) in "
+WATCHED = re.compile(r"watched: (?P<detections>\d+) re-detections \((?P<usable>\d+) usable\)"
+                     r"(, (?P<checks>\d+) placement checks)? in "
                      r"(?P<seconds>[\d.]+) s(, (contact|no tool position) at [\d.]+ s)?")
 
 
@@ -447,7 +448,8 @@ class CellClient:
                 replans.append(message.detail)
             elif (watch := WATCHED.fullmatch(message.detail)) is not None:
                 watched.append({"stage": message.stage, "detections": int(watch["detections"]),
-                                "usable": int(watch["usable"]), "seconds": float(watch["seconds"])})
+                                "usable": int(watch["usable"]), "checks": int(watch["checks"] or 0),
+                                "seconds": float(watch["seconds"])})
             if on_feedback is not None:
                 on_feedback(message)
 

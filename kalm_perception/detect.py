@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from kalm_perception.correspondence import Match
-from kalm_perception.geometry import RGBDFrame, transform_points, world_to_pixels
+from kalm_perception.geometry import RGBDFrame, rigid_fit, transform_points, world_to_pixels
 from kalm_perception.matching import MatchConfig, RegistrationMatcher
 from kalm_perception.proposal import CellProposal, OpenAIProposer
 from kalm_perception.registration.confidence import Confidence, ConfidenceConfig, ConfidenceModel
@@ -43,6 +43,29 @@ class Detection:
     @property
     def num_found(self) -> int:
         return sum(m.found for m in self.matches)
+
+
+IN_PLACE, MOVED, UNKNOWN = "in place", "moved", "unknown"
+
+
+@dataclass(frozen=True)
+class PlacementConfig:
+    """When `KeypointDetector.verify` calls an object moved or in place (calibrated by benchmarks.verify_placement)."""
+
+    moved_support: float = 0.3      # at most this share of the visible surface seen where it was: moved
+    in_place_support: float = 0.6   # at least this share: in place (between the two: unknown)
+    min_visible_points: int = 60    # fewer reference points in view and not hidden: unknown
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Whether the object still stands where a detection put it: `verdict` IN_PLACE, MOVED or UNKNOWN."""
+
+    verdict: str
+    support: float   # share of the object's visible surface the camera sees where the detection put it
+    visible: int     # reference points in view, facing the camera and not hidden behind something nearer
+    reason: str
+    seconds: float = 0.0
 
 
 class KeypointDetector:
@@ -85,6 +108,40 @@ class KeypointDetector:
         if located is not None:
             timings["locate"] = asked - start
         return Detection(answered, score, end - start, timings, registration, located, confidence, refusal, matches)
+
+    def verify(self, frame: RGBDFrame, positions: np.ndarray, found: np.ndarray,
+               config: PlacementConfig | None = None) -> Placement:
+        """Whether the object is still where `positions` ((K, 3), this skill's keypoints as a detection found them;
+        `found` (K,) bool) put it: a check of depth alone (no search, a few ms), for watching the object while the
+        arm moves. The object's pose is fitted to the found keypoints; its reference points are then placed and
+        each judged as the confidence does (`ConfidenceModel.visibility`): seen at its depth, seen past (nothing
+        there any more), or hidden behind something nearer (the arm: not judged). Raises ValueError when fewer
+        than 3 keypoints are found or their count is not the skill's."""
+        config = config or PlacementConfig()
+        start = time.perf_counter()
+        positions, found = np.asarray(positions, dtype=float), np.asarray(found, dtype=bool)
+        if positions.shape != (self.skill.num_keypoints, 3) or found.shape != (self.skill.num_keypoints,):
+            raise ValueError(f"skill '{self.skill.name}' has {self.skill.num_keypoints} keypoints; got positions "
+                             f"{positions.shape} and found {found.shape}")
+        if found.sum() < 3:
+            raise ValueError(f"{int(found.sum())} keypoints found: the object's pose needs at least 3")
+        T = rigid_fit(self.skill.groups.positions[found], positions[found])
+        seen, occluded, facing = self.confidence.visibility(frame, T)
+        judged = facing & ~occluded
+        visible = int(judged.sum())
+        support = float(seen[judged].mean()) if visible else 0.0
+        around = self.confidence(frame, T, []).support
+        support = min(support, around)
+        if visible < config.min_visible_points:
+            verdict, reason = UNKNOWN, (f"only {visible} of the object's points in view and not hidden (need "
+                                        f"{config.min_visible_points}; {int((facing & occluded).sum())} hidden)")
+        elif support <= config.moved_support:
+            verdict, reason = MOVED, f"{support:.0%} of its visible surface is where it was"
+        elif support >= config.in_place_support:
+            verdict, reason = IN_PLACE, f"{support:.0%} of its visible surface is where it was"
+        else:
+            verdict, reason = UNKNOWN, f"{support:.0%} of its visible surface is where it was: neither"
+        return Placement(verdict, support, visible, reason, time.perf_counter() - start)
 
     def rivals(self, frame: RGBDFrame, registration: Registration, region: np.ndarray | None
                ) -> list[tuple[float, np.ndarray]]:

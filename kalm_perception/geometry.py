@@ -211,6 +211,17 @@ def rigid(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+def rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The 4x4 rigid transform taking (N >= 3, 3) `source` points onto `target` in the least-squares sense
+    (Kabsch, by scipy's `Rotation.align_vectors`)."""
+    from scipy.spatial.transform import Rotation
+
+    source, target = np.asarray(source, dtype=float), np.asarray(target, dtype=float)
+    rotation, _ = Rotation.align_vectors(target - target.mean(axis=0), source - source.mean(axis=0))
+    R = rotation.as_matrix()
+    return rigid(R, target.mean(axis=0) - R @ source.mean(axis=0))
+
+
 def view_angle_deg(T_world_cam_a: np.ndarray, T_world_cam_b: np.ndarray, target: np.ndarray) -> float:
     """Angle between the directions from `target` to two camera centres (degrees)."""
     a = T_world_cam_a[:3, 3] - target

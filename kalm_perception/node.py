@@ -5,6 +5,11 @@ camera feed (kalm_runtime.camera_feed: its topics, the frame pairing and where t
 the newest synchronised frame. `camera_subscription:=false` subscribes no camera topic at all: every request must
 carry its frame (a compute box whose robot PC's executive sends the frames it wants detected in, `send_frames`,
 so that the camera stream never crosses the link).
+
+kalm/verify_keypoints (VerifyKeypoints) answers, in a few ms and from the latest frame, whether the object still
+stands where a detection's keypoints put it (depth only; `KeypointDetector.verify`): the executive's watch asks it
+while the arm moves, between its full re-detections. A node without a camera subscription answers it with a
+failure (there is no latest frame).
 """
 
 from __future__ import annotations
@@ -19,11 +24,11 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kalm_msgs.srv import DetectKeypoints
+from kalm_msgs.srv import DetectKeypoints, VerifyKeypoints
 from kalm_msgs_py.camera import camera_info_to_intrinsics
 from kalm_msgs_py.errors import MessageFormatError
 from kalm_msgs_py.image import array_to_image, color_to_rgb, depth_to_metres
-from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg
+from kalm_msgs_py.kalm_types import Keypoint, KeypointSet, keypoint_set_to_msg, msg_to_keypoint_set
 from kalm_msgs_py.poses import matrix_to_pose, pose_to_matrix
 from kalm_perception.detect import Detection, KeypointDetector
 from kalm_perception.geometry import FrameError, RGBDFrame
@@ -33,6 +38,8 @@ from kalm_runtime import graph_names
 from kalm_runtime.camera_feed import CameraFeed
 from kalm_runtime.node_runtime import declare, run_node
 from kalm_runtime.qos import LATCHED
+
+LATEST_FRAME = DetectKeypoints.Request(use_latest=True)  # what verify reads: the node's latest frame
 
 
 class PerceptionNode(Node):
@@ -62,6 +69,7 @@ class PerceptionNode(Node):
         self._markers = self.create_publisher(MarkerArray, graph_names.PERCEPTION_MARKERS, LATCHED)
         self._annotated = self.create_publisher(Image, graph_names.PERCEPTION_ANNOTATED, LATCHED)
         self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect)
+        self.create_service(VerifyKeypoints, graph_names.VERIFY_KEYPOINTS, self._verify)
 
     def _log_skill(self, skill_dir: str) -> None:
         yaws, near = self._detector.admissible, self._detector.near
@@ -73,13 +81,36 @@ class PerceptionNode(Node):
                                f"({self._detector.skill.num_keypoints} keypoints) from {skill_dir}, "
                                f"run-time proposals: {self.vlm}, {window}")
 
-    def _detect(self, request, response):
+    def _refusal(self, skill: str) -> str:
+        """Why a request for `skill` cannot be served ('' when it can)."""
         if self._detector is None:
-            response.success, response.message = False, "no skill loaded (set the skill_dir parameter)"
+            return "no skill loaded (set the skill_dir parameter)"
+        if skill and skill != self._detector.skill.name:
+            return f"skill '{skill}' requested but '{self._detector.skill.name}' is loaded"
+        return ""
+
+    def _verify(self, request, response):
+        """kalm/verify_keypoints: is the object still where the request's keypoints put it (latest frame)?"""
+        response.success, response.message = False, self._refusal(request.skill)
+        if response.message:
             return response
-        if request.skill and request.skill != self._detector.skill.name:
-            response.success = False
-            response.message = f"skill '{request.skill}' requested but '{self._detector.skill.name}' is loaded"
+        try:
+            keypoints = msg_to_keypoint_set(request.keypoints)
+            if keypoints.frame_id not in ("", self.base_frame):
+                raise ValueError(f"keypoints: frame '{keypoints.frame_id}', not the base frame '{self.base_frame}'")
+            frame = self._frame(LATEST_FRAME)[0]
+            found = np.array([k.found for k in keypoints.keypoints], dtype=bool)
+            placement = self._detector.verify(frame, keypoints.positions(), found)
+        except (MessageFormatError, FrameError, LookupError, ValueError) as exc:
+            response.message = str(exc)
+            return response
+        response.success, response.message, response.verdict = True, placement.reason, placement.verdict
+        response.support, response.visible = placement.support, placement.visible
+        return response
+
+    def _detect(self, request, response):
+        response.success, response.message = False, self._refusal(request.skill)
+        if response.message:
             return response
         started = time.perf_counter()
         try:

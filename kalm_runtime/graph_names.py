@@ -27,6 +27,7 @@ CLOCK = "clock"  # rosgraph_msgs/Clock (the sim bridge: simulation time)
 
 # method nodes
 DETECT_KEYPOINTS = "kalm/detect_keypoints"  # kalm_msgs/srv/DetectKeypoints
+VERIFY_KEYPOINTS = "kalm/verify_keypoints"  # kalm_msgs/srv/VerifyKeypoints: is the object still there?
 SAMPLE_TRAJECTORIES = "kalm/sample_trajectories"  # kalm_msgs/srv/SampleTrajectories
 CHECK_FEASIBILITY = "kalm/check_feasibility"  # kalm_msgs/srv/CheckFeasibility
 DISTILL = "kalm/distill"  # kalm_msgs/action/Distill

@@ -11,6 +11,11 @@ sets) is ignored. When the found keypoints moved rigidly by more than `move_thre
 `turn_threshold_deg` since the plan's detection, the arm is stopped and the trial detects, samples and plans again
 from where the arm is (stage `replan` says why), at most `max_replans` times. From contact on the execution is
 not watched: there the part moves with the gripper. Without a tool position the execution is not watched at all.
+
+Between those re-detections the watch asks every `verify_period` s whether the object still stands where the
+plan's keypoints put it (`Backends.verify`: perception's depth-only check, a few ms, which does not hold the arm in
+front of the object against it). A "moved" verdict brings the next re-detection forward; when that answer is too
+thin to act on (the arm hides the object), the verdict alone stops the arm and the trial re-plans.
 """
 
 from __future__ import annotations
@@ -92,7 +97,15 @@ class Backends(Protocol):
         """The tool's latest measured position in the keypoints' frame; None when none is known."""
         ...
 
+    def verify(self, skill: str, keypoints: KeypointSet, timeout: float) -> tuple[str, str] | None:
+        """(verdict, reason): whether the object still stands where `keypoints` put it (`MOVED`, or "in place" /
+        "unknown"); None without an answer (no such check in the graph, a failure, too slow)."""
+        ...
+
     def cancelled(self) -> bool: ...
+
+
+MOVED = "moved"  # Backends.verify's verdict for an object no longer where the keypoints put it
 
 
 @dataclass(frozen=True)
@@ -104,6 +117,8 @@ class WatchSettings:
     turn_threshold_deg: float = 5.0  # deg they may turn
     max_replans: int = 2
     timeout: float = 2.0  # s for one re-detection; a slower answer is ignored
+    verify_period: float = 0.1  # s between placement checks (Backends.verify) while watching; 0: none
+    verify_timeout: float = 0.5  # s for one placement check
 
 
 @dataclass(frozen=True)
@@ -207,17 +222,20 @@ def object_motion(before: KeypointSet, after: KeypointSet) -> tuple[float, float
 
 class ObjectWatch:
     """A check for `execute` (`MotionCheck`): at most every `watch.period` s, detect again and compare with
-    `reference`; in the execution only until the tool first touches the object (`touching`), checked before and
-    after each detection (the part may have moved with the gripper meanwhile). Counts what it did (`summary`)."""
+    `reference`, and every `watch.verify_period` s ask whether the object is still there (`Backends.verify`); in the
+    execution only until the tool first touches the object (`touching`), checked before and after each detection
+    (the part may have moved with the gripper meanwhile). Counts what it did (`summary`)."""
 
     def __init__(self, backends: Backends, skill: str, reference: KeypointSet, watch: WatchSettings,
                  stage: Stage = Stage.APPROACH) -> None:
         self.backends, self.skill, self.reference, self.watch, self.stage = backends, skill, reference, watch, stage
         self.started = time.monotonic()
         self.due = self.started + watch.period
+        self.verify_due = self.started + watch.verify_period
         self.contact_at: float | None = None  # s into the motion when the tool first touched the object
         self.tool_lost = False  # the watch stopped at contact_at because no tool position was known
-        self.detections = self.usable = 0
+        self.detections = self.usable = self.checks = 0
+        self.suspect = ""  # the last placement check's reason when it said the object moved
 
     def _contact(self) -> bool:
         if self.contact_at is None and self.stage == Stage.EXECUTE:
@@ -226,30 +244,54 @@ class ObjectWatch:
                 self.contact_at, self.tool_lost = time.monotonic() - self.started, tool is None
         return self.contact_at is not None
 
+    def _verify(self) -> None:
+        """A placement check when one is due; a "moved" verdict makes the re-detection due now."""
+        if self.watch.verify_period <= 0 or time.monotonic() < self.verify_due:
+            return
+        answer = self.backends.verify(self.skill, self.reference, self.watch.verify_timeout)
+        self.verify_due = time.monotonic() + self.watch.verify_period
+        if answer is None:
+            return
+        self.checks += 1
+        verdict, reason = answer
+        if verdict == MOVED:
+            self.suspect, self.due = reason, time.monotonic()
+
     def __call__(self) -> ObjectMoved | None:
-        if time.monotonic() < self.due or self._contact():
+        if self._contact():
+            return None
+        self._verify()
+        if time.monotonic() < self.due:
             return None
         seen = self.backends.watch(self.skill, self.watch.timeout)
         self.detections += 1
         self.due = time.monotonic() + self.watch.period
-        motion = None if seen is None or self._contact() else object_motion(self.reference, seen)
+        if self._contact():
+            return None
+        during = "the approach" if self.stage == Stage.APPROACH else "the execution, before contact"
+        motion = None if seen is None else object_motion(self.reference, seen)
         if motion is None:
+            if self.suspect:  # the object is not where it was, and the arm (or something) hides where it is now
+                return ObjectMoved(f"the object is no longer where it was during {during} ({self.suspect}); "
+                                   "the re-detection gave no answer to act on", self.stage)
             return None
         self.usable += 1
+        self.suspect = ""  # a usable answer says what happened: it decides
         moved, turned = motion
         if moved <= self.watch.move_threshold and turned <= self.watch.turn_threshold_deg:
             return None
-        during = "the approach" if self.stage == Stage.APPROACH else "the execution, before contact"
         return ObjectMoved(f"the object moved {moved * 100:.1f} cm and turned {turned:.1f} deg during {during}",
                            self.stage)
 
     def summary(self) -> str:
-        """What the watch did, as the feedback detail `watched: N re-detections (M usable) in T s[, contact at C s]`
-        (`, no tool position at C s` where it stopped because the tool's position was not known)."""
+        """What the watch did, as the feedback detail `watched: N re-detections (M usable)[, V placement checks] in
+        T s[, contact at C s]` (`, no tool position at C s` where it stopped because the tool's position was not
+        known; no placement checks where the graph answers none)."""
         watched = self.contact_at if self.contact_at is not None else time.monotonic() - self.started
         contact = "" if self.contact_at is None else \
             f", {'no tool position' if self.tool_lost else 'contact'} at {self.contact_at:.2f} s"
-        return f"watched: {self.detections} re-detections ({self.usable} usable) in {watched:.2f} s{contact}"
+        checks = f", {self.checks} placement checks" if self.checks else ""
+        return f"watched: {self.detections} re-detections ({self.usable} usable){checks} in {watched:.2f} s{contact}"
 
 
 def touching(tool: np.ndarray | None, keypoints: KeypointSet, distance: float) -> bool:

@@ -12,7 +12,9 @@ kalm/executive/markers (keypoints, candidates, chosen).
 `tool_pose_topic`) first comes within `watch_contact` m of a keypoint, the keypoints are detected again (every
 `watch_period` s); when the object moved beyond `watch_move` / `watch_turn`, the arm is stopped and the trial
 samples and plans again from where the arm is (feedback stage `replan`, at most `max_replans` times;
-kalm_cell.executive.core).
+kalm_cell.executive.core). Between re-detections, every `watch_verify_period` s, perception's kalm/verify_keypoints
+says whether the object is still where it was (depth only, a few ms); where perception serves none (or this node
+sends the frames) the watch re-detects only.
 
 `send_frames:=true` (a robot PC whose perception runs on another machine): this node reads the camera itself
 (kalm_runtime.camera_feed, with perception's camera parameters) and sends the frame to detect in with the request,
@@ -51,7 +53,7 @@ from kalm_cell.executive.core import (
 )
 from kalm_cell.graph_watch import GraphWatch, Watcher
 from kalm_msgs.action import ExecuteTrajectory, RunSkill
-from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories
+from kalm_msgs.srv import CheckFeasibility, DetectKeypoints, SampleTrajectories, VerifyKeypoints
 from kalm_msgs_py.kalm_types import (
     KeypointSet,
     TrajectoryCandidate,
@@ -144,6 +146,19 @@ class RosBackends:
 
     def tool_position(self) -> np.ndarray | None:
         return self.node.tool_position()
+
+    def verify(self, skill: str, keypoints: KeypointSet, timeout: float) -> tuple[str, str] | None:
+        """Perception's placement check in its latest frame; None where it serves none (no wait for the service:
+        the watch then re-detects only), with send_frames (perception has no latest frame) or on a failure."""
+        client = self.node.verify_client
+        if self.node.camera is not None or not client.service_is_ready():
+            return None
+        request = VerifyKeypoints.Request(skill=skill, keypoints=keypoint_set_to_msg(keypoints))
+        response = call_with_resend(client, request, timeout, resend_after=timeout, stop=self.cancelled)
+        if response is None or not response.success:
+            self.node.get_logger().debug(f"placement check ignored: {getattr(response, 'message', 'no answer')}")
+            return None
+        return response.verdict, response.message
 
     def _detect_request(self, skill: str) -> DetectKeypoints.Request:
         """Detect in perception's latest frame, or (send_frames) in this node's latest, sent with the request."""
@@ -245,7 +260,11 @@ class ExecutiveNode(Node):
                 turn_threshold_deg=p("watch_turn", WatchSettings.turn_threshold_deg,
                                      "deg they may turn before the trial re-plans"),
                 max_replans=p("max_replans", WatchSettings.max_replans, "re-plans before the trial gives up"),
-                timeout=p("watch_timeout", WatchSettings.timeout, "s for one re-detection (a slower one is ignored)")))
+                timeout=p("watch_timeout", WatchSettings.timeout, "s for one re-detection (a slower one is ignored)"),
+                verify_period=p("watch_verify_period", WatchSettings.verify_period,
+                                "s between placement checks (perception's verify_keypoints) while watching; 0: none"),
+                verify_timeout=p("watch_verify_timeout", WatchSettings.verify_timeout,
+                                 "s for one placement check")))
         self.planning_time_limit = p("planning_time_limit", 0.0, "s per candidate; 0 = planner default")
         # Resolved here (namespace and remaps): the sensor node that subscribes takes no remaps of its own.
         self.joint_topic = self.resolve_topic_name(p("joint_states_topic", graph_names.JOINT_STATES, "joint states"))
@@ -262,6 +281,8 @@ class ExecutiveNode(Node):
         group = ReentrantCallbackGroup()
         self.detect_client = self.create_client(DetectKeypoints, p(
             "detect_service", graph_names.DETECT_KEYPOINTS, "perception service"), callback_group=group)
+        self.verify_client = self.create_client(VerifyKeypoints, p(
+            "verify_service", graph_names.VERIFY_KEYPOINTS, "perception's placement check"), callback_group=group)
         self.sample_client = self.create_client(SampleTrajectories, p(
             "sample_service", graph_names.SAMPLE_TRAJECTORIES, "policy service"), callback_group=group)
         self.feasibility_client = self.create_client(CheckFeasibility, p(

@@ -110,7 +110,7 @@ def test_perturb_runs_open_and_closed_loop_on_the_same_seeds_with_and_without_th
         out.mkdir(parents=True)
         (out / "results.json").write_text(json.dumps({"trials": [
             {"seed": first_seed + k, "success": ok, "replans": ["moved"] * n,
-             "watched": [{"stage": "approach", "detections": 3, "usable": 3, "seconds": 2.0}] if closed_loop else []}
+             "watched": [{"stage": "approach", "detections": 3, "usable": 3, "checks": 16, "seconds": 2.0}] if closed_loop else []}
             for k, (ok, n) in enumerate(zip(successes, replans, strict=True))]}))
         return out / "report.md"
 
@@ -132,7 +132,8 @@ def test_perturb_runs_open_and_closed_loop_on_the_same_seeds_with_and_without_th
     assert task["arms"]["closed perturbed"]["replanned_trials"] == 3
     assert results["perturbation"] == {"stage": "approach", "delay_s": 0.7}
     assert task["arms"]["closed"]["redetections_per_s"] == 1.5 and task["arms"]["open"]["redetections_per_s"] is None
-    assert "| lever-pull | 3 | 100 | 100 | 33 | 67 | 0 / 4 | 1.5-1.5 |" in (tmp_path / "out" / "table.md").read_text()
+    assert task["arms"]["closed"]["checks_per_s"] == 8.0
+    assert "| lever-pull | 3 | 100 | 100 | 33 | 67 | 0 / 4 | 1.5-1.5 / 8.0-8.0 |" in (tmp_path / "out" / "table.md").read_text()
     assert (tmp_path / "out" / "success.png").stat().st_size > 0
 
 
@@ -155,7 +156,7 @@ def test_arms_picks_which_arms_run_and_names_unknown_ones(tmp_path, monkeypatch,
                  "--arms", "closed-perturbed,open-perturbed", "--out", str(tmp_path / "out")]) == 0
     assert ran == ["run-open-perturbed", "run-closed-perturbed"]  # in the benchmark's order
     assert json.loads((tmp_path / "out" / "results.json").read_text())["tasks"]["button-top"]["success_rate"] == 1.0
-    assert "| button-top | 1 | - | - | 0 | 100 | - / 0 | - |" in (tmp_path / "out" / "table.md").read_text()
+    assert "| button-top | 1 | - | - | 0 | 100 | - / 0 | - / - |" in (tmp_path / "out" / "table.md").read_text()
     assert main(["bench", "cell", "--tasks", "button-top", "--perturb", "execute", "--arms", "closed,sideways",
                  "--out", str(tmp_path / "bad")]) != 0
     assert "--arms: unknown arm(s) ['sideways']" in capsys.readouterr().err

@@ -176,6 +176,34 @@ def test_skill_directory_round_trip_and_detection(distilled, tmp_path):
     assert len(errors) >= 3 and max(errors) < 0.015
 
 
+def test_verify_tells_an_object_in_place_from_a_moved_one_and_a_hidden_one_from_both(distilled, tmp_path):
+    """The watch's placement check (depth only): the object where the keypoints say is in place, whatever the
+    light; moved 8 cm and turned 20 deg it is moved; behind a nearer surface it is unknown, never moved."""
+    from kalm_perception.detect import IN_PLACE, MOVED, UNKNOWN
+    from kalm_perception.geometry import RGBDFrame
+
+    _, _, result, _ = distilled
+    detector = KeypointDetector(load_skill(written(distilled, tmp_path)), registration_config=REGISTRATION)
+    pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
+    keypoints, found = transform_points(pose, result.keypoints), np.ones(len(result.keypoints), dtype=bool)
+    frame, local = render(camera, pose, name="in place")
+    dimmed = RGBDFrame((frame.rgb * 0.4).astype(np.uint8), frame.depth, frame.K, frame.T_world_cam, name="dimmed")
+    for shown in (frame, dimmed):
+        placement = detector.verify(shown, keypoints, found)
+        assert placement.verdict == IN_PLACE and placement.support > 0.8, placement
+    moved, _ = render(camera, object_pose(-40, (0.11, 0.0)), name="moved")
+    placement = detector.verify(moved, keypoints, found)
+    assert placement.verdict == MOVED and "of its visible surface is where it was" in placement.reason, placement
+    hidden = RGBDFrame(frame.rgb, np.where(np.isfinite(local).all(axis=2), frame.depth * 0.6, frame.depth), frame.K,
+                       frame.T_world_cam, name="hidden")  # something right in front of every object pixel
+    placement = detector.verify(hidden, keypoints, found)
+    assert placement.verdict == UNKNOWN and "in view and not hidden" in placement.reason, placement
+    with pytest.raises(ValueError, match="2 keypoints found: the object's pose needs at least 3"):
+        detector.verify(frame, keypoints, np.arange(len(found)) < 2)
+    with pytest.raises(ValueError, match="keypoints; got positions"):
+        detector.verify(frame, keypoints[:3], found[:3])
+
+
 def test_a_small_object_registered_weakly_is_searched_again_on_a_finer_grid(distilled, tmp_path):
     """Detection of a reference under about 0.3 m across: a registration under accept_score is tried again on
     the finer grid and the better one kept; a good one is kept as it is (one search)."""

@@ -15,7 +15,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
 from kalm_msgs.action import Distill
-from kalm_msgs.srv import DetectKeypoints
+from kalm_msgs.srv import DetectKeypoints, VerifyKeypoints
 from kalm_msgs_py.camera import Intrinsics, intrinsics_to_camera_info
 from kalm_msgs_py.image import array_to_image, metres_to_depth_image
 from kalm_msgs_py.poses import matrix_to_pose, pose_to_matrix
@@ -188,6 +188,39 @@ def test_latest_frame_must_be_newer_than_the_camera_pose(ros, skill_dir):
         assert bytes(response.depth.data) == bytes(publishers.frame.depth.data)
         assert response.camera_info.k[0] == publishers.frame.camera_info.k[0]
         assert np.allclose(pose_to_matrix(response.camera_pose), camera, atol=1e-6)
+    finally:
+        stop(process)
+
+
+def test_verify_keypoints_says_whether_the_object_is_still_where_a_detection_put_it(ros, skill_dir):
+    """kalm/verify_keypoints in the latest frame: in place after the detection, moved once the camera shows the
+    object elsewhere; another skill's request and an answer with too few keypoints are refused naming why."""
+    directory, _ = skill_dir
+    process = start("kalm_perception.node", f"skill_dir:={directory}", "frame_wait:=1.0")
+    try:
+        pose, camera = object_pose(-60, (0.03, 0.0)), orbit(-130, 50)
+        publishers = CameraPublishers(ros, request_for(pose, camera))
+        assert wait_for(publishers.subscribed, 30)
+        publishers.publish_pose(1.0)
+        publishers.publish_frame(2.0)
+        detected = ros.call(DetectKeypoints, "/kalm/detect_keypoints",
+                            DetectKeypoints.Request(skill="drawer", use_latest=True), 60, appear_timeout=30)
+        assert detected.success, detected.message
+        request = VerifyKeypoints.Request(skill="drawer", keypoints=detected.keypoints)
+        placed = ros.call(VerifyKeypoints, "/kalm/verify_keypoints", request, 30)
+        assert placed.success and placed.verdict == "in place" and placed.support > 0.8, placed.message
+        publishers.frame = request_for(object_pose(-40, (0.11, 0.0)), camera)
+        publishers.publish_frame(3.0)
+        assert wait_for(lambda: ros.call(VerifyKeypoints, "/kalm/verify_keypoints", request, 30).verdict == "moved",
+                        20)
+        other = ros.call(VerifyKeypoints, "/kalm/verify_keypoints",
+                         VerifyKeypoints.Request(skill="lever", keypoints=detected.keypoints), 30)
+        assert not other.success and "'lever' requested but 'drawer' is loaded" in other.message
+        thin = VerifyKeypoints.Request(skill="drawer", keypoints=detected.keypoints)
+        for keypoint in thin.keypoints.keypoints[1:]:
+            keypoint.found = False
+        refused = ros.call(VerifyKeypoints, "/kalm/verify_keypoints", thin, 30)
+        assert not refused.success and "the object's pose needs at least 3" in refused.message
     finally:
         stop(process)
 

@@ -20,6 +20,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/CheckFeasibility.srv"
   "srv/ResetCell.srv"
   "srv/PerturbObject.srv"
+  "srv/VerifyKeypoints.srv"
   "action/Distill.action"
   "action/RunSkill.action"
   "action/ExecuteTrajectory.action"

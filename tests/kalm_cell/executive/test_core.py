@@ -38,6 +38,9 @@ class FakeBackends:
         trajectory = make_trajectory([f"j{i}" for i in range(7)], np.zeros((3, 7)), [0.0, 0.5, 1.0])
         return Plan(1, trajectory, trajectory, np.ones(3))
 
+    def verify(self, skill, keypoints, timeout):
+        return None  # a graph without placement checks
+
     def execute(self, stage, trajectory, gripper, timeout):
         self._maybe_fail(stage)
         assert timeout == pytest.approx(1.0 + ExecutiveSettings().motion_margin)

@@ -11,6 +11,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kalm_cell.executive.core import (
+    MOVED,
     ExecutiveSettings,
     Stage,
     WatchSettings,
@@ -21,7 +22,7 @@ from kalm_msgs_py.kalm_types import Keypoint, KeypointSet
 from tests.kalm_cell.executive.test_core import FakeBackends
 
 POINTS = np.array([[0.55, 0.05, 0.10], [0.55, -0.05, 0.10], [0.60, 0.0, 0.20], [0.50, 0.0, 0.15]])
-WATCH = WatchSettings(enabled=True, period=0.0)
+WATCH = WatchSettings(enabled=True, period=0.0, verify_period=0.0)  # no placement checks unless a test asks
 
 
 def keypoint_set(points: np.ndarray, found=(True, True, True, True)) -> KeypointSet:
@@ -40,11 +41,13 @@ FAR = np.array([0.3, 0.3, 0.5])  # a tool position 0.3 m and more from every key
 
 class WatchedBackends(FakeBackends):
     """Re-detections follow a script of answers (None: a refused answer); each watched motion polls the check
-    `polls` times; the tool is at `tools[stage]` (one position, or one per poll), by default far from the object."""
+    `polls` times; the tool is at `tools[stage]` (one position, or one per poll), by default far from the object;
+    placement checks follow `verdicts` (then "in place")."""
 
-    def __init__(self, answers: list, polls: int = 3, tools: dict | None = None) -> None:
+    def __init__(self, answers: list, polls: int = 3, tools: dict | None = None, verdicts: list | None = None) -> None:
         super().__init__()
-        self.answers, self.polls = list(answers), polls
+        self.answers, self.polls, self.verdicts = list(answers), polls, list(verdicts or [])
+        self.checks = 0
         self.watched = 0
         self.where = keypoint_set(POINTS)
         self.planned_for: list[np.ndarray] = []
@@ -53,6 +56,11 @@ class WatchedBackends(FakeBackends):
 
     def tool_position(self):
         return self.tool
+
+    def verify(self, skill, keypoints, timeout):
+        self.checks += 1
+        verdict = self.verdicts.pop(0) if self.verdicts else "in place"
+        return None if verdict is None else (verdict, f"{verdict}: scripted")
 
     def detect(self, skill, timeout):
         self.calls.append("detect")
@@ -184,3 +192,37 @@ def test_each_watched_motion_reports_what_the_watch_did_in_the_form_the_cell_cli
     assert [s for s, _ in watched] == [Stage.APPROACH, Stage.EXECUTE] and all(m is not None for _, m in watched)
     assert [(m["detections"], m["usable"]) for _, m in watched] == [("3", "3"), ("2", "2")]
     assert ", contact at" in seen[[d for _, d in seen].index(watched[1][1].string)][1]
+
+
+def test_a_moved_verdict_with_the_object_hidden_stops_the_arm_and_replans_once():
+    hidden = keypoint_set(POINTS, found=(True, False, False, True))  # the arm in front: no answer to act on
+    backends = WatchedBackends([hidden] * 6, verdicts=["in place", MOVED])
+    seen = []
+    outcome = run_trial(backends, "drawer-open", settings(period=60.0, verify_period=1e-6),
+                        on_stage=lambda s, d: seen.append((s, d)))
+    assert outcome.success, outcome.reason
+    assert backends.calls == ["detect", "sample", "feasibility", "approach stopped",
+                              "detect", "sample", "feasibility", "approach", "execute"]
+    replans = [d for s, d in seen if s == Stage.REPLAN]
+    assert len(replans) == 1 and replans[0].startswith("the object is no longer where it was during the approach"), \
+        replans
+    assert backends.watched == 1  # the verdict brought the (60 s away) re-detection forward
+
+
+def test_a_moved_verdict_that_a_usable_re_detection_contradicts_triggers_none():
+    backends = WatchedBackends([keypoint_set(moved(POINTS, (0.005, 0.0, 0.0)))] * 6, verdicts=[MOVED] * 6)
+    outcome = run_trial(backends, "drawer-open", settings(period=60.0, verify_period=1e-6))
+    assert outcome.success and not outcome.replans, outcome.reason
+    assert backends.watched >= 2 and backends.checks >= 2
+
+
+def test_placement_checks_are_counted_in_the_watch_feedback():
+    from kalm_cell.cell_client import WATCHED
+
+    backends = WatchedBackends([], verdicts=["in place"] * 6)
+    seen = []
+    assert run_trial(backends, "drawer-open", settings(period=60.0, verify_period=1e-6),
+                     on_stage=lambda s, d: seen.append((s, d))).success
+    said = [WATCHED.fullmatch(d) for s, d in seen if d.startswith("watched:")]
+    assert len(said) == 2 and all(m is not None for m in said), seen
+    assert [m["checks"] for m in said] == ["3", "3"] and [m["detections"] for m in said] == ["0", "0"]

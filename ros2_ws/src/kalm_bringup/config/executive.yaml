@@ -19,6 +19,8 @@
     watch_turn: 5.0                # deg they may turn, before the trial re-plans
     max_replans: 2                 # then the trial gives up, naming why
     watch_timeout: 2.0             # s for one re-detection (a slower answer is ignored)
+    watch_verify_period: 0.1       # s between placement checks (perception's verify_keypoints, depth only); 0: none
+    watch_verify_timeout: 0.5      # s for one placement check
     send_frames: false             # true: read the camera here and send the frame to detect in with the request
     # with send_frames, the camera as perception reads it (perception.yaml's keys: color_topic, depth_topic,
     # camera_info_topic, camera_frame, camera_pose, sync_slop, frame_wait, image_reliability)
