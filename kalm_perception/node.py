@@ -20,6 +20,7 @@ from functools import partial
 
 import cv2
 import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import Marker, MarkerArray
@@ -69,7 +70,9 @@ class PerceptionNode(Node):
         self._markers = self.create_publisher(MarkerArray, graph_names.PERCEPTION_MARKERS, LATCHED)
         self._annotated = self.create_publisher(Image, graph_names.PERCEPTION_ANNOTATED, LATCHED)
         self.create_service(DetectKeypoints, graph_names.DETECT_KEYPOINTS, self._detect)
-        self.create_service(VerifyKeypoints, graph_names.VERIFY_KEYPOINTS, self._verify)
+        # its own callback group: a check answers in ms while a detection (in the default group) takes its time
+        self.create_service(VerifyKeypoints, graph_names.VERIFY_KEYPOINTS, self._verify,
+                            callback_group=MutuallyExclusiveCallbackGroup())
 
     def _log_skill(self, skill_dir: str) -> None:
         yaws, near = self._detector.admissible, self._detector.near

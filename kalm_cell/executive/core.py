@@ -15,13 +15,15 @@ not watched: there the part moves with the gripper. Without a tool position the 
 Between those re-detections the watch asks every `verify_period` s whether the object still stands where the
 plan's keypoints put it (`Backends.verify`: perception's depth-only check, a few ms, which does not hold the arm in
 front of the object against it). A "moved" verdict brings the next re-detection forward; when that answer is too
-thin to act on (the arm hides the object), the verdict alone stops the arm and the trial re-plans.
+thin to act on (the arm hides the object), the verdict alone stops the arm and the trial re-plans. Re-detections
+run in a thread of their own (`WatchSettings.background`), so the checks go on while one takes its time.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol
@@ -119,6 +121,7 @@ class WatchSettings:
     timeout: float = 2.0  # s for one re-detection; a slower answer is ignored
     verify_period: float = 0.1  # s between placement checks (Backends.verify) while watching; 0: none
     verify_timeout: float = 0.5  # s for one placement check
+    background: bool = True  # re-detect in a thread of its own (placement checks go on meanwhile)
 
 
 @dataclass(frozen=True)
@@ -224,7 +227,9 @@ class ObjectWatch:
     """A check for `execute` (`MotionCheck`): at most every `watch.period` s, detect again and compare with
     `reference`, and every `watch.verify_period` s ask whether the object is still there (`Backends.verify`); in the
     execution only until the tool first touches the object (`touching`), checked before and after each detection
-    (the part may have moved with the gripper meanwhile). Counts what it did (`summary`)."""
+    (the part may have moved with the gripper meanwhile). With `watch.background` a re-detection runs in a thread
+    of its own, so that placement checks go on while it takes its time (on a loaded PC up to `watch.timeout`); call
+    `close` when the motion ends. Counts what it did (`summary`)."""
 
     def __init__(self, backends: Backends, skill: str, reference: KeypointSet, watch: WatchSettings,
                  stage: Stage = Stage.APPROACH) -> None:
@@ -235,7 +240,16 @@ class ObjectWatch:
         self.contact_at: float | None = None  # s into the motion when the tool first touched the object
         self.tool_lost = False  # the watch stopped at contact_at because no tool position was known
         self.detections = self.usable = self.checks = 0
-        self.suspect = ""  # the last placement check's reason when it said the object moved
+        self.suspect = ""  # the reason of a placement check that said the object moved, until a detection decides
+        self.suspect_at = 0.0  # when it said so: only a detection begun later decides
+        self.pending: Future | None = None  # the running re-detection
+        self.pending_at = 0.0  # when it began
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="kalm-watch") if watch.background else None
+
+    def close(self) -> None:
+        """Stop the background re-detection's thread (a running call ends on its own, within its timeout)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
 
     def _contact(self) -> bool:
         if self.contact_at is None and self.stage == Stage.EXECUTE:
@@ -254,29 +268,46 @@ class ObjectWatch:
             return
         self.checks += 1
         verdict, reason = answer
-        if verdict == MOVED:
-            self.suspect, self.due = reason, time.monotonic()
+        if verdict == MOVED and not self.suspect:
+            self.suspect, self.suspect_at, self.due = reason, time.monotonic(), time.monotonic()
+
+    def _redetected(self) -> tuple[KeypointSet | None, float] | None:
+        """(answer, when it was asked) of a finished re-detection, starting one when due; None while none is."""
+        if self.pending is None and time.monotonic() >= self.due:
+            self.pending_at = time.monotonic()
+            if self._pool is None:
+                self.pending = Future()
+                self.pending.set_result(self.backends.watch(self.skill, self.watch.timeout))
+            else:
+                self.pending = self._pool.submit(self.backends.watch, self.skill, self.watch.timeout)
+        if self.pending is None or not self.pending.done():
+            return None
+        done, self.pending = self.pending, None
+        self.detections += 1
+        self.due = time.monotonic() + self.watch.period
+        return done.result(), self.pending_at
 
     def __call__(self) -> ObjectMoved | None:
         if self._contact():
             return None
         self._verify()
-        if time.monotonic() < self.due:
+        answer = self._redetected()
+        if answer is None or self._contact():
             return None
-        seen = self.backends.watch(self.skill, self.watch.timeout)
-        self.detections += 1
-        self.due = time.monotonic() + self.watch.period
-        if self._contact():
-            return None
+        seen, asked = answer
+        decides = bool(self.suspect) and asked >= self.suspect_at  # asked after the check said "moved"
+        if self.suspect and not decides:
+            self.due = time.monotonic()  # asked before the check: ask again now
         during = "the approach" if self.stage == Stage.APPROACH else "the execution, before contact"
         motion = None if seen is None else object_motion(self.reference, seen)
         if motion is None:
-            if self.suspect:  # the object is not where it was, and the arm (or something) hides where it is now
+            if decides:  # the object is not where it was, and the arm (or something) hides where it is now
                 return ObjectMoved(f"the object is no longer where it was during {during} ({self.suspect}); "
                                    "the re-detection gave no answer to act on", self.stage)
             return None
         self.usable += 1
-        self.suspect = ""  # a usable answer says what happened: it decides
+        if decides:
+            self.suspect = ""  # a usable answer asked after the check says what happened: it decides
         moved, turned = motion
         if moved <= self.watch.move_threshold and turned <= self.watch.turn_threshold_deg:
             return None
@@ -331,6 +362,7 @@ def _move(backends: Backends, outcome: TrialOutcome, settings: ExecutiveSettings
             try:
                 backends.execute(stage, trajectory, gripper, timeout, check=check)
             finally:
+                check.close()
                 report(stage, check.summary())
         return move
 

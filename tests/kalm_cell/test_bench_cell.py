@@ -110,7 +110,8 @@ def test_perturb_runs_open_and_closed_loop_on_the_same_seeds_with_and_without_th
         out.mkdir(parents=True)
         (out / "results.json").write_text(json.dumps({"trials": [
             {"seed": first_seed + k, "success": ok, "replans": ["moved"] * n,
-             "watched": [{"stage": "approach", "detections": 3, "usable": 3, "checks": 16, "seconds": 2.0}] if closed_loop else []}
+             "watched": [{"stage": "approach", "detections": 3, "usable": 3, "checks": 16, "seconds": 2.0}]
+             if closed_loop else []}
             for k, (ok, n) in enumerate(zip(successes, replans, strict=True))]}))
         return out / "report.md"
 
@@ -133,7 +134,8 @@ def test_perturb_runs_open_and_closed_loop_on_the_same_seeds_with_and_without_th
     assert results["perturbation"] == {"stage": "approach", "delay_s": 0.7}
     assert task["arms"]["closed"]["redetections_per_s"] == 1.5 and task["arms"]["open"]["redetections_per_s"] is None
     assert task["arms"]["closed"]["checks_per_s"] == 8.0
-    assert "| lever-pull | 3 | 100 | 100 | 33 | 67 | 0 / 4 | 1.5-1.5 / 8.0-8.0 |" in (tmp_path / "out" / "table.md").read_text()
+    table = (tmp_path / "out" / "table.md").read_text()
+    assert "| lever-pull | 3 | 100 | 100 | 33 | 67 | 0 / 4 | 1.5-1.5 / 8.0-8.0 |" in table
     assert (tmp_path / "out" / "success.png").stat().st_size > 0
 
 

@@ -22,7 +22,8 @@ from kalm_msgs_py.kalm_types import Keypoint, KeypointSet
 from tests.kalm_cell.executive.test_core import FakeBackends
 
 POINTS = np.array([[0.55, 0.05, 0.10], [0.55, -0.05, 0.10], [0.60, 0.0, 0.20], [0.50, 0.0, 0.15]])
-WATCH = WatchSettings(enabled=True, period=0.0, verify_period=0.0)  # no placement checks unless a test asks
+# no placement checks unless a test asks; re-detections in the caller's thread (the counts below are exact)
+WATCH = WatchSettings(enabled=True, period=0.0, verify_period=0.0, background=False)
 
 
 def keypoint_set(points: np.ndarray, found=(True, True, True, True)) -> KeypointSet:
@@ -226,3 +227,47 @@ def test_placement_checks_are_counted_in_the_watch_feedback():
     said = [WATCHED.fullmatch(d) for s, d in seen if d.startswith("watched:")]
     assert len(said) == 2 and all(m is not None for m in said), seen
     assert [m["checks"] for m in said] == ["3", "3"] and [m["detections"] for m in said] == ["0", "0"]
+
+
+class SlowWatchBackends(WatchedBackends):
+    """Re-detections take `seconds` each; the motion polls its check every 10 ms for `motion` s."""
+
+    def __init__(self, answers: list, seconds: float, motion: float, verdicts: list) -> None:
+        super().__init__(answers, verdicts=verdicts)
+        self.seconds, self.motion = seconds, motion
+
+    def watch(self, skill, timeout):
+        import time
+
+        time.sleep(self.seconds)
+        return super().watch(skill, timeout)
+
+    def execute(self, stage, trajectory, gripper, timeout, check=None):
+        import time
+
+        end = time.monotonic() + (self.motion if check else 0.0)
+        while time.monotonic() < end:
+            if (stop := check()) is not None:
+                self.calls.append(f"{stage.value} stopped")
+                raise stop
+            time.sleep(0.01)
+        self.moves.append(stage)
+        self.calls.append(stage.value)
+
+
+def test_placement_checks_go_on_while_a_background_re_detection_takes_its_time():
+    """A 0.5 s re-detection in its own thread: the checks meanwhile say "moved"; the answer asked before that
+    (the object where it was) does not clear it, the one asked after (too thin: the arm in the way) stops the arm."""
+    hidden = keypoint_set(POINTS, found=(True, False, False, True))
+    backends = SlowWatchBackends([keypoint_set(POINTS), hidden] + [keypoint_set(POINTS)] * 8, seconds=0.5,
+                                 motion=1.5, verdicts=["in place", "in place", MOVED])
+    seen = []
+    outcome = run_trial(backends, "drawer-open", settings(period=0.0, verify_period=0.05, background=True),
+                        on_stage=lambda s, d: seen.append((s, d)))
+    assert outcome.success, outcome.reason
+    replans = [d for s, d in seen if s == Stage.REPLAN]
+    assert len(replans) == 1 and replans[0].startswith("the object is no longer where it was during the approach"), \
+        seen
+    watched = [d for s, d in seen if d.startswith("watched:")]
+    assert watched[0].startswith("watched: 2 re-detections (1 usable)"), watched  # the 2nd: asked after "moved"
+    assert int(watched[0].split(", ")[1].split()[0]) >= 5, watched  # checks went on during the detections
