@@ -191,6 +191,8 @@ def _arms_table(results: dict[str, dict]) -> list[str]:
         hz = " / ".join(_rate_range(arms, key) for key in ("redetections_per_s", "checks_per_s"))
         lines.append(f"| {task} | {r['trials']} | {' | '.join(rates)} | {replans} | {hz} | "
                      f"{r['seconds']['total'] / 60:.1f} | {r.get('error', '')[:160]} |")
-    means = [sum(r.get("arms", {}).get(name, {}).get("success_rate", 0.0) for r in results.values()) / len(results)
-             for name, _, _ in ARMS]
-    return [*lines, f"| **mean** | | {' | '.join(f'**{100 * m:.0f}**' for m in means)} | | | | |"]
+    means = []
+    for name, _, _ in ARMS:
+        rates = [r["arms"][name]["success_rate"] for r in results.values() if name in r.get("arms", {})]
+        means.append(f"**{100 * sum(rates) / len(rates):.0f}**" if rates else "-")  # over the tasks it ran on
+    return [*lines, f"| **mean** | | {' | '.join(means)} | | | | |"]

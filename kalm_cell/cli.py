@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
 
 from kalm_runtime.errors import CliError
 
@@ -30,6 +32,15 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
                                    "/kalm/run_skill, /kalm/detect_keypoints), with feedback; Ctrl-C cancels"),
     "bench": ("kalm_cell.bench_cli", "benchmarks: `kalm bench metaworld` (the paper's Table 1), `kalm bench cell`"),
 }
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread as Ctrl-C is, so that every `finally` runs: the graph a `kalm run` or
+    `kalm bench` launched is stopped, not orphaned (`kalm launch` handles SIGTERM itself)."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated("terminated (SIGTERM)")
 
 
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
@@ -54,12 +65,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     from kalm_runtime.compute import configure_blas
 
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         try:
             configure_blas()
         except ValueError as exc:  # a bad $KALM_BLAS_THREADS
             raise CliError(str(exc)) from None
         return int(args._run(args) or 0)
+    except Terminated as terminated:
+        print(f"kalm {args.command}: {terminated}", file=sys.stderr)
+        return 143
     except KeyboardInterrupt as interrupt:
         if str(interrupt):  # cell_client.GoalCancelled: how the server answered the cancel
             print(f"kalm {args.command}: interrupted: {interrupt}", file=sys.stderr)
@@ -67,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as exc:
         print(f"kalm {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,9 @@ not watched: there the part moves with the gripper. Without a tool position the 
 Between those re-detections the watch asks every `verify_period` s whether the object still stands where the
 plan's keypoints put it (`Backends.verify`: perception's depth-only check, a few ms, which does not hold the arm in
 front of the object against it). A "moved" verdict brings the next re-detection forward; when that answer is too
-thin to act on (the arm hides the object), the verdict alone stops the arm and the trial re-plans. Re-detections
+thin to act on (the arm hides the object), or `verify_confirm` checks in a row said "moved" before it came (a
+detection can take a second beside the real-time sim, the arm then being at the object), the verdict alone stops
+the arm and the trial re-plans. Re-detections
 run in a thread of their own (`WatchSettings.background`), so the checks go on while one takes its time.
 """
 
@@ -107,7 +109,7 @@ class Backends(Protocol):
     def cancelled(self) -> bool: ...
 
 
-MOVED = "moved"  # Backends.verify's verdict for an object no longer where the keypoints put it
+MOVED, IN_PLACE = "moved", "in place"  # Backends.verify's verdicts (and "unknown": too little in view)
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,7 @@ class WatchSettings:
     verify_period: float = 0.1  # s between placement checks (Backends.verify) while watching; 0: none
     verify_timeout: float = 0.5  # s for one placement check
     background: bool = True  # re-detect in a thread of its own (placement checks go on meanwhile)
+    verify_confirm: int = 3  # "moved" verdicts in a row that stop the arm without waiting for a re-detection
 
 
 @dataclass(frozen=True)
@@ -242,6 +245,7 @@ class ObjectWatch:
         self.detections = self.usable = self.checks = 0
         self.suspect = ""  # the reason of a placement check that said the object moved, until a detection decides
         self.suspect_at = 0.0  # when it said so: only a detection begun later decides
+        self.moved_checks = 0  # "moved" verdicts in a row
         self.pending: Future | None = None  # the running re-detection
         self.pending_at = 0.0  # when it began
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="kalm-watch") if watch.background else None
@@ -268,7 +272,13 @@ class ObjectWatch:
             return
         self.checks += 1
         verdict, reason = answer
-        if verdict == MOVED and not self.suspect:
+        if verdict != MOVED:
+            self.moved_checks = 0
+            if verdict == IN_PLACE:
+                self.suspect = ""  # the check takes it back ("unknown", the arm in the way, does not)
+            return
+        self.moved_checks += 1
+        if not self.suspect:
             self.suspect, self.suspect_at, self.due = reason, time.monotonic(), time.monotonic()
 
     def _redetected(self) -> tuple[KeypointSet | None, float] | None:
@@ -291,6 +301,10 @@ class ObjectWatch:
         if self._contact():
             return None
         self._verify()
+        during = "the approach" if self.stage == Stage.APPROACH else "the execution, before contact"
+        if 0 < self.watch.verify_confirm <= self.moved_checks:  # no need to wait for a slow re-detection
+            return ObjectMoved(f"the object is no longer where it was during {during} ({self.suspect}; "
+                               f"{self.moved_checks} placement checks in a row)", self.stage)
         answer = self._redetected()
         if answer is None or self._contact():
             return None
@@ -298,7 +312,6 @@ class ObjectWatch:
         decides = bool(self.suspect) and asked >= self.suspect_at  # asked after the check said "moved"
         if self.suspect and not decides:
             self.due = time.monotonic()  # asked before the check: ask again now
-        during = "the approach" if self.stage == Stage.APPROACH else "the execution, before contact"
         motion = None if seen is None else object_motion(self.reference, seen)
         if motion is None:
             if decides:  # the object is not where it was, and the arm (or something) hides where it is now

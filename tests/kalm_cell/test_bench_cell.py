@@ -159,6 +159,7 @@ def test_arms_picks_which_arms_run_and_names_unknown_ones(tmp_path, monkeypatch,
     assert ran == ["run-open-perturbed", "run-closed-perturbed"]  # in the benchmark's order
     assert json.loads((tmp_path / "out" / "results.json").read_text())["tasks"]["button-top"]["success_rate"] == 1.0
     assert "| button-top | 1 | - | - | 0 | 100 | - / 0 | - / - |" in (tmp_path / "out" / "table.md").read_text()
+    assert "| **mean** | | - | - | **0** | **100** |" in (tmp_path / "out" / "table.md").read_text()  # arms not run: -
     assert main(["bench", "cell", "--tasks", "button-top", "--perturb", "execute", "--arms", "closed,sideways",
                  "--out", str(tmp_path / "bad")]) != 0
     assert "--arms: unknown arm(s) ['sideways']" in capsys.readouterr().err

@@ -212,7 +212,7 @@ def test_a_moved_verdict_with_the_object_hidden_stops_the_arm_and_replans_once()
 
 def test_a_moved_verdict_that_a_usable_re_detection_contradicts_triggers_none():
     backends = WatchedBackends([keypoint_set(moved(POINTS, (0.005, 0.0, 0.0)))] * 6, verdicts=[MOVED] * 6)
-    outcome = run_trial(backends, "drawer-open", settings(period=60.0, verify_period=1e-6))
+    outcome = run_trial(backends, "drawer-open", settings(period=60.0, verify_period=1e-6, verify_confirm=0))
     assert outcome.success and not outcome.replans, outcome.reason
     assert backends.watched >= 2 and backends.checks >= 2
 
@@ -260,7 +260,7 @@ def test_placement_checks_go_on_while_a_background_re_detection_takes_its_time()
     (the object where it was) does not clear it, the one asked after (too thin: the arm in the way) stops the arm."""
     hidden = keypoint_set(POINTS, found=(True, False, False, True))
     backends = SlowWatchBackends([keypoint_set(POINTS), hidden] + [keypoint_set(POINTS)] * 8, seconds=0.5,
-                                 motion=1.5, verdicts=["in place", "in place", MOVED])
+                                 motion=1.5, verdicts=["in place", "in place", MOVED] + ["unknown"] * 200)
     seen = []
     outcome = run_trial(backends, "drawer-open", settings(period=0.0, verify_period=0.05, background=True),
                         on_stage=lambda s, d: seen.append((s, d)))
@@ -271,3 +271,16 @@ def test_placement_checks_go_on_while_a_background_re_detection_takes_its_time()
     watched = [d for s, d in seen if d.startswith("watched:")]
     assert watched[0].startswith("watched: 2 re-detections (1 usable)"), watched  # the 2nd: asked after "moved"
     assert int(watched[0].split(", ")[1].split()[0]) >= 5, watched  # checks went on during the detections
+
+
+def test_moved_checks_in_a_row_stop_the_arm_before_a_slow_re_detection_answers():
+    """A re-detection that takes longer than the motion (a loaded PC): 3 "moved" verdicts in a row decide."""
+    backends = SlowWatchBackends([keypoint_set(POINTS)] * 10, seconds=2.0, motion=1.0,
+                                 verdicts=["in place", MOVED, "unknown", MOVED, MOVED, MOVED])
+    seen = []
+    outcome = run_trial(backends, "drawer-open", settings(period=0.0, verify_period=0.02, background=True),
+                        on_stage=lambda s, d: seen.append((s, d)))
+    assert outcome.success, outcome.reason
+    replans = [d for s, d in seen if s == Stage.REPLAN]
+    assert len(replans) == 1 and replans[0].endswith("3 placement checks in a row)"), seen  # "unknown" broke a row
+    assert backends.calls[:4] == ["detect", "sample", "feasibility", "approach stopped"], backends.calls
