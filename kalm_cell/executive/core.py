@@ -15,9 +15,9 @@ not watched: there the part moves with the gripper. Without a tool position the 
 Between those re-detections the watch asks every `verify_period` s whether the object still stands where the
 plan's keypoints put it (`Backends.verify`: perception's depth-only check, a few ms, which does not hold the arm in
 front of the object against it). A "moved" verdict brings the next re-detection forward; when that answer is too
-thin to act on (the arm hides the object), or `verify_confirm` checks in a row said "moved" before it came (a
-detection can take a second beside the real-time sim, the arm then being at the object), the verdict alone stops
-the arm and the trial re-plans. Re-detections
+thin to act on (the arm hides the object), or, in the approach, `verify_confirm` checks in a row said "moved"
+before it came (a detection can take a second beside the real-time sim, the arm then being at the object), the
+verdict alone stops the arm and the trial re-plans. Re-detections
 run in a thread of their own (`WatchSettings.background`), so the checks go on while one takes its time.
 """
 
@@ -124,7 +124,7 @@ class WatchSettings:
     verify_period: float = 0.1  # s between placement checks (Backends.verify) while watching; 0: none
     verify_timeout: float = 0.5  # s for one placement check
     background: bool = True  # re-detect in a thread of its own (placement checks go on meanwhile)
-    verify_confirm: int = 3  # "moved" verdicts in a row that stop the arm without waiting for a re-detection
+    verify_confirm: int = 3  # "moved" verdicts in a row that stop the approach without waiting for a re-detection
 
 
 @dataclass(frozen=True)
@@ -302,7 +302,9 @@ class ObjectWatch:
             return None
         self._verify()
         during = "the approach" if self.stage == Stage.APPROACH else "the execution, before contact"
-        if 0 < self.watch.verify_confirm <= self.moved_checks:  # no need to wait for a slow re-detection
+        # In the approach no need to wait for a slow re-detection. In the execution a part can start moving
+        # before the tool is within contact_distance of a keypoint (a push): there a re-detection decides.
+        if self.stage == Stage.APPROACH and 0 < self.watch.verify_confirm <= self.moved_checks:
             return ObjectMoved(f"the object is no longer where it was during {during} ({self.suspect}; "
                                f"{self.moved_checks} placement checks in a row)", self.stage)
         answer = self._redetected()

@@ -266,8 +266,8 @@ class ExecutiveNode(Node):
                 verify_timeout=p("watch_verify_timeout", WatchSettings.verify_timeout,
                                  "s for one placement check"),
                 verify_confirm=p("watch_verify_confirm", WatchSettings.verify_confirm,
-                                 "'moved' placement checks in a row that re-plan without waiting for a re-detection; "
-                                 "0: a re-detection decides")))
+                                 "'moved' placement checks in a row that re-plan in the approach without waiting "
+                                 "for a re-detection; 0: a re-detection decides")))
         self.planning_time_limit = p("planning_time_limit", 0.0, "s per candidate; 0 = planner default")
         # Resolved here (namespace and remaps): the sensor node that subscribes takes no remaps of its own.
         self.joint_topic = self.resolve_topic_name(p("joint_states_topic", graph_names.JOINT_STATES, "joint states"))

@@ -284,3 +284,13 @@ def test_moved_checks_in_a_row_stop_the_arm_before_a_slow_re_detection_answers()
     replans = [d for s, d in seen if s == Stage.REPLAN]
     assert len(replans) == 1 and replans[0].endswith("3 placement checks in a row)"), seen  # "unknown" broke a row
     assert backends.calls[:4] == ["detect", "sample", "feasibility", "approach stopped"], backends.calls
+
+
+def test_in_the_execution_moved_checks_in_a_row_wait_for_a_re_detection_a_pushed_part_moves_before_contact():
+    """drawer-close: the tool pushes the drawer front before it is within contact distance of a keypoint, the checks
+    see the front move; the re-detection (the keypoints' rigid motion) says the object stands where it was."""
+    still = [keypoint_set(POINTS)] * 10
+    backends = WatchedBackends(still, polls=6, verdicts=["in place"] * 6 + [MOVED] * 6)
+    outcome = run_trial(backends, "drawer-open", settings(period=0.0, verify_period=1e-6))
+    assert outcome.success and not outcome.replans, outcome.reason
+    assert backends.calls == ["detect", "sample", "feasibility", "approach", "execute"]

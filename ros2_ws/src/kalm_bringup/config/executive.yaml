@@ -21,7 +21,7 @@
     watch_timeout: 2.0             # s for one re-detection (a slower answer is ignored)
     watch_verify_period: 0.1       # s between placement checks (perception's verify_keypoints, depth only); 0: none
     watch_verify_timeout: 0.5      # s for one placement check
-    watch_verify_confirm: 3        # "moved" checks in a row that re-plan without waiting for a re-detection
+    watch_verify_confirm: 3        # "moved" checks in a row that re-plan the approach without a re-detection
     send_frames: false             # true: read the camera here and send the frame to detect in with the request
     # with send_frames, the camera as perception reads it (perception.yaml's keys: color_topic, depth_topic,
     # camera_info_topic, camera_frame, camera_pose, sync_slop, frame_wait, image_reliability)
