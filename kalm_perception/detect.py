@@ -127,11 +127,9 @@ class KeypointDetector:
             raise ValueError(f"{int(found.sum())} keypoints found: the object's pose needs at least 3")
         T = rigid_fit(self.skill.groups.positions[found], positions[found])
         seen, occluded, facing = self.confidence.visibility(frame, T)
-        judged = facing & ~occluded
-        visible = int(judged.sum())
-        support = float(seen[judged].mean()) if visible else 0.0
-        around = self.confidence(frame, T, []).support
-        support = min(support, around)
+        visible = int((facing & ~occluded).sum())
+        _, _, around_keypoints, whole = self.confidence.support(seen, occluded, facing)
+        support = min(whole, around_keypoints)  # the keypoints' surroundings as well as the object as a whole
         if visible < config.min_visible_points:
             verdict, reason = UNKNOWN, (f"only {visible} of the object's points in view and not hidden (need "
                                         f"{config.min_visible_points}; {int((facing & occluded).sum())} hidden)")

@@ -91,6 +91,19 @@ class ConfidenceModel:
     def __call__(self, frame: RGBDFrame, transform: np.ndarray,
                  alternatives: list[tuple[float, np.ndarray]]) -> Confidence:
         seen, occluded, facing = self.visibility(frame, transform)
+        support, blocked, set_support, overall = self.support(seen, occluded, facing)
+        agreement, rival_cm = self.agreement(frame, transform, alternatives)
+        keypoints = np.where(np.isfinite(support), support, overall) * ~blocked
+        visible = int(facing.sum())
+        coverage = min(1.0, visible / max(self.config.min_visible_points, 1))
+        return Confidence(np.clip(keypoints, 0.0, 1.0), blocked, agreement, set_support, visible, coverage,
+                          rival_cm)
+
+    def support(self, seen: np.ndarray, occluded: np.ndarray, facing: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """From `visibility`'s per-point judgement: (per-keypoint support, NaN where none of its surroundings is
+        judged; per-keypoint occluded; the set's support, the median over the keypoints not occluded; the share
+        of the object's judged points seen where the placement puts them)."""
         # where a keypoint's surroundings do not face the camera, the object as a whole stands in for them
         overall = float(seen[facing & ~occluded].mean()) if (facing & ~occluded).any() else 0.0
         overall_occluded = float(occluded[facing].mean()) if facing.any() else 0.0
@@ -104,12 +117,7 @@ class ConfidenceModel:
             support[k] = seen[judged].mean() if len(judged) else np.nan
         open_support = support[~blocked & np.isfinite(support)]
         set_support = float(np.median(open_support)) if len(open_support) else overall
-        agreement, rival_cm = self.agreement(frame, transform, alternatives)
-        keypoints = np.where(np.isfinite(support), support, overall) * ~blocked
-        visible = int(facing.sum())
-        coverage = min(1.0, visible / max(self.config.min_visible_points, 1))
-        return Confidence(np.clip(keypoints, 0.0, 1.0), blocked, agreement, set_support, visible, coverage,
-                          rival_cm)
+        return support, blocked, set_support, overall
 
     def visibility(self, frame: RGBDFrame, transform: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per reference point placed by `transform`: seen at its depth, occluded by something that is not the
